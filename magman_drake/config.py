@@ -1,0 +1,118 @@
+"""System configs: which diagram to build, its rates, gains and noise (``systems/*.yaml``).
+
+Loaded with ``pydrake.common.yaml.yaml_load_typed`` into :class:`SystemConfig`;
+errors are re-raised as one line naming the file (:class:`ConfigError`).
+"""
+
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from .hardware_config import HardwareConfig
+from .platform import PlatformParams
+
+
+class ConfigError(ValueError):
+    """A system config that cannot be used; ``str()`` is one line naming the file."""
+
+
+@dataclass
+class SensorConfig:
+    """The simulated camera (PositionSensor): Gaussian noise [m], delay in control periods."""
+
+    noise_std_m: float = 0.0
+    delay_steps: int = 0
+    seed: int = 0
+
+
+@dataclass
+class EstimatorConfig:
+    """State estimator: ``filtered_derivative`` (eq. 5.7, time constant T [s])."""
+
+    kind: str = "filtered_derivative"
+    time_constant_s: float = 0.02
+
+
+@dataclass
+class TrackerConfig:
+    """LQR tracker (eq. 5.4-5.6).
+
+    The weights are given in scaled units: one unit of position is
+    ``position_unit_m`` metres, one unit of velocity ``velocity_unit_mps``
+    m/s and one unit of force ``force_unit_n`` newtons.  With the thesis's
+    Q = diag(2, 3, 2, 3), R = diag(2, 2) and the defaults (mm, cm/s, cN) the
+    closed loop has a natural frequency of about 15 rad/s and damping ratio
+    about 1.1 for the 32.9 g ball.
+    """
+
+    q: list[float] = field(default_factory=lambda: [2.0, 3.0, 2.0, 3.0])
+    r: list[float] = field(default_factory=lambda: [2.0, 2.0])
+    position_unit_m: float = 1e-3
+    velocity_unit_mps: float = 1e-2
+    force_unit_n: float = 1e-2
+
+
+@dataclass
+class AllocatorConfig:
+    """QP allocator (eq. 1.17): lambda [N^2] and the coil neighbourhood radius [m]."""
+
+    regularization: float = 1e-6
+    neighbourhood_radius_m: float = 0.05
+
+
+@dataclass
+class VisualizationConfig:
+    """Meshcat: publish rate [Hz] of the animation."""
+
+    meshcat: bool = True
+    frames_per_second: float = 50.0
+
+
+@dataclass
+class SystemConfig:
+    """One runnable diagram.  ``kind`` is ``simulation``, ``hardware`` or ``emulated``."""
+
+    kind: str = "simulation"
+    control_period_s: float = 0.01
+    platform: PlatformParams = field(default_factory=PlatformParams)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    allocator: AllocatorConfig = field(default_factory=AllocatorConfig)
+    visualization: VisualizationConfig = field(default_factory=VisualizationConfig)
+    hardware: HardwareConfig = field(default_factory=HardwareConfig)
+
+
+SYSTEM_KINDS = ("simulation", "hardware", "emulated")
+
+
+def load_system_config(path: str) -> SystemConfig:
+    """Load ``systems/*.yaml`` into a SystemConfig.  Raises ConfigError (one line)."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as e:
+        raise ConfigError(f"{path}: {e.strerror or e}") from None
+    try:
+        cfg = yaml_load_typed(schema=SystemConfig, data=text)
+    except RuntimeError as e:
+        msg = " ".join(str(e).split())
+        raise ConfigError(f"{path}: {msg}") from None
+    if cfg.kind not in SYSTEM_KINDS:
+        raise ConfigError(f"{path}: kind: must be one of {', '.join(SYSTEM_KINDS)}, got {cfg.kind!r}")
+    if cfg.control_period_s <= 0:
+        raise ConfigError(f"{path}: control_period_s: must be > 0")
+    if cfg.sensor.delay_steps < 0:
+        raise ConfigError(f"{path}: sensor.delay_steps: must be >= 0")
+    if cfg.estimator.kind not in ("filtered_derivative", "kalman"):
+        raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative or kalman")
+    if len(cfg.tracker.q) != 4 or len(cfg.tracker.r) != 2:
+        raise ConfigError(f"{path}: tracker: q needs 4 entries and r needs 2")
+    return cfg
+
+
+def with_platform_overrides(cfg: SystemConfig, overrides: dict) -> SystemConfig:
+    """A copy of ``cfg`` whose platform has a scenario's overrides applied."""
+    return dataclasses.replace(cfg, platform=dataclasses.replace(cfg.platform, **overrides))

@@ -1,0 +1,140 @@
+"""Discrete trajectories (x*[n], u*[n]) and the straight-line minimum-jerk reference.
+
+A :class:`Trajectory` is what the planner produces and what the tracker
+follows: knots ``t`` (N,) [s], states ``x`` (N, M, 4) as [x, xd, y, yd]
+[m, m/s], held forces ``u`` (N-1, M, 2) [N] (u[n] acts on [t_n, t_n+1)),
+and optionally the coil activations ``v`` (N-1, K), currents (N-1, K) [A]
+and the coil positions (K, 2) [m] they refer to.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .platform import Platform
+
+
+@dataclass
+class Trajectory:
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    v: np.ndarray | None = None
+    currents: np.ndarray | None = None
+    coils: np.ndarray | None = None
+    report: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.t = np.asarray(self.t, dtype=float)
+        self.x = np.asarray(self.x, dtype=float)
+        self.u = np.asarray(self.u, dtype=float)
+        n = self.t.shape[0]
+        if self.x.ndim != 3 or self.x.shape[0] != n or self.x.shape[2] != 4:
+            raise ValueError(f"x must be (N, M, 4) with N = len(t) = {n}, got {self.x.shape}")
+        if self.u.shape != (n - 1, self.x.shape[1], 2):
+            raise ValueError(f"u must be (N-1, M, 2) = {(n - 1, self.x.shape[1], 2)}, got {self.u.shape}")
+
+    @property
+    def num_balls(self) -> int:
+        return self.x.shape[1]
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0])
+
+    def index_at(self, time: float) -> int:
+        """Knot index n with t_n <= time < t_n+1 (clamped to [0, N-1])."""
+        n = int(np.searchsorted(self.t, time + 1e-9, side="right")) - 1
+        return min(max(n, 0), len(self.t) - 1)
+
+    def reference_at(self, time: float):
+        """(x*, u*) held at the knot at or before ``time``: (M, 4), (M, 2).
+
+        After the last knot the final state is held with zero feedforward (eq. 5.3).
+        """
+        n = self.index_at(time)
+        if n >= len(self.t) - 1:
+            return self.x[-1], np.zeros_like(self.u[0])
+        return self.x[n], self.u[n]
+
+    def positions(self) -> np.ndarray:
+        """(N, M, 2) ball positions [m]."""
+        return self.x[:, :, [0, 2]]
+
+    def save(self, path: str) -> None:
+        """Write an .npz with t, x, u, v, currents, coils and the report as JSON text."""
+        arrays = {"t": self.t, "x": self.x, "u": self.u}
+        for k in ("v", "currents", "coils"):
+            if getattr(self, k) is not None:
+                arrays[k] = getattr(self, k)
+        arrays["report"] = np.array(json.dumps(self.report, default=_jsonable))
+        np.savez(path, **arrays)
+
+    @classmethod
+    def load(cls, path: str) -> "Trajectory":
+        with np.load(path, allow_pickle=False) as data:
+            kw = {k: data[k] for k in ("t", "x", "u")}
+            for k in ("v", "currents", "coils"):
+                if k in data:
+                    kw[k] = data[k]
+            report = json.loads(str(data["report"])) if "report" in data else {}
+        return cls(report=report, **kw)
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON-able: {type(o).__name__}")
+
+
+def knot_count(horizon: float, period: float) -> int:
+    """N = ceil(T / Ts) + 1 knots (eq. 4.16), tolerant of float round-off."""
+    return int(math.ceil(horizon / period - 1e-9)) + 1
+
+
+def _quintic(p0, v0, p1, v1, T, tau):
+    """Quintic with zero end accelerations: positions, velocities at tau = t/T in [0, 1]."""
+    # Basis for p(s) = sum c_k s^k, s in [0, 1], with dp/ds = T v.
+    dp = p1 - p0
+    a0, a1 = p0, v0 * T
+    a3 = 10 * dp - 6 * v0 * T - 4 * v1 * T
+    a4 = -15 * dp + 8 * v0 * T + 7 * v1 * T
+    a5 = 6 * dp - 3 * v0 * T - 3 * v1 * T
+    s = tau[:, None]
+    pos = a0 + a1 * s + a3 * s ** 3 + a4 * s ** 4 + a5 * s ** 5
+    vel = (a1 + 3 * a3 * s ** 2 + 4 * a4 * s ** 3 + 5 * a5 * s ** 4) / T
+    return pos, vel
+
+
+def minimum_jerk(platform: Platform, starts, goals, horizon: float, period: float = 0.01) -> Trajectory:
+    """Straight-line minimum-jerk reference from start to goal states.
+
+    Args:
+        starts, goals: (M, 4) states [x, xd, y, yd] (positions in m, velocities in m/s).
+        horizon: T [s]; period: knot spacing target Ts [s] (N = ceil(T/Ts) + 1).
+    Returns:
+        A Trajectory whose feedforward u*[n] = m_eff (xd*[n+1] - xd*[n]) / h is the
+        minimum-jerk acceleration averaged over each step, so that the held force
+        reproduces the knot velocities exactly.
+    """
+    starts = np.atleast_2d(starts)
+    goals = np.atleast_2d(goals)
+    n = knot_count(horizon, period)
+    t = np.linspace(0.0, horizon, n)
+    tau = t / horizon
+    m = starts.shape[0]
+    x = np.zeros((n, m, 4))
+    for k in range(m):
+        for axis, (ip, iv) in enumerate(((0, 1), (2, 3))):
+            pos, vel = _quintic(starts[k, ip], starts[k, iv], goals[k, ip], goals[k, iv], horizon, tau)
+            x[:, k, ip] = pos[:, 0]
+            x[:, k, iv] = vel[:, 0]
+    h = np.diff(t)[:, None, None]
+    u = platform.m_eff * (x[1:, :, [1, 3]] - x[:-1, :, [1, 3]]) / h
+    return Trajectory(t=t, x=x, u=u, report={"kind": "minimum_jerk", "horizon_s": horizon})
