@@ -106,8 +106,8 @@ def load_system_config(path: str) -> SystemConfig:
         raise ConfigError(f"{path}: control_period_s: must be > 0")
     if cfg.sensor.delay_steps < 0:
         raise ConfigError(f"{path}: sensor.delay_steps: must be >= 0")
-    if cfg.estimator.kind not in ("filtered_derivative", "kalman"):
-        raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative or kalman")
+    if cfg.estimator.kind not in ("filtered_derivative",):
+        raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative")
     if len(cfg.tracker.q) != 4 or len(cfg.tracker.r) != 2:
         raise ConfigError(f"{path}: tracker: q needs 4 entries and r needs 2")
     return cfg

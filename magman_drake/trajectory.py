@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.systems.framework import LeafSystem
 
 from .platform import Platform
 
@@ -138,3 +139,31 @@ def minimum_jerk(platform: Platform, starts, goals, horizon: float, period: floa
     h = np.diff(t)[:, None, None]
     u = platform.m_eff * (x[1:, :, [1, 3]] - x[:-1, :, [1, 3]]) / h
     return Trajectory(t=t, x=x, u=u, report={"kind": "minimum_jerk", "horizon_s": horizon})
+
+
+class TrajectorySource(LeafSystem):
+    """A planned discrete trajectory as reference signals, held at each knot.
+
+    Outputs at time t the knot n with t_n <= t < t_n+1: ``reference_states``
+    (4M) x*[n] and ``reference_forces`` (2M) u*[n] [N]; after the last knot,
+    x*[N-1] and zero force (eq. 5.3).
+    """
+
+    def __init__(self, trajectory: Trajectory):
+        super().__init__()
+        self._traj = trajectory
+        m = trajectory.num_balls
+        self._x = self.DeclareVectorOutputPort(
+            "reference_states", 4 * m, self._calc_x, prerequisites_of_calc={self.time_ticket()})
+        self._u = self.DeclareVectorOutputPort(
+            "reference_forces", 2 * m, self._calc_u, prerequisites_of_calc={self.time_ticket()})
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return self._traj
+
+    def _calc_x(self, context, output):
+        output.SetFromVector(self._traj.reference_at(context.get_time())[0].ravel())
+
+    def _calc_u(self, context, output):
+        output.SetFromVector(self._traj.reference_at(context.get_time())[1].ravel())

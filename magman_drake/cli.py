@@ -1,0 +1,360 @@
+"""The ``magman`` command: sim, plan, run, maps, bench, calibrate.
+
+Every user error (bad scenario or config, infeasible plan, missing serial
+port) ends in one line ``magman: error: ...`` on stderr and exit status 2;
+Ctrl+C ends with status 130 after saving what was recorded.
+"""
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+DEFAULT_SYSTEM = "systems/simulation.yaml"
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class UserError(ValueError):
+    """An error to report as one line without a traceback."""
+
+
+def _user_errors():
+    """Exception types that are the user's input, reported as one line."""
+    from .config import ConfigError
+    from .scenario import ScenarioError
+
+    types = [UserError, ScenarioError, ConfigError]
+    for mod, name in (("planner", "PlanningError"), ("rrt", "RrtError"), ("hardware", "HardwareError"),
+                      ("coil_protocol", "HardwareError")):
+        try:
+            module = __import__(f"magman_drake.{mod}", fromlist=[name])
+            types.append(getattr(module, name))
+        except (ImportError, AttributeError):
+            pass
+    return tuple(types)
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _resolve_system_path(path: str) -> str:
+    """A system config path; bare names like ``emulated`` resolve to systems/emulated.yaml."""
+    p = Path(path)
+    if p.exists():
+        return str(p)
+    for cand in (Path("systems") / path, Path("systems") / f"{path}.yaml"):
+        if cand.exists():
+            return str(cand)
+    here = Path(__file__).resolve().parent.parent / "systems" / p.name
+    if here.exists():
+        return str(here)
+    raise UserError(f"{path}: no such system config (see systems/)")
+
+
+def _load(scenario_path: str, system_path: str):
+    from .config import load_system_config
+    from .diagram import scenario_platform
+    from .scenario import load_scenario
+
+    scenario = load_scenario(scenario_path)
+    system_path = _resolve_system_path(system_path)
+    config = load_system_config(system_path)
+    platform = scenario_platform(config, scenario.platform_overrides)
+    return scenario, config, system_path, platform
+
+
+def _reference(args, scenario, platform, period_s):
+    """The trajectory to track: --trajectory file, the planner, or the straight minimum-jerk line."""
+    from .trajectory import Trajectory, minimum_jerk
+
+    if getattr(args, "trajectory", None):
+        try:
+            traj = Trajectory.load(args.trajectory)
+        except (OSError, ValueError, KeyError) as e:
+            raise UserError(f"{args.trajectory}: cannot read trajectory ({e})") from None
+        if traj.num_balls != scenario.num_balls:
+            raise UserError(f"{args.trajectory}: has {traj.num_balls} balls, "
+                            f"{scenario.path} has {scenario.num_balls}")
+        return traj, None
+    if getattr(args, "reference", "plan") == "straight":
+        horizon = scenario.plan.horizon or 1.0
+        return minimum_jerk(platform, scenario.start_states(), scenario.goal_states(), horizon, period_s), None
+    result = _plan(scenario, platform, period_s)
+    return result.trajectory, result
+
+
+def _plan(scenario, platform, period_s):
+    from . import planner
+
+    _say(f"planning {scenario.name}: {scenario.num_balls} ball(s), "
+         f"horizon {'min' if scenario.plan.horizon is None else f'{scenario.plan.horizon} s'}, "
+         f"cost {scenario.plan.cost}, init {scenario.plan.init}, solver {scenario.plan.solver}")
+    result = planner.plan(scenario, platform, period_s=period_s, progress=lambda s: _say(f"  {s}"))
+    rep = result.trajectory.report
+    _say(f"planned: T = {result.trajectory.duration:.3f} s, status {rep.get('status')}, "
+         f"{rep.get('iterations')} iterations, {rep.get('wall_time_s', float('nan')):.2f} s, "
+         f"cost {rep.get('cost', float('nan')):.6g}")
+    return result
+
+
+def _meshcat_for(args, want_live: bool):
+    if not (getattr(args, "html", None) or want_live):
+        return None
+    from .visualization import make_meshcat
+
+    return make_meshcat()
+
+
+def _write_log(path: str, log: dict) -> None:
+    import numpy as np
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **{k: np.asarray(v) for k, v in log.items()})
+    _say(f"wrote log {path}")
+
+
+def _print_metrics(metrics: dict) -> None:
+    _say("tracking: RMS error {:.3f} mm, max {:.3f} mm, final error {:.3f} mm, final speed {:.2f} mm/s{}".format(
+        metrics["rms_error_m"] * 1e3, metrics["max_error_m"] * 1e3, metrics["final_error_m"] * 1e3,
+        metrics["final_speed_mps"] * 1e3,
+        "" if metrics["min_separation_m"] == float("inf")
+        else f", min separation {metrics['min_separation_m'] * 1e3:.1f} mm"))
+
+
+def _finish_outputs(args, loop, log, scenario, plan_result=None):
+    from .diagram import tracking_metrics
+
+    metrics = tracking_metrics(log, loop.trajectory, loop.platform.ball_radius)
+    _print_metrics(metrics)
+    if getattr(args, "log", None):
+        _write_log(args.log, log)
+    if loop.visualizer is not None:
+        loop.visualizer.finish(args.html)
+        if args.html:
+            _say(f"wrote HTML replay {args.html}")
+    if getattr(args, "plots", None):
+        from . import plots
+
+        os.makedirs(args.plots, exist_ok=True)
+        files = plots.plot_tracking(log, args.plots) + [plots.plot_currents(log, args.plots)]
+        if plan_result is not None:
+            files += plots.plot_plan(loop.trajectory, loop.platform, scenario.obstacles, args.plots,
+                                     rrt_path=plan_result.rrt_path, cover=_cover(plan_result))
+        _say(f"wrote {len(files)} plots to {args.plots}/")
+    return metrics
+
+
+def _cover(plan_result):
+    circles = getattr(plan_result, "cover", None) or []
+    return [(c.center, c.radius) for c in circles]
+
+
+def cmd_sim(args) -> int:
+    from .diagram import build_closed_loop, run_closed_loop
+
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    if config.kind != "simulation":
+        raise UserError(f"{system_path}: kind is {config.kind!r}; use `magman run` for hardware and emulated systems")
+    traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
+    meshcat = _meshcat_for(args, args.wait)
+    if meshcat is not None:
+        from .visualization import draw_scene
+
+        draw_scene(meshcat, platform, scenario.obstacles, traj)
+    loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path)
+    duration = args.duration or scenario.duration or (traj.duration + 0.5)
+    _say(f"simulating {duration:.2f} s of {scenario.name} with {system_path}")
+    try:
+        log = run_closed_loop(loop, duration, progress=_say if args.verbose else None)
+    except KeyboardInterrupt:
+        log = getattr(loop, "last_log", None)
+        if log is not None and args.log:
+            _write_log(args.log, log)
+        raise
+    _say(f"simulated {duration:.2f} s in {float(log['wall_time_s']):.2f} s wall "
+         f"({duration / max(float(log['wall_time_s']), 1e-9):.1f}x real time)")
+    metrics = _finish_outputs(args, loop, log, scenario, plan_result)
+    if args.metrics:
+        Path(args.metrics).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.metrics).write_text(json.dumps(metrics, indent=2))
+    if args.wait and meshcat is not None:
+        _say(f"Meshcat at {meshcat.web_url()}; press Ctrl+C to quit")
+        import time
+
+        while True:
+            time.sleep(1.0)
+    return 0
+
+
+def cmd_plan(args) -> int:
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    result = _plan(scenario, platform, config.control_period_s)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    result.trajectory.save(args.out)
+    _say(f"wrote {args.out}")
+    if args.plots:
+        from . import plots
+
+        os.makedirs(args.plots, exist_ok=True)
+        files = plots.plot_plan(result.trajectory, platform, scenario.obstacles, args.plots,
+                                rrt_path=result.rrt_path, cover=_cover(result))
+        _say(f"wrote {len(files)} plots to {args.plots}/")
+    if args.html:
+        from .visualization import draw_scene, make_meshcat, write_html
+
+        meshcat = make_meshcat()
+        draw_scene(meshcat, platform, scenario.obstacles, result.trajectory)
+        write_html(meshcat, args.html)
+        _say(f"wrote {args.html}")
+    return 0
+
+
+def cmd_maps(args) -> int:
+    from .config import load_system_config
+    from .maps import plot_force_maps
+    from .platform import Platform
+
+    config = load_system_config(_resolve_system_path(args.system))
+    files = plot_force_maps(Platform(config.platform), args.out, resolution_m=args.resolution)
+    for f in files:
+        _say(f"wrote {f}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+
+    bench.run(json_path=args.json, quick=args.quick, only=args.only)
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .diagram import build_closed_loop, run_closed_loop
+
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
+    meshcat = _meshcat_for(args, False)
+    if meshcat is not None:
+        from .visualization import draw_scene
+
+        draw_scene(meshcat, platform, scenario.obstacles, traj)
+    loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path)
+    duration = args.duration or scenario.duration or (traj.duration + 0.5)
+    session = loop.hardware_session
+    rate = 1.0 if config.kind != "simulation" else args.realtime_rate
+    _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time rate {rate}")
+    log = None
+    try:
+        log = run_closed_loop(loop, duration, realtime_rate=rate)
+    except KeyboardInterrupt:
+        log = getattr(loop, "last_log", None)
+        _say("interrupted: coils off")
+        raise
+    finally:
+        if session is not None:
+            session.close()
+        if log is None:
+            log = getattr(loop, "last_log", None)
+        if log is not None and args.log:
+            _write_log(args.log, log)
+    metrics = _finish_outputs(args, loop, log, scenario, plan_result)
+    report = dict(session.report() if session is not None and hasattr(session, "report") else {})
+    report.update(tracking_rms_m=metrics["rms_error_m"], final_error_m=metrics["final_error_m"])
+    for k, v in report.items():
+        _say(f"  {k}: {v}")
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2, default=float))
+        _say(f"wrote {args.report}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from .vision import calibrate_command
+
+    _say(calibrate_command(args.image, args.out))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="magman", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="progress while simulating")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="plan (or load) a trajectory and track it in the simulated closed loop")
+    s.add_argument("scenario")
+    s.add_argument("--system", default=DEFAULT_SYSTEM, help="system config YAML (default %(default)s)")
+    s.add_argument("--trajectory", help="track this planned .npz instead of planning")
+    s.add_argument("--reference", choices=("plan", "straight"), default="plan",
+                   help="plan with the planner, or track the straight minimum-jerk line")
+    s.add_argument("--html", help="write a self-contained Meshcat replay here")
+    s.add_argument("--plots", help="write PNG plots into this directory")
+    s.add_argument("--log", help="write the 10 ms log (.npz) here")
+    s.add_argument("--metrics", help="write tracking metrics (.json) here")
+    s.add_argument("--duration", type=float, help="simulated seconds (default: scenario duration or plan + 0.5 s)")
+    s.add_argument("--wait", action="store_true", help="keep the live Meshcat server open at the end")
+    s.set_defaults(func=cmd_sim)
+
+    s = sub.add_parser("plan", help="plan a trajectory (RRT* + NLP) and write it as .npz")
+    s.add_argument("scenario")
+    s.add_argument("--out", required=True, help="output .npz")
+    s.add_argument("--system", default=DEFAULT_SYSTEM)
+    s.add_argument("--plots", help="write PNG plots into this directory")
+    s.add_argument("--html", help="write a Meshcat scene with the planned paths")
+    s.set_defaults(func=cmd_plan)
+
+    s = sub.add_parser("run", help="run the closed loop in real time on hardware or the emulated platform")
+    s.add_argument("scenario")
+    s.add_argument("--system", default="systems/hardware.yaml")
+    s.add_argument("--trajectory")
+    s.add_argument("--reference", choices=("plan", "straight"), default="plan")
+    s.add_argument("--html")
+    s.add_argument("--plots")
+    s.add_argument("--log")
+    s.add_argument("--report", help="write the real-time report (.json) here")
+    s.add_argument("--duration", type=float)
+    s.add_argument("--realtime-rate", type=float, default=1.0)
+    s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("maps", help="write the force maps of thesis fig. 4.1 / 6.2 as PNG")
+    s.add_argument("--out", default="out/maps")
+    s.add_argument("--resolution", type=float, default=0.0025, help="grid spacing [m]")
+    s.add_argument("--system", default=DEFAULT_SYSTEM)
+    s.set_defaults(func=cmd_maps)
+
+    s = sub.add_parser("bench", help="benchmarks: allocator, simulation speed, planner, vision")
+    s.add_argument("--json", help="write rows {case, metric, value, unit} here")
+    s.add_argument("--quick", action="store_true", help="fewer repetitions")
+    s.add_argument("--only", nargs="*", help="providers to run (allocator sim planner vision tracking)")
+    s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("calibrate", help="camera calibration (pixels -> plate metres) from an image")
+    s.add_argument("image")
+    s.add_argument("--out", default="systems/calibration.yaml")
+    s.set_defaults(func=cmd_calibrate)
+    return p
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    args = build_parser().parse_args(argv)
+    try:
+        errors = _user_errors()
+    except Exception:  # pragma: no cover - import problems surface below
+        errors = (UserError,)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        _say("magman: interrupted")
+        return EXIT_INTERRUPTED
+    except errors as e:
+        _say(f"magman: error: {e}")
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
