@@ -6,7 +6,10 @@ errors are re-raised as one line naming the file (:class:`ConfigError`).
 
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
+
+import yaml
 
 from .hardware_config import HardwareConfig
 from .platform import PlatformParams
@@ -86,6 +89,37 @@ class SystemConfig:
 SYSTEM_KINDS = ("simulation", "hardware", "emulated")
 
 
+def _check_schema(schema, data, where: str, path: str) -> None:
+    """Walk parsed YAML against a dataclass schema; raise ConfigError naming the first bad field."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: {where or 'top level'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(schema)
+    for key, value in data.items():
+        name = f"{where}.{key}" if where else str(key)
+        if key not in hints:
+            raise ConfigError(f"{path}: {name}: unknown key (allowed: {', '.join(hints)})")
+        hint = hints[key]
+        origin = typing.get_origin(hint)
+        if dataclasses.is_dataclass(hint):
+            _check_schema(hint, value, name, path)
+        elif origin is list:
+            if not isinstance(value, list) or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+                raise ConfigError(f"{path}: {name}: expected a list of numbers, got {value!r}")
+        elif hint is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{path}: {name}: expected a number, got {value!r}")
+        elif hint is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{path}: {name}: expected an integer, got {value!r}")
+        elif hint is bool:
+            if not isinstance(value, bool):
+                raise ConfigError(f"{path}: {name}: expected true or false, got {value!r}")
+        elif hint is str:
+            if not isinstance(value, str):
+                raise ConfigError(f"{path}: {name}: expected a string, got {value!r}")
+
+
 def load_system_config(path: str) -> SystemConfig:
     """Load ``systems/*.yaml`` into a SystemConfig.  Raises ConfigError (one line)."""
     from pydrake.common.yaml import yaml_load_typed
@@ -96,8 +130,15 @@ def load_system_config(path: str) -> SystemConfig:
     except OSError as e:
         raise ConfigError(f"{path}: {e.strerror or e}") from None
     try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        raise ConfigError(f"{path}: {where}invalid YAML ({getattr(e, 'problem', None) or e})") from None
+    _check_schema(SystemConfig, raw if raw is not None else {}, "", path)
+    try:
         cfg = yaml_load_typed(schema=SystemConfig, data=text)
-    except RuntimeError as e:
+    except (RuntimeError, TypeError, ValueError, AssertionError) as e:
         msg = " ".join(str(e).split())
         raise ConfigError(f"{path}: {msg}") from None
     if cfg.kind not in SYSTEM_KINDS:

@@ -1,0 +1,63 @@
+"""The magman command: outputs of `sim`, and one-line errors with exit status 2 for bad input."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from magman_drake.cli import main
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "magman_drake.cli", *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_sim_straight_writes_log_and_metrics(tmp_path, capsys):
+    log = tmp_path / "log.npz"
+    metrics = tmp_path / "m.json"
+    rc = main(["sim", "scenarios/simple.yaml", "--reference", "straight", "--log", str(log),
+               "--metrics", str(metrics), "--duration", "1.5"])
+    assert rc == 0
+    data = np.load(log)
+    for key in ("t", "x", "x_ref", "x_hat", "forces_desired", "forces", "currents", "coils"):
+        assert key in data
+    assert data["x"].shape == (151, 1, 4)
+    final = data["x"][-1, 0, [0, 2]]
+    np.testing.assert_allclose(final, [0.1125, 0.0875], atol=1e-3)
+    import json
+
+    m = json.loads(metrics.read_text())
+    assert m["final_error_m"] < 1e-3
+
+
+@pytest.mark.parametrize("content, expect", [
+    ("balls:\n  - start: [0.5, 0.0]\n    goal: [0.1, 0.0]\n", "balls[0].start: [0.5, 0.0] is off the plate"),
+    ("balls:\n  - start: [0.0, 0.0]\n    goal: [0.1, 0.0]\n  - start: [0.005, 0.0]\n    goal: [0.1, 0.1]\n",
+     "balls[1].start: overlaps balls[0].start"),
+    ("balls: [\n", "invalid YAML"),
+    ("balls:\n  - start: [0.0, 0.0]\n    goal: [0.1, 0.0]\nplan: {cost: fast}\n", "plan.cost: must be one of"),
+])
+def test_bad_scenario_is_one_line_exit_2(tmp_path, content, expect):
+    p = tmp_path / "bad.yaml"
+    p.write_text(content)
+    r = run_cli("sim", str(p), "--reference", "straight")
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert str(p) in lines[0] and expect in lines[0]
+    assert "Traceback" not in r.stderr
+
+
+def test_bad_system_config_is_one_line(tmp_path):
+    p = tmp_path / "sys.yaml"
+    p.write_text("kind: simulation\ntracker: {q: [1, 2]}\n")
+    r = run_cli("sim", "scenarios/simple.yaml", "--system", str(p), "--reference", "straight")
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and str(p) in r.stderr and "tracker" in r.stderr
+    p.write_text("kind: simulation\nbogus: 1\n")
+    r = run_cli("sim", "scenarios/simple.yaml", "--system", str(p), "--reference", "straight")
+    assert r.returncode == 2 and "bogus" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("sim", "scenarios/simple.yaml", "--system", "nonexistent.yaml", "--reference", "straight")
+    assert r.returncode == 2 and "nonexistent.yaml" in r.stderr
