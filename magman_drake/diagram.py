@@ -21,7 +21,7 @@ from pydrake.systems.primitives import LogVectorOutput
 from .allocator import QpAllocator
 from .config import SystemConfig
 from .estimator import FilteredDerivativeEstimator
-from .plant import BallPlant, CoilForceField
+from .plant import BallPlant, CoilDriver, CoilForceField, coil_gains
 from .platform import Platform
 from .sensor import PositionSensor
 from .tracker import LqrTracker, lqr_gain
@@ -77,12 +77,22 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
 
     hardware_session = None
     if config.kind == "simulation":
-        field_ = builder.AddNamedSystem("coil_force_field", CoilForceField(platform, m))
-        plant = builder.AddNamedSystem("ball_plant", BallPlant(platform, m, initial_states=x0.ravel()))
+        fx = config.plant
+        field_ = builder.AddNamedSystem("coil_force_field", CoilForceField(
+            platform, m, gains=coil_gains(platform.num_coils, fx) if fx.coil_gain_std else None,
+            bias=fx.force_model_bias))
+        plant = builder.AddNamedSystem("ball_plant", BallPlant(platform, m, initial_states=x0.ravel(), effects=fx))
         sensor = builder.AddNamedSystem("position_sensor", PositionSensor(
             m, period_s=ts, noise_std_m=config.sensor.noise_std_m, delay_steps=config.sensor.delay_steps,
-            seed=config.sensor.seed, initial_positions=p0))
-        builder.Connect(allocator.GetOutputPort("coil_currents"), field_.GetInputPort("coil_currents"))
+            seed=config.sensor.seed, initial_positions=p0, drop_probability=config.sensor.drop_probability))
+        currents_out = allocator.GetOutputPort("coil_currents")
+        if fx.current_lag_s > 0 or fx.current_quantum_a > 0:
+            driver = builder.AddNamedSystem("coil_driver", CoilDriver(
+                platform.num_coils, lag_s=fx.current_lag_s, quantum_a=fx.current_quantum_a))
+            builder.Connect(currents_out, driver.GetInputPort("commanded_currents"))
+            currents_out = driver.GetOutputPort("coil_currents")
+            systems["coil_driver"] = driver
+        builder.Connect(currents_out, field_.GetInputPort("coil_currents"))
         builder.Connect(plant.GetOutputPort("ball_positions"), field_.GetInputPort("ball_positions"))
         builder.Connect(field_.GetOutputPort("forces"), plant.GetInputPort("forces"))
         builder.Connect(plant.GetOutputPort("ball_positions"), sensor.GetInputPort("true_positions"))

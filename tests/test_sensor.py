@@ -53,3 +53,18 @@ def test_noise_is_white_gaussian_with_the_given_std_and_seeded():
     ctx2 = s2.CreateDefaultContext()
     s2.GetInputPort("true_positions").FixValue(ctx2, [0.05, 0.05])
     np.testing.assert_allclose(s2.GetOutputPort("ball_positions").Eval(ctx2) - 0.05, e[0])
+
+
+def test_dropped_frames_repeat_the_previous_measurement():
+    s = PositionSensor(1, drop_probability=0.3, seed=3)
+    ctx = s.CreateDefaultContext()
+    seen = []
+    for k in range(400):
+        s.GetInputPort("true_positions").FixValue(ctx, [0.001 * k, 0.0])
+        seen.append(s.GetOutputPort("ball_positions").Eval(ctx)[0])
+        step(s, ctx)
+    seen = np.array(seen)
+    fresh = np.isclose(seen, 0.001 * np.arange(400))
+    repeated = np.isclose(seen[1:], seen[:-1])
+    assert np.all(fresh[1:] | repeated)  # every sample is either fresh or the previous one
+    assert 1 - fresh.mean() == pytest.approx(0.3, abs=0.07)

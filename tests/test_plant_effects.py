@@ -1,0 +1,97 @@
+"""Each realistic-plant effect changes the dynamics as its formula says (systems/realistic.yaml)."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from magman_drake.config import PlantEffectsConfig, load_system_config
+from magman_drake.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains
+from magman_drake.platform import Platform
+
+
+@pytest.fixture(scope="module")
+def platform():
+    return Platform()
+
+
+def coast(platform, effects, x0, force=(0.0, 0.0), t=0.3):
+    b = DiagramBuilder()
+    src = b.AddSystem(ConstantVectorSource(np.asarray(force, float)))
+    plant = b.AddSystem(BallPlant(platform, 1, initial_states=x0, effects=effects))
+    b.Connect(src.get_output_port(), plant.GetInputPort("forces"))
+    sim = Simulator(b.Build())
+    sim.get_mutable_integrator().set_target_accuracy(1e-9)
+    sim.AdvanceTo(t)
+    return sim.get_context().get_continuous_state_vector().CopyToVector()
+
+
+def test_viscous_drag_decays_exponentially(platform):
+    b = 0.02
+    x = coast(platform, PlantEffectsConfig(viscous_drag_n_s_per_m=b), [0.05, 0.1, 0.05, 0.0])
+    m_eff = platform.m_eff
+    v_exp = 0.1 * np.exp(-b * 0.3 / m_eff)
+    x_exp = 0.05 + 0.1 * m_eff / b * (1 - np.exp(-b * 0.3 / m_eff))
+    assert x[1] == pytest.approx(v_exp, rel=1e-5)
+    assert x[0] == pytest.approx(x_exp, rel=1e-6)
+
+
+def test_rolling_resistance_decelerates_at_mu_m_g_over_m_eff(platform):
+    mu = 0.002
+    x = coast(platform, PlantEffectsConfig(rolling_resistance=mu), [0.05, 0.06, 0.05, 0.08])
+    decel = mu * platform.ball_mass * GRAVITY_MPS2 / platform.m_eff
+    v0 = np.hypot(0.06, 0.08)
+    speed = np.hypot(x[1], x[3])
+    assert speed == pytest.approx(v0 - decel * 0.3, rel=1e-4)
+    assert x[3] / x[1] == pytest.approx(0.08 / 0.06)  # opposite to the velocity
+
+
+def test_mass_error_scales_acceleration(platform):
+    x = coast(platform, PlantEffectsConfig(mass_error=0.1), [0.05, 0.0, 0.05, 0.0], force=(0.01, 0.0), t=0.2)
+    a = 0.01 / (1.4 * platform.ball_mass * 1.1)
+    assert x[1] == pytest.approx(a * 0.2, rel=1e-9)
+
+
+def test_wall_keeps_the_ball_on_the_plate(platform):
+    x = coast(platform, PlantEffectsConfig(walls=True), [0.19, 0.0, 0.05, 0.0], force=(0.05, 0.0), t=1.0)
+    # pressed against the wall at x = 0.2 m with 0.05 N: settles at 0.2 + F / k
+    assert x[0] == pytest.approx(0.2 + 0.05 / 1000.0, abs=2e-5)
+
+
+def test_gain_errors_and_bias_in_the_field(platform):
+    fx = PlantEffectsConfig(coil_gain_std=0.05, force_model_bias=-0.1, seed=4)
+    g = coil_gains(64, fx)
+    assert g.shape == (64,) and 0.02 < np.std(g) < 0.08
+    np.testing.assert_array_equal(g, coil_gains(64, fx))  # seeded
+    ff = CoilForceField(platform, 1, gains=g, bias=-0.1)
+    ctx = ff.CreateDefaultContext()
+    i = np.linspace(0, 0.3, 64)
+    r = np.array([0.06, 0.07])
+    ff.GetInputPort("coil_currents").FixValue(ctx, i)
+    ff.GetInputPort("ball_positions").FixValue(ctx, r)
+    expected = 0.9 * platform.G(r) @ (g * platform.f(i) ** 2)
+    np.testing.assert_allclose(ff.GetOutputPort("forces").Eval(ctx), expected, rtol=1e-12)
+
+
+def test_current_lag_is_first_order_and_quantised():
+    tau, q = 0.005, 0.001
+    b = DiagramBuilder()
+    cmd = np.full(4, 0.2004)
+    src = b.AddSystem(ConstantVectorSource(cmd))
+    drv = b.AddSystem(CoilDriver(4, lag_s=tau, quantum_a=q))
+    b.Connect(src.get_output_port(), drv.GetInputPort("commanded_currents"))
+    sim = Simulator(b.Build())
+    sim.get_mutable_integrator().set_target_accuracy(1e-9)
+    sim.AdvanceTo(0.01)
+    i = sim.get_context().get_continuous_state_vector().CopyToVector()
+    np.testing.assert_allclose(i, 0.200 * (1 - np.exp(-0.01 / tau)), rtol=1e-6)
+    assert CoilDriver(2, quantum_a=0.01).quantize([0.123, 0.127]).tolist() == pytest.approx([0.12, 0.13])
+
+
+def test_realistic_config_loads_with_every_effect_on():
+    cfg = load_system_config("systems/realistic.yaml")
+    p = cfg.plant
+    assert all([p.rolling_resistance, p.viscous_drag_n_s_per_m, p.coil_gain_std, p.force_model_bias,
+                p.current_lag_s, p.current_quantum_a, p.mass_error, p.walls])
+    assert cfg.sensor.noise_std_m > 0 and cfg.sensor.delay_steps > 0 and cfg.sensor.drop_probability > 0
