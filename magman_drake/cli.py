@@ -12,6 +12,8 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 DEFAULT_SYSTEM = "systems/simulation.yaml"
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -110,25 +112,30 @@ def _meshcat_for(args, want_live: bool):
 
 
 def _write_log(path: str, log: dict) -> None:
-    import numpy as np
-
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, **{k: np.asarray(v) for k, v in log.items()})
     _say(f"wrote log {path}")
 
 
 def _print_metrics(metrics: dict) -> None:
-    _say("tracking: RMS error {:.3f} mm, max {:.3f} mm, final error {:.3f} mm, final speed {:.2f} mm/s{}".format(
-        metrics["rms_error_m"] * 1e3, metrics["max_error_m"] * 1e3, metrics["final_error_m"] * 1e3,
-        metrics["final_speed_mps"] * 1e3,
-        "" if metrics["min_separation_m"] == float("inf")
-        else f", min separation {metrics['min_separation_m'] * 1e3:.1f} mm"))
+    mm = {k: v * 1e3 for k, v in metrics.items() if k.endswith("_m") or k.endswith("_mps")}
+    _say("tracking: RMS error {rms_error_m:.3f} mm, max {max_error_m:.3f} mm, final error {final_error_m:.3f} mm, "
+         "final speed {final_speed_mps:.2f} mm/s".format(**mm))
+    extra = [f"settling {metrics['settling_time_s']:.2f} s after the plan",
+             f"saturated allocation {100 * metrics['saturated_fraction']:.1f} % of samples"]
+    if np.isfinite(metrics["min_separation_m"]):
+        extra.append(f"min separation {mm['min_separation_m']:.1f} mm")
+    if np.isfinite(metrics["min_clearance_m"]):
+        extra.append(f"min obstacle clearance {mm['min_clearance_m']:.1f} mm")
+    _say("          " + ", ".join(extra))
+    if metrics["collision"]:
+        _say("          COLLISION: balls touched each other or an obstacle during execution")
 
 
 def _finish_outputs(args, loop, log, scenario, plan_result=None):
-    from .diagram import tracking_metrics
+    from .metrics import tracking_metrics
 
-    metrics = tracking_metrics(log, loop.trajectory, loop.platform.ball_radius)
+    metrics = tracking_metrics(log, loop.trajectory, loop.platform, scenario.obstacles)
     _print_metrics(metrics)
     if getattr(args, "log", None):
         _write_log(args.log, log)

@@ -211,33 +211,6 @@ def collect_log(loop: ClosedLoop, root_context) -> dict:
     return out
 
 
-def tracking_metrics(log: dict, trajectory: Trajectory, ball_radius: float) -> dict:
-    """Tracking errors of a run against its plan [m], for the report and tests.
-
-    rms_error_m / max_error_m: position error |r - r*| over all samples and balls;
-    final_error_m: the largest ball distance from its final reference at the end;
-    final_speed_mps: the largest ball speed at the end; min_separation_m: the
-    smallest centre distance between two balls over the run (inf for one ball).
-    """
-    x, xr = log["x"], log["x_ref"]
-    err = np.linalg.norm(x[:, :, [0, 2]] - xr[:, :, [0, 2]], axis=-1)
-    final = np.linalg.norm(x[-1][:, [0, 2]] - trajectory.x[-1][:, [0, 2]], axis=-1)
-    speed = np.linalg.norm(x[-1][:, [1, 3]], axis=-1)
-    m = x.shape[1]
-    sep = np.inf
-    for i in range(m):
-        for j in range(i):
-            sep = min(sep, float(np.min(np.linalg.norm(x[:, i, [0, 2]] - x[:, j, [0, 2]], axis=-1))))
-    return {
-        "rms_error_m": float(np.sqrt(np.mean(err ** 2))),
-        "max_error_m": float(np.max(err)),
-        "final_error_m": float(np.max(final)),
-        "final_speed_mps": float(np.max(speed)),
-        "min_separation_m": sep,
-        "collision": bool(sep < 2 * ball_radius),
-    }
-
-
 def scenario_platform(config: SystemConfig, overrides: dict) -> Platform:
     """The Platform of ``config`` with a scenario's platform overrides applied."""
     return Platform(dataclasses.replace(config.platform, **overrides))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from magman_drake.config import load_system_config
-from magman_drake.diagram import build_closed_loop, run_closed_loop, scenario_platform, tracking_metrics
+from magman_drake.diagram import build_closed_loop, run_closed_loop, scenario_platform
+from magman_drake.metrics import tracking_metrics
 from magman_drake.scenario import load_scenario
 from magman_drake.trajectory import minimum_jerk
 
@@ -39,7 +40,7 @@ def test_log_layout(simple_run):
 
 def test_simple_reaches_goal_within_1mm_at_rest(simple_run):
     sc, pf, tr, loop, log = simple_run
-    m = tracking_metrics(log, tr, pf.ball_radius)
+    m = tracking_metrics(log, tr, pf, sc.obstacles)
     assert m["final_error_m"] < 1e-3
     assert m["final_speed_mps"] < 1e-3
     assert m["rms_error_m"] < 1e-3
@@ -67,7 +68,7 @@ def test_true_state_obeys_the_applied_forces(simple_run):
 def test_three_balls_reach_their_goals():
     sc, pf, tr, loop = straight_loop("scenarios/three_balls.yaml")
     log = run_closed_loop(loop, 2.5)
-    m = tracking_metrics(log, tr, pf.ball_radius)
+    m = tracking_metrics(log, tr, pf, sc.obstacles)
     assert m["final_error_m"] < 1e-3 and m["final_speed_mps"] < 2e-3
     assert not m["collision"]
 
@@ -77,7 +78,7 @@ def test_noise_and_delay_still_converge():
     config = dataclasses.replace(config, sensor=dataclasses.replace(config.sensor, noise_std_m=1e-4, delay_steps=1))
     sc, pf, tr, loop = straight_loop("scenarios/simple.yaml", config)
     log = run_closed_loop(loop, 2.0)
-    m = tracking_metrics(log, tr, pf.ball_radius)
+    m = tracking_metrics(log, tr, pf, sc.obstacles)
     assert m["final_error_m"] < 1.5e-3
     # estimate differs from truth by about the noise, not more
     pos_err = log["x_hat"][:, 0, [0, 2]] - log["measured"][:, 0]

@@ -1,0 +1,85 @@
+"""Tracking metrics of a run against its plan, from a log (see diagram.run_closed_loop).
+
+All distances in metres, times in seconds.
+"""
+
+import numpy as np
+
+SETTLING_BAND_M = 1e-3
+SATURATION_REL_TOL = 0.05
+SATURATION_ABS_TOL_N = 5e-4
+
+
+def _pairwise_min(p: np.ndarray) -> float:
+    """Smallest centre distance between two balls over all samples; p is (S, M, 2)."""
+    m = p.shape[1]
+    if m < 2:
+        return float("inf")
+    i, j = np.triu_indices(m, 1)
+    return float(np.min(np.linalg.norm(p[:, i] - p[:, j], axis=-1)))
+
+
+def saturated_fraction(log: dict, platform) -> float:
+    """Share of (sample, ball) pairs whose desired force the currents did not achieve.
+
+    The currents decided at t_k are logged at t_k+1 (held over [t_k, t_k+1]); the
+    model force they give at the measured position of t_k is compared with the
+    desired force of t_k.  A sample is saturated when the shortfall exceeds 5 % of
+    the desired force plus 0.5 mN.
+    """
+    fd = np.asarray(log["forces_desired"])[:-1]
+    if fd.shape[0] == 0:
+        return 0.0
+    cur = np.asarray(log["currents"])[1:]
+    pos = np.asarray(log["measured"])[:-1]
+    achieved = np.einsum("smak,sk->sma", platform.G(pos.reshape(-1, 2)).reshape(*pos.shape[:2], 2, -1),
+                         platform.current_to_activation(cur))
+    short = np.linalg.norm(achieved - fd, axis=-1)
+    tol = SATURATION_REL_TOL * np.linalg.norm(fd, axis=-1) + SATURATION_ABS_TOL_N
+    return float(np.mean(short > tol))
+
+
+def tracking_metrics(log: dict, trajectory, platform, obstacles=()) -> dict:
+    """Metrics of issue #6 from a log, SI units.
+
+    rms_error_m, max_error_m: |r - r*| over every sample and ball;
+    final_error_m: largest distance of a ball from its final planned position at the end;
+    final_speed_mps: largest ball speed at the end;
+    settling_time_s: time after the plan ends until every ball stays within 1 mm
+        of its goal for the rest of the log (0 if already settled; inf if never);
+    min_separation_m: smallest centre distance between balls (inf for one ball);
+    min_clearance_m: smallest distance from a ball's surface to an obstacle (inf if none);
+    saturated_fraction: see saturated_fraction();
+    collision: whether balls touched each other or an obstacle.
+    """
+    t = np.asarray(log["t"])
+    x, xr = np.asarray(log["x"]), np.asarray(log["x_ref"])
+    p = x[:, :, [0, 2]]
+    err = np.linalg.norm(p - xr[:, :, [0, 2]], axis=-1)
+    goal = trajectory.x[-1][:, [0, 2]]
+    dist_goal = np.linalg.norm(p - goal[None], axis=-1).max(axis=1)
+    outside = np.flatnonzero(dist_goal > SETTLING_BAND_M)
+    t_end = trajectory.t[-1]
+    if outside.size == 0:
+        settling = 0.0
+    elif outside[-1] == len(t) - 1:
+        settling = float("inf")
+    else:
+        settling = max(0.0, float(t[outside[-1] + 1] - t_end))
+    rb = platform.ball_radius
+    clearance = float("inf")
+    for obs in obstacles:
+        clearance = min(clearance, float(np.min(obs.distance(p))) - rb)
+    sep = _pairwise_min(p)
+    out = {
+        "rms_error_m": float(np.sqrt(np.mean(err ** 2))),
+        "max_error_m": float(np.max(err)),
+        "final_error_m": float(np.max(np.linalg.norm(p[-1] - goal, axis=-1))),
+        "final_speed_mps": float(np.max(np.linalg.norm(x[-1][:, [1, 3]], axis=-1))),
+        "settling_time_s": settling,
+        "min_separation_m": sep,
+        "min_clearance_m": clearance,
+        "saturated_fraction": saturated_fraction(log, platform) if "measured" in log else float("nan"),
+    }
+    out["collision"] = bool(sep < 2 * rb or clearance < 0)
+    return out
