@@ -58,10 +58,20 @@ class PlantEffectsConfig:
 
 @dataclass
 class EstimatorConfig:
-    """State estimator: ``filtered_derivative`` (eq. 5.7, time constant T [s])."""
+    """State estimator: ``filtered_derivative`` (eq. 5.7, time constant T [s]) or ``kalman``.
+
+    The Kalman option is a steady-state filter on the 10 ms double integrator
+    driven by the desired force, with a random-walk force disturbance state
+    per axis (it absorbs force-model bias and resistance): measurement noise
+    std [m], force process noise std per step [N], disturbance random-walk std
+    per step [N].
+    """
 
     kind: str = "filtered_derivative"
     time_constant_s: float = 0.02
+    kalman_measurement_std_m: float = 1e-4
+    kalman_force_std_n: float = 2e-3
+    kalman_disturbance_std_n: float = 2e-4
 
 
 @dataclass
@@ -176,8 +186,8 @@ def load_system_config(path: str) -> SystemConfig:
         raise ConfigError(f"{path}: control_period_s: must be > 0")
     if cfg.sensor.delay_steps < 0:
         raise ConfigError(f"{path}: sensor.delay_steps: must be >= 0")
-    if cfg.estimator.kind not in ("filtered_derivative",):
-        raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative")
+    if cfg.estimator.kind not in ("filtered_derivative", "kalman"):
+        raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative or kalman, got {cfg.estimator.kind!r}")
     if len(cfg.tracker.q) != 4 or len(cfg.tracker.r) != 2:
         raise ConfigError(f"{path}: tracker: q needs 4 entries and r needs 2")
     return cfg

@@ -20,7 +20,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from .allocator import QpAllocator
 from .config import SystemConfig
-from .estimator import FilteredDerivativeEstimator
+from .estimator import FilteredDerivativeEstimator, KalmanEstimator
 from .plant import BallPlant, CoilDriver, CoilForceField, coil_gains
 from .platform import Platform
 from .sensor import PositionSensor
@@ -71,8 +71,15 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
     allocator = builder.AddNamedSystem("qp_allocator", QpAllocator(
         platform, m, period_s=ts, regularization=config.allocator.regularization,
         neighbourhood_radius_m=config.allocator.neighbourhood_radius_m))
-    estimator = builder.AddNamedSystem("estimator", FilteredDerivativeEstimator(
-        m, period_s=ts, time_constant_s=config.estimator.time_constant_s, initial_positions=p0))
+    est = config.estimator
+    if est.kind == "kalman":
+        estimator = builder.AddNamedSystem("estimator", KalmanEstimator(
+            m, platform.m_eff, period_s=ts, measurement_std_m=est.kalman_measurement_std_m,
+            force_std_n=est.kalman_force_std_n, disturbance_std_n=est.kalman_disturbance_std_n,
+            initial_positions=p0))
+    else:
+        estimator = builder.AddNamedSystem("estimator", FilteredDerivativeEstimator(
+            m, period_s=ts, time_constant_s=est.time_constant_s, initial_positions=p0))
     systems.update(trajectory_source=source, lqr_tracker=tracker, qp_allocator=allocator, estimator=estimator)
 
     hardware_session = None
@@ -117,6 +124,8 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
     builder.Connect(source.GetOutputPort("reference_states"), tracker.GetInputPort("reference_states"))
     builder.Connect(source.GetOutputPort("reference_forces"), tracker.GetInputPort("reference_forces"))
     builder.Connect(tracker.GetOutputPort("desired_forces"), allocator.GetInputPort("desired_forces"))
+    if est.kind == "kalman":
+        builder.Connect(tracker.GetOutputPort("desired_forces"), estimator.GetInputPort("applied_forces"))
 
     loggers = {
         "x_ref": LogVectorOutput(source.GetOutputPort("reference_states"), builder, ts),

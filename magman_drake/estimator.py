@@ -66,3 +66,92 @@ class FilteredDerivativeEstimator(LeafSystem):
     def _update(self, context, discrete_state):
         y, v = self._estimate(context)
         discrete_state.get_mutable_vector(self._state).SetFromVector(np.concatenate([y, v]))
+
+
+def kalman_model(m_eff: float, period_s: float):
+    """Per-axis model z = [p, v, d] (m, m/s, N) with force disturbance d: (A, B, C) for 10 ms steps."""
+    h = period_s
+    A = np.array([[1.0, h, 0.5 * h * h / m_eff], [0.0, 1.0, h / m_eff], [0.0, 0.0, 1.0]])
+    B = np.array([[0.5 * h * h / m_eff], [h / m_eff], [0.0]])
+    C = np.array([[1.0, 0.0, 0.0]])
+    return A, B, C
+
+
+def kalman_gain(m_eff: float, period_s: float, measurement_std_m: float, force_std_n: float,
+                disturbance_std_n: float) -> np.ndarray:
+    """Steady-state filter (current-estimate) gain (3, 1) of the per-axis model.
+
+    Process noise: an unknown force of std ``force_std_n`` held over each step,
+    plus a random walk of the disturbance of std ``disturbance_std_n`` per step.
+    """
+    from pydrake.systems.estimators import DiscreteTimeSteadyStateKalmanFilter
+
+    A, B, C = kalman_model(m_eff, period_s)
+    W = force_std_n ** 2 * (B @ B.T) + np.diag([0.0, 0.0, disturbance_std_n ** 2])
+    W += 1e-18 * np.eye(3)
+    V = np.array([[measurement_std_m ** 2]])
+    L_pred = DiscreteTimeSteadyStateKalmanFilter(A, C, W, V)  # predictor form: A P C' S^-1
+    return np.linalg.solve(A, L_pred)  # filter form: P C' S^-1
+
+
+class KalmanEstimator(LeafSystem):
+    """Steady-state Kalman filter per ball and axis on the double integrator with a force disturbance.
+
+    x_hat[k|k] = x_hat[k|k-1] + L (y_k - p_hat[k|k-1]), x_hat[k|k-1] = A x_hat[k-1|k-1] + B u_(k-1),
+    where u is the desired force the tracker asked for at the previous sample.
+
+    Ports:
+        input ``ball_positions`` (2M) [m], input ``applied_forces`` (2M) [N] (the
+        tracker's desired forces; read at the update, so there is no algebraic loop);
+        output ``estimated_states`` (4M), output ``estimated_disturbances`` (2M) [N].
+    """
+
+    def __init__(self, num_balls: int, m_eff: float, period_s: float = 0.01, measurement_std_m: float = 1e-4,
+                 force_std_n: float = 2e-3, disturbance_std_n: float = 2e-4, initial_positions=None):
+        super().__init__()
+        n = 2 * num_balls  # number of axes
+        self._n = n
+        self._A, self._B, _ = kalman_model(m_eff, period_s)
+        self._L = kalman_gain(m_eff, period_s, measurement_std_m, force_std_n, disturbance_std_n)[:, 0]
+        # state: z (3 per axis: p, v, d) then last applied force (1 per axis)
+        z0 = np.zeros((n, 3))
+        if initial_positions is not None:
+            z0[:, 0] = np.asarray(initial_positions, float).ravel()
+        self._state = self.DeclareDiscreteState(np.concatenate([z0.ravel(), np.zeros(n)]))
+        self._y = self.DeclareVectorInputPort("ball_positions", n)
+        self._u = self.DeclareVectorInputPort("applied_forces", n)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
+        self.DeclareForcedDiscreteUpdateEvent(self._update)
+        prereq = {self._y.ticket(), self.discrete_state_ticket(self._state)}
+        self._out = self.DeclareVectorOutputPort("estimated_states", 2 * n, self._calc_states,
+                                                 prerequisites_of_calc=prereq)
+        self._dist = self.DeclareVectorOutputPort("estimated_disturbances", n, self._calc_dist,
+                                                  prerequisites_of_calc=prereq)
+
+    def set_initial_positions(self, context, positions) -> None:
+        z = np.zeros((self._n, 3))
+        z[:, 0] = np.asarray(positions, float).ravel()
+        context.get_mutable_discrete_state(self._state).SetFromVector(np.concatenate([z.ravel(), np.zeros(self._n)]))
+
+    def _corrected(self, context) -> np.ndarray:
+        s = context.get_discrete_state(self._state).get_value()
+        z = s[:3 * self._n].reshape(self._n, 3)
+        u = s[3 * self._n:]
+        pred = z @ self._A.T + u[:, None] * self._B[:, 0][None, :]
+        innov = self._y.Eval(context) - pred[:, 0]
+        return pred + innov[:, None] * self._L[None, :]
+
+    def _calc_states(self, context, output):
+        z = self._corrected(context)
+        out = np.empty(2 * self._n)
+        out[0::4], out[2::4] = z[0::2, 0], z[1::2, 0]
+        out[1::4], out[3::4] = z[0::2, 1], z[1::2, 1]
+        output.SetFromVector(out)
+
+    def _calc_dist(self, context, output):
+        output.SetFromVector(self._corrected(context)[:, 2])
+
+    def _update(self, context, discrete_state):
+        z = self._corrected(context)
+        discrete_state.get_mutable_vector(self._state).SetFromVector(
+            np.concatenate([z.ravel(), self._u.Eval(context)]))

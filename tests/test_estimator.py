@@ -60,3 +60,44 @@ def test_ramp_converges_to_slope_and_step_decays():
 def test_rejects_unstable_time_constant():
     with pytest.raises(ValueError, match="time_constant_s"):
         FilteredDerivativeEstimator(1, period_s=0.01, time_constant_s=0.004)
+
+
+def test_kalman_gain_is_the_riccati_filter_gain():
+    from scipy.linalg import solve_discrete_are
+
+    from magman_drake.estimator import kalman_gain, kalman_model
+
+    m, h = 0.046, 0.01
+    A, B, C = kalman_model(m, h)
+    W = 2e-3 ** 2 * B @ B.T + np.diag([0, 0, 2e-4 ** 2]) + 1e-18 * np.eye(3)
+    V = np.array([[1e-8]])
+    P = solve_discrete_are(A.T, C.T, W, V)  # prior covariance
+    L = P @ C.T @ np.linalg.inv(C @ P @ C.T + V)
+    np.testing.assert_allclose(kalman_gain(m, h, 1e-4, 2e-3, 2e-4), L, rtol=1e-6)
+
+
+def test_kalman_recovers_velocity_and_a_constant_disturbance_force():
+    from magman_drake.estimator import KalmanEstimator
+
+    m, h = 0.046, 0.01
+    est = KalmanEstimator(1, m, period_s=h, measurement_std_m=1e-4, force_std_n=1e-3, disturbance_std_n=2e-4)
+    ctx = est.CreateDefaultContext()
+    rng = np.random.default_rng(0)
+    x = np.zeros(4)  # true [x, xd, y, yd]
+    d = np.array([-0.003, 0.002])  # unknown force, e.g. rolling resistance and model bias
+    u_cmd = np.array([0.01, -0.005])
+    err_v = []
+    for k in range(300):
+        y = x[[0, 2]] + rng.normal(0, 1e-4, 2)
+        est.GetInputPort("ball_positions").FixValue(ctx, y)
+        est.GetInputPort("applied_forces").FixValue(ctx, u_cmd)
+        xh = est.GetOutputPort("estimated_states").Eval(ctx)
+        err_v.append(xh[[1, 3]] - x[[1, 3]])
+        dh = est.GetOutputPort("estimated_disturbances").Eval(ctx)
+        state = est.AllocateDiscreteVariables()
+        est.CalcForcedDiscreteVariableUpdate(ctx, state)
+        ctx.SetDiscreteState(state)
+        a = (u_cmd + d) / m
+        x = x + np.array([x[1] * h + a[0] * h * h / 2, a[0] * h, x[3] * h + a[1] * h * h / 2, a[1] * h])
+    np.testing.assert_allclose(dh, d, atol=5e-4)
+    assert np.sqrt(np.mean(np.square(err_v[150:]))) < 2e-3  # m/s; 0.1 mm noise through D(z) alone gives ~7e-3
