@@ -235,7 +235,13 @@ def cmd_maps(args) -> int:
 def cmd_bench(args) -> int:
     from . import bench
 
-    bench.run(json_path=args.json, quick=args.quick, only=args.only)
+    try:
+        bench.run(json_path=args.json, quick=args.quick, only=args.only)
+    except bench.BenchError as e:
+        raise UserError(str(e)) from None
+    except bench.BenchFailed as e:
+        _say(f"magman: bench: {len(e.failed)} provider(s) failed: {', '.join(e.failed)}")
+        return 1
     return 0
 
 
@@ -277,6 +283,32 @@ def cmd_run(args) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(report, indent=2, default=float))
         _say(f"wrote {args.report}")
+    return 0
+
+
+def cmd_identify(args) -> int:
+    import numpy as np
+
+    from .config import load_system_config
+    from .identify import identify, write_identified
+    from .platform import Platform
+
+    try:
+        with np.load(args.log) as data:
+            log = {k: data[k] for k in data.files}
+    except (OSError, ValueError) as e:
+        raise UserError(f"{args.log}: cannot read log ({e})") from None
+    platform = Platform(load_system_config(_resolve_system_path(args.system)).platform)
+    try:
+        result = identify(log, platform)
+    except ValueError as e:
+        raise UserError(f"{args.log}: {e}") from None
+    _say(f"identified from {result.samples} samples: force-model gain {result.force_gain:.4f}, "
+         f"drag {result.viscous_drag_n_s_per_m:.4g} N s/m, rolling resistance {result.rolling_resistance:.4g}, "
+         f"residual RMS {result.residual_rms_n * 1e3:.3f} mN")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    write_identified(result, platform, args.out, args.log)
+    _say(f"wrote {args.out}")
     return 0
 
 
@@ -338,6 +370,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quick", action="store_true", help="fewer repetitions")
     s.add_argument("--only", nargs="*", help="providers to run (allocator sim planner vision tracking)")
     s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("identify", help="fit force gain, drag and rolling resistance to a logged run")
+    s.add_argument("log", help="a log .npz from `magman sim --log` or `magman run --log`")
+    s.add_argument("--out", default="out/identified.yaml")
+    s.add_argument("--system", default=DEFAULT_SYSTEM, help="the platform model the log is compared with")
+    s.set_defaults(func=cmd_identify)
 
     s = sub.add_parser("calibrate", help="camera calibration (pixels -> plate metres) from an image")
     s.add_argument("image")
