@@ -84,8 +84,13 @@ class TrackerConfig:
     Q = diag(2, 3, 2, 3), R = diag(2, 2) and the defaults (mm, cm/s, cN) the
     closed loop has a natural frequency of about 15 rad/s and damping ratio
     about 1.1 for the 32.9 g ball.
+
+    kind: ``lqr`` (eq. 5.5) or ``mpc`` (a short-horizon QP over coil activations
+    each period, tracker.MpcProblem) with ``mpc_horizon_steps`` control periods.
     """
 
+    kind: str = "lqr"
+    mpc_horizon_steps: int = 10
     q: list[float] = field(default_factory=lambda: [2.0, 3.0, 2.0, 3.0])
     r: list[float] = field(default_factory=lambda: [2.0, 2.0])
     position_unit_m: float = 1e-3
@@ -188,6 +193,10 @@ def load_system_config(path: str) -> SystemConfig:
         raise ConfigError(f"{path}: sensor.delay_steps: must be >= 0")
     if cfg.estimator.kind not in ("filtered_derivative", "kalman"):
         raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative or kalman, got {cfg.estimator.kind!r}")
+    if cfg.tracker.kind not in ("lqr", "mpc"):
+        raise ConfigError(f"{path}: tracker.kind: must be lqr or mpc, got {cfg.tracker.kind!r}")
+    if cfg.tracker.mpc_horizon_steps < 1:
+        raise ConfigError(f"{path}: tracker.mpc_horizon_steps: must be >= 1")
     if len(cfg.tracker.q) != 4 or len(cfg.tracker.r) != 2:
         raise ConfigError(f"{path}: tracker: q needs 4 entries and r needs 2")
     return cfg

@@ -24,7 +24,7 @@ from .estimator import FilteredDerivativeEstimator, KalmanEstimator
 from .plant import BallPlant, CoilDriver, CoilForceField, coil_gains
 from .platform import Platform
 from .sensor import PositionSensor
-from .tracker import LqrTracker, lqr_gain
+from .tracker import LqrTracker, MpcProblem, MpcTracker, lqr_gain
 from .trajectory import Trajectory, TrajectorySource
 
 
@@ -67,7 +67,13 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
 
     source = builder.AddNamedSystem("trajectory_source", TrajectorySource(trajectory))
     gain = lqr_gain(platform, ts, config.tracker)
-    tracker = builder.AddNamedSystem("lqr_tracker", LqrTracker(gain, m))
+    if config.tracker.kind == "mpc":
+        problem = MpcProblem(platform, ts, config.tracker, config.tracker.mpc_horizon_steps,
+                             neighbourhood_radius_m=config.allocator.neighbourhood_radius_m,
+                             regularization=config.allocator.regularization)
+        tracker = builder.AddNamedSystem("tracker", MpcTracker(problem, trajectory, ts))
+    else:
+        tracker = builder.AddNamedSystem("tracker", LqrTracker(gain, m))
     allocator = builder.AddNamedSystem("qp_allocator", QpAllocator(
         platform, m, period_s=ts, regularization=config.allocator.regularization,
         neighbourhood_radius_m=config.allocator.neighbourhood_radius_m))
@@ -80,7 +86,7 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
     else:
         estimator = builder.AddNamedSystem("estimator", FilteredDerivativeEstimator(
             m, period_s=ts, time_constant_s=est.time_constant_s, initial_positions=p0))
-    systems.update(trajectory_source=source, lqr_tracker=tracker, qp_allocator=allocator, estimator=estimator)
+    systems.update(trajectory_source=source, tracker=tracker, qp_allocator=allocator, estimator=estimator)
 
     hardware_session = None
     if config.kind == "simulation":

@@ -54,3 +54,51 @@ def test_control_law(platform):
     out = tr.GetOutputPort("desired_forces").Eval(ctx)
     expected = np.concatenate([ur[2 * k:2 * k + 2] - K @ (xh - xr)[4 * k:4 * k + 4] for k in range(2)])
     np.testing.assert_allclose(out, expected)
+
+
+def mpc_case(platform, H=6):
+    from magman_drake.tracker import MpcProblem
+    from magman_drake.trajectory import minimum_jerk
+
+    tr = minimum_jerk(platform, [[0.04, 0, 0.06, 0]], [[0.09, 0, 0.08, 0]], 1.0)
+    prob = MpcProblem(platform, 0.01, TrackerConfig(), H)
+    k = 30
+    x0 = tr.x[k, 0] + np.array([5e-4, -2e-3, -3e-4, 1e-3])
+    return prob, x0, tr.x[k:k + H + 1, 0], tr.u[k:k + H, 0]
+
+
+def test_mpc_condensed_prediction_matches_a_rollout(platform):
+    prob, x0, xr, ur = mpc_case(platform)
+    A, b, G, coils = prob.condensed(x0, xr, ur)
+    rng = np.random.default_rng(2)
+    v = rng.uniform(0, 1, A.shape[1])
+    # roll the dynamics with u_j = G_j v_j and compare the weighted state errors A v - b
+    x = x0.copy()
+    Ad, Bd = platform.discrete_double_integrator(0.01)
+    vv = v.reshape(prob.H, -1)
+    for j in range(prob.H):
+        x = Ad @ x + Bd @ (G[j] @ vv[j])
+        if j < prob.H - 1:
+            expected = prob.sqQ * prob.sx * (x - xr[j + 1])
+            np.testing.assert_allclose((A @ v - b)[4 * j:4 * j + 4], expected, rtol=1e-9, atol=1e-9)
+    # force rows: sqrt(R) (u - u*) in cN
+    f = (A @ v - b)[4 * prob.H:].reshape(prob.H, 2)
+    np.testing.assert_allclose(f, prob.sqR * prob.su * (np.einsum("hak,hk->ha", G, vv) - ur), atol=1e-9)
+
+
+def test_mpc_meets_its_constraints_and_is_optimal(platform):
+    from scipy.optimize import lsq_linear
+
+    prob, x0, xr, ur = mpc_case(platform)
+    force, vv, coils = prob.solve(0, x0, xr, ur)
+    assert np.all(vv >= 0) and np.all(vv <= 1)
+    np.testing.assert_allclose(force, platform.G(x0[[0, 2]], coils) @ vv[0])
+    A, b, G, _ = prob.condensed(x0, xr, ur)
+    n = A.shape[1]
+    ref = lsq_linear(np.vstack([A, np.sqrt(prob.mu) * np.eye(n)]), np.concatenate([b, np.zeros(n)]),
+                     bounds=(0, 1), method="bvls", tol=1e-14)
+
+    def cost(v):
+        return 0.5 * np.sum((A @ v - b) ** 2) + 0.5 * prob.mu * v @ v
+
+    assert cost(vv.ravel()) <= cost(ref.x) * (1 + 1e-9) + 1e-12
