@@ -1,16 +1,96 @@
 """Configuration of the hardware I/O (camera, serial coil driver), part of SystemConfig.
 
 Loaded from the ``hardware:`` section of ``systems/hardware.yaml`` and
-``systems/emulated.yaml`` with ``pydrake.common.yaml.yaml_load_typed``.
+``systems/emulated.yaml`` with ``pydrake.common.yaml.yaml_load_typed`` (hence
+no ``from __future__ import annotations`` here and only simple field types).
 """
 
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+
+@dataclass
+class CameraConfig:
+    """Frame source.
+
+    ``backend``: ``opencv`` (cv2.VideoCapture of ``source``: a device index
+    such as ``"0"``, a video file, or a GStreamer pipeline containing ``!``),
+    ``pypylon`` (Basler camera, only if pypylon is installed; ``source`` is the
+    serial number or empty for the first camera) or ``emulator`` (in-process
+    frames from the emulated platform).
+    ``max_frame_age_s``: the loop faults (coils off) when the newest detection
+    is older than this [s].  ``fps`` throttles video files [frames/s].
+    """
+
+    backend: str = "opencv"
+    source: str = "0"
+    width: int = 1280
+    height: int = 1024
+    fps: float = 200.0
+    max_frame_age_s: float = 0.05
+    startup_timeout_s: float = 5.0
+
+
+@dataclass
+class VisionConfig:
+    """Ball detector and tracker (vision.py).
+
+    ``ball_colors``: comma-separated colour name of each ball (``steel``,
+    ``red``, ``orange``, ``yellow``, ``green``, ``cyan``, ``blue``, ``purple``,
+    ``magenta``), cycled if shorter than the number of balls.  ``downscale``: factor of the
+    coarse search image.  ``max_missed_frames``: consecutive frames a ball may
+    be missing before it counts as lost (coils off).  ``gate_m``: largest
+    distance [m] between a prediction and its detection.
+    """
+
+    ball_colors: str = "steel"
+    downscale: int = 4
+    max_missed_frames: int = 5
+    gate_m: float = 0.02
+    full_search_every: int = 0
+
+    def colors(self) -> list:
+        """The ball colour names as a list."""
+        return [c.strip() for c in self.ball_colors.split(",") if c.strip()] or ["steel"]
+
+
+@dataclass
+class EmulatorConfig:
+    """The emulated platform (emulator.py): physics rate [Hz], camera rate [Hz], rendering."""
+
+    physics_rate_hz: float = 2000.0
+    frame_rate_hz: float = 100.0
+    pixel_noise_std: float = 2.0
+    blur_sigma_px: float = 0.8
+    rolling_damping_per_s: float = 0.0
+    restitution: float = 0.3
+    device_timeout_s: float = 0.25
+    seed: int = 0
 
 
 @dataclass
 class HardwareConfig:
-    """Serial coil driver and camera of the real (or emulated) platform."""
+    """Serial coil driver and camera of the real (or emulated) platform.
+
+    Serial: ``serial_port``, ``baud_rate``; modules are addressed
+    ``first_module_address + m`` unless ``module_addresses`` lists all 16;
+    ``current_lsb_a`` is the protocol's current unit [A].  The driver's
+    watchdog switches the coils off when no command came for
+    ``watchdog_timeout_s`` [s].  ``calibration_file`` is the pixel -> plate
+    homography written by ``magman calibrate`` (relative paths are relative to
+    the working directory).  ``overrun_margin_s``: a control period longer
+    than the nominal one by more than this counts as an overrun.
+    """
 
     serial_port: str = "/dev/ttyUSB0"
     baud_rate: int = 921600
+    serial_timeout_s: float = 0.05
+    first_module_address: int = 1
+    module_addresses: list[int] = field(default_factory=list)
+    current_lsb_a: float = 1e-4
+    watchdog_timeout_s: float = 0.1
+    calibration_file: str = "systems/calibration.yaml"
+    overrun_margin_s: float = 0.001
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)

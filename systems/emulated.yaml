@@ -1,0 +1,51 @@
+# The hardware diagram against an emulated MagMan: the serial protocol runs over a
+# pseudo-terminal pair to a thread that integrates the ball physics (platform.forces,
+# fixed step) and renders camera frames (camera.SyntheticCamera) for the vision.
+kind: emulated
+control_period_s: 0.01
+estimator:
+  kind: filtered_derivative
+  time_constant_s: 0.02
+tracker:
+  # Thesis eq. 5.6, in units of mm (position), cm/s (velocity), cN (force).
+  q: [2.0, 3.0, 2.0, 3.0]
+  r: [2.0, 2.0]
+  position_unit_m: 0.001
+  velocity_unit_mps: 0.01
+  force_unit_n: 0.01
+allocator:
+  regularization: 1.0e-6
+  neighbourhood_radius_m: 0.05
+visualization:
+  meshcat: false
+  frames_per_second: 50.0
+hardware:
+  # serial_port is replaced by the emulator's pseudo-terminal
+  baud_rate: 921600
+  serial_timeout_s: 0.2
+  first_module_address: 1
+  module_addresses: []
+  current_lsb_a: 0.0001
+  watchdog_timeout_s: 0.2
+  overrun_margin_s: 0.001
+  camera:
+    backend: emulator
+    width: 1280
+    height: 1024
+    max_frame_age_s: 0.1     # the emulator shares the CPU with the loop; the real rig uses 0.05
+    startup_timeout_s: 5.0
+  vision:
+    ball_colors: steel      # comma-separated, one per ball (cycled): steel, red, green, ...
+    downscale: 4
+    max_missed_frames: 5
+    gate_m: 0.02
+    full_search_every: 0
+  emulator:
+    physics_rate_hz: 2000.0
+    frame_rate_hz: 100.0
+    pixel_noise_std: 2.0
+    blur_sigma_px: 0.8
+    rolling_damping_per_s: 0.0
+    restitution: 0.3
+    device_timeout_s: 0.25
+    seed: 0

@@ -1,0 +1,162 @@
+"""Emulated MagMan: physics against an independent ODE solver, the serial link over a pty, a closed loop."""
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
+from scipy.integrate import solve_ivp
+
+from magman_drake.coil_protocol import open_coil_driver
+from magman_drake.config import load_system_config
+from magman_drake.emulator import Emulator, step_balls
+from magman_drake.hardware import make_hardware_system
+from magman_drake.platform import Platform
+
+CFG = "systems/emulated.yaml"
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_system_config(CFG)
+
+
+@pytest.fixture(scope="module")
+def plat(cfg):
+    return Platform(cfg.platform)
+
+
+def ode(plat, currents, r0, T, t_eval=None):
+    def f(t, y):
+        r = y[:2].reshape(1, 2)
+        a = plat.forces(r, currents)[0] / plat.m_eff
+        return [y[2], y[3], a[0], a[1]]
+
+    return solve_ivp(f, (0, T), [*r0, 0.0, 0.0], rtol=1e-10, atol=1e-12, t_eval=t_eval, method="DOP853")
+
+
+def test_step_balls_matches_ode(plat):
+    currents = np.zeros(plat.num_coils)
+    currents[2 * 8 + 2] = 0.3  # coil at (50, 50) mm
+    r = np.array([[0.066, 0.052]])
+    v = np.zeros((1, 2))
+    h = 1.0 / 2000.0
+    T = 0.15
+    r1, v1 = step_balls(plat, r, v, currents, h)
+    a0 = plat.forces(r, currents) / plat.m_eff
+    assert np.allclose(r1, r + 0.5 * a0 * h * h) and np.allclose(v1, a0 * h)
+    for _ in range(int(round(T / h)) - 1):
+        r1, v1 = step_balls(plat, r1, v1, currents, h)
+    sol = ode(plat, currents, r[0], T)
+    assert np.max(np.abs(r1[0] - sol.y[:2, -1])) < 2e-5  # 20 um after 150 ms
+    assert np.hypot(*(r1[0] - [0.05, 0.05])) < np.hypot(*(r[0] - [0.05, 0.05]))  # pulled toward the coil
+
+
+def test_walls_and_contacts(plat):
+    r = np.array([[0.1998, 0.1], [0.05, 0.05], [0.069, 0.05]])
+    v = np.array([[0.5, 0.0], [0.1, 0.0], [-0.1, 0.0]])
+    r, v = step_balls(plat, r, v, np.zeros(plat.num_coils), 1e-3, restitution=0.5)
+    assert r[0, 0] == pytest.approx(0.2) and v[0, 0] == pytest.approx(-0.25)
+    assert np.hypot(*(r[2] - r[1])) == pytest.approx(0.02)
+    # equal masses, head-on: the normal velocities are exchanged and scaled by the restitution
+    assert v[1, 0] == pytest.approx(-0.05) and v[2, 0] == pytest.approx(0.05)
+    assert v[1, 0] + v[2, 0] == pytest.approx(0.0)  # momentum
+
+
+def test_serial_link_clipping_and_off(cfg, plat):
+    emu = Emulator(cfg, plat, [[0.1, 0.1]]).start()
+    try:
+        hw = replace(cfg.hardware, serial_port=emu.port_name)
+        drv = open_coil_driver(hw, plat)
+        c = np.zeros(plat.num_coils)
+        c[:8] = [0.1, 0.2, 0.3, 0.4, 5.0, -5.0, 0.05, 0.0]
+        drv.send(c)
+        deadline = time.monotonic() + 2.0
+        while emu.packets < 17 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        got = emu.state()[2]
+        assert np.allclose(got, np.clip(c, -0.44, 0.44), atol=1e-4 / 2 + 1e-12)
+        assert emu.max_abs_current <= 0.44 + 1e-9 and emu.crc_errors == 0
+        drv.close()
+        deadline = time.monotonic() + 2.0
+        while emu.off_commands < 2 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert emu.off_commands == 2 and np.all(emu.state()[2] == 0.0)  # off at open and at close
+    finally:
+        emu.stop()
+
+
+def test_device_timeout_switches_coils_off(cfg, plat):
+    ecfg = replace(cfg.hardware.emulator, device_timeout_s=0.05, frame_rate_hz=0.0)
+    c2 = replace(cfg, hardware=replace(cfg.hardware, emulator=ecfg, watchdog_timeout_s=0.0))
+    emu = Emulator(c2, plat, [[0.1, 0.1]]).start()
+    try:
+        drv = open_coil_driver(replace(c2.hardware, serial_port=emu.port_name), plat)
+        drv.send(np.full(plat.num_coils, 0.2))
+        t_sent = time.monotonic()
+        while emu.state()[2].max() == 0.0 and time.monotonic() - t_sent < 2.0:
+            time.sleep(0.002)
+        assert emu.state()[2].max() == pytest.approx(0.2)
+        t_on = time.monotonic()
+        while emu.state()[2].max() > 0.0 and time.monotonic() - t_on < 2.0:
+            time.sleep(0.002)
+        assert emu.state()[2].max() == 0.0 and time.monotonic() - t_sent >= 0.05  # not before the timeout
+        drv.close()
+    finally:
+        emu.stop()
+
+
+def test_emulated_closed_loop_constant_currents(cfg, plat):
+    """Constant current pulling one ball toward a coil, through the full hardware path.
+
+    Checks (1) the emulated trajectory against an independent ODE solution of
+    platform.forces from the moment the currents arrived, (2) the camera
+    measurements against the emulated truth of their frames, (3) coils off at the end.
+    """
+    r0 = np.array([[0.068, 0.054]])
+    coil = 2 * 8 + 2  # (50, 50) mm
+    # generous frame age: this test checks physics and vision, not the timing of a busy test machine
+    cfg = replace(cfg, hardware=replace(cfg.hardware, camera=replace(cfg.hardware.camera, max_frame_age_s=0.5),
+                                        watchdog_timeout_s=1.0))
+    system, session = make_hardware_system(cfg, plat, 1, r0, CFG)
+    emu = session.emulator
+    meas = []
+    with session:
+        I = np.zeros(plat.num_coils)
+        I[coil] = 0.25
+        b = DiagramBuilder()
+        b.AddSystem(system)
+        src = b.AddSystem(ConstantVectorSource(I))
+        b.Connect(src.get_output_port(), system.coil_currents_input())
+        log = b.AddSystem(VectorLogSink(2))
+        b.Connect(system.ball_positions_output(), log.get_input_port())
+        sim = Simulator(b.Build())
+        sim.set_target_realtime_rate(1.0)
+        sim.Initialize()
+        for k in range(1, 26):
+            sim.AdvanceTo(0.01 * k)
+            meas.append(session.camera.latest())
+        report = session.report()
+    assert np.all(emu.state()[2] == 0.0)  # coils off after the session
+    assert emu.max_abs_current == pytest.approx(0.25, abs=1e-4)
+    # (1) physics: truth at each frame vs the ODE from the first set packet on
+    t0 = emu.t_first_set
+    hist = [(t, r) for t, r in emu.history if t > t0]
+    T = hist[-1][0] - t0
+    sol = ode(plat, I, r0[0], T + 1e-6, t_eval=[t - t0 for t, _ in hist])
+    err_phys = max(np.max(np.abs(r[0] - sol.y[:2, i])) for i, (_, r) in enumerate(hist))
+    moved = np.hypot(*(hist[-1][1][0] - r0[0]))
+    assert moved > 2e-3  # the ball really moved (mm)
+    assert err_phys < 5e-5  # 50 um: fixed-step integration and the 0.5 ms step at which currents start
+    # (2) vision: each measurement vs the truth of its frame
+    truth = dict((round(t, 6), r) for t, r in emu.history)
+    errs = [np.max(np.abs(m.positions - truth[round(m.t_capture, 6)])) for m in meas
+            if round(m.t_capture, 6) in truth]
+    assert len(errs) > 10 and max(errs) < 3e-4  # 0.3 mm
+    # (3) the logged output moved toward the coil
+    y = log.FindLog(sim.get_context()).data()
+    assert np.hypot(*(y[:, -1] - [0.05, 0.05])) < np.hypot(*(r0[0] - [0.05, 0.05])) - 1e-3
+    assert report["ticks"] >= 20 and report["detection_failures"] == 0

@@ -1,0 +1,242 @@
+"""MagmanHardware LeafSystem, camera thread, session safety and the real-time report."""
+
+import os
+import time
+import tty
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantVectorSource
+
+from magman_drake.camera import SyntheticCamera
+from magman_drake.coil_protocol import (BROADCAST_ADDRESS, CMD_OFF, PACKET_SIZE, CoilDriver, HardwareError,
+                                        MagmanCodec, ModuleMap)
+from magman_drake.config import SystemConfig
+from magman_drake.hardware import (HardwareSession, MagmanHardware, Measurement, RealtimeMonitor,
+                                   make_hardware_system)
+from magman_drake.hardware_config import CameraConfig, HardwareConfig
+from magman_drake.platform import Platform
+from magman_drake.vision import calibrate
+
+K = 64
+
+
+class FakePort:
+    def __init__(self):
+        self.writes = []
+        self.unplugged = False
+
+    def write(self, data):
+        if self.unplugged:
+            raise OSError(5, "Input/output error")
+        self.writes.append(bytes(data))
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+
+class FakeCamera:
+    """Stands in for CameraThread: the newest measurement, aged ``age`` seconds."""
+
+    def __init__(self, positions):
+        self.positions = np.asarray(positions, dtype=float)
+        self.age = 0.0
+        self.lost = False
+        self.error = None
+        self.processing_s = [0.001]
+        self.stopped = False
+
+    def latest(self):
+        t = time.monotonic() - self.age
+        m = self.positions.shape[0]
+        found = np.full(m, not self.lost)
+        return Measurement(self.positions.copy(), found, self.lost, t, t, 1)
+
+    def stop(self):
+        self.stopped = True
+
+
+def is_off(data):
+    return len(data) == PACKET_SIZE and data[1] == BROADCAST_ADDRESS and data[2] == CMD_OFF
+
+
+def build(currents_system=None, positions=((0.05, 0.06), (0.1, 0.12)), max_age=0.05):
+    port = FakePort()
+    codec = MagmanCodec(ModuleMap(8, 8))
+    driver = CoilDriver(port, codec, 0.44, watchdog_timeout_s=0)
+    cam = FakeCamera(positions)
+    session = HardwareSession(driver, cam, RealtimeMonitor(0.01))
+    hw = MagmanHardware(session, K, np.zeros((len(positions), 2)), 0.01, 5e-4, max_age)
+    b = DiagramBuilder()
+    b.AddSystem(hw)
+    src = b.AddSystem(currents_system or ConstantVectorSource(np.linspace(-1.0, 1.0, K)))
+    b.Connect(src.get_output_port(0), hw.coil_currents_input())
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    return sim, hw, session, port, cam, codec
+
+
+def test_ports_and_closed_form_io():
+    sim, hw, session, port, cam, codec = build()
+    assert hw.coil_currents_input().get_name() == "coil_currents" and hw.coil_currents_input().size() == K
+    assert hw.ball_positions_output().get_name() == "ball_positions" and hw.ball_positions_output().size() == 4
+    ctx = hw.GetMyContextFromRoot(sim.get_context())
+    assert np.allclose(hw.ball_positions_output().Eval(ctx), 0.0)  # the initial state until the first update
+    sim.AdvanceTo(0.045)
+    assert np.allclose(hw.ball_positions_output().Eval(ctx), [0.05, 0.06, 0.1, 0.12])
+    cmds = [w for w in port.writes if not is_off(w)]
+    assert len(cmds) == 5  # published at 0.5, 10.5, 20.5, 30.5, 40.5 ms
+    wire = codec.decode(cmds[-1])
+    assert np.allclose(wire, np.clip(np.linspace(-1, 1, K), -0.44, 0.44), atol=codec.lsb / 2)
+    assert session.monitor.report()["ticks"] == 5
+    session.close()
+    assert is_off(port.writes[-1]) and cam.stopped
+    session.close()  # idempotent
+
+
+def test_stale_camera_switches_coils_off():
+    sim, hw, session, port, cam, _ = build()
+    sim.AdvanceTo(0.02)
+    cam.age = 0.2
+    with pytest.raises(HardwareError, match="ms old"):
+        sim.AdvanceTo(0.05)
+    assert is_off(port.writes[-1]) and "old" in session.fault
+    n = len(port.writes)
+    with pytest.raises(HardwareError):
+        session.driver.send(np.zeros(K))
+    assert is_off(port.writes[-1]) and len(port.writes) == n + 1
+    session.close()
+
+
+def test_lost_ball_and_camera_error_switch_coils_off():
+    for trigger in ("lost", "error"):
+        sim, hw, session, port, cam, _ = build()
+        sim.AdvanceTo(0.015)
+        if trigger == "lost":
+            cam.lost = True
+        else:
+            cam.error = "camera thread: OSError: device gone"
+        with pytest.raises(HardwareError, match="lost" if trigger == "lost" else "device gone"):
+            sim.AdvanceTo(0.05)
+        assert is_off(port.writes[-1])
+        session.close()
+
+
+class Exploding(LeafSystem):
+    """A controller that raises at t >= 25 ms."""
+
+    def __init__(self):
+        super().__init__()
+        self.DeclareVectorOutputPort("y", K, self._calc)
+
+    def _calc(self, context, out):
+        if context.get_time() >= 0.025:
+            raise RuntimeError("controller bug")
+        out.SetFromVector(np.full(K, 0.2))
+
+
+def test_exception_inside_the_loop_switches_coils_off():
+    sim, hw, session, port, cam, codec = build(Exploding())
+    with pytest.raises(HardwareError, match="controller bug"):
+        sim.AdvanceTo(0.1)
+    assert np.allclose(codec.decode(port.writes[-2]), 0.2, atol=1e-4)
+    assert is_off(port.writes[-1])
+    session.close()
+
+
+def test_serial_unplugged_during_the_run():
+    sim, hw, session, port, cam, _ = build()
+    sim.AdvanceTo(0.015)
+    port.unplugged = True
+    with pytest.raises(HardwareError, match="write failed"):
+        sim.AdvanceTo(0.05)
+    assert session.driver.fault
+    session.close()
+
+
+def test_context_manager_on_keyboard_interrupt():
+    sim, hw, session, port, cam, _ = build()
+    with pytest.raises(KeyboardInterrupt):
+        with session:
+            sim.AdvanceTo(0.02)
+            raise KeyboardInterrupt
+    assert is_off(port.writes[-1]) and cam.stopped
+
+
+def test_realtime_monitor_report():
+    mon = RealtimeMonitor(0.01, overrun_margin_s=0.001)
+    t = np.cumsum([0.0, 0.010, 0.010, 0.0125, 0.0075, 0.010])
+    for k, tk in enumerate(t):
+        mon.tick(latency_s=0.002 * (k + 1), t_wall=tk)
+    mon.detection_failures = 3
+    r = mon.report()
+    dt = np.diff(t)
+    assert r["loop_period_mean_s"] == pytest.approx(dt.mean())
+    assert r["loop_period_jitter_s"] == pytest.approx(dt.std())
+    assert r["overruns"] == 1 and r["ticks"] == 6
+    assert r["latency_mean_s"] == pytest.approx(0.007)
+    assert r["detection_failures"] == 3
+    for key in ("loop_period_mean_s", "loop_period_jitter_s", "overruns", "latency_mean_s", "detection_failures"):
+        assert key in r
+
+
+def test_factory_errors_are_one_line(tmp_path):
+    plat = Platform()
+    cfg = SystemConfig(kind="hardware")
+    cfg = replace(cfg, hardware=replace(cfg.hardware, calibration_file=str(tmp_path / "cal.yaml"),
+                                        serial_port="/dev/ttyNOPE_magman"))
+    with pytest.raises(HardwareError, match="hardware.calibration_file: cannot read") as e:
+        make_hardware_system(cfg, plat, 1, [[0.05, 0.05]], "systems/hardware.yaml")
+    assert "\n" not in str(e.value)
+    calibrate(SyntheticCamera().render(np.zeros((0, 2)))).save(str(tmp_path / "cal.yaml"))
+    with pytest.raises(HardwareError) as e:
+        make_hardware_system(cfg, plat, 1, [[0.05, 0.05]], "systems/hardware.yaml")
+    assert str(e.value) == ("systems/hardware.yaml: hardware.serial_port: cannot open /dev/ttyNOPE_magman "
+                            "(No such file or directory)")
+    with pytest.raises(ValueError):
+        make_hardware_system(replace(cfg, kind="simulation"), plat, 1, [[0.05, 0.05]])
+
+
+def test_hardware_kind_with_video_file_and_pty(tmp_path):
+    """The real code path end to end: a recorded video as camera, a pty as the serial port."""
+    cam = SyntheticCamera(seed=9)
+    video = str(tmp_path / "run.avi")
+    r = np.array([[0.06, 0.07], [0.14, 0.03]])
+    wr = cv2.VideoWriter(video, cv2.VideoWriter_fourcc(*"MJPG"), 100.0, (1280, 1024))
+    if not wr.isOpened():
+        pytest.skip("no MJPG video writer in this OpenCV build")
+    for k in range(80):
+        wr.write(cam.render(r + [0.0005 * k, 0.0]))
+    wr.release()
+    calfile = str(tmp_path / "cal.json")
+    calibrate(cam.render(np.zeros((0, 2)))).save(calfile)
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        hwc = HardwareConfig(serial_port=os.ttyname(slave), calibration_file=calfile, watchdog_timeout_s=0,
+                             camera=CameraConfig(backend="opencv", source=video, fps=100.0, max_frame_age_s=1.0))
+        cfg = SystemConfig(kind="hardware", hardware=hwc)
+        plat = Platform()
+        system, session = make_hardware_system(cfg, plat, 2, r, "systems/hardware.yaml")
+        with session:
+            meas = []
+            for _ in range(20):
+                time.sleep(0.01)
+                meas.append(session.camera.latest())
+        assert session.camera.error in (None, "camera: end of video file")
+        # each measurement matches the truth of its frame (frame seq - 1, shifted by 0.5 mm per frame)
+        for m in meas:
+            assert m.found.all()
+            assert np.max(np.abs(m.positions - (r + [0.0005 * (m.seq - 1), 0.0]))) < 3e-4  # 0.3 mm via MJPG
+        data = os.read(master, 65536)
+        assert is_off(data[:PACKET_SIZE]) and is_off(data[-PACKET_SIZE:])
+    finally:
+        os.close(master)
+        os.close(slave)
