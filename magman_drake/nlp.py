@@ -1,0 +1,485 @@
+"""The trajectory NLP of thesis eq. 4.12-4.13, shared by every solver.
+
+This module holds the problem statement (:class:`NlpProblem`), its scaling,
+the independent evaluation of cost and constraint violations
+(:func:`evaluate`), and the general-NLP route through Drake's
+``MathematicalProgram`` with IPOPT or SNOPT (:func:`solve_nlp`).  The
+sequential convex route lives in :mod:`magman_drake.scp` and uses the same
+problem, scaling and evaluation.
+
+Decision variables (thesis symbols): ``x[n]`` (N, M, 4) ball states
+[x, xd, y, yd], ``u[n]`` (N-1, M, 2) held forces, ``v[n]`` (N-1, K')
+activations of the K' selected coils, and the horizon ``T`` for minimum time.
+
+Scaling (inside the solvers only; every input and output is SI): positions
+in mm, velocities in mm/s, forces in mN.  Because positions and forces are
+scaled by the same factor, the discrete double integrator keeps its SI
+matrices, ``G`` becomes mN per unit activation and ``dG`` keeps its SI
+numbers (N/m = mN/mm).  The objective is divided by ``cost_scale`` so that it
+is O(1).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .platform import Platform
+
+POS = 1e3    # mm per m
+FORCE = 1e3  # mN per N
+
+FAMILIES = ("dynamics", "force_model", "v_bounds", "plate", "separation", "clearance", "boundary")
+
+# Worst violation accepted per family (SI: m or m/s, N, 1, m, m, m, m or m/s).
+DEFAULT_TOLERANCES = {
+    "dynamics": 1e-7,
+    "force_model": 1e-5,
+    "v_bounds": 1e-6,
+    "plate": 1e-6,
+    "separation": 1e-6,
+    "clearance": 1e-6,
+    "boundary": 1e-7,
+}
+
+
+@dataclass
+class NlpProblem:
+    """One instance of eq. 4.12.
+
+    Attributes:
+        platform: the force model and plate.
+        x_start, x_goal: (M, 4) boundary states [m, m/s].
+        num_knots: N.
+        horizon: T [s]; ``None`` makes T a variable and the cost minimum time (eq. 4.1).
+        cost: ``force`` (sum u'u [N^2], eq. 4.4) or ``current`` (sum v'v, eq. 4.6);
+            ignored for minimum time.
+        eta: weight of sum ||du/dx||_F^2 [(N/m)^2] (eq. 4.8), 0 = off.
+        circles: (C, 3) obstacle circles [cx, cy, radius] [m].
+        separation_m: required centre distance between balls [m] (2 r_ball + r_eps [+ extra]).
+        clearance_m: required distance from each circle's boundary [m] (r_ball + r_eps [+ extra]).
+        coils: (K',) indices of the coils whose activations are variables.
+        horizon_bounds: [T_min, T_max] [s] for minimum time.
+    """
+
+    platform: Platform
+    x_start: np.ndarray
+    x_goal: np.ndarray
+    num_knots: int
+    horizon: float | None
+    cost: str = "force"
+    eta: float = 0.0
+    circles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    separation_m: float = 0.02
+    clearance_m: float = 0.01
+    coils: np.ndarray | None = None
+    horizon_bounds: tuple = (0.05, 10.0)
+
+    def __post_init__(self):
+        self.x_start = np.atleast_2d(np.asarray(self.x_start, dtype=float))
+        self.x_goal = np.atleast_2d(np.asarray(self.x_goal, dtype=float))
+        self.circles = np.asarray(self.circles, dtype=float).reshape(-1, 3)
+        if self.coils is None:
+            self.coils = np.arange(self.platform.num_coils)
+        self.coils = np.asarray(self.coils, dtype=int)
+        if self.num_knots < 3:
+            raise ValueError(f"num_knots must be >= 3, got {self.num_knots}")
+        if self.cost not in ("force", "current"):
+            raise ValueError(f"cost must be 'force' or 'current', got {self.cost!r}")
+
+    @property
+    def M(self) -> int:
+        return self.x_start.shape[0]
+
+    @property
+    def K(self) -> int:
+        return len(self.coils)
+
+    @property
+    def min_time(self) -> bool:
+        return self.horizon is None
+
+    @property
+    def pairs(self) -> list[tuple[int, int]]:
+        return [(i, j) for i in range(self.M) for j in range(i)]
+
+    @property
+    def cost_scale(self) -> float:
+        """Divisor of the SI objective so that the scaled objective is O(1)."""
+        n = self.num_knots - 1
+        return n * (1e-4 if self.cost == "force" else 1e-2)
+
+
+@dataclass
+class Guess:
+    """Initial guess (SI): x (N, M, 4); u (N-1, M, 2), v (N-1, K') may be None; T [s]."""
+
+    x: np.ndarray
+    u: np.ndarray | None = None
+    v: np.ndarray | None = None
+    T: float | None = None
+
+
+@dataclass
+class NlpSolution:
+    """A solver's answer (SI).  ``success`` is True only when every family holds to tolerance."""
+
+    x: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    T: float
+    solver: str
+    status: str
+    success: bool
+    iterations: int
+    wall_time_s: float
+    cost: float
+    violations: dict
+    history: list = field(default_factory=list)
+
+    def report(self) -> dict:
+        worst = worst_family(self.violations)
+        return {"solver": self.solver, "status": self.status, "success": bool(self.success),
+                "iterations": int(self.iterations), "wall_time_s": float(self.wall_time_s),
+                "cost": float(self.cost), "horizon_s": float(self.T),
+                "violations": {k: float(v) for k, v in self.violations.items()},
+                "worst_violation": worst}
+
+
+# ---------------------------------------------------------------------------
+# Force model derivatives beyond platform.dG.
+
+def d2G(platform: Platform, r, coils=None) -> np.ndarray:
+    """Second position derivative of G: ``H[k, a, b, c, n] = d^2 G_{a,n}(r_k) / dr_b dr_c``.
+
+    r: (M, 2) [m].  Returns (M, 2, 2, 2, K') [N/m^2 per unit activation].
+    """
+    r = np.atleast_2d(np.asarray(r, dtype=float))
+    cp = platform.coil_positions if coils is None else platform.coil_positions[coils]
+    d = r[:, None, :] - cp[None, :, :]  # (M, K, 2)
+    s = np.einsum("mka,mka->mk", d, d) + platform.d2
+    s4 = (s ** -4)[:, :, None, None, None]
+    s5 = (s ** -5)[:, :, None, None, None]
+    eye = np.eye(2)
+    da = d[:, :, :, None, None]
+    db = d[:, :, None, :, None]
+    dc = d[:, :, None, None, :]
+    e_ab = eye[None, None, :, :, None]
+    e_ac = eye[None, None, :, None, :]
+    e_bc = eye[None, None, None, :, :]
+    out = platform.c * (-6.0 * (e_ab * dc + e_ac * db + e_bc * da) * s4 + 48.0 * da * db * dc * s5)
+    return np.transpose(out, (0, 2, 3, 4, 1))
+
+
+def force_jacobian(platform: Platform, r, v, coils=None) -> np.ndarray:
+    """du/dr = sum_n dG_n(r) v_n per ball: (M, 2, 2) [N/m] for r (M, 2) [m], v (K',)."""
+    return np.einsum("mabn,n->mab", platform.dG(r, coils), v)
+
+
+# ---------------------------------------------------------------------------
+# Independent evaluation.
+
+def discrete_matrices(platform: Platform, h: float):
+    return platform.discrete_double_integrator(h)
+
+
+def cost_si(problem: NlpProblem, x, u, v, T) -> float:
+    """The objective of eq. 4.12a in SI: T (minimum time) or sum L (+ eta sum ||du/dx||_F^2)."""
+    if problem.min_time:
+        return float(T)
+    if problem.cost == "force":
+        j = float(np.sum(u * u))
+    else:
+        j = float(np.sum(v * v))
+    if problem.eta > 0:
+        j += problem.eta * eta_term(problem, x, v)
+    return j
+
+
+def eta_term(problem: NlpProblem, x, v) -> float:
+    """sum_n sum_k ||du_k/dr_k [n]||_F^2 [(N/m)^2] over the N-1 force knots."""
+    total = 0.0
+    for n in range(x.shape[0] - 1):
+        J = force_jacobian(problem.platform, x[n][:, [0, 2]], v[n], problem.coils)
+        total += float(np.sum(J * J))
+    return total
+
+
+def evaluate(problem: NlpProblem, x, u, v, T=None) -> dict:
+    """Worst violation of each constraint family (SI), recomputed with platform.G.
+
+    Knot-wise (the continuous-time check is the planner's).  Keys: FAMILIES.
+    """
+    p = problem.platform
+    T = problem.horizon if T is None else T
+    N, M = problem.num_knots, problem.M
+    h = T / (N - 1)
+    Ad, Bd = p.discrete_double_integrator(h)
+    pred = np.einsum("ij,nmj->nmi", Ad, x[:-1]) + np.einsum("ij,nmj->nmi", Bd, u)
+    dyn = float(np.max(np.abs(x[1:] - pred))) if N > 1 else 0.0
+    r = x[:, :, [0, 2]]
+    G = np.stack([p.G(r[n], problem.coils) for n in range(N - 1)])  # (N-1, M, 2, K)
+    fm = float(np.max(np.abs(u - np.einsum("nmak,nk->nma", G, v))))
+    vb = float(max(0.0, np.max(-v), np.max(v - 1.0)))
+    plate = float(max(0.0, np.max(p.plate_min - r), np.max(r - p.plate_max)))
+    sep = 0.0
+    for i, j in problem.pairs:
+        dist = np.linalg.norm(r[:, i] - r[:, j], axis=-1)
+        sep = max(sep, float(np.max(problem.separation_m - dist)))
+    clr = 0.0
+    for cx, cy, rad in problem.circles:
+        dist = np.linalg.norm(r - np.array([cx, cy]), axis=-1) - rad
+        clr = max(clr, float(np.max(problem.clearance_m - dist)))
+    bnd = float(max(np.max(np.abs(x[0] - problem.x_start)), np.max(np.abs(x[-1] - problem.x_goal))))
+    return {"dynamics": dyn, "force_model": fm, "v_bounds": vb, "plate": plate,
+            "separation": max(sep, 0.0), "clearance": max(clr, 0.0), "boundary": bnd}
+
+
+def worst_family(violations: dict, tolerances: dict | None = None) -> str | None:
+    """Name of the family that most exceeds its tolerance (ratio), or None if all hold."""
+    tol = DEFAULT_TOLERANCES if tolerances is None else tolerances
+    worst, ratio = None, 1.0
+    for k, val in violations.items():
+        q = val / tol[k]
+        if q > ratio:
+            worst, ratio = k, q
+    return worst
+
+
+def feasible(violations: dict, tolerances: dict | None = None) -> bool:
+    return worst_family(violations, tolerances) is None
+
+
+def boundary_problems(problem: NlpProblem) -> list[str]:
+    """Human-readable reasons why the boundary states violate the keep-out constraints."""
+    out = []
+    for name, xs in (("start", problem.x_start), ("goal", problem.x_goal)):
+        r = xs[:, [0, 2]]
+        for k in range(problem.M):
+            for c, (cx, cy, rad) in enumerate(problem.circles):
+                dist = float(np.hypot(r[k, 0] - cx, r[k, 1] - cy) - rad)
+                if dist < problem.clearance_m - 1e-9:
+                    out.append(f"ball {k} {name} is {dist * 1e3:.1f} mm from obstacle circle {c} "
+                               f"(needs {problem.clearance_m * 1e3:.1f} mm)")
+        for i, j in problem.pairs:
+            dist = float(np.linalg.norm(r[i] - r[j]))
+            if dist < problem.separation_m - 1e-9:
+                out.append(f"balls {i} and {j} {name} are {dist * 1e3:.1f} mm apart "
+                           f"(need {problem.separation_m * 1e3:.1f} mm)")
+        if not np.all(problem.platform.on_plate(r)):
+            out.append(f"a ball {name} is off the plate")
+    return out
+
+
+def initial_activations(problem: NlpProblem, x, u) -> np.ndarray:
+    """Least-squares v in [0, 1] reproducing u at the guess positions (a cheap warm start)."""
+    from scipy.optimize import lsq_linear
+    N = x.shape[0]
+    v = np.zeros((N - 1, problem.K))
+    for n in range(N - 1):
+        G = problem.platform.G(x[n][:, [0, 2]], problem.coils).reshape(-1, problem.K)
+        v[n] = lsq_linear(G, u[n].reshape(-1), bounds=(0.0, 1.0), lsmr_tol="auto").x
+    return v
+
+
+# ---------------------------------------------------------------------------
+# General NLP through Drake (IPOPT / SNOPT).
+
+def _ad_wrap(z, fun):
+    """Evaluate ``fun(values) -> (value, jacobian)``; for AutoDiff input apply the chain rule."""
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+    if z.dtype == float:
+        return fun(z)[0]
+    zv = ExtractValue(z).ravel()
+    val, J = fun(zv)
+    return InitializeAutoDiff(np.atleast_1d(val), J @ ExtractGradient(z)).ravel()
+
+
+def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options: dict | None = None,
+              progress=None, tolerances: dict | None = None) -> NlpSolution:
+    """Solve eq. 4.12 as a general NLP with Drake's IPOPT or SNOPT.
+
+    Dynamics are linear equalities (fixed T) or per-knot nonlinear constraints
+    with analytic gradients (T variable); u = G(x) v, the separation (squared
+    distances) and obstacle clearances are small per-knot, per-ball/pair
+    bindings with analytic Jacobians; the eta penalty is a per-knot cost with
+    its analytic gradient.  ``options`` are passed to the solver verbatim.
+    """
+    from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+
+    t0 = time.perf_counter()
+    p = problem.platform
+    N, M, K = problem.num_knots, problem.M, problem.K
+    prog = MathematicalProgram()
+    X = prog.NewContinuousVariables(N * M * 4, "x").reshape(N, M, 4)
+    U = prog.NewContinuousVariables((N - 1) * M * 2, "u").reshape(N - 1, M, 2)
+    V = prog.NewContinuousVariables((N - 1) * K, "v").reshape(N - 1, K)
+    Tvar = prog.NewContinuousVariables(1, "T")[0] if problem.min_time else None
+    sx = np.array([POS, POS, POS, POS])  # positions mm, velocities mm/s
+
+    # Dynamics.
+    if not problem.min_time:
+        Ad, Bd = p.discrete_double_integrator(problem.horizon / (N - 1))
+        A = np.hstack([-Ad, np.eye(4), -Bd])
+        for n in range(N - 1):
+            for k in range(M):
+                prog.AddLinearEqualityConstraint(A, np.zeros(4), np.concatenate([X[n, k], X[n + 1, k], U[n, k]]))
+    else:
+        m = p.m_eff
+        inv = 1.0 / (N - 1)
+
+        def dyn(z):
+            xa, xb, uu, T = z[:4], z[4:8], z[8:10], z[10]
+            h = T * inv
+            Ad = np.eye(4); Ad[0, 1] = Ad[2, 3] = h
+            Bd = np.zeros((4, 2)); Bd[0, 0] = Bd[2, 1] = 0.5 * h * h / m; Bd[1, 0] = Bd[3, 1] = h / m
+            val = xb - Ad @ xa - Bd @ uu
+            dAd = np.zeros((4, 4)); dAd[0, 1] = dAd[2, 3] = inv
+            dBd = np.zeros((4, 2)); dBd[0, 0] = dBd[2, 1] = h * inv / m; dBd[1, 0] = dBd[3, 1] = inv / m
+            J = np.hstack([-Ad, np.eye(4), -Bd, (-(dAd @ xa) - dBd @ uu)[:, None]])
+            return val, J
+
+        for n in range(N - 1):
+            for k in range(M):
+                prog.AddConstraint(lambda z: _ad_wrap(z, dyn), np.zeros(4), np.zeros(4),
+                                   np.concatenate([X[n, k], X[n + 1, k], U[n, k], [Tvar]]))
+        lo, hi = problem.horizon_bounds
+        prog.AddBoundingBoxConstraint(lo, hi, Tvar)
+        prog.AddLinearCost(np.array([1.0]), 0.0, [Tvar])
+
+    # Force model u = G(x) v, per knot per ball (vars: pos (2), u (2), v (K)).
+    coils = problem.coils
+
+    def force_model(z):
+        r, uu, vv = z[:2] / POS, z[2:4], z[4:]
+        G = p.G(r, coils) * FORCE  # (2, K) mN
+        Jr = np.einsum("abn,n->ab", p.dG(r[None], coils)[0], vv)  # mN/mm
+        val = uu - G @ vv
+        return val, np.hstack([-Jr, np.eye(2), -G])
+
+    for n in range(N - 1):
+        for k in range(M):
+            prog.AddConstraint(lambda z: _ad_wrap(z, force_model), np.zeros(2), np.zeros(2),
+                               np.concatenate([X[n, k, [0, 2]], U[n, k], V[n]]))
+
+    # Bounds.
+    prog.AddBoundingBoxConstraint(0.0, 1.0, V.ravel())
+    lo = p.plate_min * POS
+    hi = p.plate_max * POS
+    for n in range(1, N - 1):
+        for k in range(M):
+            prog.AddBoundingBoxConstraint(lo, hi, X[n, k, [0, 2]])
+    prog.AddBoundingBoxConstraint(problem.x_start.ravel() * POS, problem.x_start.ravel() * POS, X[0].ravel())
+    prog.AddBoundingBoxConstraint(problem.x_goal.ravel() * POS, problem.x_goal.ravel() * POS, X[-1].ravel())
+
+    # Separation (squared distance, mm^2) per pair per knot.
+    rmin2 = (problem.separation_m * POS) ** 2
+
+    def sep(z):
+        d = z[:2] - z[2:]
+        return np.array([d @ d]), np.concatenate([2 * d, -2 * d])[None, :]
+
+    for n in range(1, N - 1):
+        for i, j in problem.pairs:
+            prog.AddConstraint(lambda z: _ad_wrap(z, sep), [rmin2], [np.inf],
+                               np.concatenate([X[n, i, [0, 2]], X[n, j, [0, 2]]]))
+
+    # Clearance: squared distance to each circle centre, per ball per knot.
+    if len(problem.circles):
+        cc = problem.circles[:, :2] * POS
+        need2 = ((problem.circles[:, 2] + problem.clearance_m) * POS) ** 2
+
+        def clr(z):
+            d = z[None, :] - cc
+            return np.sum(d * d, axis=1), 2 * d
+
+        for n in range(1, N - 1):
+            for k in range(M):
+                prog.AddConstraint(lambda z: _ad_wrap(z, clr), need2, np.full(len(need2), np.inf),
+                                   X[n, k, [0, 2]])
+
+    # Costs.
+    if not problem.min_time:
+        scale = problem.cost_scale
+        if problem.cost == "force":
+            w = 1.0 / (FORCE ** 2 * scale)
+            prog.AddQuadraticCost(2 * w * np.eye((N - 1) * M * 2), np.zeros((N - 1) * M * 2), U.ravel(),
+                                  is_convex=True)
+        else:
+            w = 1.0 / scale
+            prog.AddQuadraticCost(2 * w * np.eye((N - 1) * K), np.zeros((N - 1) * K), V.ravel(), is_convex=True)
+        if problem.eta > 0:
+            we = problem.eta / scale
+
+            def eta_cost(z):
+                r, vv = z[:2] / POS, z[2:]
+                dG = p.dG(r[None], coils)[0]  # (2, 2, K)
+                H = d2G(p, r[None], coils)[0]  # (2, 2, 2, K) per m
+                J = np.einsum("abn,n->ab", dG, vv)
+                g_r = 2 * np.einsum("ab,abcn,n->c", J, H, vv) / POS
+                g_v = 2 * np.einsum("ab,abn->n", J, dG)
+                return np.array([we * np.sum(J * J)]), (we * np.concatenate([g_r, g_v]))[None, :]
+
+            def eta_fun(z):
+                out = _ad_wrap(z, eta_cost)
+                return out[0] if z.dtype != float else float(np.asarray(out).ravel()[0])
+
+            for n in range(N - 1):
+                for k in range(M):
+                    prog.AddCost(eta_fun, np.concatenate([X[n, k, [0, 2]], V[n]]))
+
+    # Initial guess.
+    xg = guess.x * POS
+    prog.SetInitialGuess(X.ravel(), xg.ravel())
+    if guess.u is not None:
+        prog.SetInitialGuess(U.ravel(), (guess.u * FORCE).ravel())
+    vg = guess.v if guess.v is not None else (
+        initial_activations(problem, guess.x, guess.u) if guess.u is not None else np.zeros((N - 1, K)))
+    prog.SetInitialGuess(V.ravel(), np.asarray(vg).ravel())
+    if Tvar is not None:
+        prog.SetInitialGuess(Tvar, guess.T if guess.T is not None else 1.0)
+
+    calls = [0]
+    last = [time.perf_counter()]
+    if progress is not None:
+        def cb(z):
+            calls[0] += 1
+            now = time.perf_counter()
+            if now - last[0] > 1.0:
+                last[0] = now
+                progress(f"  {solver}: {calls[0]} iterations, {now - t0:.1f} s")
+        prog.AddVisualizationCallback(cb, X[N // 2].ravel())
+
+    opts = SolverOptions()
+    if solver == "ipopt":
+        sid = IpoptSolver.id()
+        defaults = {"max_iter": 3000, "tol": 1e-7, "print_level": 0}
+        impl = IpoptSolver()
+    elif solver == "snopt":
+        sid = SnoptSolver.id()
+        defaults = {"Major iterations limit": 3000, "Major feasibility tolerance": 1e-7}
+        impl = SnoptSolver()
+    else:
+        raise ValueError(f"solve_nlp: solver must be 'ipopt' or 'snopt', got {solver!r}")
+    for k, v in {**defaults, **(options or {})}.items():
+        if isinstance(v, bool):
+            v = int(v)
+        opts.SetOption(sid, k, v)
+    result = impl.Solve(prog, None, opts)
+    details = result.get_solver_details()
+    if solver == "ipopt":
+        status = f"{result.get_solution_result().name} (ipopt status {details.status})"
+    else:
+        status = f"{result.get_solution_result().name} (snopt info {details.info})"
+    x = result.GetSolution(X.ravel()).reshape(X.shape) / POS
+    u = result.GetSolution(U.ravel()).reshape(U.shape) / FORCE
+    v = result.GetSolution(V.ravel()).reshape(V.shape)
+    T = float(result.GetSolution(Tvar)) if Tvar is not None else problem.horizon
+    viol = evaluate(problem, x, u, v, T)
+    ok = result.is_success() and feasible(viol, tolerances)
+    return NlpSolution(x=x, u=u, v=v, T=T, solver=solver, status=status, success=ok,
+                       iterations=calls[0], wall_time_s=time.perf_counter() - t0,
+                       cost=cost_si(problem, x, u, v, T), violations=viol)

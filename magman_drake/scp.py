@@ -1,0 +1,627 @@
+"""Sequential convex programming for the trajectory NLP (thesis eq. 4.12-4.13).
+
+The only non-convex parts of eq. 4.12 are the force model u = G(x) v and
+the keep-out constraints; the dynamics are linear and both costs convex
+quadratics.  Each SCP iteration solves one sparse QP in a Drake
+``MathematicalProgram`` that is built once (:class:`ScpProgram`) and whose
+coefficients are updated between iterations:
+
+* u = G(x) v linearised about the last iterate (x̄, v̄):
+  ``u - G(x̄) v - J̄ (r - r̄) = s⁺ - s⁻`` with ``J̄ = Σ_n dG_n(x̄) v̄_n`` and
+  elastic slacks s± >= 0 charged ``mu |s|_1`` (l1 exact penalty);
+* separation and obstacle clearance as half-planes: for the unit direction
+  e from the other ball (circle centre) to the ball at the last iterate,
+  ``e·(r_i - r_j) >= r_min`` (``e·(r - c) >= R``).  By Cauchy-Schwarz
+  ``|r_i - r_j| >= e·(r_i - r_j)``, so a point satisfying the half-plane
+  satisfies the true constraint: the linearisation is conservative.  These
+  rows are elastic too (slack >= 0, l1 penalty) so that a guess through an
+  obstacle still yields a QP solution;
+* eta penalty of eq. 4.8 by Gauss-Newton: auxiliary W = dG(x̄)·v +
+  [d²G(x̄)·v̄](r - r̄), cost eta |W|²;
+* a box trust region on the positions, adapted with the ratio of actual to
+  predicted reduction of the merit ``J + mu (|u - G(x)v|_1 + keep-out
+  violations)``.
+
+Convergence is declared only when the nonlinear constraints hold to
+tolerance (recomputed with ``platform.G``) and the predicted reduction is
+below ``rtol`` of the merit.  Scaled units (mm, mm/s, mN) as in
+:mod:`magman_drake.nlp`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from .nlp import (FORCE, POS, Guess, NlpProblem, NlpSolution, cost_si, d2G, evaluate, feasible)
+
+DEFAULT_OPTIONS = {
+    "max_iterations": 120,
+    "trust_radius_mm": 10.0,      # initial position trust region
+    "trust_radius_max_mm": 200.0,
+    "trust_radius_min_mm": 1e-4,
+    "penalty": 10.0,              # initial mu (scaled objective per mN / mm of violation)
+    "penalty_max": 1e4,
+    "rtol": 1e-3,                 # predicted merit reduction / merit for convergence
+    "defect_tol_mN": 1e-3,        # |u - G(x) v| accepted (1e-6 N)
+    "keepout_tol_mm": 1e-4,
+    "qp_solver": "clarabel",      # or "osqp"
+    "stop_when_feasible": False,  # feasibility mode (minimum-time search)
+    "activation_trust_length_mm": 10.0,  # |dv| <= trust radius / this
+    "warm_trust_radius_mm": 1.0,  # initial trust region when the guess has activations
+    "keepout_weight": 100.0,      # penalty per mm of keep-out violation / per mN of force defect
+}
+
+
+class ScpError(RuntimeError):
+    pass
+
+
+def dynamic_projection(problem: NlpProblem, x_guess: np.ndarray, T: float):
+    """Closest held-force trajectory to the guess positions (least squares), exact dynamics
+    and boundary states.  Returns x (N, M, 4), u (N-1, M, 2) in SI."""
+    p = problem.platform
+    N, M = problem.num_knots, problem.M
+    h = T / (N - 1)
+    m = p.m_eff
+    # For one axis: state (pos, vel), u (N-1); pos[n] = pos0 + n h vel0 + sum_{j<n} c_{n,j} u_j.
+    n_idx = np.arange(N)
+    C = np.zeros((N, N - 1))
+    D = np.zeros((N, N - 1))
+    for j in range(N - 1):
+        k = n_idx - j - 1
+        mask = k >= 0
+        C[mask, j] = (h * h / m) * (k[mask] + 0.5)
+        D[mask, j] = h / m
+    x = np.zeros((N, M, 4))
+    u = np.zeros((N - 1, M, 2))
+    reg = 1e-8 * np.trace(C.T @ C) / (N - 1)
+    for k in range(M):
+        for a, (ip, iv) in enumerate(((0, 1), (2, 3))):
+            p0, v0 = problem.x_start[k, ip], problem.x_start[k, iv]
+            pf, vf = problem.x_goal[k, ip], problem.x_goal[k, iv]
+            base_p = p0 + n_idx * h * v0
+            base_v = np.full(N, v0)
+            target = x_guess[:, k, ip] - base_p
+            # min |C u - target|^2 + reg |u|^2  s.t.  C[-1] u = pf - base_p[-1], D[-1] u = vf - v0
+            E = np.vstack([C[-1], D[-1]])
+            e = np.array([pf - base_p[-1], vf - v0])
+            H = C.T @ C + reg * np.eye(N - 1)
+            KKT = np.block([[H, E.T], [E, np.zeros((2, 2))]])
+            sol = np.linalg.solve(KKT, np.concatenate([C.T @ target, e]))
+            uu = sol[:N - 1]
+            x[:, k, ip] = base_p + C @ uu
+            x[:, k, iv] = base_v + D @ uu
+            u[:, k, a] = uu
+    return x, u
+
+
+class ScpProgram:
+    """The SCP subproblem for one (problem, N): a MathematicalProgram built once.
+
+    ``solve(guess)`` runs the SCP loop; ``set_horizon(T)`` updates the dynamics
+    coefficients (used by the minimum-time search).
+    """
+
+    def __init__(self, problem: NlpProblem, options: dict | None = None):
+        from pydrake.solvers import (BoundingBoxConstraint, ClarabelSolver, LinearConstraint,
+                                     LinearCost, LinearEqualityConstraint, MathematicalProgram,
+                                     OsqpSolver, SolverOptions)
+        self.problem = pb = problem
+        self.opt = {**DEFAULT_OPTIONS, **(options or {})}
+        unknown = set(self.opt) - set(DEFAULT_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown scp solver_options: {', '.join(sorted(unknown))} "
+                             f"(allowed: {', '.join(sorted(DEFAULT_OPTIONS))})")
+        t0 = time.perf_counter()
+        N, M, K = pb.num_knots, pb.M, pb.K
+        self.N, self.M, self.K = N, M, K
+        P = len(pb.pairs)
+        C = len(pb.circles)
+        self.P, self.C = P, C
+        eta = pb.eta > 0 and not pb.min_time
+        self.use_eta = eta
+        # ---- variable layout
+        sizes = {"X": N * M * 4, "U": (N - 1) * M * 2, "V": (N - 1) * K, "Sp": (N - 1) * M * 2,
+                 "Sm": (N - 1) * M * 2, "W": (N - 1) * M * 4 if eta else 0,
+                 "Ts": (N - 2) * P, "Tc": (N - 2) * M * C}
+        self.off = {}
+        o = 0
+        for k, s in sizes.items():
+            self.off[k] = o
+            o += s
+        self.nz = o
+        prog = self.prog = MathematicalProgram()
+        z = self.z = prog.NewContinuousVariables(self.nz, "z")
+        self.iX = self.off["X"] + np.arange(sizes["X"]).reshape(N, M, 4)
+        self.iU = self.off["U"] + np.arange(sizes["U"]).reshape(N - 1, M, 2)
+        self.iV = self.off["V"] + np.arange(sizes["V"]).reshape(N - 1, K)
+        self.iSp = self.off["Sp"] + np.arange(sizes["Sp"])
+        self.iSm = self.off["Sm"] + np.arange(sizes["Sm"])
+        self.iW = self.off["W"] + np.arange(sizes["W"]).reshape(N - 1, M, 4) if eta else None
+        self.iTs = self.off["Ts"] + np.arange(sizes["Ts"]).reshape(N - 2, P) if P else None
+        self.iTc = self.off["Tc"] + np.arange(sizes["Tc"]).reshape(N - 2, M, C) if C else None
+        self.iR = self.iX[:, :, [0, 2]]  # (N, M, 2)
+
+        # ---- dynamics (sparse, exact): x[n+1] - Ad x[n] - Bd u[n] = 0
+        rows, cols = [], []
+        r = 0
+        self._dyn_pattern = []
+        for n in range(N - 1):
+            for k in range(M):
+                for c in range(4):
+                    self._dyn_pattern.append((r, self.iX[n + 1, k, c], "one", 0, 0))
+                    for d in range(4):
+                        self._dyn_pattern.append((r, self.iX[n, k, d], "A", c, d))
+                    for e in range(2):
+                        self._dyn_pattern.append((r, self.iU[n, k, e], "B", c, e))
+                    r += 1
+        self._dyn_rows = r
+        pat = self._dyn_pattern
+        self._dyn_r = np.array([q[0] for q in pat])
+        self._dyn_c = np.array([q[1] for q in pat])
+        self._dyn_kind = np.array([{"one": 0, "A": 1, "B": 2}[q[2]] for q in pat])
+        self._dyn_i = np.array([q[3] for q in pat])
+        self._dyn_j = np.array([q[4] for q in pat])
+        h = (pb.horizon if pb.horizon is not None else 1.0) / (N - 1)
+        self.dyn = LinearEqualityConstraint(self._dynamics_matrix(h), np.zeros(r))
+        prog.AddConstraint(self.dyn, z)
+        self.h = h
+
+        # ---- force model rows (updated): u - G v - Jr r - s+ + s- = -Jr r̄
+        nrow = (N - 1) * M * 2
+        rr = np.arange(nrow).reshape(N - 1, M, 2)
+        fr = [rr.ravel(), rr.ravel(), rr.ravel()]
+        fc = [self.iU.ravel(), self.iSp, self.iSm]
+        # G entries: row (n,k,a), col V(n,j)
+        fr.append(np.repeat(rr[..., None], K, axis=-1).ravel())
+        fc.append(np.broadcast_to(self.iV[:, None, None, :], (N - 1, M, 2, K)).ravel())
+        # Jr entries: row (n,k,a), col R(n,k,b)
+        fr.append(np.repeat(rr[..., None], 2, axis=-1).ravel())
+        fc.append(np.broadcast_to(self.iR[:-1, :, None, :], (N - 1, M, 2, 2)).ravel())
+        self._fm_rows = np.concatenate(fr)
+        self._fm_cols = np.concatenate(fc)
+        self._fm_fixed = np.concatenate([np.ones(nrow), -np.ones(nrow), np.ones(nrow)])
+        self.nrow_fm = nrow
+        self.fm = LinearEqualityConstraint(self._csc(self._fm_rows, self._fm_cols,
+                                                     np.ones(len(self._fm_rows)), nrow), np.zeros(nrow))
+        prog.AddConstraint(self.fm, z)
+
+        # ---- eta rows (updated): W - dG v - H r = -H r̄
+        if eta:
+            nre = (N - 1) * M * 4
+            re = np.arange(nre).reshape(N - 1, M, 4)
+            er = [re.ravel(), np.repeat(re[..., None], K, -1).ravel(), np.repeat(re[..., None], 2, -1).ravel()]
+            ec = [self.iW.ravel(), np.broadcast_to(self.iV[:, None, None, :], (N - 1, M, 4, K)).ravel(),
+                  np.broadcast_to(self.iR[:-1, :, None, :], (N - 1, M, 4, 2)).ravel()]
+            self._eta_rows = np.concatenate(er)
+            self._eta_cols = np.concatenate(ec)
+            self.nrow_eta = nre
+            self.etac = LinearEqualityConstraint(self._csc(self._eta_rows, self._eta_cols,
+                                                           np.ones(len(self._eta_rows)), nre), np.zeros(nre))
+            prog.AddConstraint(self.etac, z)
+
+        # ---- separation rows (updated): e.(r_i - r_j) + t >= rmin
+        self.rmin = pb.separation_m * POS
+        if P:
+            nrs = (N - 2) * P
+            rs = np.arange(nrs).reshape(N - 2, P)
+            pi = np.array([a for a, b in pb.pairs])
+            pj = np.array([b for a, b in pb.pairs])
+            self._pi, self._pj = pi, pj
+            Ri = self.iR[1:-1][:, pi]  # (N-2, P, 2)
+            Rj = self.iR[1:-1][:, pj]
+            self._sep_rows = np.concatenate([np.repeat(rs[..., None], 2, -1).ravel(),
+                                             np.repeat(rs[..., None], 2, -1).ravel(), rs.ravel()])
+            self._sep_cols = np.concatenate([Ri.ravel(), Rj.ravel(), self.iTs.ravel()])
+            self.nrow_sep = nrs
+            self.sep = LinearConstraint(self._csc(self._sep_rows, self._sep_cols, np.ones(len(self._sep_rows)), nrs),
+                                        np.full(nrs, self.rmin), np.full(nrs, np.inf))
+            prog.AddConstraint(self.sep, z)
+
+        # ---- clearance rows (updated): e.r + t >= R + e.c
+        if C:
+            self.cc = pb.circles[:, :2] * POS
+            self.Rc = (pb.circles[:, 2] + pb.clearance_m) * POS
+            nrc = (N - 2) * M * C
+            rc = np.arange(nrc).reshape(N - 2, M, C)
+            Rk = np.broadcast_to(self.iR[1:-1][:, :, None, :], (N - 2, M, C, 2))
+            self._clr_rows = np.concatenate([np.repeat(rc[..., None], 2, -1).ravel(), rc.ravel()])
+            self._clr_cols = np.concatenate([Rk.ravel(), self.iTc.ravel()])
+            self.nrow_clr = nrc
+            self.clr = LinearConstraint(self._csc(self._clr_rows, self._clr_cols, np.ones(len(self._clr_rows)), nrc),
+                                        np.zeros(nrc), np.full(nrc, np.inf))
+            prog.AddConstraint(self.clr, z)
+
+        # ---- bounds
+        self.vbox = BoundingBoxConstraint(np.zeros(self.iV.size), np.ones(self.iV.size))
+        prog.AddConstraint(self.vbox, z[self.iV.ravel()])
+        slack_idx = [self.iSp, self.iSm]
+        if P:
+            slack_idx.append(self.iTs.ravel())
+        if C:
+            slack_idx.append(self.iTc.ravel())
+        self.iSlack = np.concatenate(slack_idx)
+        prog.AddBoundingBoxConstraint(0.0, np.inf, z[self.iSlack])
+        self.xbox = BoundingBoxConstraint(np.full(N * M * 4, -np.inf), np.full(N * M * 4, np.inf))
+        prog.AddConstraint(self.xbox, z[self.iX.ravel()])
+
+        # ---- costs: fixed quadratics per knot (Hessians stay sparse), l1 penalty (updated)
+        scale = pb.cost_scale
+        if not pb.min_time:
+            if pb.cost == "force":
+                w = 1.0 / (FORCE ** 2 * scale)
+                Q = 2 * w * np.eye(M * 2)
+                for n in range(N - 1):
+                    prog.AddQuadraticCost(Q, np.zeros(M * 2), z[self.iU[n].ravel()], is_convex=True)
+            else:
+                w = 1.0 / scale
+                Q = 2 * w * np.eye(K)
+                for n in range(N - 1):
+                    prog.AddQuadraticCost(Q, np.zeros(K), z[self.iV[n]], is_convex=True)
+            self.w_cost = w
+            if eta:
+                self.w_eta = pb.eta / scale
+                Q = 2 * self.w_eta * np.eye(M * 4)
+                for n in range(N - 1):
+                    prog.AddQuadraticCost(Q, np.zeros(M * 4), z[self.iW[n].ravel()], is_convex=True)
+        else:
+            # Feasibility (minimum-time search): a tiny current regulariser keeps the QP bounded.
+            self.w_cost = 1e-6 / max(1.0, (N - 1))
+            Q = 2 * self.w_cost * np.eye(K)
+            for n in range(N - 1):
+                prog.AddQuadraticCost(Q, np.zeros(K), z[self.iV[n]], is_convex=True)
+        self.n_force_slack = 2 * sizes["Sp"]
+        self.penalty_cost = LinearCost(self._penalty_vector(self.opt["penalty"]), 0.0)
+        prog.AddCost(self.penalty_cost, z[self.iSlack])
+
+        # ---- solver
+        name = self.opt["qp_solver"]
+        self.solver_options = SolverOptions()
+        if name == "clarabel":
+            self.qp = ClarabelSolver()
+            for k, v in {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9}.items():
+                self.solver_options.SetOption(ClarabelSolver.id(), k, v)
+        elif name == "osqp":
+            self.qp = OsqpSolver()
+            for k, v in {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 40000, "polish": 1,
+                         "adaptive_rho_interval": 25}.items():
+                self.solver_options.SetOption(OsqpSolver.id(), k, v)
+        else:
+            raise ValueError(f"scp qp_solver must be 'clarabel' or 'osqp', got {name!r}")
+        self.qp_name = name
+        self.build_time_s = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------
+    def _penalty_vector(self, mu):
+        w = np.full(len(self.iSlack), mu * self.opt["keepout_weight"])
+        w[:self.n_force_slack] = mu
+        return w
+
+    def _csc(self, rows, cols, data, nrows):
+        return sp.csc_matrix((data, (rows, cols)), shape=(nrows, self.nz))
+
+    def _dynamics_matrix(self, h):
+        Ad, Bd = self.problem.platform.discrete_double_integrator(h)
+        data = np.where(self._dyn_kind == 0, 1.0,
+                        np.where(self._dyn_kind == 1, -Ad[self._dyn_i, self._dyn_j],
+                                 -Bd[self._dyn_i, np.minimum(self._dyn_j, 1)]))
+        return self._csc(self._dyn_r, self._dyn_c, data, self._dyn_rows)
+
+    def set_horizon(self, T: float):
+        self.h = T / (self.N - 1)
+        self.dyn.UpdateCoefficients(self._dynamics_matrix(self.h), np.zeros(self._dyn_rows))
+
+    # ------------------------------------------------------------------
+    def _linearise(self, R, V):
+        """Update every linearised row about positions R (N, M, 2) [mm] and activations V."""
+        pb, p = self.problem, self.problem.platform
+        N, M, K = self.N, self.M, self.K
+        rs = (R[:-1] / POS).reshape(-1, 2)
+        G = p.G(rs, pb.coils).reshape(N - 1, M, 2, K) * FORCE
+        dG = p.dG(rs, pb.coils).reshape(N - 1, M, 2, 2, K)
+        Jr = np.einsum("nmabk,nk->nmab", dG, V)
+        data = np.concatenate([self._fm_fixed, -G.ravel(), -Jr.ravel()])
+        rhs = -np.einsum("nmab,nmb->nma", Jr, R[:-1]).ravel()
+        self.fm.UpdateCoefficients(self._csc(self._fm_rows, self._fm_cols, data, self.nrow_fm), rhs)
+        if self.use_eta:
+            H = np.einsum("nmabck,nk->nmabc", d2G(p, rs, pb.coils).reshape(N - 1, M, 2, 2, 2, K), V) / POS
+            dGf = dG.reshape(N - 1, M, 4, K)
+            Hf = H.reshape(N - 1, M, 4, 2)
+            data = np.concatenate([np.ones(self.nrow_eta), -dGf.ravel(), -Hf.ravel()])
+            rhs = -np.einsum("nmic,nmc->nmi", Hf, R[:-1]).ravel()
+            self.etac.UpdateCoefficients(self._csc(self._eta_rows, self._eta_cols, data, self.nrow_eta), rhs)
+        if self.P:
+            d = R[1:-1][:, self._pi] - R[1:-1][:, self._pj]  # (N-2, P, 2)
+            e = _unit(d, self._fallback_dirs(d))
+            data = np.concatenate([e.ravel(), (-e).ravel(), np.ones(self.nrow_sep)])
+            self.sep.UpdateCoefficients(self._csc(self._sep_rows, self._sep_cols, data, self.nrow_sep),
+                                        np.full(self.nrow_sep, self.rmin), np.full(self.nrow_sep, np.inf))
+        if self.C:
+            d = R[1:-1][:, :, None, :] - self.cc[None, None]  # (N-2, M, C, 2)
+            e = _unit(d, np.broadcast_to(np.array([0.0, 1.0]), d.shape))
+            lb = self.Rc[None, None, :] + np.einsum("nmca,ca->nmc", e, self.cc)
+            data = np.concatenate([e.ravel(), np.ones(self.nrow_clr)])
+            self.clr.UpdateCoefficients(self._csc(self._clr_rows, self._clr_cols, data, self.nrow_clr),
+                                        lb.ravel(), np.full(self.nrow_clr, np.inf))
+
+    def _fallback_dirs(self, d):
+        # Coincident balls: separate them perpendicular to the pair's index direction.
+        ang = 0.7 + 1.3 * np.arange(d.shape[1])
+        return np.broadcast_to(np.stack([np.cos(ang), np.sin(ang)], -1)[None], d.shape)
+
+    def _set_trust(self, R, delta, V):
+        pb, N, M = self.problem, self.N, self.M
+        # The bilinear error of u = G(x) v is ~ |dG| |dv| |dr|: bound dv with dr / length.
+        dv = delta / self.opt["activation_trust_length_mm"]
+        if dv < 1.0:
+            self.vbox.UpdateLowerBound(np.maximum(V - dv, 0.0).ravel())
+            self.vbox.UpdateUpperBound(np.minimum(V + dv, 1.0).ravel())
+        else:
+            self.vbox.UpdateLowerBound(np.zeros(V.size))
+            self.vbox.UpdateUpperBound(np.ones(V.size))
+        lb = np.full((N, M, 4), -np.inf)
+        ub = np.full((N, M, 4), np.inf)
+        lo = pb.platform.plate_min * POS
+        hi = pb.platform.plate_max * POS
+        lb[:, :, [0, 2]] = np.maximum(R - delta, lo)
+        ub[:, :, [0, 2]] = np.minimum(R + delta, hi)
+        lb[0] = ub[0] = pb.x_start * POS
+        lb[-1] = ub[-1] = pb.x_goal * POS
+        self.xbox.UpdateLowerBound(lb.ravel())
+        self.xbox.UpdateUpperBound(ub.ravel())
+
+    def _correct_activations(self, Xs, Us, Vs, sweeps: int = 3):
+        """Second-order correction: at the new positions, move v (weighted minimum norm,
+        weights keep coils at their bounds) so that G(x) v matches u; clip to [0, 1]."""
+        pb, p = self.problem, self.problem.platform
+        N, M, K = self.N, self.M, self.K
+        rs = (Xs[:-1][:, :, [0, 2]] / POS).reshape(-1, 2)
+        G = (p.G(rs, pb.coils).reshape(N - 1, M, 2, K) * FORCE).reshape(N - 1, 2 * M, K)
+        u = Us.reshape(N - 1, 2 * M)
+        V = Vs.copy()
+        for _ in range(sweeps):
+            r = u - np.einsum("nik,nk->ni", G, V)
+            w = np.minimum(V, 1.0 - V) + 1e-3
+            GW = G * w[:, None, :]
+            A = np.einsum("nik,njk->nij", GW, G) + 1e-9 * np.eye(2 * M)[None]
+            lam = np.linalg.solve(A, r[..., None])[..., 0]
+            V = np.clip(V + np.einsum("nik,ni->nk", GW, lam), 0.0, 1.0)
+        return V
+
+    # ------------------------------------------------------------------
+    def merit_parts(self, Xs, Us, Vs):
+        """(objective, l1 force-model defect [mN], keep-out violation [mm], max defect, max keep-out)."""
+        pb, p = self.problem, self.problem.platform
+        N, M, K = self.N, self.M, self.K
+        R = Xs[:, :, [0, 2]]
+        rs = (R[:-1] / POS).reshape(-1, 2)
+        G = p.G(rs, pb.coils).reshape(N - 1, M, 2, K) * FORCE
+        defect = Us - np.einsum("nmak,nk->nma", G, Vs)
+        if pb.min_time:
+            J = self.w_cost * float(np.sum(Vs * Vs))
+        elif pb.cost == "force":
+            J = self.w_cost * float(np.sum(Us * Us))
+        else:
+            J = self.w_cost * float(np.sum(Vs * Vs))
+        if self.use_eta:
+            dG = p.dG(rs, pb.coils).reshape(N - 1, M, 2, 2, K)
+            Jx = np.einsum("nmabk,nk->nmab", dG, Vs)
+            J += self.w_eta * float(np.sum(Jx * Jx))
+        ko = np.zeros(0)
+        if self.P:
+            d = np.linalg.norm(R[1:-1][:, self._pi] - R[1:-1][:, self._pj], axis=-1)
+            ko = np.concatenate([ko, np.maximum(self.rmin - d, 0).ravel()])
+        if self.C:
+            d = np.linalg.norm(R[1:-1][:, :, None, :] - self.cc[None, None], axis=-1)
+            ko = np.concatenate([ko, np.maximum(self.Rc[None, None] - d, 0).ravel()])
+        ad = np.abs(defect)
+        return J, float(ad.sum()), float(ko.sum()), float(ad.max()), float(ko.max()) if ko.size else 0.0
+
+    def solve(self, guess: Guess, progress=None, label="scp") -> NlpSolution:
+        """Run the SCP loop from ``guess`` (SI) for the current horizon.  Never raises for an
+        infeasible problem: the returned solution has success False and the reason in status."""
+        from pydrake.solvers import SolutionResult  # noqa: F401
+        t0 = time.perf_counter()
+        pb, opt = self.problem, self.opt
+        N, M, K = self.N, self.M, self.K
+        T = self.h * (N - 1)
+        x0, u0 = dynamic_projection(pb, guess.x, T)
+        Xs = x0 * POS
+        Us = u0 * FORCE
+        Vs = np.zeros((N - 1, K)) if guess.v is None else np.clip(np.asarray(guess.v, float), 0, 1)
+        mu = float(opt["penalty"])
+        delta = float(opt["trust_radius_mm"])
+        if guess.v is not None:  # warm start from a previous solution: start local
+            delta = min(delta, float(opt["warm_trust_radius_mm"]))
+        self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
+
+        kw = float(opt["keepout_weight"])
+
+        def merit(parts):
+            return parts[0] + mu * (parts[1] + kw * parts[2])
+
+        parts = self.merit_parts(Xs, Us, Vs)
+        phi = merit(parts)
+        status, success, it = "iteration limit", False, 0
+        history = []
+        relinearise = True
+        qp_time = 0.0
+        for it in range(1, int(opt["max_iterations"]) + 1):
+            R = Xs[:, :, [0, 2]]
+            if relinearise:
+                self._linearise(R, Vs)
+            self._set_trust(R, delta, Vs)
+            tq = time.perf_counter()
+            res = self.qp.Solve(self.prog, None, self.solver_options)
+            qp_time += time.perf_counter() - tq
+            if not res.is_success():
+                delta *= 0.3
+                relinearise = False
+                history.append({"iteration": it, "qp": res.get_solution_result().name})
+                if progress:
+                    progress(f"  {label} it {it}: QP {res.get_solution_result().name}, trust -> {delta:.3g} mm")
+                if delta < opt["trust_radius_min_mm"]:
+                    status = f"QP failed ({res.get_solution_result().name})"
+                    break
+                continue
+            zs = res.GetSolution(self.z)
+            model = float(res.get_optimal_cost())
+            Xn, Un, Vn = zs[self.iX], zs[self.iU], zs[self.iV]
+            Vn = self._correct_activations(Xn, Un, np.clip(Vn, 0.0, 1.0))
+            slack = float(np.sum(zs[self.iSlack]))
+            pn = self.merit_parts(Xn, Un, Vn)
+            phin = merit(pn)
+            pred = phi - model
+            ared = phi - phin
+            step = float(np.max(np.abs(Xn[:, :, [0, 2]] - R)))
+            rho = ared / pred if pred > 1e-14 else (1.0 if ared >= -1e-12 else -1.0)
+            accepted = rho > 0.1
+            history.append({"iteration": it, "merit": phin, "pred": pred, "ared": ared, "rho": rho,
+                            "trust_mm": delta, "defect_mN": pn[3], "keepout_mm": pn[4], "mu": mu,
+                            "accepted": bool(accepted)})
+            if progress:
+                progress(f"  {label} it {it:2d}: cost {pn[0]:.6g} merit {phin:.6g} "
+                         f"defect {pn[3]:.2e} mN keep-out {pn[4]:.2e} mm trust {delta:.3g} mm "
+                         f"rho {rho:.2f}{'' if accepted else ' (rejected)'}")
+            if accepted:
+                Xs, Us, Vs, parts, phi = Xn, Un, Vn, pn, phin
+                relinearise = True
+                if rho > 0.75 and step > 0.9 * delta:
+                    delta = min(2.0 * delta, opt["trust_radius_max_mm"])
+            else:
+                delta = 0.3 * min(delta, max(step, 1e-3))
+                relinearise = False
+            ok = parts[3] <= opt["defect_tol_mN"] and parts[4] <= opt["keepout_tol_mm"]
+            if ok and opt["stop_when_feasible"]:
+                status, success = "feasible", True
+                break
+            if ok and abs(pred) <= opt["rtol"] * max(abs(phi), 1e-9):
+                # The current (feasible) iterate cannot be improved by the model: a KKT point.
+                status, success = "converged", True
+                break
+            if (not ok and slack > 1e-6 and step < 0.5 * delta and mu < opt["penalty_max"]):
+                # The QP preferred violating the linearised constraints: raise the penalty.
+                mu = min(mu * 10.0, opt["penalty_max"])
+                self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
+                phi = merit(parts)
+            if delta < opt["trust_radius_min_mm"]:
+                status = "converged" if ok else "trust region collapsed (locally infeasible)"
+                success = ok
+                break
+        x, u, v = Xs / POS, Us / FORCE, Vs
+        viol = evaluate(pb, x, u, v, T)
+        success = success and feasible(viol)
+        if not success and status in ("converged", "feasible"):
+            status = "constraint tolerance not met"
+        return NlpSolution(x=x, u=u, v=v, T=T, solver=f"scp/{self.qp_name}", status=status,
+                           success=success, iterations=it, wall_time_s=time.perf_counter() - t0,
+                           cost=cost_si(pb, x, u, v, T) if not pb.min_time else T,
+                           violations=viol, history=history)
+
+
+def _unit(d, fallback):
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    small = n < 1e-9
+    return np.where(small, fallback, d / np.where(small, 1.0, n))
+
+
+def solve_scp(problem: NlpProblem, guess: Guess, options: dict | None = None, progress=None) -> NlpSolution:
+    """Fixed-horizon SCP solve of eq. 4.12 (see the module docstring)."""
+    prog = ScpProgram(problem, options)
+    sol = prog.solve(guess, progress)
+    sol.wall_time_s += prog.build_time_s
+    return sol
+
+
+def time_scale(sol_x, sol_u, sol_v, T_from, T_to):
+    """Re-time a held-force trajectory from horizon T_from to T_to (exact for the double
+    integrator): velocities scale by c = T_from/T_to, forces and activations by c^2."""
+    c = T_from / T_to
+    x = sol_x.copy()
+    x[:, :, [1, 3]] *= c
+    return x, sol_u * c * c, np.clip(sol_v * c * c, 0.0, 1.0)
+
+
+def force_bound(problem: NlpProblem, samples: int = 40) -> float:
+    """An upper bound [N] on the force magnitude any activation in [0,1]^K' gives on the plate."""
+    p = problem.platform
+    g = np.linspace(p.plate_min, p.plate_max, samples)
+    pts = np.array(np.meshgrid(g[:, 0], g[:, 1])).reshape(2, -1).T
+    G = p.G(pts, problem.coils)  # (S, 2, K)
+    fb = np.sum(np.linalg.norm(G, axis=1), axis=1)
+    # The grid may miss the peak slightly: pad by 25 %.
+    return 1.25 * float(fb.max())
+
+
+def minimum_time_scp(problem: NlpProblem, guess: Guess, options: dict | None = None, progress=None,
+                     t_tol: float = 0.002, t_upper: float | None = None):
+    """Phase 1 of Algorithm 2 by bisection on T with fixed-horizon SCP feasibility solves.
+
+    ``problem.horizon`` must be None.  Starts from ``guess`` (with ``guess.T`` a horizon
+    believed feasible, doubled until feasible), then bisects between the physical lower
+    bound 2 sqrt(D m / F_max) and the best feasible T until the bracket is below ``t_tol``.
+    Each solve is warm-started by re-timing the best feasible trajectory.
+    Returns (NlpSolution at the smallest feasible T, list of (T, feasible)).
+    """
+    if not problem.min_time:
+        raise ValueError("minimum_time_scp needs problem.horizon = None")
+    t0 = time.perf_counter()
+    opts = {**(options or {}), "stop_when_feasible": True}
+    opts.setdefault("max_iterations", 30)
+    prog = ScpProgram(problem, opts)
+    p = problem.platform
+    dist = float(np.max(np.linalg.norm(problem.x_goal[:, [0, 2]] - problem.x_start[:, [0, 2]], axis=1)))
+    zero_v = np.allclose(problem.x_start[:, [1, 3]], 0) and np.allclose(problem.x_goal[:, [1, 3]], 0)
+    lo = 2.0 * np.sqrt(dist * p.m_eff / force_bound(problem)) if zero_v else problem.horizon_bounds[0]
+    lo = max(lo, problem.horizon_bounds[0])
+    T_hi = guess.T if guess.T is not None else (t_upper or 1.0)
+    trials = []
+    best = None
+    total_it = 0
+    xg, ug, vg, Tg = guess.x, guess.u, guess.v, T_hi
+
+    def attempt(T, x, u, v, T_from):
+        nonlocal total_it
+        prog.set_horizon(T)
+        if T_from is not None and u is not None:
+            x, u, v = time_scale(x, u, v if v is not None else np.zeros((problem.num_knots - 1, problem.K)),
+                                 T_from, T)
+        sol = prog.solve(Guess(x=x, u=u, v=v), progress, label=f"scp T={T * 1e3:.1f} ms")
+        total_it += sol.iterations
+        trials.append((float(T), bool(sol.success)))
+        if progress:
+            progress(f"  min-time: T = {T * 1e3:.1f} ms {'feasible' if sol.success else 'not feasible'} "
+                     f"({sol.iterations} it)")
+        return sol
+
+    # Find a feasible upper bound.
+    for _ in range(6):
+        sol = attempt(T_hi, xg, ug, vg, Tg if ug is not None else None)
+        if sol.success:
+            best = sol
+            break
+        lo = T_hi
+        T_hi *= 2.0
+        if T_hi > problem.horizon_bounds[1]:
+            break
+    if best is None:
+        sol.wall_time_s = time.perf_counter() - t0
+        sol.iterations = total_it
+        sol.status = f"no feasible horizon up to {T_hi / 2 * 1e3:.0f} ms"
+        return sol, trials
+    hi = best.T
+    while hi - lo > t_tol:
+        mid = 0.5 * (lo + hi)
+        sol = attempt(mid, best.x, best.u, best.v, best.T)
+        if sol.success:
+            best, hi = sol, mid
+        else:
+            lo = mid
+    best.iterations = total_it
+    best.wall_time_s = time.perf_counter() - t0 + prog.build_time_s
+    best.status = f"minimum time by bisection, bracket [{lo * 1e3:.1f}, {hi * 1e3:.1f}] ms"
+    best.cost = best.T
+    return best, trials

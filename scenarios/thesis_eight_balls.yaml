@@ -1,0 +1,18 @@
+# Thesis 6.5 (fig. 6.10-6.12): eight balls on the boundary swap with the ball on the opposite side.
+name: thesis_eight_balls
+description: "Thesis 6.5, fig. 6.10-6.11: eight balls on the boundary (two per side) swap places with the opposite side, 2 s, force cost, r_eps = 30 mm, straight initialisation (RRT* finds no 8-ball path with a 50 mm separation within seconds)."
+balls:
+  - {start: [0.05, 0.0], goal: [0.05, 0.175]}
+  - {start: [0.125, 0.0], goal: [0.125, 0.175]}
+  - {start: [0.05, 0.175], goal: [0.05, 0.0]}
+  - {start: [0.125, 0.175], goal: [0.125, 0.0]}
+  - {start: [0.0, 0.05], goal: [0.175, 0.05]}
+  - {start: [0.0, 0.125], goal: [0.175, 0.125]}
+  - {start: [0.175, 0.05], goal: [0.0, 0.05]}
+  - {start: [0.175, 0.125], goal: [0.0, 0.125]}
+duration: 2.5
+plan:
+  horizon: 2.0
+  cost: force
+  safety_margin: 0.03
+  init: straight

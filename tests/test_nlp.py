@@ -1,0 +1,82 @@
+"""The trajectory NLP: force-model derivatives, independent evaluation, SCP vs IPOPT."""
+
+import numpy as np
+import pytest
+
+from magman_drake.nlp import Guess, NlpProblem, d2G, evaluate, feasible, solve_nlp
+from magman_drake.platform import Platform
+from magman_drake.scp import dynamic_projection, solve_scp
+from magman_drake.trajectory import minimum_jerk
+
+P = Platform()
+XS = np.array([[0.025, 0.0, 0.0875, 0.0]])
+XG = np.array([[0.1125, 0.0, 0.0875, 0.0]])
+
+
+def test_d2G_matches_finite_differences_of_dG():
+    r = np.array([[0.031, 0.042], [0.1, 0.07]])
+    H = d2G(P, r)
+    eps = 1e-7
+    for c in range(2):
+        dr = np.zeros_like(r)
+        dr[:, c] = eps
+        fd = (P.dG(r + dr) - P.dG(r - dr)) / (2 * eps)
+        np.testing.assert_allclose(H[:, :, :, c, :], fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_dynamic_projection_is_exact_and_keeps_boundaries():
+    N, T = 21, 1.0
+    pb = NlpProblem(P, XS, XG, N, T)
+    guess = minimum_jerk(P, XS, XG, T, T / (N - 1)).x
+    guess[5:15, 0, 2] += 0.01  # a detour that the held-force dynamics must absorb
+    x, u = dynamic_projection(pb, guess, T)
+    v = np.zeros((N - 1, pb.K))
+    viol = evaluate(pb, x, u, v, T)
+    assert viol["dynamics"] < 1e-12
+    assert viol["boundary"] < 1e-12
+
+
+def _problem(cost, N=26):
+    mj = minimum_jerk(P, XS, XG, 1.0, 1.0 / (N - 1))
+    coils = P.coils_near(mj.x[:, 0][:, [0, 2]], 0.05)
+    return NlpProblem(P, XS, XG, N, 1.0, cost=cost, coils=coils), mj
+
+
+def test_scp_solution_satisfies_every_constraint_recomputed_independently():
+    pb, mj = _problem("force")
+    sol = solve_scp(pb, Guess(x=mj.x, u=mj.u))
+    assert sol.success, sol.status
+    # Recompute dynamics and force model from scratch with the platform.
+    h = 1.0 / (pb.num_knots - 1)
+    Ad, Bd = P.discrete_double_integrator(h)
+    for n in range(pb.num_knots - 1):
+        np.testing.assert_allclose(sol.x[n + 1, 0], Ad @ sol.x[n, 0] + Bd @ sol.u[n, 0], atol=1e-10)
+        F = P.G(sol.x[n, :, [0, 2]].T, pb.coils) @ sol.v[n]
+        np.testing.assert_allclose(sol.u[n], F, atol=1e-5)
+    assert sol.v.min() >= 0 and sol.v.max() <= 1
+    np.testing.assert_allclose(sol.x[0], XS, atol=1e-12)
+    np.testing.assert_allclose(sol.x[-1], XG, atol=1e-12)
+    assert feasible(sol.violations)
+
+
+@pytest.mark.parametrize("cost", ["force"])
+def test_scp_and_ipopt_reach_the_same_optimum(cost):
+    pb, mj = _problem(cost, N=21)
+    s1 = solve_scp(pb, Guess(x=mj.x, u=mj.u))
+    s2 = solve_nlp(pb, Guess(x=mj.x, u=mj.u), "ipopt")
+    assert s1.success and s2.success, (s1.status, s2.status)
+    assert s1.cost == pytest.approx(s2.cost, rel=0.02)
+
+
+def test_keepout_linearisation_is_conservative_around_an_obstacle():
+    # A circle just off the straight line: the solution must bend around it.
+    N = 26
+    circ = np.array([[0.07, 0.094, 0.008]])
+    mj = minimum_jerk(P, XS, XG, 1.0, 1.0 / (N - 1))
+    pb = NlpProblem(P, XS, XG, N, 1.0, cost="force", circles=circ, clearance_m=0.015,
+                    coils=P.coils_near(mj.x[:, 0][:, [0, 2]], 0.06))
+    sol = solve_scp(pb, Guess(x=mj.x, u=mj.u))
+    assert sol.success, sol.status
+    d = np.linalg.norm(sol.x[:, 0][:, [0, 2]] - circ[0, :2], axis=1) - circ[0, 2]
+    assert d.min() >= 0.015 - 1e-7
+    assert np.linalg.norm(mj.x[:, 0][:, [0, 2]] - circ[0, :2], axis=1).min() - circ[0, 2] < 0.015

@@ -1,0 +1,99 @@
+"""The planner end to end on small problems (coarse knots so that each solve is fast)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from magman_drake import geometry
+from magman_drake.planner import PlanningError, plan
+from magman_drake.platform import Platform
+from magman_drake.scenario import parse_scenario
+
+P = Platform()
+
+
+def _scenario(**plan_kw):
+    raw = {"balls": plan_kw.pop("balls", [{"start": [0.025, 0.0875], "goal": [0.1125, 0.0875]}]),
+           "obstacles": plan_kw.pop("obstacles", []),
+           "plan": {"horizon": 1.0, "cost": "force", "init": "straight", **plan_kw}}
+    return parse_scenario(raw, "test.yaml")
+
+
+def _check_trajectory(res, scen):
+    tr = res.trajectory
+    h = tr.t[1] - tr.t[0]
+    Ad, Bd = P.discrete_double_integrator(h)
+    coils = np.array(res.report["coil_indices"])
+    assert tr.coils.shape == (len(coils), 2) and res.report["num_coils"] == len(coils)
+    for n in range(len(tr.t) - 1):
+        for k in range(tr.num_balls):
+            np.testing.assert_allclose(tr.x[n + 1, k], Ad @ tr.x[n, k] + Bd @ tr.u[n, k], atol=1e-10)
+        np.testing.assert_allclose(tr.u[n], P.G(tr.positions()[n], coils) @ tr.v[n], atol=1e-5)
+    assert tr.v.min() >= 0 and tr.v.max() <= 1
+    np.testing.assert_allclose(tr.currents, P.activation_to_current(tr.v))
+    np.testing.assert_allclose(tr.x[0], scen.start_states(), atol=1e-12)
+    np.testing.assert_allclose(tr.x[-1], scen.goal_states(), atol=1e-12)
+    json.dumps(res.report)  # JSON-able
+
+
+def _dense_positions(tr, per_step=20):
+    """Exact arcs under the held force, sampled densely: (S, M, 2)."""
+    s = np.linspace(0, 1, per_step, endpoint=False)
+    h = np.diff(tr.t)[:, None, None, None]
+    p = tr.positions()[:-1, None]
+    v = tr.x[:-1, None][..., [1, 3]]
+    a = tr.u[:, None] / P.m_eff
+    tau = s[None, :, None, None] * h
+    return (p + v * tau + 0.5 * a * tau ** 2).reshape(-1, tr.num_balls, 2)
+
+
+def test_simple_plan_holds_every_constraint():
+    scen = _scenario()
+    res = plan(scen, P, period_s=0.04)
+    _check_trajectory(res, scen)
+    rep = res.report
+    assert rep["success"] and rep["solver"].startswith("scp")
+    for fam in ("dynamics", "force_model", "v_bounds", "plate", "separation", "clearance", "boundary"):
+        assert fam in rep["violations"]
+
+
+def test_obstacle_and_separation_hold_in_continuous_time():
+    obstacles = [{"circle": {"center": [0.07, 0.06], "radius": 0.008}}]
+    balls = [{"start": [0.025, 0.075], "goal": [0.1125, 0.075]},
+             {"start": [0.1125, 0.1], "goal": [0.025, 0.1]}]
+    scen = _scenario(balls=balls, obstacles=obstacles, safety_margin=0.01)
+    res = plan(scen, P, period_s=0.04)
+    _check_trajectory(res, scen)
+    pts = _dense_positions(res.trajectory)
+    sep = np.linalg.norm(pts[:, 0] - pts[:, 1], axis=1).min()
+    assert sep >= 2 * 0.01 + 0.01 - 1e-6
+    circ = geometry.obstacle_circles(scen.obstacles)[0]
+    assert circ.distance(pts).min() >= 0.01 + 0.01 - 1e-6
+    assert res.report["continuous"]["min_separation_m"] >= 0.03 - 1e-6
+
+
+def test_goal_inside_an_obstacle_is_a_clear_error():
+    scen = _scenario(obstacles=[{"circle": {"center": [0.1125, 0.07], "radius": 0.005}}])
+    with pytest.raises(PlanningError, match="goal.*obstacle"):
+        plan(scen, P, period_s=0.04)
+
+
+def test_too_short_a_horizon_names_the_violated_family():
+    scen = _scenario(horizon=0.12, solver_options={"max_iterations": 15})
+    with pytest.raises(PlanningError) as e:
+        plan(scen, P, period_s=0.02)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert any(f in msg for f in ("force_model", "dynamics", "clearance", "separation", "plate"))
+    assert e.value.report["success"] is False
+
+
+def test_minimum_time_is_shorter_and_phase_two_is_feasible():
+    scen = _scenario(horizon="min", cost="current", phase1_knots=12)
+    res = plan(scen, P, period_s=0.02)
+    _check_trajectory(res, scen)
+    T = res.trajectory.duration
+    assert T < 1.0  # a 1 s horizon is feasible (test_simple_plan_holds_every_constraint)
+    assert res.report["phase1_horizon_s"] <= T + 1e-9
+    assert T - res.report["phase1_horizon_s"] < 0.02 + 1e-9
