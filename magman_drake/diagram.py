@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import LogVectorOutput
+from pydrake.systems.primitives import Adder, LogVectorOutput
 
 from .allocator import QpAllocator
 from .config import SystemConfig
@@ -48,7 +48,7 @@ class ClosedLoop:
 
 
 def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Trajectory, *,
-                      meshcat=None, config_path: str = "<system config>") -> ClosedLoop:
+                      meshcat=None, config_path: str = "<system config>", extra_forces=()) -> ClosedLoop:
     """Build the closed loop tracking ``trajectory`` on the platform described by ``config``.
 
     Args:
@@ -57,6 +57,9 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         trajectory: the reference (x*, u*) to track; x*[0] is the initial state.
         meshcat: a Meshcat instance to animate into, or None.
         config_path: used in error messages naming the config file.
+        extra_forces: simulation only: LeafSystems with an input port ``ball_states``
+            (4M) and an output port ``forces`` (2M) [N] (e.g. contact with obstacles);
+            their forces are added to the coil field's on the plant's input.
     """
     m = trajectory.num_balls
     ts = config.control_period_s
@@ -107,7 +110,17 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
             systems["coil_driver"] = driver
         builder.Connect(currents_out, field_.GetInputPort("coil_currents"))
         builder.Connect(plant.GetOutputPort("ball_positions"), field_.GetInputPort("ball_positions"))
-        builder.Connect(field_.GetOutputPort("forces"), plant.GetInputPort("forces"))
+        if extra_forces:
+            adder = builder.AddNamedSystem("force_sum", Adder(1 + len(extra_forces), 2 * m))
+            builder.Connect(field_.GetOutputPort("forces"), adder.get_input_port(0))
+            for j, extra in enumerate(extra_forces):
+                extra = builder.AddSystem(extra)
+                builder.Connect(plant.GetOutputPort("ball_states"), extra.GetInputPort("ball_states"))
+                builder.Connect(extra.GetOutputPort("forces"), adder.get_input_port(1 + j))
+                systems[extra.get_name()] = extra
+            builder.Connect(adder.get_output_port(), plant.GetInputPort("forces"))
+        else:
+            builder.Connect(field_.GetOutputPort("forces"), plant.GetInputPort("forces"))
         builder.Connect(plant.GetOutputPort("ball_positions"), sensor.GetInputPort("true_positions"))
         measured = sensor.GetOutputPort("ball_positions")
         true_states = plant.GetOutputPort("ball_states")

@@ -109,6 +109,12 @@ class PlanConfig:
     coil_radius_m: only coils within this distance of the initial path are
         optimisation variables (None = all coils).
     solver_options: passed to the solver (name -> value).
+    activation_limit: upper bound on every coil activation v in the plan (<= 1);
+        below 1 it leaves the tracker force headroom (issue #6).
+    model_drag_n_s_per_m: eddy-current drag b the planner's dynamics include
+        (m_eff xdd = u - b xd), e.g. from `magman identify` (0 = the thesis model).
+    rrt_iterations: if set, RRT* runs exactly this many iterations instead of
+        its time budget, so the seed is reproducible on any machine.
     """
 
     horizon: float | None = 1.0
@@ -122,6 +128,9 @@ class PlanConfig:
     rrt_time_s: float = 1.0
     coil_radius_m: float | None = 0.06
     solver_options: dict = field(default_factory=dict)
+    activation_limit: float = 1.0
+    model_drag_n_s_per_m: float = 0.0
+    rrt_iterations: int | None = None
 
 
 @dataclass
@@ -236,6 +245,14 @@ def _parse_plan(w: _Where, raw: Any) -> PlanConfig:
             plan.seed = _int(w, name, v, 0)
         elif k == "phase1_knots":
             plan.phase1_knots = _int(w, name, v, 3)
+        elif k == "activation_limit":
+            plan.activation_limit = _number(w, name, v, positive=True)
+            if plan.activation_limit > 1.0:
+                raise w.error(name, f"must be <= 1 (v = f(i)^2 is at most 1), got {v!r}")
+        elif k == "model_drag_n_s_per_m":
+            plan.model_drag_n_s_per_m = _number(w, name, v, nonneg=True)
+        elif k == "rrt_iterations":
+            plan.rrt_iterations = None if v is None else _int(w, name, v, 1)
         elif k == "solver_options":
             plan.solver_options = dict(_mapping(w, name, v, set(v) if isinstance(v, dict) else set()))
     return plan
