@@ -1,4 +1,4 @@
-"""The ``magman`` command: sim, plan, run, maps, bench, calibrate.
+"""The magman command: plan, simulate, run on hardware, play, study, benchmark.
 
 Every user error (bad scenario or config, infeasible plan, missing serial
 port) ends in one line ``magman: error: ...`` on stderr and exit status 2;
@@ -29,8 +29,10 @@ def _user_errors():
     from .scenario import ScenarioError
 
     types = [UserError, ScenarioError, ConfigError]
-    for mod, name in (("planner", "PlanningError"), ("rrt", "RrtError"), ("hardware", "HardwareError"),
-                      ("coil_protocol", "HardwareError")):
+    for mod, name in (("planner", "PlanningError"), ("rrt", "RrtError"), ("coil_protocol", "HardwareError"),
+                      ("xylophone", "XylophoneError"), ("study", "StudyError"),
+                      ("identify", "IdentificationError"), ("maps", "MapError"), ("plots", "PlotError"),
+                      ("visualization", "VisualizationError")):
         try:
             module = __import__(f"magman_drake.{mod}", fromlist=[name])
             types.append(getattr(module, name))
@@ -249,6 +251,12 @@ def cmd_run(args) -> int:
     from .diagram import build_closed_loop, run_closed_loop
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
+    if config.kind == "simulation":
+        raise UserError(f"{system_path}: kind is simulation; `magman run` drives hardware or emulated systems "
+                        "(use `magman sim` for simulation)")
+    import cv2
+
+    cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
     traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
     meshcat = _meshcat_for(args, False)
     if meshcat is not None:
@@ -258,7 +266,7 @@ def cmd_run(args) -> int:
     loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path)
     duration = args.duration or scenario.duration or (traj.duration + 0.5)
     session = loop.hardware_session
-    rate = 1.0 if config.kind != "simulation" else args.realtime_rate
+    rate = 1.0
     _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time rate {rate}")
     log = None
     try:
@@ -312,6 +320,18 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_play(args) -> int:
+    from .xylophone import play_command
+
+    return play_command(args)
+
+
+def cmd_study(args) -> int:
+    from .study import study_command
+
+    return study_command(args)
+
+
 def cmd_calibrate(args) -> int:
     from .vision import calibrate_command
 
@@ -356,8 +376,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log")
     s.add_argument("--report", help="write the real-time report (.json) here")
     s.add_argument("--duration", type=float)
-    s.add_argument("--realtime-rate", type=float, default=1.0)
     s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("play", help="plan and play a song on the xylophone in the closed loop")
+    s.add_argument("scenario")
+    s.add_argument("--system", default=DEFAULT_SYSTEM)
+    s.add_argument("--html", help="write the Meshcat replay here")
+    s.add_argument("--wav", help="write the rendered strikes as a WAV file here")
+    s.add_argument("--report", help="write the per-note timing report (.json) here")
+    s.add_argument("--plots", help="write PNG plots into this directory")
+    s.set_defaults(func=cmd_play)
+
+    s = sub.add_parser("study", help="reproduce the thesis's tracking findings on the realistic plant, with fixes")
+    s.add_argument("--out", default="out/study")
+    s.add_argument("--seeds", type=int, default=5)
+    s.add_argument("--quick", action="store_true")
+    s.add_argument("--json", help="write the table rows here")
+    s.set_defaults(func=cmd_study)
 
     s = sub.add_parser("maps", help="write the force maps of thesis fig. 4.1 / 6.2 as PNG")
     s.add_argument("--out", default="out/maps")

@@ -133,8 +133,21 @@ class SystemConfig:
 SYSTEM_KINDS = ("simulation", "hardware", "emulated")
 
 
+def numeric_string(value):
+    """PyYAML (YAML 1.1) reads ``1e-8`` as a string; return it as a float, else the value unchanged."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def _check_schema(schema, data, where: str, path: str) -> None:
-    """Walk parsed YAML against a dataclass schema; raise ConfigError naming the first bad field."""
+    """Walk parsed YAML against a dataclass schema; raise ConfigError naming the first bad field.
+
+    Numeric strings such as ``1e-8`` are converted to floats in place.
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: {where or 'top level'}: expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(schema)
@@ -147,10 +160,13 @@ def _check_schema(schema, data, where: str, path: str) -> None:
         if dataclasses.is_dataclass(hint):
             _check_schema(hint, value, name, path)
         elif origin is list:
+            if isinstance(value, list):
+                value = data[key] = [numeric_string(x) for x in value]
             if not isinstance(value, list) or not all(
                     isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
                 raise ConfigError(f"{path}: {name}: expected a list of numbers, got {value!r}")
         elif hint is float:
+            value = data[key] = numeric_string(value)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ConfigError(f"{path}: {name}: expected a number, got {value!r}")
         elif hint is int:
@@ -181,7 +197,7 @@ def load_system_config(path: str) -> SystemConfig:
         raise ConfigError(f"{path}: {where}invalid YAML ({getattr(e, 'problem', None) or e})") from None
     _check_schema(SystemConfig, raw if raw is not None else {}, "", path)
     try:
-        cfg = yaml_load_typed(schema=SystemConfig, data=text)
+        cfg = yaml_load_typed(schema=SystemConfig, data=yaml.safe_dump(raw if raw is not None else {}))
     except (RuntimeError, TypeError, ValueError, AssertionError) as e:
         msg = " ".join(str(e).split())
         raise ConfigError(f"{path}: {msg}") from None

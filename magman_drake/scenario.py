@@ -179,6 +179,11 @@ class _Where:
 
 
 def _number(w: _Where, name: str, value: Any, *, positive=False, nonneg=False) -> float:
+    if isinstance(value, str):  # PyYAML reads 1e-3 (no decimal point) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise w.error(name, f"expected a finite number, got {value!r}")
     if positive and value <= 0:

@@ -61,3 +61,11 @@ def test_bad_system_config_is_one_line(tmp_path):
     assert r.returncode == 2 and "bogus" in r.stderr and "Traceback" not in r.stderr
     r = run_cli("sim", "scenarios/simple.yaml", "--system", "nonexistent.yaml", "--reference", "straight")
     assert r.returncode == 2 and "nonexistent.yaml" in r.stderr
+
+
+def test_system_config_accepts_exponents_without_decimal_point(tmp_path):
+    from magman_drake.config import load_system_config
+
+    p = tmp_path / "sys.yaml"
+    p.write_text("kind: simulation\nallocator: {regularization: 1e-7}\n")
+    assert load_system_config(str(p)).allocator.regularization == 1e-7

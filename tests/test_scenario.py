@@ -76,3 +76,12 @@ def test_obstacle_distances():
     assert r.distance([0.05, 0.005]) == pytest.approx(0.03)
     assert r.distance([0.05, 0.05]) == pytest.approx(np.hypot(0.03, 0.04))
     assert r.distance([0.01, 0.005]) == pytest.approx(-0.005)
+
+
+def test_exponent_without_decimal_point_is_a_number():
+    # PyYAML (YAML 1.1) reads 1e-2 as a string; users write it anyway
+    import yaml
+
+    s = parse_scenario(yaml.safe_load("balls: [{start: [0, 0], goal: [0.1, 0]}]\n"
+                                      "obstacles: [{circle: {center: [0.05, 0.1], radius: 1e-2}}]\n"))
+    assert s.obstacles[0].radius == 0.01
