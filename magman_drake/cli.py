@@ -162,6 +162,41 @@ def _cover(plan_result):
     return [(c.center, c.radius) for c in circles]
 
 
+HOMING_SPEED_MPS = 0.05  # average speed of a homing move
+HOMING_MIN_S = 0.5
+
+
+def _homing(args, scenario, platform, period_s, trajectory):
+    """homing(measured (M, 2)) -> a move from the measured positions to the plan's start, then the plan."""
+    import dataclasses
+
+    from .scenario import Ball
+    from .trajectory import concatenate, knot_count, minimum_jerk
+
+    def homing(measured):
+        start = trajectory.x[0]
+        dist = float(np.max(np.linalg.norm(measured - start[:, [0, 2]], axis=1)))
+        _say(f"homing: balls found {dist * 1e3:.1f} mm (max) from the plan's start")
+        if dist < 1e-3:
+            return trajectory
+        horizon = (knot_count(max(HOMING_MIN_S, dist / HOMING_SPEED_MPS), period_s) - 1) * period_s
+        rest = np.zeros((len(measured), 4))
+        rest[:, 0], rest[:, 2] = measured[:, 0], measured[:, 1]
+        if args.reference == "straight":
+            move = minimum_jerk(platform, rest, start, horizon, period_s)
+        else:
+            balls = [Ball(start=np.array(measured[i]), goal=start[i, [0, 2]].copy(),
+                          goal_velocity=start[i, [1, 3]].copy()) for i in range(len(measured))]
+            plan = dataclasses.replace(scenario.plan, horizon=horizon,
+                                       init="rrt_star" if scenario.obstacles else "straight")
+            home = dataclasses.replace(scenario, name=f"{scenario.name} (homing)", balls=balls, plan=plan)
+            move = _plan(home, platform, period_s).trajectory
+        _say(f"homing: {horizon:.2f} s move, then the plan")
+        return concatenate(move, trajectory)
+
+    return homing
+
+
 def cmd_sim(args) -> int:
     from .diagram import build_closed_loop, run_closed_loop
 
@@ -259,12 +294,15 @@ def cmd_run(args) -> int:
     cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
     traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
     meshcat = _meshcat_for(args, False)
+    homing = _homing(args, scenario, platform, config.control_period_s, traj) if args.home else None
+    loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path, homing=homing)
+    traj = loop.trajectory
     if meshcat is not None:
         from .visualization import draw_scene
 
         draw_scene(meshcat, platform, scenario.obstacles, traj)
-    loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path)
-    duration = args.duration or scenario.duration or (traj.duration + 0.5)
+    duration = args.duration or (traj.duration + 0.5 if args.home else None) or scenario.duration \
+        or (traj.duration + 0.5)
     session = loop.hardware_session
     rate = 1.0
     _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time rate {rate}")
@@ -375,6 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plots")
     s.add_argument("--log")
     s.add_argument("--report", help="write the real-time report (.json) here")
+    s.add_argument("--home", action="store_true",
+                   help="find the balls anywhere on the plate and move them to the plan's start first")
     s.add_argument("--duration", type=float)
     s.set_defaults(func=cmd_run)
 

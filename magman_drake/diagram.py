@@ -48,7 +48,8 @@ class ClosedLoop:
 
 
 def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Trajectory, *,
-                      meshcat=None, config_path: str = "<system config>", extra_forces=()) -> ClosedLoop:
+                      meshcat=None, config_path: str = "<system config>", extra_forces=(),
+                      homing=None) -> ClosedLoop:
     """Build the closed loop tracking ``trajectory`` on the platform described by ``config``.
 
     Args:
@@ -60,13 +61,32 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         extra_forces: simulation only: LeafSystems with an input port ``ball_states``
             (4M) and an output port ``forces`` (2M) [N] (e.g. contact with obstacles);
             their forces are added to the coil field's on the plant's input.
+        homing: hardware and emulated only: ``homing(measured (M, 2)) -> Trajectory``
+            gives the trajectory to track from the balls' measured positions (found
+            anywhere on the plate), e.g. a homing move followed by ``trajectory``.
     """
     m = trajectory.num_balls
     ts = config.control_period_s
-    x0 = trajectory.x[0]
-    p0 = x0[:, [0, 2]]
     builder = DiagramBuilder()
     systems = {}
+    hardware_session = None
+
+    def open_hardware():
+        from .hardware import make_hardware_system
+
+        return make_hardware_system(config, platform, m, trajectory.x[0][:, [0, 2]], config_path=config_path,
+                                    search_anywhere=homing is not None)
+
+    if config.kind != "simulation" and homing is not None:
+        # The balls are found first; the move home is planned while the coils are off.
+        hw, hardware_session = open_hardware()
+        try:
+            trajectory = homing(hardware_session.initial_positions)
+        except BaseException:
+            hardware_session.close()
+            raise
+    x0 = trajectory.x[0]
+    p0 = x0[:, [0, 2]]
 
     source = builder.AddNamedSystem("trajectory_source", TrajectorySource(trajectory))
     gain = lqr_gain(platform, ts, config.tracker)
@@ -91,7 +111,6 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
             m, period_s=ts, time_constant_s=est.time_constant_s, initial_positions=p0))
     systems.update(trajectory_source=source, tracker=tracker, qp_allocator=allocator, estimator=estimator)
 
-    hardware_session = None
     if config.kind == "simulation":
         fx = config.plant
         field_ = builder.AddNamedSystem("coil_force_field", CoilForceField(
@@ -127,9 +146,8 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         forces = field_.GetOutputPort("forces")
         systems.update(coil_force_field=field_, ball_plant=plant, position_sensor=sensor)
     else:
-        from .hardware import make_hardware_system
-
-        hw, hardware_session = make_hardware_system(config, platform, m, p0, config_path=config_path)
+        if hardware_session is None:  # opened last, so the first tick follows the first frame closely
+            hw, hardware_session = open_hardware()
         hw = builder.AddNamedSystem("magman_hardware", hw)
         builder.Connect(allocator.GetOutputPort("coil_currents"), hw.GetInputPort("coil_currents"))
         measured = hw.GetOutputPort("ball_positions")

@@ -435,12 +435,15 @@ class MagmanHardware(LeafSystem):
 # factory
 # ---------------------------------------------------------------------------
 def make_hardware_system(config, platform, num_balls: int, initial_positions,
-                         config_path: str = "systems/hardware.yaml"):
+                         config_path: str = "systems/hardware.yaml", search_anywhere: bool = False):
     """Build the hardware block for a SystemConfig of kind ``hardware`` or ``emulated``.
 
     Opens the serial port (for ``emulated`` the emulator's pty), the camera and
     the calibration, waits for the first frame and identifies the balls near
-    ``initial_positions`` (M, 2) [m].  Returns ``(MagmanHardware, HardwareSession)``;
+    ``initial_positions`` (M, 2) [m] (with ``search_anywhere``, anywhere on the plate:
+    the first frame's detections are assigned to the nearest initial positions, for
+    homing).  ``session.initial_positions`` holds the first measurement (M, 2) [m].
+    Returns ``(MagmanHardware, HardwareSession)``;
     use the session as a context manager so the coils go off on every exit.
     Raises HardwareError / CalibrationError (one line) on set-up errors.
     """
@@ -456,7 +459,8 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
         if config.kind == "emulated":
             from .emulator import start_emulator
 
-            emulator = start_emulator(config, platform, r0)
+            offset = np.asarray(config.hardware.emulator.initial_offset_m, dtype=float)
+            emulator = start_emulator(config, platform, r0 + offset[None, :])
             import dataclasses
 
             hw = dataclasses.replace(hw, serial_port=emulator.port_name)
@@ -480,6 +484,9 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
                                    platform.plate_min, platform.plate_max)
         except ValueError as e:
             raise HardwareError(f"{config_path}: hardware.vision: {e}") from None
+        gate_px = tracker.gate
+        if search_anywhere:
+            tracker.gate = float("inf")
         camera = CameraThread(source, tracker, calibration, monitor)
         session = HardwareSession(driver, camera, monitor, emulator, calibration)
         camera.start()
@@ -487,10 +494,12 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
             raise HardwareError(camera.error or f"{config_path}: hardware.camera: no frame within "
                                 f"{hw.camera.startup_timeout_s:g} s")
         m = camera.latest()
+        tracker.gate = gate_px
         if not m.found.all():
             missing = np.nonzero(~m.found)[0].tolist()
             raise HardwareError(f"vision: ball(s) {missing} not found near their initial positions "
                                 f"(hardware.vision.gate_m = {hw.vision.gate_m:g} m)")
+        session.initial_positions = np.array(m.positions, dtype=float).reshape(-1, 2)
         system = MagmanHardware(session, platform.num_coils, m.positions, config.control_period_s,
                                 min(5e-4, config.control_period_s / 4), hw.camera.max_frame_age_s)
         return system, session

@@ -66,6 +66,8 @@ class EmulatorConfig:
     restitution: float = 0.3
     device_timeout_s: float = 0.25
     seed: int = 0
+    # the emulated balls start this far [m] from the scenario's start (to exercise `magman run --home`)
+    initial_offset_m: list[float] = field(default_factory=lambda: [0.0, 0.0])
 
 
 @dataclass

@@ -86,6 +86,31 @@ class Trajectory:
         return cls(report=report, **kw)
 
 
+def concatenate(first: Trajectory, second: Trajectory, tol_m: float = 1e-6) -> Trajectory:
+    """``first`` followed by ``second`` (whose t[0] is shifted to first's end).
+
+    The final state of ``first`` must equal the initial state of ``second``
+    (positions within ``tol_m``).  Coil activations are kept only when both
+    trajectories give them over the same coils.
+    """
+    if first.num_balls != second.num_balls:
+        raise ValueError(f"cannot join {first.num_balls} and {second.num_balls} balls")
+    gap = np.abs(first.x[-1][:, [0, 2]] - second.x[0][:, [0, 2]]).max()
+    if gap > tol_m:
+        raise ValueError(f"trajectories do not meet: {gap * 1e3:.3f} mm apart")
+    t = np.concatenate([first.t, second.t[1:] - second.t[0] + first.t[-1]])
+    x = np.concatenate([first.x, second.x[1:]])
+    u = np.concatenate([first.u, second.u])
+    kw = {}
+    if (first.v is not None and second.v is not None and first.coils is not None
+            and second.coils is not None and np.array_equal(first.coils, second.coils)):
+        kw = {"v": np.concatenate([first.v, second.v]), "coils": first.coils}
+        if first.currents is not None and second.currents is not None:
+            kw["currents"] = np.concatenate([first.currents, second.currents])
+    report = {"segments": [first.report, second.report], "segment_start_s": [0.0, float(first.t[-1])]}
+    return Trajectory(t=t, x=x, u=u, report=report, **kw)
+
+
 def _jsonable(o):
     if isinstance(o, np.ndarray):
         return o.tolist()

@@ -160,3 +160,67 @@ def test_emulated_closed_loop_constant_currents(cfg, plat):
     y = log.FindLog(sim.get_context()).data()
     assert np.hypot(*(y[:, -1] - [0.05, 0.05])) < np.hypot(*(r0[0] - [0.05, 0.05])) - 1e-3
     assert report["ticks"] >= 20 and report["detection_failures"] == 0
+
+
+def test_homing_starts_from_the_measured_positions():
+    """`magman run --home`: balls found away from the start get a move to it prepended."""
+    import dataclasses
+
+    from magman_drake.config import load_system_config
+    from magman_drake.diagram import build_closed_loop
+    from magman_drake.platform import Platform
+    from magman_drake.trajectory import concatenate, minimum_jerk
+
+    cfg = load_system_config("systems/emulated.yaml")
+    hw = cfg.hardware
+    cfg = dataclasses.replace(cfg, hardware=dataclasses.replace(
+        hw, emulator=dataclasses.replace(hw.emulator, initial_offset_m=[0.03, -0.02])))
+    pf = Platform(cfg.platform)
+    plan = minimum_jerk(pf, [[0.05, 0, 0.1, 0]], [[0.1, 0, 0.1, 0]], 0.5)
+    seen = {}
+
+    def homing(measured):
+        seen["measured"] = measured.copy()
+        rest = np.array([[measured[0, 0], 0.0, measured[0, 1], 0.0]])
+        return concatenate(minimum_jerk(pf, rest, plan.x[0], 0.6), plan)
+
+    loop = build_closed_loop(cfg, pf, plan, homing=homing)
+    try:
+        np.testing.assert_allclose(seen["measured"][0], [0.08, 0.08], atol=1e-3)  # found 36 mm away
+        traj = loop.trajectory
+        np.testing.assert_allclose(traj.x[0, 0, [0, 2]], seen["measured"][0])
+        np.testing.assert_allclose(traj.x[-1], plan.x[-1])
+        assert traj.duration == pytest.approx(1.1)
+    finally:
+        loop.hardware_session.close()
+
+
+def test_emulated_closed_loop_reaches_the_goal_of_simple():
+    """The whole hardware diagram (serial pty, rendered frames, detection) in real time."""
+    import dataclasses
+
+    from magman_drake.config import load_system_config
+    from magman_drake.diagram import build_closed_loop, run_closed_loop
+    from magman_drake.metrics import tracking_metrics
+    from magman_drake.scenario import load_scenario
+    from magman_drake.trajectory import minimum_jerk
+
+    cfg = load_system_config("systems/emulated.yaml")
+    hw = cfg.hardware
+    # generous frame age and watchdog: this checks tracking, not how busy the test machine is
+    cfg = dataclasses.replace(cfg, hardware=dataclasses.replace(
+        hw, watchdog_timeout_s=1.0, camera=dataclasses.replace(hw.camera, max_frame_age_s=0.5)))
+    sc = load_scenario("scenarios/simple.yaml")
+    pf = Platform(cfg.platform)
+    traj = minimum_jerk(pf, sc.start_states(), sc.goal_states(), 1.0)
+    loop = build_closed_loop(cfg, pf, traj)
+    session = loop.hardware_session
+    try:
+        log = run_closed_loop(loop, 2.5, realtime_rate=1.0)
+        true_final = session.emulator.r.copy()  # the emulated ball itself, not the camera's view
+    finally:
+        session.close()
+    m = tracking_metrics(log, traj, pf)
+    assert m["final_error_m"] < 2e-3  # as the camera sees it
+    np.testing.assert_allclose(true_final[0], sc.balls[0].goal, atol=2e-3)
+    assert session.report()["ticks"] >= 240
