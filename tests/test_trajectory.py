@@ -67,3 +67,17 @@ def test_npz_round_trip(tmp_path, platform):
 def test_shape_validation():
     with pytest.raises(ValueError, match="u must be"):
         Trajectory(t=np.arange(3), x=np.zeros((3, 1, 4)), u=np.zeros((3, 1, 2)))
+
+
+def test_concatenate_joins_in_time_and_refuses_gaps(platform):
+    from magman_drake.trajectory import concatenate
+
+    a = minimum_jerk(platform, [[0, 0, 0, 0]], [[0.05, 0, 0, 0]], 0.3)
+    b = minimum_jerk(platform, [[0.05, 0, 0, 0]], [[0.05, 0, 0.04, 0]], 0.2)
+    c = concatenate(a, b)
+    assert c.t.shape == (31 + 20,) and c.u.shape == (50, 1, 2)
+    np.testing.assert_allclose(c.t[-1], 0.5)
+    np.testing.assert_allclose(c.reference_at(0.35)[0], b.x[5])
+    np.testing.assert_allclose(c.reference_at(0.25)[1], a.u[25])
+    with pytest.raises(ValueError, match="do not meet"):
+        concatenate(b, a)
