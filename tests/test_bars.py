@@ -1,0 +1,112 @@
+"""Ball-bar contact: closed-form restitution, gaps against brute force, and a simulated bounce."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from scipy.integrate import solve_ivp
+
+from magman_drake.bars import (Bar, BarsError, XylophoneBars, bar_gaps, contact_forces, damping_for_restitution,
+                               restitution_of, side_of)
+from magman_drake.plant import BallPlant
+from magman_drake.platform import Platform
+
+
+def _bounce_numeric(zeta):
+    """Exit/impact speed of the clipped spring-damper (unit mass and stiffness) by integration."""
+    c = 2 * zeta
+
+    def rhs(t, y):
+        d, dd = y
+        return [dd, -max(0.0, d + c * dd) if d > 0 else 0.0]
+
+    def leave(t, y):
+        return y[0] + c * y[1] if t > 1e-6 else 1.0
+    leave.terminal, leave.direction = True, -1
+    sol = solve_ivp(rhs, (0, 10), [0.0, 1.0], events=leave, rtol=1e-11, atol=1e-13, max_step=1e-3)
+    return -sol.y_events[0][0][1]
+
+
+@pytest.mark.parametrize("zeta", [0.05, 0.2, 0.45, 0.7])
+def test_restitution_closed_form_matches_integration(zeta):
+    assert restitution_of(zeta) == pytest.approx(_bounce_numeric(zeta), rel=1e-6)
+
+
+def test_damping_for_restitution_inverts():
+    m, k = 0.046, 5e4
+    for e in (0.3, 0.6, 0.9):
+        c = damping_for_restitution(e, k, m)
+        assert restitution_of(c / (2 * np.sqrt(k * m))) == pytest.approx(e, abs=1e-9)
+    assert damping_for_restitution(1.0, k, m) == 0.0
+    with pytest.raises(BarsError, match="restitution"):
+        damping_for_restitution(0.0, k, m)
+
+
+def test_gaps_against_sampled_boundary():
+    rng = np.random.default_rng(3)
+    lo = np.array([[0.0, 0.21], [0.03, 0.21]])
+    hi = np.array([[0.022, 0.24], [0.052, 0.25]])
+    pts = rng.uniform([-0.02, 0.15], [0.08, 0.27], (200, 2))
+    gap, normal = bar_gaps(pts, lo, hi, 0.01)
+    for b in range(2):
+        s = np.linspace(0, 1, 4001)
+        (x0, y0), (x1, y1) = lo[b], hi[b]
+        edge = np.concatenate([np.c_[x0 + s * (x1 - x0), np.full_like(s, y0)],
+                               np.c_[x0 + s * (x1 - x0), np.full_like(s, y1)],
+                               np.c_[np.full_like(s, x0), y0 + s * (y1 - y0)],
+                               np.c_[np.full_like(s, x1), y0 + s * (y1 - y0)]])
+        d = np.min(np.linalg.norm(pts[:, None] - edge[None], axis=-1), axis=1)
+        inside = np.all((pts >= lo[b]) & (pts <= hi[b]), axis=1)
+        expect = np.where(inside, -d, d) - 0.01
+        assert np.allclose(gap[:, b], expect, atol=2e-5)
+    assert np.allclose(np.linalg.norm(normal, axis=-1), 1.0)
+
+
+def test_contact_force_direction_and_no_pull():
+    lo, hi = np.array([[0.0, 0.21]]), np.array([[0.022, 0.24]])
+    # face contact 0.1 mm deep, moving in: pushes -y
+    f = contact_forces([0.011, 0.1, 0.2001, 0.05], lo, hi, 0.01, 5e4, 3.0)
+    assert f[0, 0] == pytest.approx(0.0) and f[0, 1] == pytest.approx(-(5e4 * 1e-4 + 3.0 * 0.05))
+    # leaving fast: the damper would pull, clipped to zero
+    f = contact_forces([0.011, 0.0, 0.2001, -2.0], lo, hi, 0.01, 5e4, 3.0)  # 5 N - 6 N < 0
+    assert np.all(f == 0.0)
+    # corner contact: along the diagonal from the corner
+    p = np.array([0.022, 0.21]) + 0.0099 * np.array([1, -1]) / np.sqrt(2)
+    f = contact_forces([p[0], 0, p[1], 0], lo, hi, 0.01, 5e4, 0.0)[0]
+    assert f / np.linalg.norm(f) == pytest.approx(np.array([1, -1]) / np.sqrt(2))
+    assert np.linalg.norm(f) == pytest.approx(5e4 * 1e-4, rel=1e-6)
+
+
+def test_side_of():
+    P = Platform()
+    assert side_of([0, 0.21], [0.02, 0.24], P) == "y_max"
+    assert side_of([0, -0.06], [0.02, -0.035], P) == "y_min"
+    assert side_of([0.21, 0], [0.24, 0.02], P) == "x_max"
+    assert side_of([0, 0.1], [0.02, 0.24], P) is None
+
+
+def test_simulated_bounce_restitution_and_strike_time():
+    P = Platform()
+    bar = Bar("C5", 72, 523.25, np.array([0.09, 0.21]), np.array([0.11, 0.24]), "y_max")
+    e, v0, y0 = 0.6, 0.12, 0.19
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(BallPlant(P, 1, initial_states=[0.1, 0.0, y0, v0]))
+    bars = builder.AddSystem(XylophoneBars(P, [bar], 1, e))
+    builder.Connect(plant.GetOutputPort("ball_states"), bars.GetInputPort("ball_states"))
+    builder.Connect(bars.GetOutputPort("forces"), plant.GetInputPort("forces"))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    sim.get_mutable_integrator().set_maximum_step_size(0.01)
+    sim.Initialize()
+    sim.AdvanceTo(0.2)
+    x = plant.GetOutputPort("ball_states").Eval(plant.GetMyContextFromRoot(sim.get_context()))
+    assert x[3] == pytest.approx(-e * v0, rel=2e-3)
+    assert len(bars.strikes) == 1
+    s = bars.strikes[0]
+    assert s.bar == 0 and s.ball == 0
+    assert s.time_s == pytest.approx((0.2 - y0) / v0, abs=1e-4)  # 83.3 ms: ball surface meets the face
+    assert s.speed_mps == pytest.approx(v0, rel=1e-6)
+    # a second run from the start records afresh
+    sim2 = Simulator(diagram)
+    sim2.Initialize()
+    assert bars.strikes == []

@@ -1,0 +1,200 @@
+"""Xylophone: pitches, MIDI, sections, assignment, planned via points, a simulated song, WAV."""
+
+import json
+import struct
+import types
+import wave
+
+import numpy as np
+import pytest
+import yaml
+
+from magman_drake import xylophone as X
+from magman_drake.platform import Platform
+from magman_drake.scenario import parse_scenario
+
+BARS = {"edge": "y_max", "bar_width_m": 0.022, "bar_depth_m": 0.03, "restitution": 0.6,
+        "speed_range_mps": [0.06, 0.18], "rest_depth_m": 0.04,
+        "bars": [{"pitch": p, "at": 0.025 * j} for j, p in enumerate(["C5", "D5", "E5", "F5", "G5", "A5", "B5", "C6"])]}
+
+
+def _scenario(starts, notes, **xylo):
+    raw = {"name": "t", "balls": [{"start": s, "goal": s} for s in starts],
+           "xylophone": {**BARS, **xylo}, "song": {"name": "t", "notes": notes}}
+    return raw
+
+
+def _parse(raw):
+    sc = parse_scenario(raw, "t.yaml", extra_keys=X.SECTIONS)
+    P = Platform()
+    return sc, X.parse_xylophone(raw["xylophone"], P, "t.yaml"), X.parse_song(raw["song"], "t.yaml"), P
+
+
+def test_pitches():
+    assert X.pitch_number("A4") == 69 and X.pitch_frequency(69) == pytest.approx(440.0)
+    assert X.pitch_number("C4") == 60 and X.pitch_number("Bb3") == 58 and X.pitch_number("F#5") == 78
+    assert X.pitch_frequency(72) == pytest.approx(523.2511, abs=1e-3)
+    assert all(X.pitch_number(X.pitch_name(n)) == n for n in range(128))
+    with pytest.raises(X.XylophoneError, match="note name"):
+        X.pitch_number("H2")
+
+
+def _vlq(v):
+    return X._encode_vlq(v)
+
+
+def test_midi_hand_assembled_format1_with_tempo_change(tmp_path):
+    # 96 ticks per quarter; track 0: tempo 500000 us at 0, 250000 us at tick 192.
+    # track 1: note 60 at tick 0, 64 at 96 (running status), 67 at 288 (vel 0 off in between).
+    t0 = b"\x00\xFF\x51\x03" + (500000).to_bytes(3, "big") + _vlq(192) + b"\xFF\x51\x03" + \
+        (250000).to_bytes(3, "big") + b"\x00\xFF\x2F\x00"
+    t1 = (b"\x00\x90\x3C\x40" + _vlq(96) + b"\x40\x7F" + _vlq(10) + b"\x3C\x00" + _vlq(182) +
+          b"\xB0\x07\x64" + b"\x00\x90\x43\x20" + b"\x00\xFF\x2F\x00")
+    data = b"MThd" + struct.pack(">IHHH", 6, 1, 2, 96)
+    for t in (t0, t1):
+        data += b"MTrk" + struct.pack(">I", len(t)) + t
+    p = tmp_path / "s.mid"
+    p.write_bytes(data)
+    notes = X.read_midi(str(p))
+    assert [n.pitch for n in notes] == [60, 64, 67]
+    # tick 96 = 0.5 s; tick 288 = 192 ticks at 0.5 s/beat (1.0 s) + 96 ticks at 0.25 s/beat
+    assert [n.onset_s for n in notes] == pytest.approx([0.0, 0.5, 1.25])
+    assert notes[1].loudness == pytest.approx(127 / 127) and notes[2].loudness == pytest.approx(32 / 127)
+    assert [n.track for n in notes] == [1, 1, 1]
+    with pytest.raises(X.MidiError, match="not a standard MIDI"):
+        (tmp_path / "bad.mid").write_bytes(b"RIFF0000")
+        X.read_midi(str(tmp_path / "bad.mid"))
+
+
+def test_midi_roundtrip(tmp_path):
+    notes = [X.Note(72, 0.0, 0.5), X.Note(76, 0.37, 1.0), X.Note(79, 1.111, 0.25)]
+    X.write_midi(str(tmp_path / "r.mid"), notes, tempo_bpm=90)
+    back = X.read_midi(str(tmp_path / "r.mid"))
+    assert [n.pitch for n in back] == [72, 76, 79]
+    assert [n.onset_s for n in back] == pytest.approx([0.0, 0.37, 1.111], abs=1e-3)  # 1.4 ms ticks
+    assert [n.loudness for n in back] == pytest.approx([64 / 127, 1.0, 32 / 127])
+
+
+def test_song_from_midi_in_scenario(tmp_path):
+    X.write_midi(str(tmp_path / "s.mid"), [X.Note(72, 0.0, 0.5), X.Note(74, 0.5, 0.5)])
+    song = X.parse_song({"midi": "s.mid", "tempo_scale": 2.0, "transpose": -12}, str(tmp_path / "song.yaml"))
+    assert [(n.pitch, n.onset_s) for n in song.notes] == [(60, 0.0), (62, pytest.approx(1.0, abs=1e-3))]
+
+
+def test_sections_errors():
+    P = Platform()
+    bad = {**BARS, "bars": [{"pitch": "C5", "min": [0.0, 0.215], "max": [0.02, 0.24]}]}
+    with pytest.raises(X.XylophoneError, match=r"bars\[0\]: face at 0.2150 m; it must be at"):
+        X.parse_xylophone(bad, P, "t.yaml")
+    on_plate = {**BARS, "bars": [{"pitch": "C5", "min": [0.0, 0.1], "max": [0.02, 0.12]}]}
+    with pytest.raises(X.XylophoneError, match="overlaps the plate"):
+        X.parse_xylophone(on_plate, P, "t.yaml")
+    with pytest.raises(X.XylophoneError, match=r"notes\[1\].loudness: must be in \[0, 1\]"):
+        X.parse_song({"notes": [["C5", 0, 0.5], ["C5", 1, 2.0]]}, "t.yaml")
+    inst = X.parse_xylophone(BARS, P, "t.yaml")
+    assert inst.bars[2].strike_point(P) == pytest.approx([0.05, 0.2])
+    assert inst.speed(0.5) == pytest.approx(0.12)
+
+
+def test_assignment_respects_travel_time():
+    # notes 0.4 s apart hopping over the keyboard: one ball cannot (it needs ~0.85 s), three can
+    notes = [["C5", 0.0], ["G5", 0.4], ["C6", 0.8], ["D5", 1.2], ["G5", 1.6], ["B5", 2.0], ["E5", 2.4]]
+    raw = _scenario([[0.025, 0.16], [0.1, 0.16], [0.175, 0.16]], notes)
+    sc, inst, song, P = _parse(raw)
+    knots = [int(round((1.5 + n.onset_s) / 0.01)) for n in song.notes]
+    starts = np.array([b.start for b in sc.balls])
+    asg = X.assign_notes(inst, P, starts, starts, song, knots, 0.01)
+    assert asg.min_slack_s >= 0
+    assert sorted(i for ns in asg.notes for i in ns) == list(range(len(notes)))  # every note, once
+    est = inst.estimate
+    for k, ids in enumerate(asg.notes):
+        lane = asg.lanes[k]
+        for i in ids:  # each note's bar lies in its ball's lane
+            assert lane.lo <= inst.bars[inst.bar_index(song.notes[i].pitch)].strike_point(P)[0] <= lane.hi
+        for a, b in zip(ids, ids[1:]):  # and consecutive strikes leave the estimated travel time
+            ja, jb = inst.bar_index(song.notes[a].pitch), inst.bar_index(song.notes[b].pitch)
+            lateral = abs(inst.bars[ja].center[0] - inst.bars[jb].center[0])
+            need = est.move(lateral) + est.approach(inst.speed(song.notes[b].loudness))
+            assert (knots[b] - knots[a]) * 0.01 >= need - 1e-9
+    for a in range(3):  # lanes are separated by 2 r_ball + margin
+        for b in range(a + 1, 3):
+            la, lb = sorted([asg.lanes[a], asg.lanes[b]], key=lambda ln: ln.lo)
+            assert lb.lo - la.hi >= 2 * P.ball_radius + inst.lane_margin_m - 1e-12
+    one = _scenario([[0.1, 0.16]], notes)
+    sc1, inst1, song1, P1 = _parse(one)
+    with pytest.raises(X.XylophoneError, match=r"^note \d \([A-G]5 at [\d.]+ s, ball 0\) cannot be played: needs about [\d.]+ s after note \d "):
+        X.plan_song(sc1, inst1, song1, P1, 0.01)
+
+
+def test_impossible_song_fails_clearly():
+    sc, inst, song, P = _parse(_scenario([[0.1, 0.16]], [["G5", 0.0], ["G5", 0.3]]))
+    with pytest.raises(X.XylophoneError) as info:
+        X.plan_song(sc, inst, song, P, 0.01)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith("note 1 (G5 at 0.300 s, ball 0) cannot be played")
+    sc, inst, song, P = _parse(_scenario([[0.1, 0.16]], [["D6", 0.0]]))
+    with pytest.raises(X.XylophoneError, match=r"note 0 \(D6 at 0.000 s\) cannot be played: no bar has this pitch"):
+        X.plan_song(sc, inst, song, P, 0.01)
+
+
+SHORT = [["F5", 0.0, 0.8], ["G5", 1.3, 0.3]]
+
+
+@pytest.fixture(scope="module")
+def short_plan():
+    sc, inst, song, P = _parse(_scenario([[0.075, 0.16]], SHORT, lead_in_s=0.8, tail_s=0.3))
+    return sc, inst, song, P, X.plan_song(sc, inst, song, P, 0.01)
+
+
+def test_via_points_hold_in_the_plan(short_plan):
+    sc, inst, song, P, plan = short_plan
+    traj = plan.trajectory
+    assert np.allclose(np.diff(traj.t), 0.01)
+    h, m = 0.01, P.m_eff
+    for pn, (pitch, onset, loud) in zip(plan.notes, SHORT):
+        assert pn.onset_s == pytest.approx(0.8 + onset) and traj.t[pn.knot] == pytest.approx(pn.onset_s)
+        x0, u0 = traj.x[pn.knot - 1, 0], traj.u[pn.knot - 1, 0]
+        y_end = x0[2] + x0[3] * h + 0.5 * u0[1] / m * h * h
+        vy_end = x0[3] + u0[1] / m * h
+        x_end = x0[0] + x0[1] * h + 0.5 * u0[0] / m * h * h
+        strike = inst.bars[inst.bar_index(X.pitch_number(pitch))].strike_point(P)
+        assert [x_end, y_end] == pytest.approx(strike, abs=1e-6)  # on the bound, in front of the bar
+        assert vy_end == pytest.approx(0.06 + loud * 0.12, abs=1e-6)  # speed from the loudness
+        assert traj.x[pn.knot, 0, 3] == pytest.approx(-0.6 * vy_end, abs=1e-9)  # reflected with e
+    # the ball stays on the plate (so off the bars) at every knot and on every arc
+    arcs = X._arc_samples(traj, m).reshape(-1, 2)
+    assert np.max(arcs[:, 1]) <= 0.2 + 1e-7 and np.max(traj.x[:, 0, 2]) <= 0.2 + 1e-9
+    assert traj.x[0, 0] == pytest.approx([0.075, 0, 0.16, 0]) and traj.x[-1, 0] == pytest.approx([0.075, 0, 0.16, 0])
+
+
+def test_short_song_plays_in_simulation(tmp_path, short_plan):
+    raw = _scenario([[0.075, 0.16]], SHORT, lead_in_s=0.8, tail_s=0.3)
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    args = types.SimpleNamespace(scenario=str(path), system="systems/simulation.yaml", html=None,
+                                 wav=str(tmp_path / "s.wav"), report=str(tmp_path / "r.json"), plots=None)
+    assert X.play_command(args) == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert [n["pitch"] for n in rep["notes"]] == ["F5", "G5"]
+    for n in rep["notes"]:
+        assert set(n) >= {"pitch", "planned_onset_s", "onset_s", "impact_speed_mps", "played"}
+        assert n["played"] and abs(n["onset_s"] - n["planned_onset_s"]) < 0.010
+        assert n["impact_speed_mps"] == pytest.approx(n["planned_speed_mps"], rel=0.2)
+    assert rep["summary"]["extra_strikes"] == 0
+    with wave.open(str(tmp_path / "s.wav")) as w:
+        assert (w.getnchannels(), w.getsampwidth(), w.getframerate()) == (1, 2, 44100)
+        sig = np.frombuffer(w.readframes(w.getnframes()), "<i2").astype(float)
+    # the first strike's sound starts at its detected onset, at F5's pitch
+    i0 = int(round(rep["notes"][0]["onset_s"] * 44100))
+    assert np.all(sig[:i0 - 1] == 0) and np.max(np.abs(sig[i0:i0 + 100])) > 0
+    seg = sig[i0:i0 + 8192] * np.hanning(8192)
+    f = np.fft.rfftfreq(8192, 1 / 44100)[np.argmax(np.abs(np.fft.rfft(seg)))]
+    assert f == pytest.approx(X.pitch_frequency(77), abs=44100 / 8192)
+
+
+def test_synthesize_amplitude_follows_speed():
+    sig = X.synthesize([(0.1, 440.0, 0.05), (1.0, 440.0, 0.1)], 2.0, speed_ref_mps=1.0)
+    a1 = np.max(np.abs(sig[int(0.1 * 44100):int(0.11 * 44100)]))
+    a2 = np.max(np.abs(sig[int(1.0 * 44100):int(1.01 * 44100)]))
+    tail1 = 0.05 * np.exp(-0.9 / 0.4)  # the first tone's decay under the second
+    assert a2 / a1 == pytest.approx((0.1 + tail1) / 0.05, rel=0.05)
