@@ -304,6 +304,8 @@ def _parse_platform(w: _Where, raw: Any) -> dict:
 
 
 TOP_KEYS = {"name", "description", "platform", "balls", "obstacles", "plan", "duration"}
+# Sections that belong to a particular command, which loads them with extra_keys.
+COMMAND_SECTIONS = {"xylophone": "magman play", "song": "magman play"}
 
 
 def parse_scenario(raw: Any, path: str = "<scenario>", extra_keys: set[str] = frozenset()) -> Scenario:
@@ -311,6 +313,10 @@ def parse_scenario(raw: Any, path: str = "<scenario>", extra_keys: set[str] = fr
     w = _Where(path)
     if raw is None:
         raise w.error("", "the file is empty")
+    if isinstance(raw, dict):
+        for key, command in COMMAND_SECTIONS.items():
+            if key in raw and key not in extra_keys:
+                raise w.error(key, f"this section is for `{command}`: run `{command} {path}`")
     raw = _mapping(w, "", raw, TOP_KEYS | set(extra_keys), {"balls"})
     overrides = _parse_platform(w, raw.get("platform"))
     platform = Platform(dataclasses.replace(PlatformParams(), **overrides))

@@ -14,7 +14,7 @@ def good(**over):
     return raw
 
 
-@pytest.mark.parametrize("path", sorted(glob.glob("scenarios/*.yaml")))
+@pytest.mark.parametrize("path", sorted(set(glob.glob("scenarios/*.yaml")) - set(glob.glob("scenarios/xylophone_*"))))
 def test_bundled_scenarios_load(path):
     s = load_scenario(path)
     assert s.num_balls >= 1
@@ -85,3 +85,8 @@ def test_exponent_without_decimal_point_is_a_number():
     s = parse_scenario(yaml.safe_load("balls: [{start: [0, 0], goal: [0.1, 0]}]\n"
                                       "obstacles: [{circle: {center: [0.05, 0.1], radius: 1e-2}}]\n"))
     assert s.obstacles[0].radius == 0.01
+
+
+def test_song_scenario_points_to_magman_play():
+    with pytest.raises(ScenarioError, match=r"xylophone_mary.yaml: (xylophone|song): this section is for `magman play`"):
+        load_scenario("scenarios/xylophone_mary.yaml")
