@@ -1,9 +1,15 @@
-"""Planner benchmark: wall time, iterations, cost and status per thesis scenario and solver.
+"""Planner benchmark: per thesis scenario, the Drake planner (SCP default) and the CasADi
+reference on the same initial guess, same machine, same run.
 
-``rows(quick)`` returns a list of ``{"case", "metric", "value", "unit"}``
-dicts.  Quick mode runs a few scenarios once (well under a minute on two
-cores); the full mode runs every bundled ``scenarios/thesis_*.yaml`` with
-the SCP default (median of 3) and the simple tasks also with IPOPT.
+``rows(quick)`` returns a list of ``{"case", "metric", "value", "unit"}`` dicts: for each
+case ``<scenario>/<solver>`` the wall time (median of 3, or 1 run if quick), iterations,
+cost (SI), status (1 = success), number of coils and, when
+:mod:`magman_drake.casadi_reference` imports (CasADi installed), ``casadi_wall_time``,
+``casadi_iterations``, ``casadi_cost``, ``casadi_status`` and ``time_ratio`` (Drake /
+CasADi wall time).  CasADi gets the planner's initial guess (the same RRT* path, made
+reproducible by ``plan.rrt_iterations``, sampled at the same knots), the union of the
+coils the planner used and the same horizon; for minimum time, phase 1 (N' knots, T free).
+Quick mode: the simple tasks, environment 3 and minimum time, once each (~1-2 min).
 """
 
 from __future__ import annotations
@@ -12,13 +18,15 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .planner import PlanningError, plan
 from .scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 QUICK = [("thesis_simple_force", "scp"), ("thesis_simple_current", "scp"),
-         ("thesis_env1_rrt", "scp"), ("thesis_min_time", "scp")]
+         ("thesis_env3_rrt", "scp"), ("thesis_min_time", "scp")]
 
 
 def _cases(quick: bool):
@@ -41,9 +49,57 @@ def run_case(name: str, solver: str):
         return time.perf_counter() - t0, e.report, str(e)
 
 
-def rows(quick: bool) -> list[dict]:
+def initial_guess(scen, platform, period_s: float = 0.01):
+    """The planner's initial guess: (x (N, M, 4), N, T); T None for minimum time (N = N')."""
+    from . import geometry
+    from .planner import _seed
+    from .trajectory import knot_count
+    cfg = scen.plan
+    starts4, goals4 = scen.start_states(), scen.goal_states()
+    path, clearance = None, None
+    if cfg.init == "rrt_star":
+        from .planner import _initial_path
+        res, _ = _initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
+                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, None, {})
+        path, clearance = res.path, res.clearance
+    if cfg.horizon is None:
+        N = cfg.phase1_knots
+        return _seed(path, starts4, goals4, platform, N, 1.0, clearance), N, None
+    T = cfg.horizon
+    N = knot_count(T, period_s)
+    return _seed(path, starts4, goals4, platform, N, T, clearance), N, T
+
+
+def run_casadi(name: str, coil_indices):
+    """CasADi reference on the planner's guess: dict (wall_time_s includes building)."""
+    from .casadi_reference import solve_casadi
+    from .platform import Platform
+    scen = load_scenario(SCENARIOS / f"{name}.yaml")
+    platform = Platform(scen.platform_params())
+    x, N, T = initial_guess(scen, platform)
+    opts = {"T_guess": 1.0} if T is None else {}
+    t0 = time.perf_counter()
+    out = solve_casadi(scen, platform, N, T, np.asarray(coil_indices, dtype=int), x, None, None, opts)
+    out["total_s"] = time.perf_counter() - t0
+    return out
+
+
+def casadi_available() -> bool:
+    try:
+        from . import casadi_reference  # noqa: F401
+        import casadi  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+def rows(quick: bool, progress=None) -> list[dict]:
     out = []
     repeats = 1 if quick else 3
+    have_ref = casadi_available()
+    if not have_ref:
+        print("planner bench: CasADi reference unavailable (casadi or magman_drake.casadi_reference "
+                 "not importable): no reference column")
     for name, solver in _cases(quick):
         case = f"{name}/{solver}"
         times, rep, err = [], None, None
@@ -51,17 +107,41 @@ def rows(quick: bool) -> list[dict]:
             wall, rep, err = run_case(name, solver)
             times.append(wall)
         rep = rep or {}
-        out.append({"case": case, "metric": "wall_time", "value": statistics.median(times), "unit": "s"})
+        wall = statistics.median(times)
+        out.append({"case": case, "metric": "wall_time", "value": wall, "unit": "s"})
         out.append({"case": case, "metric": "iterations", "value": rep.get("iterations"), "unit": "1"})
         out.append({"case": case, "metric": "cost", "value": rep.get("cost"), "unit": "SI"})
         out.append({"case": case, "metric": "num_coils", "value": rep.get("num_coils"), "unit": "1"})
         out.append({"case": case, "metric": "status", "value": 0 if err else 1, "unit": "1 = success"})
+        if err:
+            out.append({"case": case, "metric": "error", "value": err[:160], "unit": ""})
         if rep.get("horizon_s") is not None:
             out.append({"case": case, "metric": "horizon", "value": rep.get("horizon_s"), "unit": "s"})
+        if have_ref and solver == "scp":
+            coils = rep.get("coil_indices") or list(range(64))
+            try:
+                ct = []
+                for _ in range(repeats):
+                    ref = run_casadi(name, coils)
+                    ct.append(ref["total_s"])
+                cwall = statistics.median(ct)
+                out.append({"case": case, "metric": "casadi_wall_time", "value": cwall, "unit": "s"})
+                out.append({"case": case, "metric": "casadi_iterations", "value": ref["iterations"], "unit": "1"})
+                out.append({"case": case, "metric": "casadi_cost", "value": ref["cost"], "unit": "SI"})
+                out.append({"case": case, "metric": "casadi_status", "value": 1 if ref["success"] else 0,
+                            "unit": f"1 = success ({ref['status']})"})
+                if ref.get("T") is not None and rep.get("horizon_s") is not None and name.endswith("min_time"):
+                    out.append({"case": case, "metric": "casadi_horizon", "value": ref["T"], "unit": "s"})
+                out.append({"case": case, "metric": "time_ratio", "value": wall / cwall,
+                            "unit": "Drake / CasADi"})
+            except Exception as e:  # noqa: BLE001 - the reference must not stop the bench
+                out.append({"case": case, "metric": "casadi_error", "value": str(e).splitlines()[0], "unit": ""})
+        if progress:
+            progress(f"  {case}: {wall:.2f} s, {'ok' if not err else 'FAILED'}")
     return out
 
 
 if __name__ == "__main__":  # pragma: no cover
     import sys
     for r in rows("--full" not in sys.argv):
-        print(f"{r['case']:40s} {r['metric']:12s} {r['value']!s:>14} {r['unit']}")
+        print(f"{r['case']:40s} {r['metric']:18s} {r['value']!s:>14} {r['unit']}")

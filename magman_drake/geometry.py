@@ -348,7 +348,8 @@ def _knot_minima(p, centers, radii, plate_min, plate_max):
 
 
 def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: float,
-                             plate_min=_DEFAULT_PLATE_MIN, plate_max=_DEFAULT_PLATE_MAX) -> dict:
+                             plate_min=_DEFAULT_PLATE_MIN, plate_max=_DEFAULT_PLATE_MAX,
+                             drag: float = 0.0) -> dict:
     """Exact continuous-time minimum distances of a planned trajectory.
 
     On step n, t in [t_n, t_n+1], h_n = t_n+1 - t_n, under the held force u[n]
@@ -364,6 +365,12 @@ def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: 
         ball_radius: r_ball [m], used for the surface gaps.
         m_eff: effective mass [kg] (Platform.m_eff).
         plate_min, plate_max: plate bounds (2,) [m] (eq. 3.7).
+        drag: viscous drag b [N s/m] of the model m_eff xdd = u - b xd.  The arc is
+            then not quadratic; it is compared with the quadratic of the same initial
+            position, velocity and acceleration w0 = (u - b v_n) / m_eff, which it
+            leaves by at most eps = |w0| (b / m_eff) h^3 / 6 (the acceleration decays
+            as w0 exp(-b s / m_eff)); every minimum is lowered by the largest eps
+            (2 eps for a pair), so the result is conservative (a lower bound).
     Returns:
         dict (all distances in m, ``*_at`` give where; time in s)::
 
@@ -380,6 +387,7 @@ def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: 
                                     the same minima at the knots only
             max_knot_defect_m       max |p_n(h_n) - p_n+1|: how far x[n+1] is from
                                     the arc integrated from x[n] under u[n]
+            drag_error_bound_m      eps above (0 without drag)
     """
     t = np.asarray(trajectory.t, dtype=float)
     x = np.asarray(trajectory.x, dtype=float)
@@ -397,10 +405,24 @@ def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: 
     h = np.diff(t)[:, None, None]
     a = p[:-1]
     b = v[:-1] * h
-    c = u * h * h / (2.0 * m_eff)
+    if drag > 0:
+        w0 = (u - drag * v[:-1]) / m_eff
+        c = w0 * h * h / 2.0
+        eps = float(np.max(np.linalg.norm(w0, axis=-1) * (drag / m_eff) * h[..., 0] ** 3 / 6.0)) if n > 1 else 0.0
+        al = drag / m_eff
+        g = (1.0 - np.exp(-al * h)) / al
+        end = p[:-1] + g * v[:-1] + u / drag * (h - g)
+    else:
+        c = u * h * h / (2.0 * m_eff)
+        eps = 0.0
+        end = a + b + c
     seg = _minima_of_segments(a, b, c, centers, radii, plate_min, plate_max)
+    if eps > 0:
+        for key, k in (("sep", 2.0), ("clr", 1.0), ("plate", 1.0)):
+            if seg[key][0] != math.inf:
+                seg[key] = (seg[key][0] - k * eps,) + tuple(seg[key][1:])
     knots = _knot_minima(p, centers, radii, plate_min, plate_max)
-    defect = float(np.max(np.linalg.norm(a + b + c - p[1:], axis=-1))) if n > 1 else 0.0
+    defect = float(np.max(np.linalg.norm(end - p[1:], axis=-1))) if n > 1 else 0.0
 
     def at(entry, kind):
         val, sk, i, j, tau = entry
@@ -427,6 +449,7 @@ def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: 
         "knots_min_clearance_m": knots[1],
         "knots_min_plate_margin_m": knots[2],
         "max_knot_defect_m": defect,
+        "drag_error_bound_m": eps,
     }
 
 

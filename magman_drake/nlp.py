@@ -9,7 +9,19 @@ problem, scaling and evaluation.
 
 Decision variables (thesis symbols): ``x[n]`` (N, M, 4) ball states
 [x, xd, y, yd], ``u[n]`` (N-1, M, 2) held forces, ``v[n]`` (N-1, K')
-activations of the K' selected coils, and the horizon ``T`` for minimum time.
+activations of the K' listed coils, and the horizon ``T`` for minimum time.
+
+Coil sets per knot: with ``coil_radius_m`` set, ball k at knot n may use
+only the coils within that radius of its position at the linearisation
+point (``ball_coils`` (N-1, M, K') bool, computed by
+:meth:`NlpProblem.with_coil_sets`); knot n's activations are variables only
+for the union over its balls (``knot_mask``), zero elsewhere.  The force on
+every ball still sums over every active coil (exact model).
+
+Dynamics: m_eff xdd = u - b xd per axis (``drag`` = b [N s/m], 0 for the
+thesis's double integrator), discretised exactly under the held force
+(:func:`discrete_dynamics`, matrix exponential), so the dynamics stay
+linear equalities.
 
 Scaling (inside the solvers only; every input and output is SI): positions
 in mm, velocities in mm/s, forces in mN.  Because positions and forces are
@@ -61,8 +73,15 @@ class NlpProblem:
         circles: (C, 3) obstacle circles [cx, cy, radius] [m].
         separation_m: required centre distance between balls [m] (2 r_ball + r_eps [+ extra]).
         clearance_m: required distance from each circle's boundary [m] (r_ball + r_eps [+ extra]).
-        coils: (K',) indices of the coils whose activations are variables.
+        coils: (K',) indices of the coils whose activations may be variables.
         horizon_bounds: [T_min, T_max] [s] for minimum time.
+        v_max: upper bound on every activation (plan.activation_limit, <= 1).
+        drag: viscous drag b [N s/m] of the planning model (m_eff xdd = u - b xd).
+        coil_radius_m: per-knot coil sets: coils within this distance [m] of each
+            ball's position (None = every listed coil at every knot).
+        coil_margin_m: the sets are computed with radius coil_radius_m + margin and
+            recomputed by the SCP once a ball has moved more than the margin [m].
+        ball_coils: (N-1, M, K') bool, the per-knot per-ball sets (None = all).
     """
 
     platform: Platform
@@ -77,6 +96,11 @@ class NlpProblem:
     clearance_m: float = 0.01
     coils: np.ndarray | None = None
     horizon_bounds: tuple = (0.05, 10.0)
+    v_max: float = 1.0
+    drag: float = 0.0
+    coil_radius_m: float | None = None
+    coil_margin_m: float = 0.01
+    ball_coils: np.ndarray | None = None
 
     def __post_init__(self):
         self.x_start = np.atleast_2d(np.asarray(self.x_start, dtype=float))
@@ -89,6 +113,38 @@ class NlpProblem:
             raise ValueError(f"num_knots must be >= 3, got {self.num_knots}")
         if self.cost not in ("force", "current"):
             raise ValueError(f"cost must be 'force' or 'current', got {self.cost!r}")
+        if not 0.0 < self.v_max <= 1.0:
+            raise ValueError(f"activation limit must be in (0, 1], got {self.v_max!r}")
+        if not self.drag >= 0.0:
+            raise ValueError(f"model drag must be >= 0 N s/m, got {self.drag!r}")
+        if self.ball_coils is not None:
+            self.ball_coils = np.asarray(self.ball_coils, dtype=bool)
+            want = (self.num_knots - 1, self.M, self.K)
+            if self.ball_coils.shape != want:
+                raise ValueError(f"ball_coils must be {want}, got {self.ball_coils.shape}")
+
+    @property
+    def knot_mask(self) -> np.ndarray:
+        """(N-1, K') bool: coils whose activation is a variable at each knot."""
+        if self.ball_coils is None:
+            return np.ones((self.num_knots - 1, self.K), dtype=bool)
+        return self.ball_coils.any(axis=1)
+
+    def own_mask(self) -> np.ndarray:
+        """(N-1, M, K') bool: the per-ball sets (all True without sets)."""
+        if self.ball_coils is None:
+            return np.ones((self.num_knots - 1, self.M, self.K), dtype=bool)
+        return self.ball_coils
+
+    def with_coil_sets(self, x) -> "NlpProblem":
+        """A copy whose per-knot sets are the coils within coil_radius_m + coil_margin_m of
+        each ball at the positions of x (N, M, 4) [m] (no-op copy without coil_radius_m)."""
+        import dataclasses
+        if self.coil_radius_m is None:
+            return dataclasses.replace(self, ball_coils=None)
+        return dataclasses.replace(self, ball_coils=knot_coil_sets(
+            self.platform, self.coils, np.asarray(x)[:-1][:, :, [0, 2]],
+            self.coil_radius_m + self.coil_margin_m))
 
     @property
     def M(self) -> int:
@@ -139,6 +195,7 @@ class NlpSolution:
     cost: float
     violations: dict
     history: list = field(default_factory=list)
+    ball_coils: np.ndarray | None = None
 
     def report(self) -> dict:
         worst = worst_family(self.violations)
@@ -182,8 +239,51 @@ def force_jacobian(platform: Platform, r, v, coils=None) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # Independent evaluation.
 
-def discrete_matrices(platform: Platform, h: float):
-    return platform.discrete_double_integrator(h)
+def knot_coil_sets(platform: Platform, coils, r, radius: float) -> np.ndarray:
+    """(N-1, M, K') bool: coil ``coils[j]`` within ``radius`` [m] of ball k at knot n, for
+    positions r (N-1, M, 2) [m].  Every ball keeps at least its nearest coil."""
+    cp = platform.coil_positions[np.asarray(coils, dtype=int)]
+    d2 = np.sum((np.asarray(r)[:, :, None, :] - cp[None, None]) ** 2, axis=-1)
+    own = d2 <= radius * radius
+    nearest = np.argmin(d2, axis=-1)
+    np.put_along_axis(own, nearest[..., None], True, axis=-1)
+    return own
+
+
+def discrete_dynamics(platform: Platform, h: float, drag: float = 0.0):
+    """Exact ZOH discretisation (Ad (4, 4), Bd (4, 2)) of m_eff xdd = u - b xd, b = ``drag``
+    [N s/m], step h [s], state [x, xd, y, yd]: the matrix exponential of the augmented
+    system.  For b = 0 it is the double integrator (= RK4 of eq. 4.10)."""
+    if drag == 0.0:
+        return platform.discrete_double_integrator(h)
+    from scipy.linalg import expm
+    A, B = platform.double_integrator()
+    A = A.copy()
+    A[1, 1] = A[3, 3] = -drag / platform.m_eff
+    aug = np.zeros((6, 6))
+    aug[:4, :4] = A
+    aug[:4, 4:] = B
+    E = expm(aug * h)
+    return E[:4, :4], E[:4, 4:]
+
+
+def drag_dynamics_and_derivative(m: float, b: float, h: float):
+    """Closed form of :func:`discrete_dynamics` for one axis [p, v] and its h-derivative:
+    (Ad (2, 2), Bd (2,), dAd/dh, dBd/dh).  Used where h is a variable (minimum time)."""
+    if b == 0.0:
+        Ad = np.array([[1.0, h], [0.0, 1.0]])
+        Bd = np.array([0.5 * h * h / m, h / m])
+        return Ad, Bd, np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([h / m, 1.0 / m])
+    a = b / m
+    e = math.exp(-a * h)
+    g = (1.0 - e) / a
+    Ad = np.array([[1.0, g], [0.0, e]])
+    Bd = np.array([(h - g) / b, g / m])
+    return (Ad, Bd, np.array([[0.0, e], [0.0, -a * e]]), np.array([(1.0 - e) / b, e / m]))
+
+
+def discrete_matrices(platform: Platform, h: float, drag: float = 0.0):
+    return discrete_dynamics(platform, h, drag)
 
 
 def cost_si(problem: NlpProblem, x, u, v, T) -> float:
@@ -217,13 +317,14 @@ def evaluate(problem: NlpProblem, x, u, v, T=None) -> dict:
     T = problem.horizon if T is None else T
     N, M = problem.num_knots, problem.M
     h = T / (N - 1)
-    Ad, Bd = p.discrete_double_integrator(h)
+    Ad, Bd = discrete_dynamics(p, h, problem.drag)
     pred = np.einsum("ij,nmj->nmi", Ad, x[:-1]) + np.einsum("ij,nmj->nmi", Bd, u)
     dyn = float(np.max(np.abs(x[1:] - pred))) if N > 1 else 0.0
     r = x[:, :, [0, 2]]
     G = np.stack([p.G(r[n], problem.coils) for n in range(N - 1)])  # (N-1, M, 2, K)
     fm = float(np.max(np.abs(u - np.einsum("nmak,nk->nma", G, v))))
-    vb = float(max(0.0, np.max(-v), np.max(v - 1.0)))
+    outside = np.abs(v[~problem.knot_mask]) if problem.ball_coils is not None else np.zeros(1)
+    vb = float(max(0.0, np.max(-v), np.max(v - problem.v_max), np.max(outside, initial=0.0)))
     plate = float(max(0.0, np.max(p.plate_min - r), np.max(r - p.plate_max)))
     sep = 0.0
     for i, j in problem.pairs:
@@ -274,15 +375,23 @@ def boundary_problems(problem: NlpProblem) -> list[str]:
     return out
 
 
-def initial_activations(problem: NlpProblem, x, u) -> np.ndarray:
-    """Least-squares v in [0, 1] reproducing u at the guess positions (a cheap warm start)."""
+def initial_activations(problem: NlpProblem, x, u, regularisation: float = 1e-4) -> np.ndarray:
+    """Allocator-like warm start: per knot, min |G(x) v - u|^2 + lambda |v|^2 over the knot's
+    coil set, 0 <= v <= v_max (bounded least squares), so the initial force-model defect is
+    what the coils cannot produce.  lambda = ``regularisation`` x mean diag(G'G).
+    Returns (N-1, K') (zeros outside the sets)."""
     from scipy.optimize import lsq_linear
     N = x.shape[0]
     v = np.zeros((N - 1, problem.K))
+    mask = problem.knot_mask
     for n in range(N - 1):
-        G = problem.platform.G(x[n][:, [0, 2]], problem.coils).reshape(-1, problem.K)
-        v[n] = lsq_linear(G, u[n].reshape(-1), bounds=(0.0, 1.0), lsmr_tol="auto").x
-    return v
+        cols = np.flatnonzero(mask[n])
+        G = problem.platform.G(x[n][:, [0, 2]], problem.coils[cols]).reshape(-1, cols.size)
+        lam = regularisation * float(np.mean(np.sum(G * G, axis=0)))
+        A = np.vstack([G, math.sqrt(lam) * np.eye(cols.size)])
+        b = np.concatenate([u[n].reshape(-1), np.zeros(cols.size)])
+        v[n, cols] = lsq_linear(A, b, bounds=(0.0, problem.v_max), method="bvls").x
+    return np.clip(v, 0.0, problem.v_max)
 
 
 # ---------------------------------------------------------------------------
@@ -316,29 +425,30 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
     prog = MathematicalProgram()
     X = prog.NewContinuousVariables(N * M * 4, "x").reshape(N, M, 4)
     U = prog.NewContinuousVariables((N - 1) * M * 2, "u").reshape(N - 1, M, 2)
-    V = prog.NewContinuousVariables((N - 1) * K, "v").reshape(N - 1, K)
+    mask = problem.knot_mask
+    cols_n = [np.flatnonzero(mask[n]) for n in range(N - 1)]
+    Vn = [prog.NewContinuousVariables(len(c), f"v{n}") for n, c in enumerate(cols_n)]
     Tvar = prog.NewContinuousVariables(1, "T")[0] if problem.min_time else None
-    sx = np.array([POS, POS, POS, POS])  # positions mm, velocities mm/s
 
     # Dynamics.
     if not problem.min_time:
-        Ad, Bd = p.discrete_double_integrator(problem.horizon / (N - 1))
+        Ad, Bd = discrete_dynamics(p, problem.horizon / (N - 1), problem.drag)
         A = np.hstack([-Ad, np.eye(4), -Bd])
         for n in range(N - 1):
             for k in range(M):
                 prog.AddLinearEqualityConstraint(A, np.zeros(4), np.concatenate([X[n, k], X[n + 1, k], U[n, k]]))
     else:
-        m = p.m_eff
+        m, b = p.m_eff, problem.drag
         inv = 1.0 / (N - 1)
 
         def dyn(z):
             xa, xb, uu, T = z[:4], z[4:8], z[8:10], z[10]
-            h = T * inv
-            Ad = np.eye(4); Ad[0, 1] = Ad[2, 3] = h
-            Bd = np.zeros((4, 2)); Bd[0, 0] = Bd[2, 1] = 0.5 * h * h / m; Bd[1, 0] = Bd[3, 1] = h / m
+            a2, b2, da2, db2 = drag_dynamics_and_derivative(m, b, T * inv)
+            Ad = np.zeros((4, 4)); Ad[:2, :2] = a2; Ad[2:, 2:] = a2
+            Bd = np.zeros((4, 2)); Bd[:2, 0] = b2; Bd[2:, 1] = b2
+            dAd = np.zeros((4, 4)); dAd[:2, :2] = da2 * inv; dAd[2:, 2:] = da2 * inv
+            dBd = np.zeros((4, 2)); dBd[:2, 0] = db2 * inv; dBd[2:, 1] = db2 * inv
             val = xb - Ad @ xa - Bd @ uu
-            dAd = np.zeros((4, 4)); dAd[0, 1] = dAd[2, 3] = inv
-            dBd = np.zeros((4, 2)); dBd[0, 0] = dBd[2, 1] = h * inv / m; dBd[1, 0] = dBd[3, 1] = inv / m
             J = np.hstack([-Ad, np.eye(4), -Bd, (-(dAd @ xa) - dBd @ uu)[:, None]])
             return val, J
 
@@ -350,23 +460,25 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
         prog.AddBoundingBoxConstraint(lo, hi, Tvar)
         prog.AddLinearCost(np.array([1.0]), 0.0, [Tvar])
 
-    # Force model u = G(x) v, per knot per ball (vars: pos (2), u (2), v (K)).
-    coils = problem.coils
-
-    def force_model(z):
-        r, uu, vv = z[:2] / POS, z[2:4], z[4:]
-        G = p.G(r, coils) * FORCE  # (2, K) mN
-        Jr = np.einsum("abn,n->ab", p.dG(r[None], coils)[0], vv)  # mN/mm
-        val = uu - G @ vv
-        return val, np.hstack([-Jr, np.eye(2), -G])
+    # Force model u = G(x) v, per knot per ball (vars: pos (2), u (2), v of the knot's set).
+    def make_force_model(coils):
+        def force_model(z):
+            r, uu, vv = z[:2] / POS, z[2:4], z[4:]
+            G = p.G(r, coils) * FORCE  # (2, K) mN
+            Jr = np.einsum("abn,n->ab", p.dG(r[None], coils)[0], vv)  # mN/mm
+            val = uu - G @ vv
+            return val, np.hstack([-Jr, np.eye(2), -G])
+        return force_model
 
     for n in range(N - 1):
+        fmn = make_force_model(problem.coils[cols_n[n]])
         for k in range(M):
-            prog.AddConstraint(lambda z: _ad_wrap(z, force_model), np.zeros(2), np.zeros(2),
-                               np.concatenate([X[n, k, [0, 2]], U[n, k], V[n]]))
+            prog.AddConstraint(lambda z, f=fmn: _ad_wrap(z, f), np.zeros(2), np.zeros(2),
+                               np.concatenate([X[n, k, [0, 2]], U[n, k], Vn[n]]))
 
     # Bounds.
-    prog.AddBoundingBoxConstraint(0.0, 1.0, V.ravel())
+    for n in range(N - 1):
+        prog.AddBoundingBoxConstraint(0.0, problem.v_max, Vn[n])
     lo = p.plate_min * POS
     hi = p.plate_max * POS
     for n in range(1, N - 1):
@@ -410,26 +522,31 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
                                   is_convex=True)
         else:
             w = 1.0 / scale
-            prog.AddQuadraticCost(2 * w * np.eye((N - 1) * K), np.zeros((N - 1) * K), V.ravel(), is_convex=True)
+            for n in range(N - 1):
+                kn = len(cols_n[n])
+                prog.AddQuadraticCost(2 * w * np.eye(kn), np.zeros(kn), Vn[n], is_convex=True)
         if problem.eta > 0:
             we = problem.eta / scale
 
-            def eta_cost(z):
-                r, vv = z[:2] / POS, z[2:]
-                dG = p.dG(r[None], coils)[0]  # (2, 2, K)
-                H = d2G(p, r[None], coils)[0]  # (2, 2, 2, K) per m
-                J = np.einsum("abn,n->ab", dG, vv)
-                g_r = 2 * np.einsum("ab,abcn,n->c", J, H, vv) / POS
-                g_v = 2 * np.einsum("ab,abn->n", J, dG)
-                return np.array([we * np.sum(J * J)]), (we * np.concatenate([g_r, g_v]))[None, :]
+            def make_eta(coils):
+                def eta_cost(z):
+                    r, vv = z[:2] / POS, z[2:]
+                    dG = p.dG(r[None], coils)[0]  # (2, 2, K)
+                    H = d2G(p, r[None], coils)[0]  # (2, 2, 2, K) per m
+                    J = np.einsum("abn,n->ab", dG, vv)
+                    g_r = 2 * np.einsum("ab,abcn,n->c", J, H, vv) / POS
+                    g_v = 2 * np.einsum("ab,abn->n", J, dG)
+                    return np.array([we * np.sum(J * J)]), (we * np.concatenate([g_r, g_v]))[None, :]
 
-            def eta_fun(z):
-                out = _ad_wrap(z, eta_cost)
-                return out[0] if z.dtype != float else float(np.asarray(out).ravel()[0])
+                def eta_fun(z):
+                    out = _ad_wrap(z, eta_cost)
+                    return out[0] if z.dtype != float else float(np.asarray(out).ravel()[0])
+                return eta_fun
 
             for n in range(N - 1):
+                ef = make_eta(problem.coils[cols_n[n]])
                 for k in range(M):
-                    prog.AddCost(eta_fun, np.concatenate([X[n, k, [0, 2]], V[n]]))
+                    prog.AddCost(ef, np.concatenate([X[n, k, [0, 2]], Vn[n]]))
 
     # Initial guess.
     xg = guess.x * POS
@@ -438,7 +555,9 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
         prog.SetInitialGuess(U.ravel(), (guess.u * FORCE).ravel())
     vg = guess.v if guess.v is not None else (
         initial_activations(problem, guess.x, guess.u) if guess.u is not None else np.zeros((N - 1, K)))
-    prog.SetInitialGuess(V.ravel(), np.asarray(vg).ravel())
+    vg = np.asarray(vg)
+    for n in range(N - 1):
+        prog.SetInitialGuess(Vn[n], vg[n, cols_n[n]])
     if Tvar is not None:
         prog.SetInitialGuess(Tvar, guess.T if guess.T is not None else 1.0)
 
@@ -476,10 +595,12 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
         status = f"{result.get_solution_result().name} (snopt info {details.info})"
     x = result.GetSolution(X.ravel()).reshape(X.shape) / POS
     u = result.GetSolution(U.ravel()).reshape(U.shape) / FORCE
-    v = result.GetSolution(V.ravel()).reshape(V.shape)
+    v = np.zeros((N - 1, K))
+    for n in range(N - 1):
+        v[n, cols_n[n]] = result.GetSolution(Vn[n])
     T = float(result.GetSolution(Tvar)) if Tvar is not None else problem.horizon
     viol = evaluate(problem, x, u, v, T)
     ok = result.is_success() and feasible(viol, tolerances)
     return NlpSolution(x=x, u=u, v=v, T=T, solver=solver, status=status, success=ok,
                        iterations=calls[0], wall_time_s=time.perf_counter() - t0,
-                       cost=cost_si(problem, x, u, v, T), violations=viol)
+                       cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils)

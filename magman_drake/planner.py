@@ -27,6 +27,7 @@ from .scp import ScpProgram, minimum_time_scp, time_scale
 from .trajectory import Trajectory, knot_count, minimum_jerk
 
 MARGIN_ROUNDS = 3          # continuous-time re-solves
+COIL_MARGIN_M = 0.01       # per-knot coil sets: made at radius + margin, remade past the margin
 CONTINUOUS_TOL_M = 1e-6
 KNOT_MARGIN_M = 1e-4       # added to the knot constraints: the arcs between knots bulge ~h^2 a / 8
 
@@ -41,13 +42,17 @@ class PlanningError(ValueError):
 
 @dataclass
 class PlanResult:
-    """trajectory (v, currents (N-1, K'), coils (K', 2) filled), report (JSON-able),
-    rrt_path (P, M, 2) [m] or None, circles (obstacle cover used by the NLP)."""
+    """trajectory (v, currents (N-1, K'), coils (K', 2) filled; K' = the union of the
+    per-knot coil sets, activations zero outside knot n's set), report (JSON-able),
+    rrt_path (P, M, 2) [m] or None, circles (obstacle cover used by the NLP),
+    knot_coils (N-1, K') bool: the coils that were variables at each knot (columns as
+    ``trajectory.coils``; ``report["coil_indices"]`` are their platform indices)."""
 
     trajectory: Trajectory
     report: dict
     rrt_path: np.ndarray | None = None
     circles: list = field(default_factory=list)
+    knot_coils: np.ndarray | None = None
 
 
 def _say(progress, msg):
@@ -89,9 +94,9 @@ def _seed(path, starts4, goals4, platform, N, T, clearance=None):
         return rrt.seed_from_path(path, N, T, method="linear")
 
 
-def _resample(sol: NlpSolution, N2: int, T2: float):
+def _resample(sol: NlpSolution, N2: int, T2: float, v_max: float = 1.0):
     """Phase-1 solution re-timed to T2 and interpolated onto N2 knots (Algorithm 2, line 6)."""
-    x, u, v = time_scale(sol.x, sol.u, sol.v, sol.T, T2)
+    x, u, v = time_scale(sol.x, sol.u, sol.v, sol.T, T2, v_max)
     N1 = x.shape[0]
     s1 = np.linspace(0.0, 1.0, N1)
     s2 = np.linspace(0.0, 1.0, N2)
@@ -112,10 +117,43 @@ def _solve_fixed(problem: NlpProblem, guess: Guess, solver: str, options: dict, 
     return solve_nlp(problem, guess, solver, options, progress)
 
 
-def _continuous(platform, circles, sol: NlpSolution):
+def _continuous(platform, circles, sol: NlpSolution, drag: float = 0.0):
     traj = Trajectory(t=np.linspace(0.0, sol.T, sol.x.shape[0]), x=sol.x, u=sol.u)
     return geometry.continuous_min_distances(traj, circles, platform.ball_radius, m_eff=platform.m_eff,
-                                             plate_min=platform.plate_min, plate_max=platform.plate_max)
+                                             plate_min=platform.plate_min, plate_max=platform.plate_max,
+                                             drag=drag)
+
+
+RRT_FALLBACK_MARGIN_FRACTION = 1.0 / 3.0   # reduced-margin RRTConnect when RRT* finds no path
+
+
+def _initial_path(name, platform, circles, starts, goals, cfg, progress, report):
+    """RRT* at the full margin (cfg.rrt_iterations iterations if set, else cfg.rrt_time_s);
+    if that finds no path, RRTConnect at a third of the margin (crowded multi-ball tasks:
+    the NLP then enforces the full margin).  Returns the RrtResult and an info dict."""
+    from . import rrt
+    budget = cfg.rrt_time_s if cfg.rrt_iterations is None else max(cfg.rrt_time_s, 120.0)
+    attempts = [("rrtstar", cfg.safety_margin)]
+    if cfg.safety_margin > 0:
+        attempts.append(("rrtconnect", cfg.safety_margin * RRT_FALLBACK_MARGIN_FRACTION))
+    errors = []
+    for planner_name, margin in attempts:
+        try:
+            res = rrt.rrt_star_path(platform, circles, starts, goals, margin, seed=cfg.seed,
+                                    time_budget_s=budget, max_iterations=cfg.rrt_iterations,
+                                    progress=progress, planner=planner_name)
+        except rrt.RrtError as e:
+            if "no collision-free path" not in str(e):
+                _fail(f"{name}: RRT*: {e}", report)
+            errors.append(str(e))
+            _say(progress, f"{planner_name} at margin {margin * 1e3:.1f} mm: no path")
+            continue
+        info = {"planner": planner_name, "margin_m": margin, "solve_time_s": res.solve_time_s,
+                "length_m": res.length_m, "waypoints": int(res.path.shape[0]),
+                "iterations": res.iterations, "straight": res.straight,
+                "reduced_margin": bool(margin < cfg.safety_margin)}
+        return res, info
+    _fail(f"{name}: RRT*: {errors[0]}", report)
 
 
 def _fail(message: str, report: dict):
@@ -178,41 +216,34 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     rrt_info = None
     clearance = None
     if cfg.init == "rrt_star":
-        from . import rrt
-        try:
-            res = rrt.rrt_star_path(platform, circles, starts4[:, [0, 2]], goals4[:, [0, 2]], reps,
-                                    seed=cfg.seed, time_budget_s=cfg.rrt_time_s, progress=progress)
-        except rrt.RrtError as e:
-            _fail(f"{name}: RRT*: {e}", report)
+        res, rrt_info = _initial_path(name, platform, circles, starts4[:, [0, 2]], goals4[:, [0, 2]], cfg,
+                                      progress, report)
         path = res.path
         clearance = res.clearance
-        rrt_info = {"solve_time_s": res.solve_time_s, "length_m": res.length_m, "waypoints": int(path.shape[0]),
-                    "iterations": res.iterations, "straight": res.straight}
         if rrt_path_out is not None:
             np.save(rrt_path_out, path)
     report["rrt"] = rrt_info
 
-    # ---- coil set from the initial path
+    # ---- coil sets: per knot, the coils within plan.coil_radius_m of each ball (made at the
+    # projected seed and remade by the SCP when the path moves past the margin)
+    coils = np.arange(platform.num_coils)
+    coil_radius = cfg.coil_radius_m
+    common = dict(cost=cfg.cost, circles=carr, coils=coils, v_max=cfg.activation_limit,
+                  drag=cfg.model_drag_n_s_per_m, coil_radius_m=coil_radius, coil_margin_m=COIL_MARGIN_M)
+    report["coil_radius_m"] = coil_radius
+    report["activation_limit"] = cfg.activation_limit
+    report["model_drag_n_s_per_m"] = cfg.model_drag_n_s_per_m
     T_seed = cfg.horizon if cfg.horizon is not None else 1.0
-    dense = _seed(path, starts4, goals4, platform, 101, T_seed)[:, :, [0, 2]].reshape(-1, 2)
-    if cfg.coil_radius_m is None:
-        coils = np.arange(platform.num_coils)
-    else:
-        coils = platform.coils_near(dense, cfg.coil_radius_m)
-        if coils.size == 0:
-            _fail(f"{name}: no coil within plan.coil_radius_m = {cfg.coil_radius_m} m of the path", report)
-    report["num_coils"] = int(coils.size)
-    report["coil_indices"] = coils.tolist()
     options = dict(cfg.solver_options)
     phases = []
 
     # ---- minimum time: phase 1
     if cfg.horizon is None:
         N1 = cfg.phase1_knots
-        p1 = NlpProblem(platform, starts4, goals4, N1, None, cost=cfg.cost, circles=carr,
-                        separation_m=sep_req, clearance_m=clr_req, coils=coils)
-        _say(progress, f"minimum time, phase 1: {N1} knots, {cfg.solver}, {coils.size} coils")
         g1 = Guess(x=_seed(path, starts4, goals4, platform, N1, T_seed, clearance), T=T_seed)
+        p1 = NlpProblem(platform, starts4, goals4, N1, None, separation_m=sep_req, clearance_m=clr_req,
+                        **common).with_coil_sets(g1.x)
+        _say(progress, f"minimum time, phase 1: {N1} knots, {cfg.solver}")
         if cfg.solver == "scp":
             s1, trials = minimum_time_scp(p1, g1, options, progress)
         else:
@@ -224,7 +255,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             _fail(_failure_message(f"{name} (minimum time, phase 1)", s1), report)
         T = (knot_count(s1.T, period_s) - 1) * period_s
         N = knot_count(T, period_s)
-        guess = _resample(s1, N, T)
+        guess = _resample(s1, N, T, cfg.activation_limit)
         report["phase1_horizon_s"] = s1.T
         _say(progress, f"phase 1: T = {s1.T * 1e3:.1f} ms in {s1.wall_time_s:.2f} s; "
                        f"phase 2 on {N} knots, T = {T * 1e3:.0f} ms")
@@ -240,10 +271,11 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     sol = None
     cont = None
     for rnd in range(MARGIN_ROUNDS + 1):
-        problem = NlpProblem(platform, starts4, goals4, N, T, cost=cfg.cost, eta=cfg.force_derivative_weight,
-                             circles=carr, separation_m=sep_req + extra_sep, clearance_m=clr_req + extra_clr,
-                             coils=coils)
-        _say(progress, f"solving: {N} knots, T = {T:.3f} s, {M} ball(s), {coils.size} coils, "
+        problem = NlpProblem(platform, starts4, goals4, N, T, eta=cfg.force_derivative_weight,
+                             separation_m=sep_req + extra_sep, clearance_m=clr_req + extra_clr,
+                             **common).with_coil_sets(guess.x)
+        _say(progress, f"solving: {N} knots, T = {T:.3f} s, {M} ball(s), coil radius "
+                       f"{'all' if coil_radius is None else f'{coil_radius * 1e3:.0f} mm'}, "
                        f"{len(circles)} circles, {cfg.solver}, cost {cfg.cost}"
                        + (f", eta {cfg.force_derivative_weight:g}" if cfg.force_derivative_weight else "")
                        + (f" (margin round {rnd}: +{extra_sep * 1e3:.2f} mm)" if rnd else ""))
@@ -256,7 +288,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             report["phases"] = phases
             report.update(sol.report())
             _fail(_failure_message(name, sol), report)
-        cont = _continuous(platform, circles, sol)
+        cont = _continuous(platform, circles, sol, cfg.model_drag_n_s_per_m)
         sep_def = sep_req - cont["min_separation_m"] if M > 1 else -1.0
         clr_def = clr_req - cont["min_clearance_m"] if circles else -1.0
         if sep_def <= CONTINUOUS_TOL_M and clr_def <= CONTINUOUS_TOL_M:
@@ -276,16 +308,29 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                        f"clearance short by {max(clr_def, 0) * 1e3:.3f} mm: tightening and re-solving")
         guess = Guess(x=sol.x, u=sol.u, v=sol.v, T=T)
 
+    # ---- coil list of the trajectory: the union of the per-knot sets
+    knot_mask = np.ones((N - 1, coils.size), bool) if sol.ball_coils is None else sol.ball_coils.any(axis=1)
+    used = np.flatnonzero(knot_mask.any(axis=0))
+    counts = knot_mask.sum(axis=1)
+    v = sol.v[:, used]
     report.update(sol.report())
     report["phases"] = phases
     report["continuous"] = cont
     report["knots"] = N
     report["period_s"] = T / (N - 1)
+    report["num_coils"] = int(used.size)
+    report["coil_indices"] = coils[used].tolist()
+    report["coils_per_knot"] = {"min": int(counts.min()), "mean": float(counts.mean()), "max": int(counts.max())}
+    report["num_variables"] = getattr(sol, "num_variables", None)
+    report["num_activation_variables"] = getattr(sol, "num_activation_variables", int(knot_mask.sum()))
+    report["coil_set_rebuilds"] = getattr(sol, "coil_set_rebuilds", 0)
+    report["max_activation"] = float(v.max()) if v.size else 0.0
     report["total_wall_time_s"] = time.perf_counter() - t_start
     report["wall_time_s"] = sum(p["wall_time_s"] for p in phases)
     report["iterations"] = sum(p["iterations"] for p in phases)
     report["success"] = True
-    traj = Trajectory(t=np.linspace(0.0, T, N), x=sol.x, u=sol.u, v=sol.v,
-                      currents=platform.activation_to_current(sol.v),
-                      coils=platform.coil_positions[coils], report=_jsonable(report))
-    return PlanResult(trajectory=traj, report=traj.report, rrt_path=path, circles=circles)
+    traj = Trajectory(t=np.linspace(0.0, T, N), x=sol.x, u=sol.u, v=v,
+                      currents=platform.activation_to_current(v),
+                      coils=platform.coil_positions[coils[used]], report=_jsonable(report))
+    return PlanResult(trajectory=traj, report=traj.report, rrt_path=path, circles=circles,
+                      knot_coils=knot_mask[:, used])

@@ -35,7 +35,8 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .nlp import (FORCE, POS, Guess, NlpProblem, NlpSolution, cost_si, d2G, evaluate, feasible)
+from .nlp import (FORCE, POS, Guess, NlpProblem, NlpSolution, cost_si, d2G, discrete_dynamics, evaluate,
+                  feasible, initial_activations)
 
 DEFAULT_OPTIONS = {
     "max_iterations": 120,
@@ -49,9 +50,13 @@ DEFAULT_OPTIONS = {
     "keepout_tol_mm": 1e-4,
     "qp_solver": "clarabel",      # or "osqp"
     "stop_when_feasible": False,  # feasibility mode (minimum-time search)
-    "activation_trust_length_mm": 10.0,  # |dv| <= trust radius / this
+    "activation_trust_length_mm": 10.0,  # |dv| <= max(trust radius / this, activation_trust_min)
+    "activation_trust_min": 0.0,   # > 0: with r nearly fixed, u = G(x) v is linear in v: dv may move
     "warm_trust_radius_mm": 1.0,  # initial trust region when the guess has activations
     "keepout_weight": 100.0,      # penalty per mm of keep-out violation / per mN of force defect
+    "keepout_repair": True,       # phase 0 (keepout_repair) when the projected guess violates keep-out
+    "initial_activations": "zero",  # without guess.v: "zero" (first QP allocates on the fixed
+                                    # path) or "lsq" (bounded least squares on the seed's forces)
 }
 
 
@@ -59,35 +64,52 @@ class ScpError(RuntimeError):
     pass
 
 
-def dynamic_projection(problem: NlpProblem, x_guess: np.ndarray, T: float):
-    """Closest held-force trajectory to the guess positions (least squares), exact dynamics
-    and boundary states.  Returns x (N, M, 4), u (N-1, M, 2) in SI."""
+PROJECTION_POSITION_TOL_M = 1e-3   # dynamic_projection: 1 mm of position error ...
+PROJECTION_FORCE_SCALE_N = 0.02    # ... costs as much as 20 mN of held force
+
+
+def dynamic_projection(problem: NlpProblem, x_guess: np.ndarray, T: float, smooth: bool = True):
+    """Closest held-force trajectory to the guess positions, exact dynamics and boundary
+    states: per ball and axis min sum_n (p[n] - p_guess[n])^2 + lambda sum_n u[n]^2 with
+    lambda = (1 mm / 20 mN)^2 (``smooth``; else a 1e-8 relative regulariser, i.e. exact
+    interpolation).  The force term keeps kinks of a polyline seed (RRT* waypoints) from
+    becoming newton-sized impulses.  Returns x (N, M, 4), u (N-1, M, 2) in SI."""
     p = problem.platform
     N, M = problem.num_knots, problem.M
     h = T / (N - 1)
-    m = p.m_eff
-    # For one axis: state (pos, vel), u (N-1); pos[n] = pos0 + n h vel0 + sum_{j<n} c_{n,j} u_j.
+    # One axis (pos, vel) of the exact discretisation (double integrator or with drag):
+    # [pos, vel][n] = Ad^n [p0, v0] + sum_{j<n} Ad^(n-1-j) Bd u_j.
+    Ad4, Bd4 = discrete_dynamics(p, h, problem.drag)
+    Ad, Bd = Ad4[:2, :2], Bd4[:2, 0]
+    powB = np.zeros((N, 2))          # Ad^k Bd
+    powA = np.zeros((N, 2, 2))       # Ad^k
+    powA[0] = np.eye(2)
+    powB[0] = Bd
+    for k in range(1, N):
+        powA[k] = Ad @ powA[k - 1]
+        powB[k] = Ad @ powB[k - 1]
     n_idx = np.arange(N)
     C = np.zeros((N, N - 1))
     D = np.zeros((N, N - 1))
     for j in range(N - 1):
         k = n_idx - j - 1
         mask = k >= 0
-        C[mask, j] = (h * h / m) * (k[mask] + 0.5)
-        D[mask, j] = h / m
+        C[mask, j] = powB[k[mask], 0]
+        D[mask, j] = powB[k[mask], 1]
     x = np.zeros((N, M, 4))
     u = np.zeros((N - 1, M, 2))
-    reg = 1e-8 * np.trace(C.T @ C) / (N - 1)
+    reg = ((PROJECTION_POSITION_TOL_M / PROJECTION_FORCE_SCALE_N) ** 2 if smooth
+           else 1e-8 * np.trace(C.T @ C) / (N - 1))
     for k in range(M):
         for a, (ip, iv) in enumerate(((0, 1), (2, 3))):
             p0, v0 = problem.x_start[k, ip], problem.x_start[k, iv]
             pf, vf = problem.x_goal[k, ip], problem.x_goal[k, iv]
-            base_p = p0 + n_idx * h * v0
-            base_v = np.full(N, v0)
+            free = powA @ np.array([p0, v0])  # (N, 2)
+            base_p, base_v = free[:, 0], free[:, 1]
             target = x_guess[:, k, ip] - base_p
             # min |C u - target|^2 + reg |u|^2  s.t.  C[-1] u = pf - base_p[-1], D[-1] u = vf - v0
             E = np.vstack([C[-1], D[-1]])
-            e = np.array([pf - base_p[-1], vf - v0])
+            e = np.array([pf - base_p[-1], vf - base_v[-1]])
             H = C.T @ C + reg * np.eye(N - 1)
             KKT = np.block([[H, E.T], [E, np.zeros((2, 2))]])
             sol = np.linalg.solve(KKT, np.concatenate([C.T @ target, e]))
@@ -99,23 +121,37 @@ def dynamic_projection(problem: NlpProblem, x_guess: np.ndarray, T: float):
 
 
 class ScpProgram:
-    """The SCP subproblem for one (problem, N): a MathematicalProgram built once.
+    """The SCP subproblem for one (problem, N): a MathematicalProgram whose coefficients are
+    updated between iterations, rebuilt only when the per-knot coil sets change.
+
+    Force rows are sparse: the row of ball k at knot n has variables only for the coils of
+    its own set (``problem.ball_coils[n, k]``); the force of the knot's other active coils
+    on that ball is lagged (taken at the last iterate's activations and moved to the
+    right-hand side).  At a converged iterate the lag vanishes, and every acceptance test
+    and the final evaluation use the exact model over all active coils.
 
     ``solve(guess)`` runs the SCP loop; ``set_horizon(T)`` updates the dynamics
     coefficients (used by the minimum-time search).
     """
 
     def __init__(self, problem: NlpProblem, options: dict | None = None):
-        from pydrake.solvers import (BoundingBoxConstraint, ClarabelSolver, LinearConstraint,
-                                     LinearCost, LinearEqualityConstraint, MathematicalProgram,
-                                     OsqpSolver, SolverOptions)
-        self.problem = pb = problem
         self.opt = {**DEFAULT_OPTIONS, **(options or {})}
         unknown = set(self.opt) - set(DEFAULT_OPTIONS)
         if unknown:
             raise ValueError(f"unknown scp solver_options: {', '.join(sorted(unknown))} "
                              f"(allowed: {', '.join(sorted(DEFAULT_OPTIONS))})")
+        self.h = (problem.horizon if problem.horizon is not None else 1.0) / (problem.num_knots - 1)
+        self.rebuilds = 0
         t0 = time.perf_counter()
+        self._build(problem)
+        self.build_time_s = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------
+    def _build(self, problem: NlpProblem):
+        from pydrake.solvers import (BoundingBoxConstraint, ClarabelSolver, LinearConstraint,
+                                     LinearCost, LinearEqualityConstraint, MathematicalProgram,
+                                     OsqpSolver, SolverOptions)
+        self.problem = pb = problem
         N, M, K = pb.num_knots, pb.M, pb.K
         self.N, self.M, self.K = N, M, K
         P = len(pb.pairs)
@@ -123,8 +159,14 @@ class ScpProgram:
         self.P, self.C = P, C
         eta = pb.eta > 0 and not pb.min_time
         self.use_eta = eta
+        own = pb.own_mask()                      # (N-1, M, K)
+        mask = own.any(axis=1)                   # (N-1, K)
+        self.own, self.mask = own, mask
+        self.far = mask[:, None, :] & ~own       # lagged coils per row
+        nV = int(mask.sum())
+        idxV = np.full((N - 1, K), -1)
         # ---- variable layout
-        sizes = {"X": N * M * 4, "U": (N - 1) * M * 2, "V": (N - 1) * K, "Sp": (N - 1) * M * 2,
+        sizes = {"X": N * M * 4, "U": (N - 1) * M * 2, "V": nV, "Sp": (N - 1) * M * 2,
                  "Sm": (N - 1) * M * 2, "W": (N - 1) * M * 4 if eta else 0,
                  "Ts": (N - 2) * P, "Tc": (N - 2) * M * C}
         self.off = {}
@@ -133,11 +175,13 @@ class ScpProgram:
             self.off[k] = o
             o += s
         self.nz = o
+        idxV[mask] = self.off["V"] + np.arange(nV)
+        self.idxV = idxV
+        self.iVflat = idxV[mask]
         prog = self.prog = MathematicalProgram()
         z = self.z = prog.NewContinuousVariables(self.nz, "z")
         self.iX = self.off["X"] + np.arange(sizes["X"]).reshape(N, M, 4)
         self.iU = self.off["U"] + np.arange(sizes["U"]).reshape(N - 1, M, 2)
-        self.iV = self.off["V"] + np.arange(sizes["V"]).reshape(N - 1, K)
         self.iSp = self.off["Sp"] + np.arange(sizes["Sp"])
         self.iSm = self.off["Sm"] + np.arange(sizes["Sm"])
         self.iW = self.off["W"] + np.arange(sizes["W"]).reshape(N - 1, M, 4) if eta else None
@@ -146,40 +190,35 @@ class ScpProgram:
         self.iR = self.iX[:, :, [0, 2]]  # (N, M, 2)
 
         # ---- dynamics (sparse, exact): x[n+1] - Ad x[n] - Bd u[n] = 0
-        rows, cols = [], []
-        r = 0
-        self._dyn_pattern = []
-        for n in range(N - 1):
-            for k in range(M):
-                for c in range(4):
-                    self._dyn_pattern.append((r, self.iX[n + 1, k, c], "one", 0, 0))
-                    for d in range(4):
-                        self._dyn_pattern.append((r, self.iX[n, k, d], "A", c, d))
-                    for e in range(2):
-                        self._dyn_pattern.append((r, self.iU[n, k, e], "B", c, e))
-                    r += 1
-        self._dyn_rows = r
-        pat = self._dyn_pattern
-        self._dyn_r = np.array([q[0] for q in pat])
-        self._dyn_c = np.array([q[1] for q in pat])
-        self._dyn_kind = np.array([{"one": 0, "A": 1, "B": 2}[q[2]] for q in pat])
-        self._dyn_i = np.array([q[3] for q in pat])
-        self._dyn_j = np.array([q[4] for q in pat])
-        h = (pb.horizon if pb.horizon is not None else 1.0) / (N - 1)
-        self.dyn = LinearEqualityConstraint(self._dynamics_matrix(h), np.zeros(r))
+        A_nz = [(0, 0), (0, 1), (1, 1), (2, 2), (2, 3), (3, 3)]
+        B_nz = [(0, 0), (1, 0), (2, 1), (3, 1)]
+        rr = np.arange((N - 1) * M * 4).reshape(N - 1, M, 4)
+        dr, dc, self._dyn_src = [rr.ravel()], [self.iX[1:].ravel()], [("one", 0, 0)]
+        for (i, j) in A_nz:
+            dr.append(rr[:, :, i].ravel())
+            dc.append(self.iX[:-1, :, j].ravel())
+            self._dyn_src.append(("A", i, j))
+        for (i, j) in B_nz:
+            dr.append(rr[:, :, i].ravel())
+            dc.append(self.iU[:, :, j].ravel())
+            self._dyn_src.append(("B", i, j))
+        self._dyn_block = (N - 1) * M
+        self._dyn_r = np.concatenate(dr)
+        self._dyn_c = np.concatenate(dc)
+        self._dyn_rows = rr.size
+        self.dyn = LinearEqualityConstraint(self._dynamics_matrix(self.h), np.zeros(self._dyn_rows))
         prog.AddConstraint(self.dyn, z)
-        self.h = h
 
-        # ---- force model rows (updated): u - G v - Jr r - s+ + s- = -Jr r̄
+        # ---- force model rows (updated): u - G_own v - Jr r - s+ + s- = -Jr r̄ + G_far v̄
         nrow = (N - 1) * M * 2
-        rr = np.arange(nrow).reshape(N - 1, M, 2)
-        fr = [rr.ravel(), rr.ravel(), rr.ravel()]
+        rf = np.arange(nrow).reshape(N - 1, M, 2)
+        on, ok_, oj = np.nonzero(own)            # own entries (n, k, j)
+        self._own_idx = (on, ok_, oj)
+        fr = [rf.ravel(), rf.ravel(), rf.ravel()]
         fc = [self.iU.ravel(), self.iSp, self.iSm]
-        # G entries: row (n,k,a), col V(n,j)
-        fr.append(np.repeat(rr[..., None], K, axis=-1).ravel())
-        fc.append(np.broadcast_to(self.iV[:, None, None, :], (N - 1, M, 2, K)).ravel())
-        # Jr entries: row (n,k,a), col R(n,k,b)
-        fr.append(np.repeat(rr[..., None], 2, axis=-1).ravel())
+        fr += [rf[on, ok_, 0], rf[on, ok_, 1]]
+        fc += [idxV[on, oj], idxV[on, oj]]
+        fr.append(np.repeat(rf[..., None], 2, axis=-1).ravel())
         fc.append(np.broadcast_to(self.iR[:-1, :, None, :], (N - 1, M, 2, 2)).ravel())
         self._fm_rows = np.concatenate(fr)
         self._fm_cols = np.concatenate(fc)
@@ -189,13 +228,14 @@ class ScpProgram:
                                                      np.ones(len(self._fm_rows)), nrow), np.zeros(nrow))
         prog.AddConstraint(self.fm, z)
 
-        # ---- eta rows (updated): W - dG v - H r = -H r̄
+        # ---- eta rows (updated): W - dG_own v - H r = -H r̄ + dG_far v̄
         if eta:
             nre = (N - 1) * M * 4
             re = np.arange(nre).reshape(N - 1, M, 4)
-            er = [re.ravel(), np.repeat(re[..., None], K, -1).ravel(), np.repeat(re[..., None], 2, -1).ravel()]
-            ec = [self.iW.ravel(), np.broadcast_to(self.iV[:, None, None, :], (N - 1, M, 4, K)).ravel(),
-                  np.broadcast_to(self.iR[:-1, :, None, :], (N - 1, M, 4, 2)).ravel()]
+            er = [re.ravel()] + [re[on, ok_, i] for i in range(4)]
+            ec = [self.iW.ravel()] + [idxV[on, oj]] * 4
+            er.append(np.repeat(re[..., None], 2, -1).ravel())
+            ec.append(np.broadcast_to(self.iR[:-1, :, None, :], (N - 1, M, 4, 2)).ravel())
             self._eta_rows = np.concatenate(er)
             self._eta_cols = np.concatenate(ec)
             self.nrow_eta = nre
@@ -236,8 +276,8 @@ class ScpProgram:
             prog.AddConstraint(self.clr, z)
 
         # ---- bounds
-        self.vbox = BoundingBoxConstraint(np.zeros(self.iV.size), np.ones(self.iV.size))
-        prog.AddConstraint(self.vbox, z[self.iV.ravel()])
+        self.vbox = BoundingBoxConstraint(np.zeros(nV), np.full(nV, pb.v_max))
+        prog.AddConstraint(self.vbox, z[self.iVflat])
         slack_idx = [self.iSp, self.iSm]
         if P:
             slack_idx.append(self.iTs.ravel())
@@ -258,9 +298,9 @@ class ScpProgram:
                     prog.AddQuadraticCost(Q, np.zeros(M * 2), z[self.iU[n].ravel()], is_convex=True)
             else:
                 w = 1.0 / scale
-                Q = 2 * w * np.eye(K)
                 for n in range(N - 1):
-                    prog.AddQuadraticCost(Q, np.zeros(K), z[self.iV[n]], is_convex=True)
+                    idx = idxV[n, mask[n]]
+                    prog.AddQuadraticCost(2 * w * np.eye(idx.size), np.zeros(idx.size), z[idx], is_convex=True)
             self.w_cost = w
             if eta:
                 self.w_eta = pb.eta / scale
@@ -270,12 +310,15 @@ class ScpProgram:
         else:
             # Feasibility (minimum-time search): a tiny current regulariser keeps the QP bounded.
             self.w_cost = 1e-6 / max(1.0, (N - 1))
-            Q = 2 * self.w_cost * np.eye(K)
             for n in range(N - 1):
-                prog.AddQuadraticCost(Q, np.zeros(K), z[self.iV[n]], is_convex=True)
+                idx = idxV[n, mask[n]]
+                prog.AddQuadraticCost(2 * self.w_cost * np.eye(idx.size), np.zeros(idx.size), z[idx],
+                                      is_convex=True)
         self.n_force_slack = 2 * sizes["Sp"]
         self.penalty_cost = LinearCost(self._penalty_vector(self.opt["penalty"]), 0.0)
         prog.AddCost(self.penalty_cost, z[self.iSlack])
+        self.num_variables = self.nz
+        self.num_v = nV
 
         # ---- solver
         name = self.opt["qp_solver"]
@@ -286,13 +329,12 @@ class ScpProgram:
                 self.solver_options.SetOption(ClarabelSolver.id(), k, v)
         elif name == "osqp":
             self.qp = OsqpSolver()
-            for k, v in {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 40000, "polish": 1,
+            for k, v in {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 40000,
                          "adaptive_rho_interval": 25}.items():
                 self.solver_options.SetOption(OsqpSolver.id(), k, v)
         else:
             raise ValueError(f"scp qp_solver must be 'clarabel' or 'osqp', got {name!r}")
         self.qp_name = name
-        self.build_time_s = time.perf_counter() - t0
 
     # ------------------------------------------------------------------
     def _penalty_vector(self, mu):
@@ -304,11 +346,12 @@ class ScpProgram:
         return sp.csc_matrix((data, (rows, cols)), shape=(nrows, self.nz))
 
     def _dynamics_matrix(self, h):
-        Ad, Bd = self.problem.platform.discrete_double_integrator(h)
-        data = np.where(self._dyn_kind == 0, 1.0,
-                        np.where(self._dyn_kind == 1, -Ad[self._dyn_i, self._dyn_j],
-                                 -Bd[self._dyn_i, np.minimum(self._dyn_j, 1)]))
-        return self._csc(self._dyn_r, self._dyn_c, data, self._dyn_rows)
+        Ad, Bd = discrete_dynamics(self.problem.platform, h, self.problem.drag)
+        data = []
+        for kind, i, j in self._dyn_src:
+            val = 1.0 if kind == "one" else (-Ad[i, j] if kind == "A" else -Bd[i, j])
+            data.append(np.full(self._dyn_block * (4 if kind == "one" else 1), val))
+        return self._csc(self._dyn_r, self._dyn_c, np.concatenate(data), self._dyn_rows)
 
     def set_horizon(self, T: float):
         self.h = T / (self.N - 1)
@@ -316,22 +359,28 @@ class ScpProgram:
 
     # ------------------------------------------------------------------
     def _linearise(self, R, V):
-        """Update every linearised row about positions R (N, M, 2) [mm] and activations V."""
+        """Update every linearised row about positions R (N, M, 2) [mm] and activations V
+        (N-1, K) (zero outside the knot sets)."""
         pb, p = self.problem, self.problem.platform
         N, M, K = self.N, self.M, self.K
+        on, ok_, oj = self._own_idx
         rs = (R[:-1] / POS).reshape(-1, 2)
         G = p.G(rs, pb.coils).reshape(N - 1, M, 2, K) * FORCE
         dG = p.dG(rs, pb.coils).reshape(N - 1, M, 2, 2, K)
         Jr = np.einsum("nmabk,nk->nmab", dG, V)
-        data = np.concatenate([self._fm_fixed, -G.ravel(), -Jr.ravel()])
-        rhs = -np.einsum("nmab,nmb->nma", Jr, R[:-1]).ravel()
+        Vfar = np.where(self.far, V[:, None, :], 0.0)  # (N-1, M, K)
+        lag = np.einsum("nmak,nmk->nma", G, Vfar)
+        data = np.concatenate([self._fm_fixed, -G[on, ok_, 0, oj], -G[on, ok_, 1, oj], -Jr.ravel()])
+        rhs = (-np.einsum("nmab,nmb->nma", Jr, R[:-1]) + lag).ravel()
         self.fm.UpdateCoefficients(self._csc(self._fm_rows, self._fm_cols, data, self.nrow_fm), rhs)
         if self.use_eta:
             H = np.einsum("nmabck,nk->nmabc", d2G(p, rs, pb.coils).reshape(N - 1, M, 2, 2, 2, K), V) / POS
             dGf = dG.reshape(N - 1, M, 4, K)
             Hf = H.reshape(N - 1, M, 4, 2)
-            data = np.concatenate([np.ones(self.nrow_eta), -dGf.ravel(), -Hf.ravel()])
-            rhs = -np.einsum("nmic,nmc->nmi", Hf, R[:-1]).ravel()
+            lag_e = np.einsum("nmik,nmk->nmi", dGf, Vfar)
+            data = np.concatenate([np.ones(self.nrow_eta)] + [-dGf[on, ok_, i, oj] for i in range(4)]
+                                  + [-Hf.ravel()])
+            rhs = (-np.einsum("nmic,nmc->nmi", Hf, R[:-1]) + lag_e).ravel()
             self.etac.UpdateCoefficients(self._csc(self._eta_rows, self._eta_cols, data, self.nrow_eta), rhs)
         if self.P:
             d = R[1:-1][:, self._pi] - R[1:-1][:, self._pj]  # (N-2, P, 2)
@@ -354,14 +403,16 @@ class ScpProgram:
 
     def _set_trust(self, R, delta, V):
         pb, N, M = self.problem, self.N, self.M
+        vmax = pb.v_max
         # The bilinear error of u = G(x) v is ~ |dG| |dv| |dr|: bound dv with dr / length.
-        dv = delta / self.opt["activation_trust_length_mm"]
-        if dv < 1.0:
-            self.vbox.UpdateLowerBound(np.maximum(V - dv, 0.0).ravel())
-            self.vbox.UpdateUpperBound(np.minimum(V + dv, 1.0).ravel())
+        dv = max(delta / self.opt["activation_trust_length_mm"], self.opt["activation_trust_min"])
+        Va = V[self.mask]
+        if dv < vmax:
+            self.vbox.UpdateLowerBound(np.maximum(Va - dv, 0.0))
+            self.vbox.UpdateUpperBound(np.minimum(Va + dv, vmax))
         else:
-            self.vbox.UpdateLowerBound(np.zeros(V.size))
-            self.vbox.UpdateUpperBound(np.ones(V.size))
+            self.vbox.UpdateLowerBound(np.zeros(Va.size))
+            self.vbox.UpdateUpperBound(np.full(Va.size, vmax))
         lb = np.full((N, M, 4), -np.inf)
         ub = np.full((N, M, 4), np.inf)
         lo = pb.platform.plate_min * POS
@@ -373,22 +424,29 @@ class ScpProgram:
         self.xbox.UpdateLowerBound(lb.ravel())
         self.xbox.UpdateUpperBound(ub.ravel())
 
+    def _full_v(self, zs):
+        V = np.zeros((self.N - 1, self.K))
+        V[self.mask] = zs[self.iVflat]
+        return V
+
     def _correct_activations(self, Xs, Us, Vs, sweeps: int = 3):
         """Second-order correction: at the new positions, move v (weighted minimum norm,
-        weights keep coils at their bounds) so that G(x) v matches u; clip to [0, 1]."""
+        weights keep coils at their bounds, zero outside the sets) so that G(x) v matches u;
+        clip to [0, v_max]."""
         pb, p = self.problem, self.problem.platform
         N, M, K = self.N, self.M, self.K
+        vmax = pb.v_max
         rs = (Xs[:-1][:, :, [0, 2]] / POS).reshape(-1, 2)
         G = (p.G(rs, pb.coils).reshape(N - 1, M, 2, K) * FORCE).reshape(N - 1, 2 * M, K)
         u = Us.reshape(N - 1, 2 * M)
-        V = Vs.copy()
+        V = np.where(self.mask, Vs, 0.0)
         for _ in range(sweeps):
             r = u - np.einsum("nik,nk->ni", G, V)
-            w = np.minimum(V, 1.0 - V) + 1e-3
+            w = np.where(self.mask, np.minimum(V, vmax - V) + 1e-3, 0.0)
             GW = G * w[:, None, :]
             A = np.einsum("nik,njk->nij", GW, G) + 1e-9 * np.eye(2 * M)[None]
             lam = np.linalg.solve(A, r[..., None])[..., 0]
-            V = np.clip(V + np.einsum("nik,ni->nk", GW, lam), 0.0, 1.0)
+            V = np.clip(V + np.einsum("nik,ni->nk", GW, lam), 0.0, vmax)
         return V
 
     # ------------------------------------------------------------------
@@ -420,18 +478,68 @@ class ScpProgram:
         ad = np.abs(defect)
         return J, float(ad.sum()), float(ko.sum()), float(ad.max()), float(ko.max()) if ko.size else 0.0
 
+    def _sets_stale(self, Xs):
+        """Whether a ball has moved more than the coil margin from where the sets were made."""
+        pb = self.problem
+        if pb.coil_radius_m is None or self._set_positions is None:
+            return False
+        moved = np.max(np.linalg.norm(Xs[:-1][:, :, [0, 2]] / POS - self._set_positions, axis=-1))
+        return moved > pb.coil_margin_m
+
+    def _rebuild_sets(self, Xs, Vs=None):
+        """Remake the per-knot sets at positions Xs [mm]; coils active in Vs (N-1, K) stay
+        (in the set of the ball nearest to them) so that no active coil is dropped."""
+        new = self.problem.with_coil_sets(Xs / POS)
+        if Vs is not None and new.ball_coils is not None:
+            pb = new
+            r = Xs[:-1][:, :, [0, 2]] / POS                                     # (N-1, M, 2)
+            cp = pb.platform.coil_positions[pb.coils]                           # (K, 2)
+            near = np.argmin(np.sum((r[:, :, None, :] - cp[None, None]) ** 2, -1), axis=1)  # (N-1, K)
+            n_idx, j_idx = np.nonzero(Vs > 0.0)
+            new.ball_coils[n_idx, near[n_idx, j_idx], j_idx] = True
+        self._build(new)
+        self._set_positions = (Xs[:-1][:, :, [0, 2]] / POS).copy()
+        self.rebuilds += 1
+
     def solve(self, guess: Guess, progress=None, label="scp") -> NlpSolution:
         """Run the SCP loop from ``guess`` (SI) for the current horizon.  Never raises for an
-        infeasible problem: the returned solution has success False and the reason in status."""
-        from pydrake.solvers import SolutionResult  # noqa: F401
+        infeasible problem: the returned solution has success False and the reason in status.
+
+        Without ``guess.v`` the activations start from the allocator-like bounded least
+        squares of :func:`~magman_drake.nlp.initial_activations` on the held forces of the
+        dynamically projected guess, so the initial force defect is what the coils cannot
+        produce there.  With per-knot coil sets (``problem.coil_radius_m``) the sets are
+        made at the projected guess and remade whenever a ball moves past the margin."""
         t0 = time.perf_counter()
-        pb, opt = self.problem, self.opt
-        N, M, K = self.N, self.M, self.K
-        T = self.h * (N - 1)
-        x0, u0 = dynamic_projection(pb, guess.x, T)
+        opt = self.opt
+        T = self.h * (self.N - 1)
+        x0, u0 = dynamic_projection(self.problem, guess.x, T)
+        self.repair_info = None
+        if guess.v is None and opt["keepout_repair"]:
+            v0 = evaluate(self.problem, x0, u0, np.zeros((self.N - 1, self.K)), T)
+            if max(v0["separation"], v0["clearance"]) > 1e-3 * opt["keepout_tol_mm"]:
+                xr, ur, self.repair_info = keepout_repair(self.problem, x0, T, progress=progress)
+                if ur is not None:
+                    x0, u0 = xr, ur
+        if self.problem.coil_radius_m is not None:
+            self._rebuild_sets(x0 * POS)
+            self.rebuilds = 0
+        else:
+            self._set_positions = None
+        pb = self.problem
+        N, K = self.N, self.K
         Xs = x0 * POS
         Us = u0 * FORCE
-        Vs = np.zeros((N - 1, K)) if guess.v is None else np.clip(np.asarray(guess.v, float), 0, 1)
+        if guess.v is None:
+            if opt["initial_activations"] == "lsq":
+                Vs = initial_activations(pb, x0, u0)
+            elif opt["initial_activations"] == "zero":
+                Vs = np.zeros((N - 1, K))
+            else:
+                raise ValueError(f"scp initial_activations must be 'zero' or 'lsq', "
+                                 f"got {opt['initial_activations']!r}")
+        else:
+            Vs = np.where(self.mask, np.clip(np.asarray(guess.v, float), 0, pb.v_max), 0.0)
         mu = float(opt["penalty"])
         delta = float(opt["trust_radius_mm"])
         if guess.v is not None:  # warm start from a previous solution: start local
@@ -469,8 +577,8 @@ class ScpProgram:
                 continue
             zs = res.GetSolution(self.z)
             model = float(res.get_optimal_cost())
-            Xn, Un, Vn = zs[self.iX], zs[self.iU], zs[self.iV]
-            Vn = self._correct_activations(Xn, Un, np.clip(Vn, 0.0, 1.0))
+            Xn, Un, Vn = zs[self.iX], zs[self.iU], np.clip(self._full_v(zs), 0.0, pb.v_max)
+            Vn = self._correct_activations(Xn, Un, Vn)
             slack = float(np.sum(zs[self.iSlack]))
             pn = self.merit_parts(Xn, Un, Vn)
             phin = merit(pn)
@@ -489,8 +597,18 @@ class ScpProgram:
             if accepted:
                 Xs, Us, Vs, parts, phi = Xn, Un, Vn, pn, phin
                 relinearise = True
-                if rho > 0.75 and step > 0.9 * delta:
+                if rho > 0.5 and step > 0.9 * delta:
                     delta = min(2.0 * delta, opt["trust_radius_max_mm"])
+                if self._sets_stale(Xs):
+                    self._rebuild_sets(Xs, Vs)
+                    pb = self.problem
+                    Vs = self._correct_activations(Xs, Us, np.where(self.mask, Vs, 0.0))
+                    self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
+                    parts = self.merit_parts(Xs, Us, Vs)
+                    phi = merit(parts)
+                    if progress:
+                        progress(f"  {label}: coil sets remade ({self.num_v} activation variables)")
+                    continue
             else:
                 delta = 0.3 * min(delta, max(step, 1e-3))
                 relinearise = False
@@ -516,10 +634,16 @@ class ScpProgram:
         success = success and feasible(viol)
         if not success and status in ("converged", "feasible"):
             status = "constraint tolerance not met"
-        return NlpSolution(x=x, u=u, v=v, T=T, solver=f"scp/{self.qp_name}", status=status,
-                           success=success, iterations=it, wall_time_s=time.perf_counter() - t0,
-                           cost=cost_si(pb, x, u, v, T) if not pb.min_time else T,
-                           violations=viol, history=history)
+        sol = NlpSolution(x=x, u=u, v=v, T=T, solver=f"scp/{self.qp_name}", status=status,
+                          success=success, iterations=it, wall_time_s=time.perf_counter() - t0,
+                          cost=cost_si(pb, x, u, v, T) if not pb.min_time else T,
+                          violations=viol, history=history, ball_coils=pb.ball_coils)
+        sol.qp_time_s = qp_time
+        sol.num_variables = self.num_variables
+        sol.num_activation_variables = self.num_v
+        sol.coil_set_rebuilds = self.rebuilds
+        sol.repair = self.repair_info
+        return sol
 
 
 def _unit(d, fallback):
@@ -536,13 +660,14 @@ def solve_scp(problem: NlpProblem, guess: Guess, options: dict | None = None, pr
     return sol
 
 
-def time_scale(sol_x, sol_u, sol_v, T_from, T_to):
+def time_scale(sol_x, sol_u, sol_v, T_from, T_to, v_max: float = 1.0):
     """Re-time a held-force trajectory from horizon T_from to T_to (exact for the double
-    integrator): velocities scale by c = T_from/T_to, forces and activations by c^2."""
+    integrator, a warm start with drag): velocities scale by c = T_from/T_to, forces and
+    activations by c^2 (activations clipped to [0, v_max])."""
     c = T_from / T_to
     x = sol_x.copy()
     x[:, :, [1, 3]] *= c
-    return x, sol_u * c * c, np.clip(sol_v * c * c, 0.0, 1.0)
+    return x, sol_u * c * c, np.clip(sol_v * c * c, 0.0, v_max)
 
 
 def force_bound(problem: NlpProblem, samples: int = 40) -> float:
@@ -551,7 +676,7 @@ def force_bound(problem: NlpProblem, samples: int = 40) -> float:
     g = np.linspace(p.plate_min, p.plate_max, samples)
     pts = np.array(np.meshgrid(g[:, 0], g[:, 1])).reshape(2, -1).T
     G = p.G(pts, problem.coils)  # (S, 2, K)
-    fb = np.sum(np.linalg.norm(G, axis=1), axis=1)
+    fb = problem.v_max * np.sum(np.linalg.norm(G, axis=1), axis=1)
     # The grid may miss the peak slightly: pad by 25 %.
     return 1.25 * float(fb.max())
 
@@ -588,7 +713,7 @@ def minimum_time_scp(problem: NlpProblem, guess: Guess, options: dict | None = N
         prog.set_horizon(T)
         if T_from is not None and u is not None:
             x, u, v = time_scale(x, u, v if v is not None else np.zeros((problem.num_knots - 1, problem.K)),
-                                 T_from, T)
+                                 T_from, T, problem.v_max)
         sol = prog.solve(Guess(x=x, u=u, v=v), progress, label=f"scp T={T * 1e3:.1f} ms")
         total_it += sol.iterations
         trials.append((float(T), bool(sol.success)))
@@ -625,3 +750,90 @@ def minimum_time_scp(problem: NlpProblem, guess: Guess, options: dict | None = N
     best.status = f"minimum time by bisection, bracket [{lo * 1e3:.1f}, {hi * 1e3:.1f}] ms"
     best.cost = best.T
     return best, trials
+
+
+def keepout_repair(problem: NlpProblem, x: np.ndarray, T: float, max_iterations: int = 15,
+                   progress=None):
+    """Phase 0 for seeds that violate the keep-out constraints (reduced-margin RRT* paths,
+    straight lines through obstacles): the minimum-force double-integrator trajectory
+    (forces unconstrained by the coils) with exact dynamics, plate bounds, boundary states
+    and the separation and clearance constraints as conservative half-planes about the
+    last iterate (convex-concave procedure; each QP's solution satisfies the true
+    constraints, so the iterates are feasible from the first QP that is).  Returns
+    (x (N, M, 4), u (N-1, M, 2), info dict) in SI; the input if no QP succeeds."""
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram
+    pb, p = problem, problem.platform
+    N, M = pb.num_knots, pb.M
+    pairs = pb.pairs
+    C = len(pb.circles)
+    Ad, Bd = discrete_dynamics(p, T / (N - 1), pb.drag)
+    Xs = x.copy()
+    info = {"iterations": 0, "success": False}
+    lo, hi = p.plate_min * POS, p.plate_max * POS
+    for it in range(1, max_iterations + 1):
+        prog = MathematicalProgram()
+        X = prog.NewContinuousVariables(N * M * 4, "x").reshape(N, M, 4)
+        U = prog.NewContinuousVariables((N - 1) * M * 2, "u").reshape(N - 1, M, 2)
+        nr, m4 = (N - 1) * M * 4, M * 4
+        Ax = (sp.hstack([sp.kron(sp.eye((N - 1) * M), -Ad), sp.csc_matrix((nr, m4))])
+              + sp.hstack([sp.csc_matrix((nr, m4)), sp.eye(nr)]))
+        A = sp.hstack([Ax, sp.kron(sp.eye((N - 1) * M), -Bd)]).tocsc()
+        prog.AddLinearEqualityConstraint(A, np.zeros(nr), np.concatenate([X.ravel(), U.ravel()]))
+        prog.AddBoundingBoxConstraint(pb.x_start.ravel() * POS, pb.x_start.ravel() * POS, X[0].ravel())
+        prog.AddBoundingBoxConstraint(pb.x_goal.ravel() * POS, pb.x_goal.ravel() * POS, X[-1].ravel())
+        prog.AddBoundingBoxConstraint(np.tile(lo, (N - 2) * M), np.tile(hi, (N - 2) * M),
+                                      X[1:-1][:, :, [0, 2]].ravel())
+        R = Xs[:, :, [0, 2]] * POS
+        rows, cols, vals, lbs = [], [], [], []
+        idx = np.arange(N * M * 4).reshape(N, M, 4)[:, :, [0, 2]]
+        r = 0
+        for n in range(1, N - 1):
+            for i, j in pairs:
+                d = R[n, i] - R[n, j]
+                nd = np.linalg.norm(d)
+                e = d / nd if nd > 1e-9 else np.array([1.0, 0.0])
+                if nd > pb.separation_m * POS + 40.0:
+                    continue
+                rows += [r] * 4
+                cols += [idx[n, i, 0], idx[n, i, 1], idx[n, j, 0], idx[n, j, 1]]
+                vals += [e[0], e[1], -e[0], -e[1]]
+                lbs.append(pb.separation_m * POS)
+                r += 1
+            for k in range(M):
+                for c in range(C):
+                    cc = pb.circles[c, :2] * POS
+                    d = R[n, k] - cc
+                    nd = np.linalg.norm(d)
+                    need = (pb.circles[c, 2] + pb.clearance_m) * POS
+                    if nd > need + 40.0:
+                        continue
+                    e = d / nd if nd > 1e-9 else np.array([0.0, 1.0])
+                    rows += [r] * 2
+                    cols += [idx[n, k, 0], idx[n, k, 1]]
+                    vals += [e[0], e[1]]
+                    lbs.append(need + e @ cc)
+                    r += 1
+        if r:
+            Ak = sp.csc_matrix((vals, (rows, cols)), shape=(r, N * M * 4))
+            prog.AddLinearConstraint(Ak, np.array(lbs), np.full(r, np.inf), X.ravel())
+        for n in range(N - 1):
+            prog.AddQuadraticCost(2e-6 * np.eye(2 * M), np.zeros(2 * M), U[n].ravel(), is_convex=True)
+        prog.SetInitialGuess(X.ravel(), (Xs * POS).ravel())
+        res = ClarabelSolver().Solve(prog)
+        info["iterations"] = it
+        if not res.is_success():
+            info["status"] = f"QP {res.get_solution_result().name}"
+            break
+        Xn = res.GetSolution(X.ravel()).reshape(N, M, 4) / POS
+        Un = res.GetSolution(U.ravel()).reshape(N - 1, M, 2) / FORCE
+        step = float(np.max(np.abs(Xn - Xs)[:, :, [0, 2]]))
+        Xs, Us = Xn, Un
+        info["success"] = True
+        info["max_force_n"] = float(np.max(np.linalg.norm(Us, axis=-1)))
+        if progress:
+            progress(f"  keep-out repair it {it}: step {step * 1e3:.3f} mm, max force {info['max_force_n'] * 1e3:.1f} mN")
+        if step < 1e-3 * 1e-3 * 50:  # 50 nm
+            break
+    if not info["success"]:
+        return x, None, info
+    return Xs, Us, info

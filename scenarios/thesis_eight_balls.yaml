@@ -1,6 +1,9 @@
 # Thesis 6.5 (fig. 6.10-6.12): eight balls on the boundary swap with the ball on the opposite side.
+# RRT* at the full 30 mm margin finds no 8-ball path within its iteration budget (fewer than 1 % of
+# random joint configurations are valid); the planner then seeds with RRTConnect at a third of the
+# margin (10 mm) and the NLP enforces the full 30 mm.
 name: thesis_eight_balls
-description: "Thesis 6.5, fig. 6.10-6.11: eight balls on the boundary (two per side) swap places with the opposite side, 2 s, force cost, r_eps = 30 mm, straight initialisation (RRT* finds no 8-ball path with a 50 mm separation within seconds)."
+description: "Thesis 6.5, fig. 6.10-6.11: eight balls on the boundary (two per side) swap places with the opposite side, 2 s, force cost, r_eps = 30 mm, RRT* initialisation (reduced-margin RRTConnect fallback)."
 balls:
   - {start: [0.05, 0.0], goal: [0.05, 0.175]}
   - {start: [0.125, 0.0], goal: [0.125, 0.175]}
@@ -15,4 +18,6 @@ plan:
   horizon: 2.0
   cost: force
   safety_margin: 0.03
-  init: straight
+  init: rrt_star
+  seed: 0
+  rrt_iterations: 20000

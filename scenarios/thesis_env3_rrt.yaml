@@ -16,4 +16,4 @@ plan:
   cost: force
   init: rrt_star
   seed: 0
-  rrt_time_s: 1.0
+  rrt_iterations: 2000

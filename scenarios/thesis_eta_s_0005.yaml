@@ -15,3 +15,4 @@ plan:
   force_derivative_weight: 0.005
   init: rrt_star
   seed: 0
+  rrt_iterations: 2000

@@ -15,3 +15,4 @@ plan:
   force_derivative_weight: 0.1
   init: rrt_star
   seed: 0
+  rrt_iterations: 2000

@@ -80,3 +80,61 @@ def test_keepout_linearisation_is_conservative_around_an_obstacle():
     d = np.linalg.norm(sol.x[:, 0][:, [0, 2]] - circ[0, :2], axis=1) - circ[0, 2]
     assert d.min() >= 0.015 - 1e-7
     assert np.linalg.norm(mj.x[:, 0][:, [0, 2]] - circ[0, :2], axis=1).min() - circ[0, 2] < 0.015
+
+
+def test_per_knot_coil_sets_reach_the_all_coil_optimum():
+    N = 26
+    mj = minimum_jerk(P, XS, XG, 1.0, 1.0 / (N - 1))
+    full = NlpProblem(P, XS, XG, N, 1.0, cost="force")
+    sets = NlpProblem(P, XS, XG, N, 1.0, cost="force", coil_radius_m=0.07).with_coil_sets(mj.x)
+    assert sets.knot_mask.sum(axis=1).max() <= P.num_coils // 2  # a real restriction
+    s_full = solve_scp(full, Guess(x=mj.x, u=mj.u))
+    s_sets = solve_scp(sets, Guess(x=mj.x, u=mj.u))
+    assert s_full.success and s_sets.success, (s_full.status, s_sets.status)
+    assert s_sets.cost == pytest.approx(s_full.cost, rel=0.01)
+    # activations are zero outside each knot's set, and the model is exact over all coils
+    assert np.all(s_sets.v[~s_sets.ball_coils.any(axis=1)] == 0)
+    for n in range(N - 1):
+        F = P.G(s_sets.x[n, :, [0, 2]].T) @ s_sets.v[n]
+        np.testing.assert_allclose(s_sets.u[n], F, atol=2e-5)
+
+
+def test_drag_discretisation_matches_solve_ivp():
+    from scipy.integrate import solve_ivp
+    from magman_drake.nlp import discrete_dynamics, drag_dynamics_and_derivative
+    b, h = 0.05, 0.03
+    Ad, Bd = discrete_dynamics(P, h, b)
+    x0 = np.array([0.01, 0.2, -0.02, -0.1])
+    u = np.array([0.012, -0.007])
+    m = P.m_eff
+
+    def f(t, x):
+        return [x[1], (u[0] - b * x[1]) / m, x[3], (u[1] - b * x[3]) / m]
+
+    ref = solve_ivp(f, (0, h), x0, rtol=1e-12, atol=1e-14).y[:, -1]
+    np.testing.assert_allclose(Ad @ x0 + Bd @ u, ref, rtol=1e-9, atol=1e-13)
+    a2, b2, da2, db2 = drag_dynamics_and_derivative(m, b, h)
+    np.testing.assert_allclose(a2, Ad[:2, :2], atol=1e-14)
+    np.testing.assert_allclose(b2, Bd[:2, 0], rtol=1e-12)
+    eps = 1e-7
+    a2p, b2p, _, _ = drag_dynamics_and_derivative(m, b, h + eps)
+    np.testing.assert_allclose((a2p - a2) / eps, da2, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose((b2p - b2) / eps, db2, rtol=1e-5)
+
+
+def test_scp_with_drag_is_exact_against_solve_ivp():
+    from scipy.integrate import solve_ivp
+    b, N = 0.04, 21
+    mj = minimum_jerk(P, XS, XG, 1.0, 1.0 / (N - 1))
+    pb = NlpProblem(P, XS, XG, N, 1.0, cost="force", drag=b, coil_radius_m=0.06).with_coil_sets(mj.x)
+    sol = solve_scp(pb, Guess(x=mj.x, u=mj.u))
+    assert sol.success, sol.status
+    h = 1.0 / (N - 1)
+    for n in (0, 7, N - 2):
+        u = sol.u[n, 0]
+
+        def f(t, x):
+            return [x[1], (u[0] - b * x[1]) / P.m_eff, x[3], (u[1] - b * x[3]) / P.m_eff]
+
+        ref = solve_ivp(f, (0, h), sol.x[n, 0], rtol=1e-12, atol=1e-14).y[:, -1]
+        np.testing.assert_allclose(sol.x[n + 1, 0], ref, atol=1e-9)

@@ -97,3 +97,66 @@ def test_minimum_time_is_shorter_and_phase_two_is_feasible():
     assert T < 1.0  # a 1 s horizon is feasible (test_simple_plan_holds_every_constraint)
     assert res.report["phase1_horizon_s"] <= T + 1e-9
     assert T - res.report["phase1_horizon_s"] < 0.02 + 1e-9
+
+
+def test_activation_limit_holds_and_binds():
+    free = plan(_scenario(cost="force", horizon=1.5), P, period_s=0.04)
+    assert free.trajectory.v.max() > 0.3  # the limit below is active
+    res = plan(_scenario(cost="force", horizon=1.5, activation_limit=0.3), P, period_s=0.04)
+    assert res.trajectory.v.max() <= 0.3 + 1e-9
+    assert res.report["activation_limit"] == 0.3
+    tr = res.trajectory
+    coils = np.array(res.report["coil_indices"])
+    for n in range(len(tr.t) - 1):
+        np.testing.assert_allclose(tr.u[n], P.G(tr.positions()[n], coils) @ tr.v[n], atol=1e-5)
+    assert res.report["cost"] >= free.report["cost"] - 1e-12  # a restriction cannot lower the cost
+
+
+def test_per_knot_coil_sets_are_reported_over_the_union():
+    res = plan(_scenario(coil_radius_m=0.04), P, period_s=0.04)
+    tr = res.trajectory
+    K = len(res.report["coil_indices"])
+    assert tr.coils.shape == (K, 2) and tr.v.shape == (len(tr.t) - 1, K)
+    assert res.knot_coils.shape == tr.v.shape
+    assert np.all(tr.v[~res.knot_coils] == 0)
+    assert res.report["coils_per_knot"]["max"] < K  # sets differ between knots
+
+
+def test_model_drag_plan_is_exact_and_checked_conservatively():
+    from scipy.integrate import solve_ivp
+    b = 0.05
+    res = plan(_scenario(model_drag_n_s_per_m=b, obstacles=[{"circle": {"center": [0.07, 0.06], "radius": 0.008}}]),
+               P, period_s=0.04)
+    tr = res.trajectory
+    h = tr.t[1] - tr.t[0]
+    dense_min = np.inf
+    c = np.array([0.07, 0.06])
+    for n in range(len(tr.t) - 1):
+        u = tr.u[n, 0]
+
+        def f(t, x):
+            return [x[1], (u[0] - b * x[1]) / P.m_eff, x[3], (u[1] - b * x[3]) / P.m_eff]
+
+        sol = solve_ivp(f, (0, h), tr.x[n, 0], rtol=1e-11, atol=1e-14, dense_output=True)
+        np.testing.assert_allclose(sol.y[:, -1], tr.x[n + 1, 0], atol=1e-9)
+        s = sol.sol(np.linspace(0, h, 30))
+        dense_min = min(dense_min, float(np.min(np.hypot(s[0] - c[0], s[2] - c[1])) - 0.008))
+    cont = res.report["continuous"]
+    assert cont["min_clearance_m"] <= dense_min + 1e-12  # conservative
+    assert cont["min_clearance_m"] >= 0.015 - 1e-6       # and still feasible
+    assert cont["max_knot_defect_m"] < 1e-9
+
+
+def test_four_balls_swap_with_continuous_separation():
+    balls = [{"start": [0.025, 0.0875], "goal": [0.15, 0.0875]},
+             {"start": [0.15, 0.0875], "goal": [0.025, 0.0875]},
+             {"start": [0.0875, 0.025], "goal": [0.0875, 0.15]},
+             {"start": [0.0875, 0.15], "goal": [0.0875, 0.025]}]
+    scen = _scenario(balls=balls, safety_margin=0.01, horizon=1.6, init="rrt_star", rrt_iterations=3000)
+    res = plan(scen, P, period_s=0.08)
+    _check_trajectory(res, scen)
+    pts = _dense_positions(res.trajectory, per_step=40)
+    for i in range(4):
+        for j in range(i):
+            assert np.linalg.norm(pts[:, i] - pts[:, j], axis=1).min() >= 0.03 - 1e-6
+    assert res.report["continuous"]["min_separation_m"] >= 0.03 - 1e-6
