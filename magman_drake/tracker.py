@@ -24,6 +24,16 @@ def lqr_gain(platform: Platform, period_s: float, cfg: TrackerConfig) -> np.ndar
     return np.linalg.inv(su) @ Ks @ sx
 
 
+def _declare_tracker_ports(system: LeafSystem, num_balls: int, calc):
+    """The ports every tracker shares: estimate and reference in, desired forces out."""
+    system._xhat = system.DeclareVectorInputPort("estimated_states", 4 * num_balls)
+    system._xref = system.DeclareVectorInputPort("reference_states", 4 * num_balls)
+    system._uref = system.DeclareVectorInputPort("reference_forces", 2 * num_balls)
+    system._out = system.DeclareVectorOutputPort(
+        "desired_forces", 2 * num_balls, calc,
+        prerequisites_of_calc={system._xhat.ticket(), system._xref.ticket(), system._uref.ticket()})
+
+
 class LqrTracker(LeafSystem):
     """u = u* - K (x_hat - x*) per ball (eq. 5.5), with one K for every ball.
 
@@ -40,12 +50,7 @@ class LqrTracker(LeafSystem):
         self._K = np.asarray(gain, dtype=float)
         if self._K.shape != (2, 4):
             raise ValueError(f"gain must be 2 x 4, got {self._K.shape}")
-        self._xhat = self.DeclareVectorInputPort("estimated_states", 4 * num_balls)
-        self._xref = self.DeclareVectorInputPort("reference_states", 4 * num_balls)
-        self._uref = self.DeclareVectorInputPort("reference_forces", 2 * num_balls)
-        self._out = self.DeclareVectorOutputPort(
-            "desired_forces", 2 * num_balls, self._calc,
-            prerequisites_of_calc={self._xhat.ticket(), self._xref.ticket(), self._uref.ticket()})
+        _declare_tracker_ports(self, num_balls, self._calc)
 
     @property
     def gain(self) -> np.ndarray:
@@ -171,12 +176,7 @@ class MpcTracker(LeafSystem):
         self._traj = trajectory
         self._ts = period_s
         self.solve_times_s = []
-        self._xhat = self.DeclareVectorInputPort("estimated_states", 4 * m)
-        self._xref = self.DeclareVectorInputPort("reference_states", 4 * m)
-        self._uref = self.DeclareVectorInputPort("reference_forces", 2 * m)
-        self._out = self.DeclareVectorOutputPort(
-            "desired_forces", 2 * m, self._calc,
-            prerequisites_of_calc={self._xhat.ticket(), self._xref.ticket(), self._uref.ticket()})
+        _declare_tracker_ports(self, m, self._calc)
 
     def _horizon(self, time: float):
         """Reference states (H+1, M, 4) and forces (H, M, 2) from ``time``, held after the end."""

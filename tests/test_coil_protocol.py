@@ -15,24 +15,7 @@ from magman_drake.platform import Platform
 LIMIT = 0.44
 
 
-class FakePort:
-    """Records writes; can be 'unplugged'."""
-
-    def __init__(self):
-        self.writes = []
-        self.unplugged = False
-        self.closed = False
-
-    def write(self, data):
-        if self.unplugged:
-            raise OSError(5, "Input/output error")
-        self.writes.append(bytes(data))
-
-    def flush(self):
-        pass
-
-    def close(self):
-        self.closed = True
+from fakes import FakePort  # noqa: E402
 
 
 @pytest.fixture

@@ -25,21 +25,7 @@ from magman_drake.vision import calibrate
 K = 64
 
 
-class FakePort:
-    def __init__(self):
-        self.writes = []
-        self.unplugged = False
-
-    def write(self, data):
-        if self.unplugged:
-            raise OSError(5, "Input/output error")
-        self.writes.append(bytes(data))
-
-    def flush(self):
-        pass
-
-    def close(self):
-        pass
+from fakes import FakePort  # noqa: E402
 
 
 class FakeCamera:
