@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import geometry
-from .nlp import DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems, solve_nlp, worst_family
+from .nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems, discrete_dynamics,
+                  solve_nlp, worst_family)
 from .platform import Platform
 from .scenario import Scenario
 from .scp import ScpProgram, minimum_time_scp, time_scale
@@ -115,6 +116,96 @@ def _solve_fixed(problem: NlpProblem, guess: Guess, solver: str, options: dict, 
         sol.wall_time_s += prog.build_time_s
         return sol
     return solve_nlp(problem, guess, solver, options, progress)
+
+
+COARSE_FACTORS = (3, 4, 5, 2)     # fine steps per coarse step (coarse h = 30-60 ms at 10 ms)
+COARSE_MIN_INTERVALS = 10
+CONTINUATION_START = 2.0          # horizon continuation starts at this multiple of T
+CONTINUATION_SHRINK = 0.75        # T_next = max(T, shrink * T_current); refined on failure
+CONTINUATION_MAX_SOLVES = 14
+
+
+def coarse_factor(num_knots: int) -> int | None:
+    """Fine steps per coarse step for the multi-resolution solve: the first of
+    COARSE_FACTORS dividing N-1 with at least COARSE_MIN_INTERVALS coarse intervals."""
+    for m in COARSE_FACTORS:
+        if (num_knots - 1) % m == 0 and (num_knots - 1) // m >= COARSE_MIN_INTERVALS:
+            return m
+    return None
+
+
+def refine_solution(platform, sol: NlpSolution, factor: int, drag: float = 0.0) -> Guess:
+    """A coarse solution on ``factor`` times finer knots, exactly: each coarse held force is
+    held over its ``factor`` fine steps, so the fine states are the coarse arcs sampled
+    (dynamics exact); activations are repeated (the force-model defect is what G(x) changes
+    within a coarse step)."""
+    N1, M = sol.x.shape[0], sol.x.shape[1]
+    h = sol.T / ((N1 - 1) * factor)
+    Ad, Bd = discrete_dynamics(platform, h, drag)
+    N2 = (N1 - 1) * factor + 1
+    x = np.empty((N2, M, 4))
+    u = np.repeat(sol.u, factor, axis=0)
+    x[0] = sol.x[0]
+    for n in range(N2 - 1):
+        if n % factor == 0:
+            x[n] = sol.x[n // factor]
+        x[n + 1] = x[n] @ Ad.T + u[n] @ Bd.T
+    x[-1] = sol.x[-1]
+    return Guess(x=x, u=u, v=np.repeat(sol.v, factor, axis=0), T=sol.T)
+
+
+def continuation_solve(make_problem, N: int, T: float, seed, options: dict, progress=None,
+                       label: str = ""):
+    """Fixed-horizon SCP solve at T with horizon continuation as the fallback (idea: the
+    force a trajectory needs scales as 1/T^2, and re-timing T1 -> T2 is exact for the
+    dynamics with u, v scaled by (T1/T2)^2).  First the direct solve from ``seed(T)``; if
+    it fails, a solve at CONTINUATION_START * T, then shrinking steps towards T, each
+    warm-started by the re-timed last success (the step is refined after a failure).
+
+    make_problem(N, T, x) -> NlpProblem; seed(T) -> x (N, M, 4).
+    Returns (NlpSolution, trials list of dicts, closest): the solution is the direct
+    attempt's when the continuation does not reach T; ``closest`` is then the successful
+    solution at the shortest horizon reached (None if none), a warm start for a finer grid."""
+    trials = []
+    total = {"it": 0, "wall": 0.0}
+
+    def run(Tk, guess):
+        prob = make_problem(N, Tk, guess.x)
+        sol = _solve_fixed(prob, guess, "scp", options, None)
+        total["it"] += sol.iterations
+        total["wall"] += sol.wall_time_s
+        trials.append({"horizon_s": float(Tk), "success": bool(sol.success), "iterations": int(sol.iterations),
+                       "status": sol.status})
+        _say(progress, f"  {label}T = {Tk * 1e3:.0f} ms: {sol.status}, {sol.iterations} it")
+        return sol
+
+    def finish(sol, closest=None):
+        sol.iterations, sol.wall_time_s = total["it"], total["wall"]
+        return sol, trials, closest
+
+    direct = run(T, Guess(x=seed(T), T=T))
+    if direct.success:
+        return finish(direct)
+    Tc = CONTINUATION_START * T
+    cur = run(Tc, Guess(x=seed(Tc), T=Tc))
+    if not cur.success:
+        return finish(direct)
+
+    shrink = CONTINUATION_SHRINK
+    while len(trials) < CONTINUATION_MAX_SOLVES:
+        Tn = max(T, Tc * shrink)
+        x, u, v = time_scale(cur.x, cur.u, cur.v, Tc, Tn, make_problem(N, Tn, cur.x).v_max)
+        sol = run(Tn, Guess(x=x, u=u, v=v, T=Tn))
+        if sol.success:
+            cur, Tc = sol, Tn
+            if Tn <= T:
+                return finish(cur)
+        else:
+            shrink = math.sqrt(shrink)
+            if shrink > 0.985:
+                break
+    direct.status += f"; horizon continuation reached {Tc * 1e3:.0f} ms only"
+    return finish(direct, cur)
 
 
 def _continuous(platform, circles, sol: NlpSolution, drag: float = 0.0):
@@ -235,6 +326,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     report["model_drag_n_s_per_m"] = cfg.model_drag_n_s_per_m
     T_seed = cfg.horizon if cfg.horizon is not None else 1.0
     options = dict(cfg.solver_options)
+    multires = bool(options.pop("multires", True))   # planner option: coarse-to-fine (scp)
     phases = []
 
     # ---- minimum time: phase 1
@@ -265,6 +357,34 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         guess = Guess(x=_seed(path, starts4, goals4, platform, N, T, clearance), T=T)
         if path is None:
             guess.u = minimum_jerk(platform, starts4, goals4, T, T / (N - 1)).u
+        m = coarse_factor(N) if cfg.solver == "scp" and multires else None
+        if m is not None:
+            # ---- multi-resolution: coarse grid (horizon continuation if needed), then the
+            # fine grid seeded by the exactly refined coarse solution
+            Nc = (N - 1) // m + 1
+
+            def make_coarse(Nk, Tk, x):
+                return NlpProblem(platform, starts4, goals4, Nk, Tk, eta=cfg.force_derivative_weight,
+                                  separation_m=sep_req + KNOT_MARGIN_M, clearance_m=clr_req + KNOT_MARGIN_M,
+                                  **common).with_coil_sets(x)
+
+            def seed_coarse(Tk):
+                return _seed(path, starts4, goals4, platform, Nc, Tk, clearance)
+
+            _say(progress, f"coarse phase: {Nc} knots (h = {T / (Nc - 1) * 1e3:.0f} ms), T = {T:.3f} s")
+            copts = {**options, "max_iterations": min(int(options.get("max_iterations", 60)), 60)}
+            sc, trials, closest = continuation_solve(make_coarse, Nc, T, seed_coarse, copts, progress, "coarse ")
+            phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
+            if sc.success:
+                guess = refine_solution(platform, sc, m, cfg.model_drag_n_s_per_m)
+            elif closest is not None:
+                # The coarse grid (forces held 3-6x longer) is more restrictive than the fine
+                # one: hand the fine solve the shortest feasible coarse horizon, re-timed to T.
+                x, u, v = time_scale(closest.x, closest.u, closest.v, closest.T, T, cfg.activation_limit)
+                closest = NlpSolution(x=x, u=u, v=v, T=T, solver=closest.solver, status=closest.status,
+                                      success=False, iterations=0, wall_time_s=0.0, cost=0.0, violations={})
+                guess = refine_solution(platform, closest, m, cfg.model_drag_n_s_per_m)
+                _say(progress, f"coarse phase reached {trials[-1]['horizon_s'] * 1e3:.0f} ms; fine solve from it")
 
     # ---- fixed horizon (phase 2) with continuous-time margin rounds
     extra_sep = extra_clr = KNOT_MARGIN_M

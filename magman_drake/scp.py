@@ -513,7 +513,16 @@ class ScpProgram:
         t0 = time.perf_counter()
         opt = self.opt
         T = self.h * (self.N - 1)
-        x0, u0 = dynamic_projection(self.problem, guess.x, T)
+        x0 = u0 = None
+        if guess.u is not None and guess.x.shape[0] == self.N:
+            # A dynamically consistent warm start (a previous solution, re-timed or
+            # interpolated exactly) is used as it is; anything else is projected.
+            chk = evaluate(self.problem, np.asarray(guess.x, float), np.asarray(guess.u, float),
+                           np.zeros((self.N - 1, self.K)), T)
+            if chk["dynamics"] <= 1e-9 and chk["boundary"] <= 1e-9:
+                x0, u0 = np.asarray(guess.x, float).copy(), np.asarray(guess.u, float).copy()
+        if x0 is None:
+            x0, u0 = dynamic_projection(self.problem, guess.x, T)
         self.repair_info = None
         if guess.v is None and opt["keepout_repair"]:
             v0 = evaluate(self.problem, x0, u0, np.zeros((self.N - 1, self.K)), T)

@@ -160,3 +160,36 @@ def test_four_balls_swap_with_continuous_separation():
         for j in range(i):
             assert np.linalg.norm(pts[:, i] - pts[:, j], axis=1).min() >= 0.03 - 1e-6
     assert res.report["continuous"]["min_separation_m"] >= 0.03 - 1e-6
+
+
+def test_coarse_to_fine_matches_direct_fine_solve():
+    from magman_drake.planner import coarse_factor
+    scen = _scenario()
+    assert coarse_factor(51) == 5
+    multi = plan(scen, P, period_s=0.02)
+    assert multi.report["phases"][0]["phase"] == "coarse"
+    scen_direct = _scenario(solver_options={"multires": False})
+    direct = plan(scen_direct, P, period_s=0.02)
+    assert all(p["phase"] != "coarse" for p in direct.report["phases"])
+    _check_trajectory(multi, scen)
+    assert multi.report["cost"] == pytest.approx(direct.report["cost"], rel=0.01)
+
+
+def test_refined_and_retimed_solutions_keep_exact_dynamics():
+    from magman_drake.nlp import NlpSolution
+    from magman_drake.planner import refine_solution
+    from magman_drake.scp import time_scale
+    tr = plan(_scenario(), P, period_s=0.1).trajectory
+    coils = np.array(tr.report["coil_indices"])
+    sol = NlpSolution(x=tr.x, u=tr.u, v=tr.v, T=tr.t[-1], solver="", status="", success=True, iterations=0,
+                      wall_time_s=0.0, cost=0.0, violations={})
+    fine = refine_solution(P, sol, 4)
+    Ad, Bd = P.discrete_double_integrator(tr.t[-1] / (fine.x.shape[0] - 1))
+    np.testing.assert_allclose(fine.x[1:], fine.x[:-1] @ Ad.T + fine.u @ Bd.T, atol=1e-12)
+    np.testing.assert_allclose(fine.x[::4], tr.x, atol=1e-12)
+    # Re-timing T -> T/1.2: exact dynamics with u scaled by 1.44, and u = G(x) v still holds.
+    x2, u2, v2 = time_scale(tr.x, tr.u, tr.v, tr.t[-1], tr.t[-1] / 1.2, v_max=10.0)
+    Ad, Bd = P.discrete_double_integrator(tr.t[-1] / 1.2 / (len(tr.t) - 1))
+    np.testing.assert_allclose(x2[1:], x2[:-1] @ Ad.T + u2 @ Bd.T, atol=1e-12)
+    G = np.stack([P.G(x2[n][:, [0, 2]], coils) for n in range(len(tr.t) - 1)])
+    np.testing.assert_allclose(u2, np.einsum("nmak,nk->nma", G, v2), atol=1e-5 * 1.44)
