@@ -199,7 +199,7 @@ class Allocator:
     """
 
     def __init__(self, platform: Platform, regularization: float = 1e-6,
-                 neighbourhood_radius_m: float = 0.05, solver: str = "active_set"):
+                 neighbourhood_radius_m: float = 0.06, solver: str = "active_set"):
         if not (np.isfinite(regularization) and regularization > 0):
             raise AllocatorError(f"regularization must be > 0, got {regularization}")
         if not (np.isfinite(neighbourhood_radius_m) and neighbourhood_radius_m > 0):
@@ -366,7 +366,7 @@ class QpAllocator(LeafSystem):
     """
 
     def __init__(self, platform: Platform, num_balls: int, period_s: float = 0.01,
-                 regularization: float = 1e-6, neighbourhood_radius_m: float = 0.05,
+                 regularization: float = 1e-6, neighbourhood_radius_m: float = 0.06,
                  solver: str = "active_set"):
         super().__init__()
         if int(num_balls) != num_balls or num_balls < 1:

@@ -1,6 +1,6 @@
 """Allocator benchmark: QP solve time per control step (thesis 1.2.3, eq. 1.17).
 
-Cases (platform defaults, lambda = 1e-6, neighbourhood radius 50 mm):
+Cases (platform defaults, lambda = 1e-6, neighbourhood radius 60 mm):
 
 * random configurations (fresh positions and forces every solve, no warm
   start): 1 ball, 8 balls spread over the plate (uniform, >= 30 mm apart),

@@ -91,6 +91,16 @@ def _reference(args, scenario, platform, period_s):
     return result.trajectory, result
 
 
+def _check_reach(traj, config) -> None:
+    """Warn when the plan pulls with coils the allocator will not use."""
+    reach = traj.coil_reach()
+    radius = config.allocator.neighbourhood_radius_m
+    if reach == reach and reach > radius + 1e-9:
+        _say(f"warning: the plan uses coils up to {reach * 1e3:.0f} mm from a ball, beyond the allocator's "
+             f"neighbourhood ({radius * 1e3:.0f} mm): tracking will fall short; raise "
+             "allocator.neighbourhood_radius_m or lower plan.coil_radius_m")
+
+
 def _plan(scenario, platform, period_s):
     from . import planner
 
@@ -204,6 +214,7 @@ def cmd_sim(args) -> int:
     if config.kind != "simulation":
         raise UserError(f"{system_path}: kind is {config.kind!r}; use `magman run` for hardware and emulated systems")
     traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
+    _check_reach(traj, config)
     meshcat = _meshcat_for(args, args.wait)
     if meshcat is not None:
         from .visualization import draw_scene
@@ -293,6 +304,7 @@ def cmd_run(args) -> int:
 
     cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
     traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
+    _check_reach(traj, config)
     meshcat = _meshcat_for(args, False)
     homing = _homing(args, scenario, platform, config.control_period_s, traj) if args.home else None
     loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path, homing=homing)

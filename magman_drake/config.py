@@ -100,10 +100,15 @@ class TrackerConfig:
 
 @dataclass
 class AllocatorConfig:
-    """QP allocator (eq. 1.17): lambda [N^2] and the coil neighbourhood radius [m]."""
+    """QP allocator (eq. 1.17): lambda [N^2] and the coil neighbourhood radius [m].
+
+    The radius must cover the coils the planner uses (plan.coil_radius_m, 40 mm by
+    default, plus the planner's 10 mm margin): a plan that pulls with coils the
+    allocator does not use cannot be tracked (``magman sim`` warns).
+    """
 
     regularization: float = 1e-6
-    neighbourhood_radius_m: float = 0.05
+    neighbourhood_radius_m: float = 0.06
 
 
 @dataclass

@@ -126,7 +126,7 @@ class PlanConfig:
     seed: int = 0
     phase1_knots: int = 40
     rrt_time_s: float = 1.0
-    coil_radius_m: float | None = 0.06
+    coil_radius_m: float | None = 0.04
     solver_options: dict = field(default_factory=dict)
     activation_limit: float = 1.0
     model_drag_n_s_per_m: float = 0.0

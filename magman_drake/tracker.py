@@ -91,7 +91,7 @@ class MpcProblem:
     """
 
     def __init__(self, platform: Platform, period_s: float, cfg: TrackerConfig, horizon_steps: int = 10,
-                 neighbourhood_radius_m: float = 0.05, regularization: float = 1e-6):
+                 neighbourhood_radius_m: float = 0.06, regularization: float = 1e-6):
         self.platform = platform
         self.H = int(horizon_steps)
         self.radius = neighbourhood_radius_m

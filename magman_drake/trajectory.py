@@ -62,6 +62,17 @@ class Trajectory:
             return self.x[-1], np.zeros_like(self.u[0])
         return self.x[n], self.u[n]
 
+    def coil_reach(self, threshold: float = 0.05) -> float:
+        """Largest distance [m] from a coil with activation > ``threshold`` to the nearest ball.
+
+        NaN without activations.  Compare with the allocator's neighbourhood radius.
+        """
+        if self.v is None or self.coils is None or not np.any(self.v > threshold):
+            return float("nan")
+        r = self.positions()[:-1]  # (N-1, M, 2) positions over each held step
+        d = np.linalg.norm(r[:, :, None, :] - self.coils[None, None, :, :], axis=-1).min(axis=1)  # (N-1, K)
+        return float(d[self.v > threshold].max())
+
     def positions(self) -> np.ndarray:
         """(N, M, 2) ball positions [m]."""
         return self.x[:, :, [0, 2]]

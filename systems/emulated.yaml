@@ -15,7 +15,7 @@ tracker:
   force_unit_n: 0.01
 allocator:
   regularization: 1.0e-6
-  neighbourhood_radius_m: 0.05
+  neighbourhood_radius_m: 0.06
 visualization:
   meshcat: false
   frames_per_second: 50.0

@@ -29,7 +29,7 @@ tracker:
   force_unit_n: 0.01
 allocator:
   regularization: 1.0e-6
-  neighbourhood_radius_m: 0.05
+  neighbourhood_radius_m: 0.06
 visualization:
   meshcat: true
   frames_per_second: 50.0

@@ -81,3 +81,13 @@ def test_concatenate_joins_in_time_and_refuses_gaps(platform):
     np.testing.assert_allclose(c.reference_at(0.25)[1], a.u[25])
     with pytest.raises(ValueError, match="do not meet"):
         concatenate(b, a)
+
+
+def test_coil_reach_is_the_farthest_active_coil_from_its_nearest_ball(platform):
+    tr = minimum_jerk(platform, [[0.0, 0, 0.0, 0], [0.1, 0, 0.1, 0]], [[0.0, 0, 0.0, 0], [0.1, 0, 0.1, 0]], 0.05)
+    tr.coils = np.array([[0.0, 0.03], [0.1, 0.05], [0.175, 0.175]])
+    tr.v = np.zeros((tr.u.shape[0], 3))
+    assert np.isnan(tr.coil_reach())
+    tr.v[:, 0] = 0.5  # 30 mm from ball 0
+    tr.v[2, 1] = 0.9  # 50 mm from ball 1
+    assert tr.coil_reach() == pytest.approx(0.05)
