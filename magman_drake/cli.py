@@ -12,7 +12,12 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
+# The matrices here are small (a few hundred rows): BLAS threads only contend for the two
+# cores with the control loop and the camera thread (measured: MPC and whole runs ~5x slower).
+# Set before NumPy loads; the user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 DEFAULT_SYSTEM = "systems/simulation.yaml"
 EXIT_USAGE = 2
@@ -363,6 +368,7 @@ def cmd_identify(args) -> int:
         raise UserError(f"{args.log}: {e}") from None
     _say(f"identified from {result.samples} samples: force-model gain {result.force_gain:.4f}, "
          f"drag {result.viscous_drag_n_s_per_m:.4g} N s/m, rolling resistance {result.rolling_resistance:.4g}, "
+         f"current lag {result.current_lag_s * 1e3:.1f} ms, "
          f"residual RMS {result.residual_rms_n * 1e3:.3f} mN")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_identified(result, platform, args.out, args.log)

@@ -180,5 +180,7 @@ class CoilDriver(LeafSystem):
         return i if self._q == 0 else np.round(i / self._q) * self._q
 
     def DoCalcTimeDerivatives(self, context, derivatives):
+        if self._lag == 0:  # no continuous state: quantisation only
+            return
         i = context.get_continuous_state_vector().CopyToVector()
         derivatives.get_mutable_vector().SetFromVector((self.quantize(self._cmd.Eval(context)) - i) / self._lag)

@@ -50,3 +50,18 @@ def test_a_log_at_rest_is_refused(log_and_platform):
     still["x"] = np.repeat(log["x"][:1], len(log["t"]), axis=0)
     with pytest.raises(IdentificationError, match="hardly move"):
         identify(still, pf)
+
+
+def test_current_lag_is_identified_and_does_not_bias_the_gain():
+    cfg = load_system_config("systems/simulation.yaml")
+    cfg = dataclasses.replace(cfg, plant=PlantEffectsConfig(
+        viscous_drag_n_s_per_m=0.02, force_model_bias=-0.12, current_lag_s=0.008))
+    sc = load_scenario("scenarios/three_balls.yaml")
+    pf = scenario_platform(cfg, {})
+    tr = minimum_jerk(pf, sc.start_states(), sc.goal_states(), 1.0, 0.01)
+    log = run_closed_loop(build_closed_loop(cfg, pf, tr), 1.5)
+    r = identify(log, pf)
+    assert r.current_lag_s == pytest.approx(0.008, rel=0.2)
+    assert r.force_gain == pytest.approx(0.88, rel=0.05)
+    assert r.viscous_drag_n_s_per_m == pytest.approx(0.02, rel=0.1)
+    assert r.residual_rms_n < identify(log, pf, lag_s=0.0).residual_rms_n

@@ -95,3 +95,20 @@ def test_realistic_config_loads_with_every_effect_on():
     assert all([p.rolling_resistance, p.viscous_drag_n_s_per_m, p.coil_gain_std, p.force_model_bias,
                 p.current_lag_s, p.current_quantum_a, p.mass_error, p.walls])
     assert cfg.sensor.noise_std_m > 0 and cfg.sensor.delay_steps > 0 and cfg.sensor.drop_probability > 0
+
+
+def test_quantisation_without_lag_passes_rounded_currents():
+    b = DiagramBuilder()
+    src = b.AddSystem(ConstantVectorSource(np.array([0.1234, 0.0])))
+    drv = b.AddSystem(CoilDriver(2, lag_s=0.0, quantum_a=0.01))
+    b.Connect(src.get_output_port(), drv.GetInputPort("commanded_currents"))
+    from pydrake.systems.primitives import Integrator
+
+    integ = b.AddSystem(Integrator(2))  # continuous state elsewhere: derivatives of every system are asked
+    b.Connect(drv.GetOutputPort("coil_currents"), integ.get_input_port())
+    sim = Simulator(b.Build())
+    sim.AdvanceTo(0.05)
+    np.testing.assert_allclose(integ.get_output_port().Eval(integ.GetMyContextFromRoot(sim.get_context())),
+                               [0.12 * 0.05, 0.0], rtol=1e-9)
+    np.testing.assert_allclose(drv.GetOutputPort("coil_currents").Eval(
+        drv.GetMyContextFromRoot(sim.get_context())), [0.12, 0.0])

@@ -1,0 +1,5 @@
+"""Test-session setup: single-threaded BLAS, as the magman command uses (see cli.py)."""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
