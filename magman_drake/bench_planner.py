@@ -29,6 +29,10 @@ QUICK = [("thesis_simple_force", "scp"), ("thesis_simple_current", "scp"),
          ("thesis_env3_rrt", "scp"), ("thesis_min_time", "scp")]
 
 
+# Cases whose CasADi reference takes more than ~60 s here: skipped with a notice row.
+CASADI_SKIP = {"thesis_eight_balls": "CasADi reference skipped (takes > 60 s on this task)"}
+
+
 def _cases(quick: bool):
     if quick:
         return QUICK
@@ -117,7 +121,9 @@ def rows(quick: bool, progress=None) -> list[dict]:
             out.append({"case": case, "metric": "error", "value": err[:160], "unit": ""})
         if rep.get("horizon_s") is not None:
             out.append({"case": case, "metric": "horizon", "value": rep.get("horizon_s"), "unit": "s"})
-        if have_ref and solver == "scp":
+        if have_ref and solver == "scp" and name in CASADI_SKIP:
+            out.append({"case": case, "metric": "casadi_skipped", "value": CASADI_SKIP[name], "unit": ""})
+        elif have_ref and solver == "scp":
             coils = rep.get("coil_indices") or list(range(64))
             try:
                 ct = []

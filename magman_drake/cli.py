@@ -308,6 +308,9 @@ def cmd_run(args) -> int:
     import cv2
 
     cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
+    # The loop, the camera thread (and the emulator's) share the GIL: hand it over every 0.5 ms
+    # instead of Python's default 5 ms, or a busy thread delays the 10 ms tick by up to 5 ms.
+    sys.setswitchinterval(5e-4)
     traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
     _check_reach(traj, config)
     meshcat = _meshcat_for(args, False)
@@ -324,6 +327,10 @@ def cmd_run(args) -> int:
     rate = 1.0
     _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time rate {rate}")
     log = None
+    import gc
+
+    gc.collect()
+    gc.freeze()  # what planning and set-up allocated is never scanned again: no long GC pause mid-run
     try:
         log = run_closed_loop(loop, duration, realtime_rate=rate)
     except KeyboardInterrupt:

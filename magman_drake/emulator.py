@@ -160,7 +160,9 @@ class Emulator:
         try:
             t_packet = self.t_sim
             while not self._stop.is_set():
-                rl, _, _ = select.select([self.master], [], [], 0.001)
+                # block until bytes arrive (physics is integrated lazily up to "now" whenever the
+                # serial or camera thread needs it), waking at least every 5 ms for the device timeout
+                rl, _, _ = select.select([self.master], [], [], 0.005)
                 data = b""
                 if rl:
                     try:

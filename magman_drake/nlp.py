@@ -82,6 +82,10 @@ class NlpProblem:
         coil_margin_m: the sets are computed with radius coil_radius_m + margin and
             recomputed by the SCP once a ball has moved more than the margin [m].
         ball_coils: (N-1, M, K') bool, the per-knot per-ball sets (None = all).
+        moving_circles: (N, C2, 3) [m] keep-out circles that move with the knots
+            ([cx, cy, radius] at knot n, radius constant over n; e.g. balls already
+            planned, prioritized planning); held at ``clearance_m`` like ``circles``.
+            SCP only.
     """
 
     platform: Platform
@@ -101,6 +105,7 @@ class NlpProblem:
     coil_radius_m: float | None = None
     coil_margin_m: float = 0.01
     ball_coils: np.ndarray | None = None
+    moving_circles: np.ndarray | None = None
 
     def __post_init__(self):
         self.x_start = np.atleast_2d(np.asarray(self.x_start, dtype=float))
@@ -122,6 +127,23 @@ class NlpProblem:
             want = (self.num_knots - 1, self.M, self.K)
             if self.ball_coils.shape != want:
                 raise ValueError(f"ball_coils must be {want}, got {self.ball_coils.shape}")
+        if self.moving_circles is not None:
+            self.moving_circles = np.asarray(self.moving_circles, dtype=float)
+            if self.moving_circles.ndim != 3 or self.moving_circles.shape[0] != self.num_knots \
+                    or self.moving_circles.shape[2] != 3:
+                raise ValueError(f"moving_circles must be (N={self.num_knots}, C, 3), "
+                                 f"got {self.moving_circles.shape}")
+
+    def all_circles(self):
+        """Keep-out circles per knot: centres (N, C + C2, 2) [m] and radii (C + C2,) [m]
+        of the static ``circles`` followed by the ``moving_circles``."""
+        N = self.num_knots
+        cc = np.broadcast_to(self.circles[None, :, :2], (N, len(self.circles), 2))
+        rad = self.circles[:, 2]
+        if self.moving_circles is not None and self.moving_circles.shape[1]:
+            cc = np.concatenate([cc, self.moving_circles[:, :, :2]], axis=1)
+            rad = np.concatenate([rad, self.moving_circles[0, :, 2]])
+        return np.ascontiguousarray(cc), np.asarray(rad)
 
     @property
     def knot_mask(self) -> np.ndarray:
@@ -331,8 +353,9 @@ def evaluate(problem: NlpProblem, x, u, v, T=None) -> dict:
         dist = np.linalg.norm(r[:, i] - r[:, j], axis=-1)
         sep = max(sep, float(np.max(problem.separation_m - dist)))
     clr = 0.0
-    for cx, cy, rad in problem.circles:
-        dist = np.linalg.norm(r - np.array([cx, cy]), axis=-1) - rad
+    cc, rads = problem.all_circles()
+    for c, rad in enumerate(rads):
+        dist = np.linalg.norm(r - cc[:, None, c], axis=-1) - rad
         clr = max(clr, float(np.max(problem.clearance_m - dist)))
     bnd = float(max(np.max(np.abs(x[0] - problem.x_start)), np.max(np.abs(x[-1] - problem.x_goal))))
     return {"dynamics": dyn, "force_model": fm, "v_bounds": vb, "plate": plate,
@@ -419,6 +442,8 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
     """
     from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
 
+    if problem.moving_circles is not None:
+        raise ValueError("moving_circles (prioritized planning) are supported by the scp solver only")
     t0 = time.perf_counter()
     p = problem.platform
     N, M, K = problem.num_knots, problem.M, problem.K

@@ -55,6 +55,10 @@ DEFAULT_OPTIONS = {
     "warm_trust_radius_mm": 1.0,  # initial trust region when the guess has activations
     "keepout_weight": 100.0,      # penalty per mm of keep-out violation / per mN of force defect
     "keepout_repair": True,       # phase 0 (keepout_repair) when the projected guess violates keep-out
+    "trust_expansions": 0,        # (off by default: it stalls eta_s_0) a feasible iterate whose predicted reduction is small only
+                                  # because the trust region limited the step: grow it x4 and
+                                  # go on (at most this many times) instead of stopping early
+    "penalty_reset": False,       # (off: it stalls env1) once feasible, lower mu to 2 x the largest force-row multiplier
     "initial_activations": "zero",  # without guess.v: "zero" (first QP allocates on the fixed
                                     # path) or "lsq" (bounded least squares on the seed's forces)
 }
@@ -155,7 +159,8 @@ class ScpProgram:
         N, M, K = pb.num_knots, pb.M, pb.K
         self.N, self.M, self.K = N, M, K
         P = len(pb.pairs)
-        C = len(pb.circles)
+        cc_all, rad_all = pb.all_circles()       # static then moving circles, per knot
+        C = len(rad_all)
         self.P, self.C = P, C
         eta = pb.eta > 0 and not pb.min_time
         self.use_eta = eta
@@ -226,7 +231,7 @@ class ScpProgram:
         self.nrow_fm = nrow
         self.fm = LinearEqualityConstraint(self._csc(self._fm_rows, self._fm_cols,
                                                      np.ones(len(self._fm_rows)), nrow), np.zeros(nrow))
-        prog.AddConstraint(self.fm, z)
+        self.fm_binding = prog.AddConstraint(self.fm, z)
 
         # ---- eta rows (updated): W - dG_own v - H r = -H r̄ + dG_far v̄
         if eta:
@@ -263,8 +268,8 @@ class ScpProgram:
 
         # ---- clearance rows (updated): e.r + t >= R + e.c
         if C:
-            self.cc = pb.circles[:, :2] * POS
-            self.Rc = (pb.circles[:, 2] + pb.clearance_m) * POS
+            self.cc = cc_all[1:-1] * POS                 # (N-2, C, 2)
+            self.Rc = (rad_all + pb.clearance_m) * POS
             nrc = (N - 2) * M * C
             rc = np.arange(nrc).reshape(N - 2, M, C)
             Rk = np.broadcast_to(self.iR[1:-1][:, :, None, :], (N - 2, M, C, 2))
@@ -389,9 +394,9 @@ class ScpProgram:
             self.sep.UpdateCoefficients(self._csc(self._sep_rows, self._sep_cols, data, self.nrow_sep),
                                         np.full(self.nrow_sep, self.rmin), np.full(self.nrow_sep, np.inf))
         if self.C:
-            d = R[1:-1][:, :, None, :] - self.cc[None, None]  # (N-2, M, C, 2)
+            d = R[1:-1][:, :, None, :] - self.cc[:, None]  # (N-2, M, C, 2)
             e = _unit(d, np.broadcast_to(np.array([0.0, 1.0]), d.shape))
-            lb = self.Rc[None, None, :] + np.einsum("nmca,ca->nmc", e, self.cc)
+            lb = self.Rc[None, None, :] + np.einsum("nmca,nca->nmc", e, self.cc)
             data = np.concatenate([e.ravel(), np.ones(self.nrow_clr)])
             self.clr.UpdateCoefficients(self._csc(self._clr_rows, self._clr_cols, data, self.nrow_clr),
                                         lb.ravel(), np.full(self.nrow_clr, np.inf))
@@ -473,7 +478,7 @@ class ScpProgram:
             d = np.linalg.norm(R[1:-1][:, self._pi] - R[1:-1][:, self._pj], axis=-1)
             ko = np.concatenate([ko, np.maximum(self.rmin - d, 0).ravel()])
         if self.C:
-            d = np.linalg.norm(R[1:-1][:, :, None, :] - self.cc[None, None], axis=-1)
+            d = np.linalg.norm(R[1:-1][:, :, None, :] - self.cc[:, None], axis=-1)
             ko = np.concatenate([ko, np.maximum(self.Rc[None, None] - d, 0).ravel()])
         ad = np.abs(defect)
         return J, float(ad.sum()), float(ko.sum()), float(ad.max()), float(ko.max()) if ko.size else 0.0
@@ -566,7 +571,9 @@ class ScpProgram:
         history = []
         relinearise = True
         qp_time = 0.0
+        expansions = 0
         for it in range(1, int(opt["max_iterations"]) + 1):
+            delta_used = delta
             R = Xs[:, :, [0, 2]]
             if relinearise:
                 self._linearise(R, Vs)
@@ -587,6 +594,8 @@ class ScpProgram:
             zs = res.GetSolution(self.z)
             model = float(res.get_optimal_cost())
             Xn, Un, Vn = zs[self.iX], zs[self.iU], np.clip(self._full_v(zs), 0.0, pb.v_max)
+            dv_bound = max(delta_used / opt["activation_trust_length_mm"], opt["activation_trust_min"])
+            v_limited = dv_bound < pb.v_max and float(np.max(np.abs(Vn - Vs), initial=0.0)) > 0.9 * dv_bound
             Vn = self._correct_activations(Xn, Un, Vn)
             slack = float(np.sum(zs[self.iSlack]))
             pn = self.merit_parts(Xn, Un, Vn)
@@ -622,10 +631,29 @@ class ScpProgram:
                 delta = 0.3 * min(delta, max(step, 1e-3))
                 relinearise = False
             ok = parts[3] <= opt["defect_tol_mN"] and parts[4] <= opt["keepout_tol_mm"]
+            if ok and accepted and opt["penalty_reset"] and not opt["stop_when_feasible"] and self.qp_name == "clarabel":
+                # An l1 penalty far above the multipliers makes every step that trades cost
+                # against a tiny defect look bad (the SCP stalls short of the optimum);
+                # exactness needs only mu > |lambda|.
+                lam = float(np.max(np.abs(res.GetDualSolution(self.fm_binding)), initial=0.0))
+                mu_new = max(2.0 * lam, float(opt["penalty"]) * 1e-2)
+                if mu_new < 0.5 * mu:
+                    mu = mu_new
+                    self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
+                    phi = merit(parts)
+                    pred = phi  # re-evaluate convergence on the next iteration
             if ok and opt["stop_when_feasible"]:
                 status, success = "feasible", True
                 break
             if ok and abs(pred) <= opt["rtol"] * max(abs(phi), 1e-9):
+                limited = ((step > 0.9 * delta_used or v_limited)
+                           and delta_used < opt["trust_radius_max_mm"])
+                if limited and expansions < int(opt["trust_expansions"]):
+                    # Small predicted reduction only because the step hit a small trust
+                    # region: not yet a KKT point; widen the region and continue.
+                    expansions += 1
+                    delta = min(4.0 * max(delta, delta_used), opt["trust_radius_max_mm"])
+                    continue
                 # The current (feasible) iterate cannot be improved by the model: a KKT point.
                 status, success = "converged", True
                 break
@@ -774,7 +802,8 @@ def keepout_repair(problem: NlpProblem, x: np.ndarray, T: float, max_iterations:
     pb, p = problem, problem.platform
     N, M = pb.num_knots, pb.M
     pairs = pb.pairs
-    C = len(pb.circles)
+    cc_all, rad_all = pb.all_circles()
+    C = len(rad_all)
     Ad, Bd = discrete_dynamics(p, T / (N - 1), pb.drag)
     Xs = x.copy()
     info = {"iterations": 0, "success": False}
@@ -810,10 +839,10 @@ def keepout_repair(problem: NlpProblem, x: np.ndarray, T: float, max_iterations:
                 r += 1
             for k in range(M):
                 for c in range(C):
-                    cc = pb.circles[c, :2] * POS
+                    cc = cc_all[n, c] * POS
                     d = R[n, k] - cc
                     nd = np.linalg.norm(d)
-                    need = (pb.circles[c, 2] + pb.clearance_m) * POS
+                    need = (rad_all[c] + pb.clearance_m) * POS
                     if nd > need + 40.0:
                         continue
                     e = d / nd if nd > 1e-9 else np.array([0.0, 1.0])

@@ -26,13 +26,15 @@ hardware:
   first_module_address: 1
   module_addresses: []
   current_lsb_a: 0.0001
-  watchdog_timeout_s: 0.2
+  watchdog_timeout_s: 0.3
   overrun_margin_s: 0.001
   camera:
     backend: emulator
     width: 1280
     height: 1024
-    max_frame_age_s: 0.1     # the emulator shares the CPU with the loop; the real rig uses 0.05
+    # The emulator renders and integrates in this process, and this VM stalls on its own for up to
+    # ~45 ms (measured with a bare 1 ms sleep loop): 0.25 s here; the real rig uses 0.05.
+    max_frame_age_s: 0.25
     startup_timeout_s: 5.0
   vision:
     ball_colors: steel      # comma-separated, one per ball (cycled): steel, red, green, ...
@@ -47,5 +49,5 @@ hardware:
     blur_sigma_px: 0.8
     rolling_damping_per_s: 0.0
     restitution: 0.3
-    device_timeout_s: 0.25
+    device_timeout_s: 0.35
     seed: 0

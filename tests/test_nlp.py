@@ -138,3 +138,25 @@ def test_scp_with_drag_is_exact_against_solve_ivp():
 
         ref = solve_ivp(f, (0, h), sol.x[n, 0], rtol=1e-12, atol=1e-14).y[:, -1]
         np.testing.assert_allclose(sol.x[n + 1, 0], ref, atol=1e-9)
+
+
+def test_moving_circle_equals_the_static_circle_and_is_held_at_every_knot():
+    # A moving keep-out circle that stands still must give the static circle's solution;
+    # one that sweeps across the path must be cleared at every knot (prioritized planning).
+    N, T = 26, 1.0
+    mj = minimum_jerk(P, XS, XG, T, T / (N - 1))
+    circ = np.array([[0.07, 0.085, 0.005]])
+    kw = dict(cost="force", clearance_m=0.012)
+    static = solve_scp(NlpProblem(P, XS, XG, N, T, circles=circ, **kw), Guess(x=mj.x, T=T))
+    moving = np.broadcast_to(circ[None], (N, 1, 3)).copy()
+    still = solve_scp(NlpProblem(P, XS, XG, N, T, moving_circles=moving, **kw), Guess(x=mj.x, T=T))
+    assert static.success and still.success
+    np.testing.assert_allclose(still.cost, static.cost, rtol=1e-6)
+    np.testing.assert_allclose(still.x, static.x, atol=1e-7)
+    sweep = moving.copy()
+    sweep[:, 0, 1] = np.linspace(0.12, 0.05, N)   # crosses the straight line at mid-horizon
+    sol = solve_scp(NlpProblem(P, XS, XG, N, T, moving_circles=sweep, **kw), Guess(x=mj.x, T=T))
+    assert sol.success
+    d = np.linalg.norm(sol.x[:, 0, [0, 2]] - sweep[:, 0, :2], axis=1) - sweep[:, 0, 2]
+    assert d.min() >= 0.012 - 1e-6
+    assert sol.violations["clearance"] <= 1e-6
