@@ -6,7 +6,9 @@ set, the NLP of eq. 4.12 solved by the scenario's solver (``scp`` default,
 ``ipopt`` or ``snopt``), the continuous-time check of separation and
 clearance between the knots (tightening the knot margins and re-solving a
 few rounds if needed), and for ``horizon: min`` the two-phase minimum-time
-scheme.  A failed solve raises :class:`PlanningError` (a ValueError) whose
+scheme (phase 1 with the SCP is a multi-start over the initial path and sideways
+detours of it, :func:`detour_paths` / :func:`min_time_multistart`; the shortest
+feasible T seeds phase 2; ``solver_options: {min_time_starts: false}`` turns it off).  A failed solve raises :class:`PlanningError` (a ValueError) whose
 ``.report`` holds the full report; a trajectory is never handed on unless
 every constraint family holds to tolerance.
 """
@@ -253,6 +255,94 @@ def prioritized_seed(make_problem, x_seed: np.ndarray, T: float, ball_gap_m: flo
     return Guess(x=x, u=u, v=np.clip(v, 0.0, vmax), T=T), info
 
 
+# Multi-start phase 1 (minimum time): detours of the initial path, perpendicular to each
+# ball's start-goal chord, as (label, profile kind, peak offset [m]).  "bump": one via point
+# at mid-path (d sin(pi s)); "plateau": a flat detour (the 12.5 mm ones run over the coil
+# rows of a path between two rows, 25 mm pitch); "S": two via points on opposite sides.
+MIN_TIME_DETOURS = (("bump", 0.010), ("bump", 0.015), ("bump", 0.020), ("plateau", 0.0125), ("S", 0.015))
+MIN_TIME_BUDGET_S = 20.0     # no new start after this much phase-1 wall time
+MIN_TIME_PATH_SAMPLES = 41
+
+
+def _detour_profile(kind: str, s: np.ndarray) -> np.ndarray:
+    if kind == "bump":
+        return np.sin(np.pi * s)
+    if kind == "plateau":
+        return np.clip(2.0 * np.sin(np.pi * s), 0.0, 1.0)
+    if kind == "S":
+        return np.sin(2.0 * np.pi * s)
+    raise ValueError(f"unknown detour kind {kind!r}")
+
+
+def detour_paths(starts: np.ndarray, goals: np.ndarray, base: np.ndarray | None = None,
+                 detours=MIN_TIME_DETOURS, samples: int = MIN_TIME_PATH_SAMPLES):
+    """Initial paths for the multi-start minimum-time search: the base path (None = the
+    straight line) first, then each detour in both directions.
+
+    A detour adds ``offset * profile(s)`` along the unit normal of each ball's start-goal
+    chord (balls with a zero-length chord stay put), s in [0, 1] the normalised arc length
+    of the base path; profiles: see MIN_TIME_DETOURS.
+    Args:
+        starts, goals: (M, 2) [m]; base: (P, M, 2) [m] or None; detours: (kind, offset [m]) pairs.
+    Returns:
+        list of (label, path (P', M, 2) [m] or None for the straight line)."""
+    starts, goals = np.asarray(starts, float), np.asarray(goals, float)
+    if base is None:
+        s = np.linspace(0.0, 1.0, samples)
+        pts = starts[None] + s[:, None, None] * (goals - starts)[None]
+        label0 = "straight"
+    else:
+        pts = np.asarray(base, float)
+        seg = np.linalg.norm(np.diff(pts, axis=0).reshape(pts.shape[0] - 1, -1), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)]) / max(float(seg.sum()), 1e-12)
+        label0 = "initial path"
+    chord = goals - starts
+    length = np.linalg.norm(chord, axis=1, keepdims=True)
+    normal = np.where(length > 1e-9, np.stack([-chord[:, 1], chord[:, 0]], 1) / np.maximum(length, 1e-9), 0.0)
+    out = [(label0, None if base is None else pts)]
+    for kind, off in detours:
+        prof = _detour_profile(kind, s)
+        for sign in (1.0, -1.0):
+            path = pts + sign * off * prof[:, None, None] * normal[None]
+            out.append((f"{kind} {sign * off * 1e3:+.1f} mm", path))
+    return out
+
+
+def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: dict, T_seed: float = 1.0,
+                        budget_s: float = MIN_TIME_BUDGET_S, progress=None):
+    """Phase 1 of Algorithm 2 from several initial paths: :func:`minimum_time_scp` (bisection
+    over T with fixed-horizon feasibility solves) from each path's seed timed at ``T_seed``;
+    paths not started within ``budget_s`` of phase-1 wall time are skipped.
+
+    problem: the phase-1 problem (horizon None, N' knots); paths: as :func:`detour_paths`.
+    Returns (best NlpSolution (shortest feasible T; the first start's solution if none is
+    feasible), trials of the best start, rows [{path, T_s, status, success, iterations,
+    wall_time_s}], solutions (one NlpSolution or None per path))."""
+    N1 = problem.num_knots
+    rows, sols = [], []
+    best, best_trials = None, []
+    t0 = time.perf_counter()
+    for label, path in paths:
+        if sols and time.perf_counter() - t0 > budget_s:
+            rows.append({"path": label, "T_s": None, "status": "skipped (phase-1 time budget)",
+                         "success": False, "iterations": 0, "wall_time_s": 0.0})
+            sols.append(None)
+            continue
+        x = _seed(path, starts4, goals4, problem.platform, N1, T_seed)
+        g = Guess(x=x, T=T_seed)
+        s, trials = minimum_time_scp(problem.with_coil_sets(x), g, options, None)
+        rows.append({"path": label, "T_s": float(s.T) if s.success else None, "status": s.status,
+                     "success": bool(s.success), "iterations": int(s.iterations),
+                     "wall_time_s": float(s.wall_time_s)})
+        sols.append(s)
+        _say(progress, f"  phase 1 from {label}: "
+                       + (f"T = {s.T * 1e3:.1f} ms" if s.success else f"failed ({s.status})")
+                       + f", {s.iterations} it, {s.wall_time_s:.2f} s")
+        if best is None or (s.success and (not best.success or s.T < best.T - 1e-12)):
+            best, best_trials = s, trials
+    return best, best_trials, rows, sols
+
+
 def _continuous(platform, circles, sol: NlpSolution, drag: float = 0.0):
     traj = Trajectory(t=np.linspace(0.0, sol.T, sol.x.shape[0]), x=sol.x, u=sol.u)
     return geometry.continuous_min_distances(traj, circles, platform.ball_radius, m_eff=platform.m_eff,
@@ -372,6 +462,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     T_seed = cfg.horizon if cfg.horizon is not None else 1.0
     options = dict(cfg.solver_options)
     multires = bool(options.pop("multires", True))   # planner option: coarse-to-fine (scp)
+    multistart = bool(options.pop("min_time_starts", True))  # planner option: multi-start phase 1
     phases = []
 
     # ---- minimum time: phase 1
@@ -381,7 +472,13 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         p1 = NlpProblem(platform, starts4, goals4, N1, None, separation_m=sep_req, clearance_m=clr_req,
                         **common).with_coil_sets(g1.x)
         _say(progress, f"minimum time, phase 1: {N1} knots, {cfg.solver}")
-        if cfg.solver == "scp":
+        if cfg.solver == "scp" and multistart:
+            paths = detour_paths(starts4[:, [0, 2]], goals4[:, [0, 2]], path)
+            _say(progress, f"  multi-start over {len(paths)} initial paths")
+            s1, trials, rows, _ = min_time_multistart(p1, paths, starts4, goals4, options, T_seed,
+                                                      progress=progress)
+            report["min_time_starts"] = rows
+        elif cfg.solver == "scp":
             s1, trials = minimum_time_scp(p1, g1, options, progress)
         else:
             s1 = solve_nlp(p1, g1, cfg.solver, options, progress)

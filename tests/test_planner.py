@@ -193,3 +193,50 @@ def test_refined_and_retimed_solutions_keep_exact_dynamics():
     np.testing.assert_allclose(x2[1:], x2[:-1] @ Ad.T + u2 @ Bd.T, atol=1e-12)
     G = np.stack([P.G(x2[n][:, [0, 2]], coils) for n in range(len(tr.t) - 1)])
     np.testing.assert_allclose(u2, np.einsum("nmak,nk->nma", G, v2), atol=1e-5 * 1.44)
+
+
+def _phase1_problem(scen, N1):
+    from magman_drake.nlp import NlpProblem
+    cfg = scen.plan
+    rb = P.ball_radius
+    return NlpProblem(P, scen.start_states(), scen.goal_states(), N1, None, coils=np.arange(P.num_coils),
+                      v_max=cfg.activation_limit, coil_radius_m=cfg.coil_radius_m, coil_margin_m=0.01,
+                      separation_m=2 * rb + cfg.safety_margin, clearance_m=rb + cfg.safety_margin)
+
+
+def test_multistart_never_longer_than_straight_and_each_start_feasible():
+    import dataclasses
+    from magman_drake.nlp import Guess, evaluate, feasible
+    from magman_drake.planner import _seed, detour_paths, min_time_multistart
+    from magman_drake.scp import minimum_time_scp
+    scen = _scenario(horizon="min", cost="current", phase1_knots=12)
+    s4, g4 = scen.start_states(), scen.goal_states()
+    p1 = _phase1_problem(scen, 12)
+    paths = detour_paths(s4[:, [0, 2]], g4[:, [0, 2]], detours=(("bump", 0.015), ("plateau", 0.0125)))
+    assert [p[0] for p in paths][0] == "straight" and len(paths) == 5
+    # Detours are perpendicular to the chord (x here): x unchanged, y off by up to the offset.
+    np.testing.assert_allclose(paths[1][1][:, 0, 0], paths[2][1][:, 0, 0])
+    assert abs(np.max(np.abs(paths[1][1][:, 0, 1] - 0.0875)) - 0.015) < 1e-4
+    best, _, rows, sols = min_time_multistart(p1, paths, s4, g4, {}, 1.0)
+    x0 = _seed(None, s4, g4, P, 12, 1.0)
+    alone, _ = minimum_time_scp(p1.with_coil_sets(x0), Guess(x=x0, T=1.0), {})
+    assert alone.success and best.success
+    assert best.T <= alone.T + 1e-12
+    assert best.T == min(r["T_s"] for r in rows if r["success"])
+    for row, sol in zip(rows, sols):
+        assert row["success"] and row["T_s"] == sol.T
+        viol = evaluate(dataclasses.replace(p1, ball_coils=sol.ball_coils), sol.x, sol.u, sol.v, sol.T)
+        assert feasible(viol), (row["path"], viol)
+
+
+def test_multistart_minimum_time_phase_two_is_feasible():
+    scen = _scenario(horizon="min", cost="current", phase1_knots=12)
+    res = plan(scen, P, period_s=0.02)
+    _check_trajectory(res, scen)
+    rows = res.report["min_time_starts"]
+    assert rows[0]["path"] == "straight" and len(rows) > 1
+    T1 = min(r["T_s"] for r in rows if r["T_s"] is not None)
+    assert res.report["phase1_horizon_s"] == pytest.approx(T1)
+    T = res.trajectory.duration
+    assert T1 <= T + 1e-9 and T - T1 < 0.02 + 1e-9
+    assert res.report["violations"]["force_model"] <= 1e-5
