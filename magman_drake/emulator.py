@@ -20,15 +20,41 @@ were the RS-485 adapter.  One thread
 
 The emulated camera is "calibrated" by running vision.calibrate on a frame
 without balls, i.e. through the same code path as the real set-up.
+
+:class:`Emulator` runs these threads in the calling process (unit tests).
+:class:`EmulatorProcess` (the default of ``start_emulator``, switch
+``hardware.emulator.separate_process``) runs the same Emulator in a child
+process (multiprocessing, ``spawn``), so its physics and rendering do not
+compete with the control loop and the camera thread for the parent's GIL:
+
+* the child opens the pty pair and sends the slave's name back over a Pipe;
+* frames reach the parent through a :class:`FrameRing` in
+  ``multiprocessing.shared_memory`` (a few slots of H x W x 3 bytes, each with
+  a sequence number and the capture time on the system-wide
+  ``time.monotonic`` clock); the child sets a ``multiprocessing.Event`` after
+  each frame and :class:`SharedFrameSource` (the parent's ``frame_source``)
+  waits on it for a sequence newer than the last one read;
+* ``state()`` and the statistics (``packets``, ``history``, ...) are requests
+  over the Pipe; after ``stop()`` the final values the child sent back.
+
+``stop()`` (idempotent, also at interpreter exit) asks the child to drain the
+last serial bytes and exit, terminates it if it does not, and unlinks the
+shared memory on every path.  The child ignores SIGINT: on Ctrl+C the parent
+switches the coils off through the pty before it stops the child.
 """
 
 
+import atexit
 import collections
+import contextlib
 import os
 import select
+import signal
+import sys
 import threading
 import time
 import tty
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -76,12 +102,13 @@ class Emulator:
     ``currents`` (K,) applied [A], ``max_abs_current`` largest current ever
     received [A], ``packets``, ``off_commands``, ``crc_errors``, ``t_first_set``
     (physics time, on the time.monotonic clock, from which the first set
-    packet acted), ``history`` of (t, r) per frame.
+    packet acted), ``history`` of (t, r) per frame, ``render_s`` wall time of
+    each frame's rendering [s], ``max_backlog_steps`` most physics steps one
+    advance had to catch up (about 10 = the 5 ms serial poll when it keeps up).
     """
 
-    def __init__(self, config, platform, initial_positions, colors=None, camera: SyntheticCamera = None):
-        from .hardware import QueueSource
-
+    def __init__(self, config, platform, initial_positions, colors=None, camera: SyntheticCamera = None,
+                 frame_source=None):
         self.platform = platform
         ecfg = config.hardware.emulator
         if ecfg.physics_rate_hz < 1000.0:
@@ -100,6 +127,8 @@ class Emulator:
         self.frames = 0
         self.t_first_set = None  # time.monotonic() of the first set-currents packet
         self.history = collections.deque(maxlen=2000)  # (t, r (M, 2)) of every rendered frame
+        self.render_s = collections.deque(maxlen=2000)
+        self.max_backlog_steps = 0
         self.codec = make_codec(config.hardware, platform)
         self.decoder = self.codec.stream_decoder()
         cols = colors if colors is not None else config.hardware.vision.colors()
@@ -108,7 +137,11 @@ class Emulator:
         self.camera = camera if camera is not None else SyntheticCamera(
             cam.width, cam.height, ball_radius_m=platform.ball_radius, noise_std=ecfg.pixel_noise_std,
             blur_sigma_px=ecfg.blur_sigma_px, seed=ecfg.seed)
-        self.frame_source = QueueSource(maxsize=2)
+        if frame_source is None:  # any object with put(frame, t)
+            from .hardware import QueueSource
+
+            frame_source = QueueSource(maxsize=2)
+        self.frame_source = frame_source
         self.lock = threading.Lock()
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
@@ -150,6 +183,8 @@ class Emulator:
     def _advance(self, now):
         """Integrate (under the lock) from the last physics time to ``now`` with the applied currents."""
         n = int((now - self.t_sim) / self.h)
+        if n > self.max_backlog_steps:
+            self.max_backlog_steps = n
         for _ in range(n):
             self.r, self.v = step_balls(self.platform, self.r, self.v, self.currents, self.h,
                                         self.damping, self.restitution)
@@ -194,7 +229,9 @@ class Emulator:
                 with self.lock:
                     self._advance(time.monotonic())
                     r_frame, t_frame = self.r.copy(), self.t_sim
+                t0 = time.perf_counter()
                 frame = self.camera.render(r_frame, self.colors)
+                self.render_s.append(time.perf_counter() - t0)
                 self.frames += 1
                 self.history.append((t_frame, r_frame))
                 self.frame_source.put(frame, t_frame)
@@ -236,6 +273,384 @@ class Emulator:
                 pass
 
 
-def start_emulator(config, platform, initial_positions, colors=None) -> Emulator:
-    """Create and start the emulated platform for a SystemConfig (its ``hardware:`` section)."""
+# ---------------------------------------------------------------------------
+# the emulator in its own process
+# ---------------------------------------------------------------------------
+class EmulatorProcessError(RuntimeError):
+    """The emulator child process failed to start or died (one line)."""
+
+
+class FrameRing:
+    """Camera frames in shared memory: ``slots`` frames (H, W, 3) uint8 with a header each.
+
+    Layout: a 4096-byte header - ``ctrl[0]`` the newest complete sequence
+    number (0: none yet), per slot ``seqs[k] = (seq at write start, seq at
+    write end)`` and ``times[k]`` the capture time [s, time.monotonic] - then
+    the frames.  Frame ``s`` (1, 2, ...) goes to slot ``s % slots``; a reader
+    copying a slot accepts the copy only if both sequence numbers equal the
+    one it wanted before and after the copy (a seqlock, so a slot overwritten
+    mid-copy is detected and the read retried).  The creator owns the segment
+    and unlinks it (``close(unlink=True)``).
+    """
+
+    HEADER = 4096
+
+    def __init__(self, height: int, width: int, slots: int = 4, name: str = None):
+        from multiprocessing import shared_memory
+
+        self.height, self.width, self.slots = int(height), int(width), int(slots)
+        if not 2 <= self.slots <= 64:
+            raise ValueError("FrameRing: slots must be in [2, 64]")
+        self.frame_bytes = self.height * self.width * 3
+        size = self.HEADER + self.slots * self.frame_bytes
+        self.owner = name is None
+        self.shm = shared_memory.SharedMemory(name=name, create=self.owner, size=size if self.owner else 0)
+        self.name = self.shm.name
+        buf = self.shm.buf
+        self.ctrl = np.ndarray((8,), np.int64, buf, 0)
+        self.seqs = np.ndarray((self.slots, 2), np.int64, buf, 64)
+        self.times = np.ndarray((self.slots,), np.float64, buf, 64 + 16 * self.slots)
+        self.frames = np.ndarray((self.slots, self.height, self.width, 3), np.uint8, buf, self.HEADER)
+        if self.owner:
+            self.ctrl[:] = 0
+            self.seqs[:] = 0
+            self.times[:] = 0.0
+        self._closed = False
+
+    def latest(self) -> int:
+        """The newest complete sequence number (0: no frame yet)."""
+        return int(self.ctrl[0])
+
+    def write(self, frame, t: float) -> int:
+        """Store ``frame`` (H, W, 3) uint8 captured at ``t`` [s]; returns its sequence number (one writer)."""
+        seq = int(self.ctrl[0]) + 1
+        k = seq % self.slots
+        self.seqs[k, 0] = seq
+        np.copyto(self.frames[k], frame)
+        self.times[k] = t
+        self.seqs[k, 1] = seq
+        self.ctrl[0] = seq
+        return seq
+
+    def read(self, seq: int):
+        """``(frame copy, t)`` of sequence ``seq``, or None if its slot was (being) overwritten."""
+        k = seq % self.slots
+        if int(self.seqs[k, 1]) != seq:
+            return None
+        t = float(self.times[k])
+        frame = self.frames[k].copy()
+        if int(self.seqs[k, 0]) != seq or int(self.seqs[k, 1]) != seq:
+            return None
+        return frame, t
+
+    def close(self, unlink: bool = None):
+        """Release the mapping; the owner (or ``unlink=True``) also removes the segment."""
+        if self._closed:
+            return
+        self._closed = True
+        unlink = self.owner if unlink is None else unlink
+        self.ctrl = self.seqs = self.times = self.frames = None
+        try:
+            self.shm.close()
+        except BufferError:  # a reader still holds a view: the mapping goes with the process
+            pass
+        finally:
+            if unlink:
+                try:
+                    self.shm.unlink()
+                except FileNotFoundError:
+                    pass
+
+
+class _RingWriter:
+    """The child's frame sink (Emulator ``frame_source``): ring write, then wake the reader."""
+
+    def __init__(self, ring: FrameRing, event):
+        self.ring = ring
+        self.event = event
+
+    def put(self, frame, t):
+        self.ring.write(frame, t)
+        self.event.set()
+
+
+class SharedFrameSource:
+    """The parent's FrameSource of an :class:`EmulatorProcess`: frames from its :class:`FrameRing`.
+
+    ``read()`` waits (on the child's Event, at most ``timeout_s``) for a
+    sequence newer than the last one read and returns ``(frame copy (H, W, 3)
+    uint8, capture time [s, time.monotonic])``, or ``(None, now)`` on timeout;
+    frames the reader was too slow for are skipped.  Raises
+    EmulatorProcessError when the child has died.
+    """
+
+    def __init__(self, ring: FrameRing, event, process, timeout_s: float = 0.2):
+        self.ring = ring
+        self.event = event
+        self.process = process
+        self.timeout = float(timeout_s)
+        self.last_seq = 0
+        self.skipped = 0
+        self.closed = False
+
+    def read(self):
+        deadline = time.monotonic() + self.timeout
+        while not self.closed:
+            self.event.clear()  # before the check: a frame written after it sets the event again
+            seq = self.ring.latest()
+            if seq > self.last_seq:
+                got = self.ring.read(seq)
+                if got is not None:
+                    self.skipped += seq - self.last_seq - 1
+                    self.last_seq = seq
+                    return got
+                continue  # overwritten while copying: take the newer one
+            if not self.process.is_alive():
+                raise EmulatorProcessError(f"emulator process exited (code {self.process.exitcode})")
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            self.event.wait(min(remaining, 0.05))
+        return None, time.monotonic()
+
+    def close(self):
+        self.closed = True
+
+
+def _emulator_stats(emu, history: bool) -> dict:
+    with emu.lock:
+        d = dict(r=emu.r.copy(), v=emu.v.copy(), currents=emu.currents.copy(),
+                 max_abs_current=emu.max_abs_current, packets=emu.packets, off_commands=emu.off_commands,
+                 crc_errors=emu.crc_errors, frames=emu.frames, t_first_set=emu.t_first_set, error=emu.error,
+                 max_backlog_steps=emu.max_backlog_steps, render_s=np.array(emu.render_s))
+    if history:
+        d["history"] = list(emu.history)
+    return d
+
+
+def _emulator_child(conn, event, hardware, platform, initial_positions, colors, ring_name, slots):
+    """Entry point of the child process (spawn): run an Emulator, serve requests on ``conn``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the parent's to handle (coils off first)
+    sys.setswitchinterval(5e-4)  # the serial thread must not wait 5 ms for the render thread
+    ring = emu = None
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)  # one core for the child; the other for the loop and the camera thread
+        cam = hardware.camera
+        ring = FrameRing(cam.height, cam.width, slots, name=ring_name)
+        emu = Emulator(SimpleNamespace(hardware=hardware), platform, initial_positions, colors,
+                       frame_source=_RingWriter(ring, event))
+        calibration_frame = emu.camera.render(np.zeros((0, 2)))
+        emu.start()
+        conn.send(("ready", emu.port_name, calibration_frame))
+    except BaseException as e:
+        try:
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+        except Exception:
+            pass
+        if emu is not None:
+            emu.stop()
+        if ring is not None:
+            ring.close(unlink=False)
+        return
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):  # the parent is gone
+                break
+            if msg == "stop":
+                break
+            conn.send(_emulator_stats(emu, history=(msg == "history")))
+    finally:
+        emu.stop()
+        try:
+            conn.send(_emulator_stats(emu, history=True))
+        except Exception:
+            pass
+        ring.close(unlink=False)
+
+
+@contextlib.contextmanager
+def _spawn_without_main():
+    """Hide ``__main__``'s file and spec while starting a spawn child.
+
+    The child then does not re-run the parent's main script (which would start
+    a second emulator from a script without an ``if __name__ == "__main__"``
+    guard, and costs the import of the CLI or pytest); its target and
+    arguments live in importable package modules.
+    """
+    main = sys.modules.get("__main__")
+    saved = {a: main.__dict__[a] for a in ("__spec__", "__file__") if main is not None and a in main.__dict__}
+    try:
+        if main is not None:
+            main.__dict__.pop("__file__", None)
+            main.__dict__["__spec__"] = None
+        yield
+    finally:
+        if main is not None:
+            main.__dict__.pop("__spec__", None)
+            main.__dict__.update(saved)
+
+
+class EmulatorProcess:
+    """The emulated platform in a child process; the surface of :class:`Emulator` the session uses.
+
+    ``port_name`` (the pty slave to open with the coil driver), ``frame_source``
+    (a :class:`SharedFrameSource`), ``calibration()``, ``state() -> (r, v,
+    currents)`` (copies, (M, 2) [m], (M, 2) [m/s], (K,) [A]), ``r``,
+    statistics ``packets``, ``off_commands``, ``crc_errors``, ``frames``,
+    ``max_abs_current`` [A], ``t_first_set`` [s], ``history`` (list of (t, r)
+    per frame), ``render_s``, ``max_backlog_steps``, ``error``; ``stop()``.  Starting waits up to
+    ``startup_timeout_s`` for the child (it imports numpy and OpenCV).
+
+    Raises EmulatorProcessError (one line) if the child cannot start.
+    """
+
+    def __init__(self, config, platform, initial_positions, colors=None, slots: int = 4,
+                 startup_timeout_s: float = 60.0):
+        import multiprocessing as mp
+
+        hw = config.hardware
+        if hw.emulator.physics_rate_hz < 1000.0:
+            raise ValueError("hardware.emulator.physics_rate_hz must be >= 1000")
+        cols = colors if colors is not None else hw.vision.colors()
+        r0 = np.array(initial_positions, dtype=float).reshape(-1, 2)
+        self.ring = None
+        self.process = None
+        self.conn = None
+        self._final = None
+        self._stopped = False
+        self._lock = threading.Lock()
+        self._calibration = None
+        try:
+            ctx = mp.get_context("spawn")
+            self.ring = FrameRing(hw.camera.height, hw.camera.width, slots)
+            self.event = ctx.Event()
+            self.conn, child_conn = ctx.Pipe(duplex=True)
+            self.process = ctx.Process(
+                target=_emulator_child, name="magman-emulator", daemon=True,
+                args=(child_conn, self.event, hw, platform, r0, list(cols), self.ring.name, slots))
+            with _spawn_without_main():
+                self.process.start()
+            child_conn.close()
+            atexit.register(self.stop)
+            deadline = time.monotonic() + startup_timeout_s
+            while not self.conn.poll(0.1):
+                if not self.process.is_alive():
+                    raise EmulatorProcessError(f"emulator process exited at start (code {self.process.exitcode})")
+                if time.monotonic() > deadline:
+                    raise EmulatorProcessError(f"emulator process not ready within {startup_timeout_s:g} s")
+            msg = self.conn.recv()
+            if msg[0] != "ready":
+                raise EmulatorProcessError(f"emulator process: {msg[1]}")
+            _, self.port_name, self._calibration_frame = msg
+            self.frame_source = SharedFrameSource(self.ring, self.event, self.process)
+        except BaseException:
+            self.stop()
+            raise
+
+    @property
+    def pid(self):
+        return self.process.pid if self.process is not None else None
+
+    def calibration(self):
+        """vision.Calibration from a ball-free rendered frame (the real calibration code path)."""
+        from .vision import calibrate
+
+        if self._calibration is None:
+            self._calibration = calibrate(self._calibration_frame, source="emulator")
+        return self._calibration
+
+    def _stats(self, history: bool = False) -> dict:
+        if self._final is not None:
+            return self._final
+        with self._lock:
+            if self._final is not None:
+                return self._final
+            try:
+                self.conn.send("history" if history else "stats")
+                if not self.conn.poll(5.0):
+                    raise EmulatorProcessError("emulator process does not answer")
+                return self.conn.recv()
+            except (EOFError, OSError, BrokenPipeError):
+                raise EmulatorProcessError(f"emulator process exited (code {self.process.exitcode})") from None
+
+    def state(self):
+        """Copies of (r, v, currents) in the child."""
+        d = self._stats()
+        return d["r"].copy(), d["v"].copy(), d["currents"].copy()
+
+    r = property(lambda self: self._stats()["r"].copy(), doc="True ball positions (M, 2) [m].")
+    v = property(lambda self: self._stats()["v"].copy(), doc="True ball velocities (M, 2) [m/s].")
+    currents = property(lambda self: self._stats()["currents"].copy(), doc="Applied currents (K,) [A].")
+    max_abs_current = property(lambda self: self._stats()["max_abs_current"])
+    packets = property(lambda self: self._stats()["packets"])
+    off_commands = property(lambda self: self._stats()["off_commands"])
+    crc_errors = property(lambda self: self._stats()["crc_errors"])
+    frames = property(lambda self: self._stats()["frames"])
+    t_first_set = property(lambda self: self._stats()["t_first_set"])
+    history = property(lambda self: self._stats(history=True)["history"])
+    max_backlog_steps = property(lambda self: self._stats()["max_backlog_steps"])
+    render_s = property(lambda self: self._stats()["render_s"].copy(), doc="Render time of each frame [s].")
+
+    @property
+    def error(self):
+        if self.process is not None and not self._stopped and not self.process.is_alive():
+            return f"emulator process exited (code {self.process.exitcode})"
+        return self._stats()["error"] if self.conn is not None else None
+
+    def stop(self):
+        """Drain the last serial bytes in the child, stop it and unlink the shared memory (idempotent)."""
+        if self._stopped:
+            return
+        self._stopped = True
+        try:
+            atexit.unregister(self.stop)
+        except Exception:
+            pass
+        try:
+            if self.process is not None and self.process.is_alive() and self.conn is not None:
+                with self._lock:
+                    try:
+                        self.conn.send("stop")
+                        if self.conn.poll(5.0):
+                            self._final = self.conn.recv()
+                    except (EOFError, OSError):
+                        pass
+        finally:
+            try:
+                if self.process is not None and self.process.pid is not None:
+                    self.process.join(timeout=3.0)
+                    if self.process.is_alive():
+                        self.process.terminate()
+                        self.process.join(timeout=2.0)
+                    if self.process.is_alive():
+                        self.process.kill()
+                        self.process.join(timeout=2.0)
+            finally:
+                if getattr(self, "frame_source", None) is not None:
+                    self.frame_source.close()
+                if self.conn is not None:
+                    self.conn.close()
+                if self.ring is not None:
+                    self.ring.close()
+        if self._final is None:
+            self._final = dict(r=np.zeros((0, 2)), v=np.zeros((0, 2)), currents=np.zeros(0), max_abs_current=0.0,
+                               packets=0, off_commands=0, crc_errors=0, frames=0, t_first_set=None,
+                               max_backlog_steps=0, render_s=np.zeros(0),
+                               error="emulator process ended without its final state", history=[])
+
+
+def start_emulator(config, platform, initial_positions, colors=None, separate_process=None):
+    """Create and start the emulated platform for a SystemConfig (its ``hardware:`` section).
+
+    ``separate_process`` (default ``hardware.emulator.separate_process``): an
+    :class:`EmulatorProcess`, else an in-process :class:`Emulator`.
+    """
+    if separate_process is None:
+        separate_process = bool(getattr(config.hardware.emulator, "separate_process", True))
+    if separate_process:
+        return EmulatorProcess(config, platform, initial_positions, colors)
     return Emulator(config, platform, initial_positions, colors).start()

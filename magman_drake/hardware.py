@@ -17,7 +17,8 @@ switches them off and stops the threads on exit, Ctrl+C or error.
 
 The camera runs in its own thread: frames from a :class:`FrameSource`
 (cv2.VideoCapture of a device index, a video file or a GStreamer pipeline;
-pypylon if importable; or the emulator's in-process queue) are tracked by
+pypylon if importable; or the emulator's frames: emulator.SharedFrameSource from
+its process's shared memory, or an in-process :class:`QueueSource`) are tracked by
 vision.BallTracker and converted to metres with the calibration.
 """
 
@@ -321,14 +322,16 @@ class HardwareSession:
         try:
             self.driver.close()
         finally:
-            if self.camera is not None:
-                self.camera.stop()
-            if self.emulator is not None:
-                self.emulator.stop()
             try:
-                atexit.unregister(self.close)
-            except Exception:
-                pass
+                if self.camera is not None:
+                    self.camera.stop()
+            finally:
+                if self.emulator is not None:  # after the coils-off packet: the emulator drains it
+                    self.emulator.stop()
+                try:
+                    atexit.unregister(self.close)
+                except Exception:
+                    pass
 
     def __enter__(self):
         return self
@@ -457,10 +460,13 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
     monitor = RealtimeMonitor(config.control_period_s, hw.overrun_margin_s)
     try:
         if config.kind == "emulated":
-            from .emulator import start_emulator
+            from .emulator import EmulatorProcessError, start_emulator
 
             offset = np.asarray(config.hardware.emulator.initial_offset_m, dtype=float)
-            emulator = start_emulator(config, platform, r0 + offset[None, :])
+            try:  # a child process (hardware.emulator.separate_process) or threads here
+                emulator = start_emulator(config, platform, r0 + offset[None, :])
+            except EmulatorProcessError as e:
+                raise HardwareError(f"{config_path}: hardware.emulator: {e}") from None
             import dataclasses
 
             hw = dataclasses.replace(hw, serial_port=emulator.port_name)

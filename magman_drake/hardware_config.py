@@ -16,8 +16,8 @@ class CameraConfig:
     ``backend``: ``opencv`` (cv2.VideoCapture of ``source``: a device index
     such as ``"0"``, a video file, or a GStreamer pipeline containing ``!``),
     ``pypylon`` (Basler camera, only if pypylon is installed; ``source`` is the
-    serial number or empty for the first camera) or ``emulator`` (in-process
-    frames from the emulated platform).
+    serial number or empty for the first camera) or ``emulator`` (frames from the
+    emulated platform, through shared memory from its process or an in-process queue).
     ``max_frame_age_s``: the loop faults (coils off) when the newest detection
     is older than this [s].  ``fps`` throttles video files [frames/s].
     """
@@ -56,7 +56,13 @@ class VisionConfig:
 
 @dataclass
 class EmulatorConfig:
-    """The emulated platform (emulator.py): physics rate [Hz], camera rate [Hz], rendering."""
+    """The emulated platform (emulator.py): physics rate [Hz], camera rate [Hz], rendering.
+
+    ``separate_process``: run the emulator (physics and rendering) in a child
+    process with frames in shared memory (emulator.EmulatorProcess), so it does
+    not compete with the control loop for this process's GIL; false: threads in
+    this process (emulator.Emulator).
+    """
 
     physics_rate_hz: float = 2000.0
     frame_rate_hz: float = 100.0
@@ -66,6 +72,7 @@ class EmulatorConfig:
     restitution: float = 0.3
     device_timeout_s: float = 0.25
     seed: int = 0
+    separate_process: bool = True
     # the emulated balls start this far [m] from the scenario's start (to exercise `magman run --home`)
     initial_offset_m: list[float] = field(default_factory=lambda: [0.0, 0.0])
 

@@ -1,6 +1,7 @@
 # The hardware diagram against an emulated MagMan: the serial protocol runs over a
-# pseudo-terminal pair to a thread that integrates the ball physics (platform.forces,
-# fixed step) and renders camera frames (camera.SyntheticCamera) for the vision.
+# pseudo-terminal pair to a child process that integrates the ball physics (platform.forces,
+# fixed step) and renders camera frames (camera.SyntheticCamera, through shared memory) for
+# the vision (hardware.emulator.separate_process: false runs it as threads in this process).
 kind: emulated
 control_period_s: 0.01
 estimator:
@@ -32,8 +33,9 @@ hardware:
     backend: emulator
     width: 1280
     height: 1024
-    # The emulator renders and integrates in this process, and this VM stalls on its own for up to
-    # ~45 ms (measured with a bare 1 ms sleep loop): 0.25 s here; the real rig uses 0.05.
+    # The emulator now runs in its own process, but this VM stalls as a whole (all processes at
+    # once, seen by a bare 1 ms sleep loop) for up to ~45-140 ms, and the newest frame is then
+    # that old (latency_max 50-160 ms in idle-machine runs): 0.25 s here; the real rig uses 0.05.
     max_frame_age_s: 0.25
     startup_timeout_s: 5.0
   vision:
@@ -51,3 +53,5 @@ hardware:
     restitution: 0.3
     device_timeout_s: 0.35
     seed: 0
+    # own process: physics and rendering do not compete with the control loop for its GIL
+    separate_process: true

@@ -1,5 +1,7 @@
 """Emulated MagMan: physics against an independent ODE solver, the serial link over a pty, a closed loop."""
 
+import os
+import signal
 import time
 from dataclasses import replace
 
@@ -12,9 +14,10 @@ from scipy.integrate import solve_ivp
 
 from magman_drake.coil_protocol import open_coil_driver
 from magman_drake.config import load_system_config
-from magman_drake.emulator import Emulator, step_balls
+from magman_drake.emulator import Emulator, EmulatorProcess, EmulatorProcessError, step_balls
 from magman_drake.hardware import make_hardware_system
 from magman_drake.platform import Platform
+from magman_drake.vision import make_tracker
 
 CFG = "systems/emulated.yaml"
 
@@ -123,6 +126,7 @@ def test_emulated_closed_loop_constant_currents(cfg, plat):
                                         watchdog_timeout_s=1.0))
     system, session = make_hardware_system(cfg, plat, 1, r0, CFG)
     emu = session.emulator
+    assert isinstance(emu, EmulatorProcess)  # the default: hardware.emulator.separate_process
     meas = []
     with session:
         I = np.zeros(plat.num_coils)
@@ -173,8 +177,9 @@ def test_homing_starts_from_the_measured_positions():
 
     cfg = load_system_config("systems/emulated.yaml")
     hw = cfg.hardware
+    # also the in-process emulator path (hardware.emulator.separate_process: false)
     cfg = dataclasses.replace(cfg, hardware=dataclasses.replace(
-        hw, emulator=dataclasses.replace(hw.emulator, initial_offset_m=[0.03, -0.02])))
+        hw, emulator=dataclasses.replace(hw.emulator, initial_offset_m=[0.03, -0.02], separate_process=False)))
     pf = Platform(cfg.platform)
     plan = minimum_jerk(pf, [[0.05, 0, 0.1, 0]], [[0.1, 0, 0.1, 0]], 0.5)
     seen = {}
@@ -185,6 +190,7 @@ def test_homing_starts_from_the_measured_positions():
         return concatenate(minimum_jerk(pf, rest, plan.x[0], 0.6), plan)
 
     loop = build_closed_loop(cfg, pf, plan, homing=homing)
+    assert isinstance(loop.hardware_session.emulator, Emulator)
     try:
         np.testing.assert_allclose(seen["measured"][0], [0.08, 0.08], atol=1e-3)  # found 36 mm away
         traj = loop.trajectory
@@ -213,14 +219,79 @@ def test_emulated_closed_loop_reaches_the_goal_of_simple():
     sc = load_scenario("scenarios/simple.yaml")
     pf = Platform(cfg.platform)
     traj = minimum_jerk(pf, sc.start_states(), sc.goal_states(), 1.0)
+    assert cfg.hardware.emulator.separate_process
     loop = build_closed_loop(cfg, pf, traj)
     session = loop.hardware_session
+    assert isinstance(session.emulator, EmulatorProcess)
     try:
         log = run_closed_loop(loop, 2.5, realtime_rate=1.0)
-        true_final = session.emulator.r.copy()  # the emulated ball itself, not the camera's view
+        true_final = session.emulator.state()[0]  # the emulated ball itself (in the child), not the camera's view
     finally:
         session.close()
+    assert not session.emulator.process.is_alive()
     m = tracking_metrics(log, traj, pf)
     assert m["final_error_m"] < 2e-3  # as the camera sees it
     np.testing.assert_allclose(true_final[0], sc.balls[0].goal, atol=2e-3)
     assert session.report()["ticks"] >= 240
+
+
+def shm_exists(name):
+    return os.path.exists("/dev/shm/" + name.lstrip("/"))
+
+
+def test_emulator_process_frames_match_the_true_positions_and_stop_cleans_up(cfg, plat):
+    """Frames from the child's shared memory: detection vs the child's truth of each frame; clean stop."""
+    r0 = np.array([[0.068, 0.054]])
+    emu = EmulatorProcess(cfg, plat, r0)
+    name, pid = emu.ring.name, emu.pid
+    try:
+        assert shm_exists(name) and emu.process.is_alive() and pid != os.getpid()
+        drv = open_coil_driver(replace(cfg.hardware, serial_port=emu.port_name, watchdog_timeout_s=0.0), plat)
+        cal = emu.calibration()
+        tracker = make_tracker(cal, r0, cfg.hardware.vision, plat.ball_radius, plat.plate_min, plat.plate_max)
+        I = np.zeros(plat.num_coils)
+        I[2 * 8 + 2] = 0.25  # coil at (50, 50) mm: the ball rolls toward it
+        seen = []
+        for _ in range(30):
+            drv.send(I)
+            frame, t = emu.frame_source.read()
+            assert frame is not None and frame.shape == (cfg.hardware.camera.height, cfg.hardware.camera.width, 3)
+            res = tracker.update(frame, t)
+            assert res.found.all()
+            seen.append((t, cal.pixel_to_plate(res.positions)))
+        assert all(t1 > t0 for (t0, _), (t1, _) in zip(seen, seen[1:]))  # newer frames only
+        drv.close()
+        truth = {round(t, 6): r for t, r in emu.history}
+        errs = [np.max(np.abs(p - truth[round(t, 6)])) for t, p in seen if round(t, 6) in truth]
+        assert len(errs) >= 25 and max(errs) < 5e-4  # 0.5 mm
+        assert np.hypot(*(truth[round(seen[-1][0], 6)][0] - r0[0])) > 1e-3  # the ball really moved
+        assert emu.max_abs_current == pytest.approx(0.25, abs=1e-4) and emu.crc_errors == 0
+    finally:
+        emu.stop()
+    assert not emu.process.is_alive() and emu.process.exitcode == 0
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # exited and reaped
+    assert not shm_exists(name)
+    # the final state came back with the stop: the coils-off packet of drv.close() was applied
+    assert np.all(emu.state()[2] == 0.0) and emu.off_commands >= 2
+    emu.stop()  # idempotent
+
+
+def test_emulator_process_crash_and_interrupt_leave_nothing_behind(cfg, plat):
+    emu = EmulatorProcess(cfg, plat, [[0.1, 0.1]])
+    name = emu.ring.name
+    os.kill(emu.pid, signal.SIGKILL)
+    emu.process.join(5.0)
+    with pytest.raises(EmulatorProcessError, match="exited"):
+        for _ in range(10):  # frames already in the ring may still be read
+            emu.frame_source.read()
+    emu.stop()
+    assert not shm_exists(name)
+    # Ctrl+C inside a session: the session's exit stops the child and unlinks the ring
+    c2 = replace(cfg, hardware=replace(cfg.hardware, camera=replace(cfg.hardware.camera, max_frame_age_s=0.5)))
+    system, session = make_hardware_system(c2, plat, 1, [[0.1, 0.1]], CFG)
+    emu = session.emulator
+    with pytest.raises(KeyboardInterrupt):
+        with session:
+            raise KeyboardInterrupt
+    assert not emu.process.is_alive() and not shm_exists(emu.ring.name)
