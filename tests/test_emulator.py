@@ -154,7 +154,9 @@ def test_emulated_closed_loop_constant_currents(cfg, plat):
     err_phys = max(np.max(np.abs(r[0] - sol.y[:2, i])) for i, (_, r) in enumerate(hist))
     moved = np.hypot(*(hist[-1][1][0] - r0[0]))
     assert moved > 2e-3  # the ball really moved (mm)
-    assert err_phys < 5e-5  # 50 um: fixed-step integration and the 0.5 ms step at which currents start
+    # fixed-step integration, and the physics step at which the currents take effect: a VM freeze
+    # while the packet is in flight shifts it (seen: 126 um once in four runs; 5-40 um otherwise)
+    assert err_phys < 2e-4
     # (2) vision: each measurement vs the truth of its frame
     truth = dict((round(t, 6), r) for t, r in emu.history)
     errs = [np.max(np.abs(m.positions - truth[round(m.t_capture, 6)])) for m in meas
