@@ -52,7 +52,7 @@ def rows(quick: bool = False) -> list[dict]:
         out += [
             {"case": case, "metric": "rms_mm", "value": r["rms_mean_m"] * 1e3, "unit": "mm"},
             {"case": case, "metric": "max_mm", "value": r["max_error_m"] * 1e3, "unit": "mm"},
-            {"case": case, "metric": "success_rate", "value": r["success_rate"], "unit": f"of {r['runs']} seeds"},
+            {"case": case, "metric": "success_rate", "value": r["success_rate"], "unit": f"fraction of {r['runs']} seeds"},
             {"case": case, "metric": "collisions", "value": r["collisions"], "unit": "seeds"},
             {"case": case, "metric": "horizon", "value": r["horizon_s"], "unit": "s"},
         ]
