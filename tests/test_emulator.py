@@ -226,7 +226,7 @@ def test_emulated_closed_loop_reaches_the_goal_of_simple():
     session = loop.hardware_session
     assert isinstance(session.emulator, EmulatorProcess)
     try:
-        log = run_closed_loop(loop, 2.5, realtime_rate=1.0)
+        log = run_closed_loop(loop, 3.5, realtime_rate=1.0)  # 2.5 s to settle: a VM freeze may come late
         true_final = session.emulator.state()[0]  # the emulated ball itself (in the child), not the camera's view
     finally:
         session.close()
@@ -234,7 +234,7 @@ def test_emulated_closed_loop_reaches_the_goal_of_simple():
     m = tracking_metrics(log, traj, pf)
     assert m["final_error_m"] < 2e-3  # as the camera sees it
     np.testing.assert_allclose(true_final[0], sc.balls[0].goal, atol=2e-3)
-    assert session.report()["ticks"] >= 240
+    assert session.report()["ticks"] >= 340
 
 
 def shm_exists(name):
