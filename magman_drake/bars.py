@@ -267,7 +267,7 @@ class XylophoneBars(LeafSystem):
     def _on_step(self, context):
         t = context.get_time()
         s = self._x.Eval(context).reshape(self._m, 4)
-        p, v = s[:, [0, 2]], s[:, [1, 3]]
+        p = s[:, [0, 2]]
         gap, _ = bar_gaps(p, self._min, self._max, self._r)
         if self._prev is not None and t > self._prev[0]:
             t_a, s_a, gap_a = self._prev

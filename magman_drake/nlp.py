@@ -337,7 +337,7 @@ def evaluate(problem: NlpProblem, x, u, v, T=None) -> dict:
     """
     p = problem.platform
     T = problem.horizon if T is None else T
-    N, M = problem.num_knots, problem.M
+    N = problem.num_knots
     h = T / (N - 1)
     Ad, Bd = discrete_dynamics(p, h, problem.drag)
     pred = np.einsum("ij,nmj->nmi", Ad, x[:-1]) + np.einsum("ij,nmj->nmi", Bd, u)

@@ -27,7 +27,7 @@ from .nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_p
 from .platform import Platform
 from .scenario import Scenario
 from .scp import ScpProgram, minimum_time_scp, time_scale
-from .trajectory import Trajectory, knot_count, minimum_jerk
+from .trajectory import Trajectory, jsonable, knot_count, minimum_jerk
 
 MARGIN_ROUNDS = 3          # continuous-time re-solves
 COIL_MARGIN_M = 0.01       # per-knot coil sets: made at radius + margin, remade past the margin
@@ -61,23 +61,6 @@ class PlanResult:
 def _say(progress, msg):
     if progress is not None:
         progress(msg)
-
-
-def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _jsonable(o.tolist())
-    if isinstance(o, (np.floating, float)):
-        v = float(o)
-        return v if math.isfinite(v) else (None if math.isnan(v) else ("inf" if v > 0 else "-inf"))
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    return o
 
 
 def _circle_array(circles) -> np.ndarray:
@@ -385,7 +368,7 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report)
 def _fail(message: str, report: dict):
     report["success"] = False
     report["error"] = message
-    raise PlanningError(message, _jsonable(report))
+    raise PlanningError(message, jsonable(report))
 
 
 def _failure_message(name: str, sol: NlpSolution) -> str:
@@ -593,6 +576,6 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     report["success"] = True
     traj = Trajectory(t=np.linspace(0.0, T, N), x=sol.x, u=sol.u, v=v,
                       currents=platform.activation_to_current(v),
-                      coils=platform.coil_positions[coils[used]], report=_jsonable(report))
+                      coils=platform.coil_positions[coils[used]], report=jsonable(report))
     return PlanResult(trajectory=traj, report=traj.report, rrt_path=path, circles=circles,
                       knot_coils=knot_mask[:, used])

@@ -37,7 +37,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -675,30 +674,14 @@ def write_plots(result: StudyResult, out_dir) -> list[str]:
     return files
 
 
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
-
-
-def _clean(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None if math.isnan(o) else ("inf" if o > 0 else "-inf")
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, list):
-        return [_clean(v) for v in o]
-    return o
-
-
 def write_outputs(result: StudyResult, out_dir, json_path=None, plots: bool = True) -> str:
     """study.md, study.json (runs without solve-time lists, summary, plans, identification), plots.
     Returns the markdown text."""
+    from .trajectory import jsonable
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    md = [f"# Tracking study (issue #6)", "",
+    md = ["# Tracking study (issue #6)", "",
           f"{result.seeds} realistic-plant seed(s); nominal plant once; {len(result.runs)} runs in "
           f"{result.duration_s:.1f} s.  Success: no collision, final error < 2 mm, max error < 5 mm.  "
           f"Overshoot: past the goal along the final approach direction; lead: ahead of the moving "
@@ -719,10 +702,10 @@ def write_outputs(result: StudyResult, out_dir, json_path=None, plots: bool = Tr
     doc = {"duration_s": result.duration_s, "seeds": result.seeds, "identified": result.identified,
            "plans": [{"scenario": k[0], "fix": k[1], **v} for k, v in result.plans.items()],
            "summary": result.summary, "runs": runs}
-    (out_dir / "study.json").write_text(json.dumps(_clean(doc), indent=1, default=_json_default))
+    (out_dir / "study.json").write_text(json.dumps(jsonable(doc), indent=1))
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(_clean(result.summary), indent=1, default=_json_default))
+        Path(json_path).write_text(json.dumps(jsonable(result.summary), indent=1))
     if plots:
         write_plots(result, out_dir)
     return text

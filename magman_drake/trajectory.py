@@ -83,7 +83,7 @@ class Trajectory:
         for k in ("v", "currents", "coils"):
             if getattr(self, k) is not None:
                 arrays[k] = getattr(self, k)
-        arrays["report"] = np.array(json.dumps(self.report, default=_jsonable))
+        arrays["report"] = np.array(json.dumps(jsonable(self.report)))
         np.savez(path, **arrays)
 
     @classmethod
@@ -122,12 +122,23 @@ def concatenate(first: Trajectory, second: Trajectory, tol_m: float = 1e-6) -> T
     return Trajectory(t=t, x=x, u=u, report=report, **kw)
 
 
-def _jsonable(o):
+def jsonable(o):
+    """``o`` with NumPy arrays and scalars turned into plain Python, non-finite floats into
+    None / "inf" / "-inf", recursively through dicts, lists and tuples (for strict JSON)."""
+    if isinstance(o, dict):
+        return {str(k): jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [jsonable(v) for v in o]
     if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON-able: {type(o).__name__}")
+        return jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else (None if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
 
 
 def knot_count(horizon: float, period: float) -> int:

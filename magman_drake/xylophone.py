@@ -55,11 +55,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from .bars import DEFAULT_STIFFNESS_N_PER_M, SIDES, Bar, Strike, bar_gaps, side_of
 from .platform import Platform
-from .trajectory import Trajectory, minimum_jerk
+from .trajectory import Trajectory, jsonable, minimum_jerk
 
 SECTIONS = {"xylophone", "song"}
 NOTE_NAMES = ("C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B")
@@ -822,7 +821,7 @@ def plan_song(scenario, inst: Instrument, song: Song, platform: Platform, period
         raise XylophoneError(f"{asg.worst.split(':')[0]} cannot be played:{asg.worst.split(':', 1)[1]}"
                              f" (best split of {len(inst.bars)} bars among {M} ball(s))")
     say = progress or (lambda s: None)
-    say(f"lanes: " + "; ".join(f"ball {k}: {', '.join(inst.bars[j].name for j in lane.bars) or '-'}"
+    say("lanes: " + "; ".join(f"ball {k}: {', '.join(inst.bars[j].name for j in lane.bars) or '-'}"
                                for k, lane in enumerate(asg.lanes))
         + f" (smallest slack {asg.min_slack_s:.2f} s)")
     n_normal = inst.normal
@@ -1202,7 +1201,7 @@ def play_command(args) -> int:
         say(f"wrote HTML replay {args.html}")
     if getattr(args, "report", None):
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(report, indent=2, default=_json_default))
+        Path(args.report).write_text(json.dumps(jsonable(report), indent=2))
         say(f"wrote {args.report}")
     if getattr(args, "plots", None):
         from . import plots
@@ -1211,14 +1210,6 @@ def play_command(args) -> int:
         files = plots.plot_tracking(log, args.plots) + [plot_timing(report, args.plots)]
         say(f"wrote {len(files)} plots to {args.plots}/")
     return 0 if report["summary"]["played"] == report["summary"]["notes"] else 1
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    raise TypeError(type(o).__name__)
 
 
 __all__ = ["XylophoneError", "MidiError", "Note", "Song", "Instrument", "TimeEstimate", "PlannedNote", "SongPlan",
