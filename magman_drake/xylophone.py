@@ -18,7 +18,9 @@ positions and whose goals are where they end; SI units)::
       lead_in_s: 1.0              # song time 0 is this far into the run (default: enough for note 1)
       tail_s: 0.5                 # simulated after the plan ends
       stiffness_n_per_m: 5.0e4    # contact spring
-      time_estimate: {approach_s: 0.40, approach_per_mps_s: 2.5, return_s: 0.45, per_metre_s: 4.7}
+      brake_depth_m: 0.03         # the approach brakes over its last this much (0: planned to the strike)
+      brake_force_n: 0.007        # with this constant force at most (0: coasts)
+      time_estimate: {approach_s: 0.25, approach_per_mps_s: 1.0, return_s: 0.45, per_metre_s: 4.7}
     song:
       name: "..."
       notes:                      # [pitch, onset s, loudness 0-1] or {pitch, onset_s, loudness}
@@ -39,6 +41,16 @@ segment ends at the strike point with the impact velocity (normal to the bar,
 speed from the loudness), the bounce reverses it with restitution e, and the
 return segment starts there with the reflected velocity and ends at rest in front
 of the next bar.  All segments are on the control period grid.
+
+The approach is planned in two parts: the planner takes the ball from rest to the
+brake point ``brake_depth_m`` before the strike point, and the last part brakes
+with the constant force ``brake_force_n`` along -normal (closed form,
+:func:`brake_segment`).  The bars stand beyond the plate edge, past the last coil
+row: there no coil can push a ball towards the bar, so a ball that coasts to its
+strike (zero planned force) cannot be sped up by the tracker, and every velocity
+deficit at the last coil row (the planner's held force fades as the ball crosses
+the row) and every backward pull of another ball's coils makes it late and slow.
+With a planned braking force the tracker can brake less or more, both ways.
 """
 
 from __future__ import annotations
@@ -66,6 +78,8 @@ _NAME_TO_SEMITONE = {"C": 0, "D": 2, "E": 4, "F": 5, "G": 7, "A": 9, "B": 11}
 MATCH_WINDOW_S = 0.1          # a strike counts for a note within this of its planned onset
 ONSET_TOLERANCE_S = 0.010     # the issue's target (one control period)
 SAMPLE_RATE_HZ = 44100
+BRAKE_SHARE = 0.6             # the braking force uses at most this share of what the coils can brake
+SETTLE_S = 0.1                # a move to rest gets all the time before the approach but this hold
 
 
 class XylophoneError(ValueError):
@@ -139,13 +153,14 @@ class Song:
 
 @dataclass
 class TimeEstimate:
-    """Empirical minimum segment times [s] of the planner on the default platform
-    (bars beyond y_max, rest 40 mm inside, measured by bisection over the horizon):
-    approach rest -> strike ``approach_s + approach_per_mps_s * max(0, v - 0.15)``;
+    """Empirical segment times [s] of the planner on the default platform
+    (bars beyond y_max, rest 40 mm inside):
+    the approach's planned part rest -> brake point ``approach_s + approach_per_mps_s * max(0, v - 0.15)``
+    (the braking part's time is exact, :meth:`Instrument.brake_time`);
     a move (return to rest, or start to rest) ``return_s + per_metre_s * lateral distance``."""
 
-    approach_s: float = 0.40
-    approach_per_mps_s: float = 2.5
+    approach_s: float = 0.25
+    approach_per_mps_s: float = 1.0
     return_s: float = 0.45
     per_metre_s: float = 4.7
 
@@ -169,6 +184,8 @@ class Instrument:
     lead_in_s: float | None = None
     tail_s: float = 0.5
     stiffness_n_per_m: float = DEFAULT_STIFFNESS_N_PER_M
+    brake_depth_m: float = 0.03
+    brake_force_n: float = 0.007
     estimate: TimeEstimate = field(default_factory=TimeEstimate)
 
     @property
@@ -188,6 +205,12 @@ class Instrument:
     def speed(self, loudness: float) -> float:
         lo, hi = self.speed_range_mps
         return lo + float(loudness) * (hi - lo)
+
+    def approach_time(self, speed: float, m_eff: float, force_n: float | None = None) -> float:
+        """Estimated rest -> strike time [s] at impact speed ``speed`` [m/s], braking with
+        ``force_n`` [N] (default ``brake_force_n``; see :func:`brake_force`) on mass ``m_eff``."""
+        f = self.brake_force_n if force_n is None else force_n
+        return self.estimate.approach(speed) + brake_time(speed, self.brake_depth_m, f, m_eff)
 
 
 def _num(where, v, positive=False, nonneg=False, unit=False):
@@ -225,7 +248,7 @@ def parse_xylophone(raw, platform: Platform, path: str = "<scenario>") -> Instru
     w = f"{path}: xylophone"
     raw = _keys(w, raw, {"edge", "bar_width_m", "bar_depth_m", "bars", "restitution", "speed_range_mps",
                          "rest_depth_m", "lane_margin_m", "lead_in_s", "tail_s", "stiffness_n_per_m",
-                         "time_estimate"}, ("bars",))
+                         "brake_depth_m", "brake_force_n", "time_estimate"}, ("bars",))
     edge = raw.get("edge", "y_max")
     if edge not in SIDES:
         raise XylophoneError(f"{w}.edge: must be one of {', '.join(SIDES)}, got {edge!r}")
@@ -302,7 +325,7 @@ def parse_xylophone(raw, platform: Platform, path: str = "<scenario>") -> Instru
     for key in ("rest_depth_m", "stiffness_n_per_m"):
         if key in raw:
             setattr(inst, key, _num(f"{w}.{key}", raw[key], positive=True))
-    for key in ("lane_margin_m", "tail_s"):
+    for key in ("lane_margin_m", "tail_s", "brake_depth_m", "brake_force_n"):
         if key in raw:
             setattr(inst, key, _num(f"{w}.{key}", raw[key], nonneg=True))
     if raw.get("lead_in_s") is not None:
@@ -313,6 +336,9 @@ def parse_xylophone(raw, platform: Platform, path: str = "<scenario>") -> Instru
     span = platform.plate_max[axis_n] - platform.plate_min[axis_n]
     if inst.rest_depth_m >= span:
         raise XylophoneError(f"{w}.rest_depth_m: {inst.rest_depth_m} m is deeper than the plate ({span:.3f} m)")
+    if inst.brake_depth_m >= inst.rest_depth_m:
+        raise XylophoneError(f"{w}.brake_depth_m: {inst.brake_depth_m} m must be less than rest_depth_m "
+                             f"({inst.rest_depth_m} m): the ball brakes between its rest point and the strike")
     return inst
 
 
@@ -593,8 +619,11 @@ def _strike_and_rest(inst: Instrument, platform: Platform, j: int):
     return s, s - inst.normal * inst.rest_depth_m
 
 
-def _ball_schedule_slack(inst, platform, period, start, note_ids, knots, speeds, bars_of, song=None):
-    """Slack [s] of each of one ball's notes (gap to the previous event minus the estimated need)."""
+def _ball_schedule_slack(inst, platform, period, start, note_ids, knots, speeds, bars_of, song=None, brakes=None):
+    """Slack [s] of each of one ball's notes (gap to the previous event minus the estimated need);
+    ``brakes``: per bar the braking force [N] (default: :func:`brake_force`)."""
+    if brakes is None:
+        brakes = [brake_force(inst, platform, b.strike_point(platform)) for b in inst.bars]
     slacks, whys = [], []
     ax = inst.tangent_axis
     prev_t, prev_p, prev_is_start = 0.0, np.asarray(start, float), True
@@ -606,7 +635,7 @@ def _ball_schedule_slack(inst, platform, period, start, note_ids, knots, speeds,
             move = 0.0 if dist < 1e-9 else inst.estimate.move(dist)
         else:
             move = inst.estimate.move(rest[ax] - prev_p[ax])
-        need = move + inst.estimate.approach(speeds[i])
+        need = move + inst.approach_time(speeds[i], platform.m_eff, brakes[bars_of[i]])
         have = knots[i] * period - prev_t
         slacks.append(have - need)
         whys.append((i, need, have, prev_label))
@@ -641,6 +670,7 @@ def assign_notes(inst: Instrument, platform: Platform, starts, goals, song: Song
                              f"at least 2 r_ball + lane_margin = {sep * 1e3:.1f} mm wide")
     best = None
     why_not = None
+    brakes = [brake_force(inst, platform, b.strike_point(platform)) for b in inst.bars]
     for cuts in itertools.combinations(gaps, M - 1):
         bounds = [platform.plate_min[ax]] + [0.5 * (strike_t[g] + strike_t[g + 1]) for g in cuts] + \
             [platform.plate_max[ax]]
@@ -661,7 +691,7 @@ def assign_notes(inst: Instrument, platform: Platform, starts, goals, song: Song
         slack, worst = math.inf, None
         for k in range(M):
             s, whys = _ball_schedule_slack(inst, platform, period, starts[k], per_ball[k], knots, speeds, bars_of,
-                                           song)
+                                           song, brakes)
             for val, (i, need, have, prev) in zip(s, whys):
                 if val < slack:
                     n = song.notes[i]
@@ -689,6 +719,79 @@ class SongPlan:
     lanes: list[Lane]
     lead_in_s: float
     report: dict
+
+
+def brake_time(speed: float, depth_m: float, force_n: float, m_eff: float) -> float:
+    """Time [s] to cover ``depth_m`` [m] ending at ``speed`` [m/s] under the constant braking
+    force ``force_n`` [N] on mass ``m_eff`` [kg]: the root of v T + a T^2 / 2 = depth, a = F / m
+    (``depth / speed`` for F = 0; 0 for depth = 0)."""
+    if depth_m <= 0:
+        return 0.0
+    v = float(speed)
+    a = float(force_n) / float(m_eff)
+    if a <= 0:
+        return depth_m / v
+    return 2.0 * depth_m / (v + math.sqrt(v * v + 2.0 * a * depth_m))
+
+
+def brake_segment(strike_state, normal, depth_m: float, force_n: float, m_eff: float, period: float):
+    """The approach's last part: from the brake point ``depth_m`` before the strike point to
+    ``strike_state`` under a constant force along ``-normal`` (exact on the held-force grid).
+
+    Args:
+        strike_state: (4,) [x, xd, y, yd] at the strike (velocity along ``normal``, speed > 0).
+        normal: (2,) unit vector into the bar.  depth_m [m]: nominal braking distance (the
+        segment spans the whole number n of periods nearest :func:`brake_time`, so the brake
+        point is within about speed * period / 2 of it).  force_n [N] >= 0: the braking force.
+    Returns:
+        (x (n+1, 4), u (n, 2)): x[0] is the brake point state, x[-1] = strike_state; u [N] is
+        the constant force -force_n normal.
+    """
+    xs = np.asarray(strike_state, float)
+    n_vec = np.asarray(normal, float)
+    p_s, v_s = xs[[0, 2]], xs[[1, 3]]
+    speed = float(v_s @ n_vec)
+    if speed <= 0:
+        raise ValueError("brake_segment: the strike velocity must point into the bar")
+    h = float(period)
+    steps = max(1, int(round(brake_time(speed, depth_m, force_n, m_eff) / h)))
+    T = steps * h
+    a = max(0.0, float(force_n)) / m_eff
+    # backwards from the strike: s(t) = distance still to go at time t before the strike
+    tau = T - np.arange(steps + 1) * h  # time left at each knot
+    dist = speed * tau + 0.5 * a * tau * tau
+    vel = speed + a * tau
+    p = p_s[None] - dist[:, None] * n_vec[None]
+    v = vel[:, None] * n_vec[None] + (v_s - speed * n_vec)[None]
+    x = np.column_stack([p[:, 0], v[:, 0], p[:, 1], v[:, 1]])
+    x[-1] = xs
+    u = np.repeat((-m_eff * a * n_vec)[None], steps, 0)
+    return x, u
+
+
+def max_pure_force(platform: Platform, position, direction) -> float:
+    """Largest force [N] the coils can exert on a ball at ``position`` (2,) [m] exactly along the
+    unit vector ``direction`` (2,) (no perpendicular component), activations in [0, 1]; 0 if none."""
+    from scipy.optimize import linprog
+
+    G = platform.G(np.asarray(position, float)).reshape(2, -1)
+    d = np.asarray(direction, float)
+    perp = np.array([-d[1], d[0]])
+    res = linprog(-(d @ G), A_eq=(perp @ G)[None], b_eq=[0.0], bounds=[(0.0, 1.0)] * G.shape[1],
+                  method="highs")
+    return max(0.0, float(-res.fun)) if res.status == 0 else 0.0
+
+
+def brake_force(inst: Instrument, platform: Platform, strike_point) -> float:
+    """The approach's braking force [N] for a strike at ``strike_point`` (2,): ``inst.brake_force_n``,
+    but at most BRAKE_SHARE of the smallest pure braking force available on the braking path
+    (so the tracker can brake both less and more)."""
+    if inst.brake_force_n <= 0 or inst.brake_depth_m <= 0:
+        return 0.0
+    n = inst.normal
+    p = np.asarray(strike_point, float)
+    avail = min(max_pure_force(platform, p - s * n, -n) for s in np.linspace(0.0, inst.brake_depth_m, 7))
+    return min(inst.brake_force_n, BRAKE_SHARE * avail)
 
 
 def _lane_platform(platform: Platform, inst: Instrument, lane: Lane) -> Platform:
@@ -744,9 +847,10 @@ def _force_infeasible(platform: Platform, traj: Trajectory) -> str | None:
 
 
 def _plan_with_retries(lane_platform, x0, x1, t_min: float, t_max: float, period: float, name: str, overrides,
-                       use_planner: bool, progress):
-    """Try horizons from t_min (rounded up to the grid) in 0.05 s steps up to t_max; returns
-    (x, u, method, horizon) or raises XylophoneError with the last reason."""
+                       use_planner: bool, progress, prefer: float | None = None):
+    """Try the horizon ``prefer`` (clipped to [t_min, t_max]) first if given, then horizons from
+    t_min (rounded up to the grid) in 0.05 s steps up to t_max; returns (x, u, method, steps)
+    or raises XylophoneError with the last reason."""
     n_min = max(2, int(math.ceil(t_min / period - 1e-9)))
     n_max = int(math.floor(t_max / period + 1e-9))
     if n_max < n_min:
@@ -756,6 +860,9 @@ def _plan_with_retries(lane_platform, x0, x1, t_min: float, t_max: float, period
     tried = list(range(n_min, n_max + 1, step))
     if tried[-1] != n_max:
         tried.append(n_max)
+    if prefer is not None:
+        n_pref = min(n_max, max(n_min, int(math.floor(prefer / period + 1e-9))))
+        tried = [n_pref] + [n for n in tried if n != n_pref]
     for n in tried:
         try:
             x, u, method = _segment(lane_platform, x0, x1, n * period, period, name, overrides, use_planner)
@@ -775,6 +882,24 @@ def _plan_with_retries(lane_platform, x0, x1, t_min: float, t_max: float, period
                 last = str(e2)
     raise XylophoneError(f"{name}: no feasible motion in {n_min * period:.2f}-{n_max * period:.2f} s "
                          f"({last.split(': ', 1)[-1] if last else 'unknown'})")
+
+
+def _plan_approach(lane_platform, x_strike, normal, depth_m: float, force_n: float, m_eff: float, x_rest,
+                   t_min: float, t_max: float, period: float, name: str, overrides, use_planner: bool, progress):
+    """rest -> strike in t_min..t_max [s]: a planned segment to the brake point ``depth_m`` [m] before
+    the strike, then :func:`brake_segment` with the braking force ``force_n`` [N] (depth 0: planned
+    to the strike).  Returns (x, u, method, steps) like :func:`_plan_with_retries`."""
+    if depth_m <= 0:
+        return _plan_with_retries(lane_platform, x_rest, x_strike, t_min, t_max, period, name, overrides,
+                                  use_planner, progress)
+    xb, ub = brake_segment(x_strike, normal, depth_m, force_n, m_eff, period)
+    nb = ub.shape[0]
+    bad = _force_infeasible(lane_platform, Trajectory(t=np.arange(nb + 1) * period, x=xb[:, None], u=ub[:, None]))
+    if bad is not None:
+        raise XylophoneError(f"{name}: the braking part needs {bad} (lower xylophone.brake_force_n)")
+    x, u, method, n = _plan_with_retries(lane_platform, x_rest, xb[0], t_min - nb * period, t_max - nb * period,
+                                         period, name, overrides, use_planner, progress)
+    return np.concatenate([x, xb[1:]]), np.concatenate([u, ub]), method, n + nb
 
 
 def plan_song(scenario, inst: Instrument, song: Song, platform: Platform, period_s: float = 0.01,
@@ -805,7 +930,8 @@ def plan_song(scenario, inst: Instrument, song: Song, platform: Platform, period
         t0 = song.notes[0].onset_s
         _, rest0 = _strike_and_rest(inst, platform, bars_of[0])
         move = max(inst.estimate.move(float(np.linalg.norm(rest0 - s))) for s in starts)
-        need = move + inst.estimate.approach(speeds[0]) + 0.2
+        need = move + inst.approach_time(speeds[0], platform.m_eff,
+                                         brake_force(inst, platform, inst.bars[bars_of[0]].strike_point(platform))) + 0.2
         lead = max(0.5, math.ceil((need - t0) / 0.1 - 1e-9) * 0.1)
     else:
         lead = inst.lead_in_s
@@ -848,27 +974,39 @@ def plan_song(scenario, inst: Instrument, song: Song, platform: Platform, period
             x_post = np.array([strike[0], -e * v[0], strike[1], -e * v[1]])
             x_rest = np.array([rest[0], 0.0, rest[1], 0.0])
             gap = (knots[i] - cur_knot) * period
-            t_app = inst.estimate.approach(speeds[i])
             if prev_label == "start":
                 d = float(np.linalg.norm(rest - cur[[0, 2]]))
                 t_mv = inst.estimate.move(d) if d > 1e-9 else 0.0
             else:
                 t_mv = inst.estimate.move(rest[ax] - cur[2 * ax])
-            # approach first (it ends at the strike knot), leaving the estimated move time before it
-            try:
-                xa, ua, meth_a, na = _plan_with_retries(lane_p, x_rest, x_strike, t_app, gap - t_mv, period,
-                                                        f"{label}: approach", overrides, use_planner, say)
-            except XylophoneError as err:
-                raise XylophoneError(f"{label} cannot be played: {str(err).split(': ', 2)[-1]}") from None
-            methods[meth_a] += 1
-            # then the move to rest in the time that is left
-            if t_mv > 0:
+            # approach first (it ends at the strike knot), leaving the estimated move time before it,
+            # then the move to rest in the time that is left (all but SETTLE_S of it if it can).  If
+            # either fails, brake less (a faster brake point is harder to reach), then not at all.
+            f_brake = brake_force(inst, platform, strike)
+            variants = [(inst.brake_depth_m, f_brake), (inst.brake_depth_m, 0.5 * f_brake),
+                        (inst.brake_depth_m, 0.0), (0.0, 0.0)]
+            variants = [vr for j, vr in enumerate(variants) if vr not in variants[:j]]
+            for depth, f in variants:
+                t_app = inst.estimate.approach(speeds[i]) + brake_time(speeds[i], depth, f, platform.m_eff)
+                move = None
                 try:
-                    x, u, meth, nk = _plan_with_retries(lane_p, cur, x_rest, t_mv, gap - na * period, period,
-                                                        f"{label}: move from {prev_label} to rest", overrides,
-                                                        use_planner, say)
+                    xa, ua, meth_a, na = _plan_approach(lane_p, x_strike, n_normal, depth, f, platform.m_eff,
+                                                        x_rest, t_app, gap - t_mv, period, f"{label}: approach",
+                                                        overrides, use_planner, say)
+                    if t_mv > 0:
+                        move = _plan_with_retries(lane_p, cur, x_rest, t_mv, gap - na * period, period,
+                                                  f"{label}: move from {prev_label} to rest", overrides,
+                                                  use_planner, say, prefer=gap - na * period - SETTLE_S)
+                    break
                 except XylophoneError as err:
-                    raise XylophoneError(f"{label} cannot be played: {str(err).split(': ', 2)[-1]}") from None
+                    last = err
+            else:
+                raise XylophoneError(f"{label} cannot be played: {str(last).split(': ', 2)[-1]}") from None
+            if (depth, f) != variants[0]:
+                say(f"  {label}: braking {f * 1e3:.1f} mN over {depth * 1e3:.0f} mm instead")
+            methods[meth_a] += 1
+            if move is not None:
+                x, u, meth, nk = move
                 methods[meth] += 1
                 segs.append((cur_knot, x, u))
                 cur_knot += nk
@@ -1216,4 +1354,4 @@ __all__ = ["XylophoneError", "MidiError", "Note", "Song", "Instrument", "TimeEst
            "Lane", "Assignment", "pitch_number", "pitch_name", "pitch_frequency", "parse_xylophone", "parse_song",
            "load_song_scenario", "read_midi", "write_midi", "assign_notes", "plan_song", "check_plan",
            "match_strikes", "song_report", "format_table", "synthesize", "write_wav", "render_strikes_wav",
-           "plot_timing", "play", "play_command"]
+           "plot_timing", "play", "play_command", "brake_time", "brake_segment", "brake_force", "max_pure_force"]

@@ -107,6 +107,7 @@ def test_assignment_respects_travel_time():
     assert asg.min_slack_s >= 0
     assert sorted(i for ns in asg.notes for i in ns) == list(range(len(notes)))  # every note, once
     est = inst.estimate
+    brakes = [X.brake_force(inst, P, b.strike_point(P)) for b in inst.bars]
     for k, ids in enumerate(asg.notes):
         lane = asg.lanes[k]
         for i in ids:  # each note's bar lies in its ball's lane
@@ -114,7 +115,7 @@ def test_assignment_respects_travel_time():
         for a, b in zip(ids, ids[1:]):  # and consecutive strikes leave the estimated travel time
             ja, jb = inst.bar_index(song.notes[a].pitch), inst.bar_index(song.notes[b].pitch)
             lateral = abs(inst.bars[ja].center[0] - inst.bars[jb].center[0])
-            need = est.move(lateral) + est.approach(inst.speed(song.notes[b].loudness))
+            need = est.move(lateral) + inst.approach_time(inst.speed(song.notes[b].loudness), P.m_eff, brakes[jb])
             assert (knots[b] - knots[a]) * 0.01 >= need - 1e-9
     for a in range(3):  # lanes are separated by 2 r_ball + margin
         for b in range(a + 1, 3):
@@ -124,6 +125,46 @@ def test_assignment_respects_travel_time():
     sc1, inst1, song1, P1 = _parse(one)
     with pytest.raises(X.XylophoneError, match=r"^note \d \([A-G]5 at [\d.]+ s, ball 0\) cannot be played: needs about [\d.]+ s after note \d "):
         X.plan_song(sc1, inst1, song1, P1, 0.01)
+
+
+def test_brake_segment_is_exact_and_brakes():
+    P = Platform()
+    m, h = P.m_eff, 0.01
+    for speed, depth, force in ((0.132, 0.03, 0.007), (0.06, 0.03, 0.005), (0.18, 0.02, 0.0)):
+        T = X.brake_time(speed, depth, force, m)
+        assert speed * T + 0.5 * force / m * T * T == pytest.approx(depth, rel=1e-12)  # closed form root
+        xs = np.array([0.05, 0.0, 0.2, speed])
+        x, u = X.brake_segment(xs, np.array([0.0, 1.0]), depth, force, m, h)
+        assert x.shape[0] == u.shape[0] + 1 == int(round(T / h)) + 1
+        assert np.all(u[:, 0] == 0) and np.all(u[:, 1] <= 0) and np.ptp(u[:, 1]) == 0  # constant, pure brake
+        assert x[0, 0] == 0.05 and abs(x[0, 2] - (0.2 - depth)) <= speed * h / 2 + force / m * T * h
+        assert -u[0, 1] == pytest.approx(force, abs=1e-15)
+        s = x[0].copy()
+        for k in range(u.shape[0]):  # the held-force double integrator reproduces every knot
+            a = u[k] / m
+            s = np.array([s[0] + s[1] * h + 0.5 * a[0] * h * h, s[1] + a[0] * h,
+                          s[2] + s[3] * h + 0.5 * a[1] * h * h, s[3] + a[1] * h])
+            assert s == pytest.approx(x[k + 1], abs=1e-12)
+        assert x[-1] == pytest.approx(xs, abs=1e-12)
+
+
+def test_no_coil_pushes_towards_the_bars_beyond_the_last_row():
+    # one coil at the origin: the largest pure force towards it is its full pull, away from it none
+    from magman_drake.platform import PlatformParams
+    one = Platform(PlatformParams(coil_rows=1, coil_cols=1))
+    r = 0.01
+    full = abs(one.c) * r / (r * r + one.d2) ** 3
+    assert X.max_pure_force(one, [r, 0.0], [-1.0, 0.0]) == pytest.approx(full, rel=1e-6)
+    assert X.max_pure_force(one, [r, 0.0], [1.0, 0.0]) == pytest.approx(0.0, abs=1e-12)
+    # the default grid's last row is at y = 175 mm: beyond it the coils only pull back (why an approach brakes)
+    P = Platform()
+    for y in (0.18, 0.19, 0.2):
+        assert X.max_pure_force(P, [0.1, y], [0.0, 1.0]) == pytest.approx(0.0, abs=1e-9)
+        assert X.max_pure_force(P, [0.1, y], [0.0, -1.0]) > 0.01
+    inst = X.parse_xylophone(BARS, P, "t.yaml")
+    corner, middle = (X.brake_force(inst, P, inst.bars[j].strike_point(P)) for j in (7, 4))
+    avail = min(X.max_pure_force(P, [0.175, y], [0.0, -1.0]) for y in np.linspace(0.17, 0.2, 7))
+    assert corner == pytest.approx(X.BRAKE_SHARE * avail) and corner < inst.brake_force_n == middle
 
 
 def test_impossible_song_fails_clearly():
@@ -161,6 +202,13 @@ def test_via_points_hold_in_the_plan(short_plan):
         assert [x_end, y_end] == pytest.approx(strike, abs=1e-6)  # on the bound, in front of the bar
         assert vy_end == pytest.approx(0.06 + loud * 0.12, abs=1e-6)  # speed from the loudness
         assert traj.x[pn.knot, 0, 3] == pytest.approx(-0.6 * vy_end, abs=1e-9)  # reflected with e
+        # the last brake_depth_m is braked with a constant pure -y force (so the tracker can brake less)
+        f = X.brake_force(inst, P, strike)
+        nb = int(round(X.brake_time(vy_end, inst.brake_depth_m, f, m) / h))
+        ub = traj.u[pn.knot - nb:pn.knot, 0]
+        assert np.all(ub[:, 0] == 0) and ub[:, 1] == pytest.approx(-f, abs=1e-12)
+        assert traj.x[pn.knot - nb, 0, 2] == pytest.approx(0.2 - inst.brake_depth_m, abs=vy_end * h)
+        assert np.all(np.diff(traj.x[pn.knot - nb:pn.knot, 0, 3]) < 0)  # slowing down to the impact speed
     # the ball stays on the plate (so off the bars) at every knot and on every arc
     arcs = X._arc_samples(traj, m).reshape(-1, 2)
     assert np.max(arcs[:, 1]) <= 0.2 + 1e-7 and np.max(traj.x[:, 0, 2]) <= 0.2 + 1e-9
