@@ -488,6 +488,13 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     args = build_parser().parse_args(argv)
     try:
+        import pydrake.common  # noqa: F401 - sets the "drake" logger's level on import
+        # Drake reports each SCP QP that Clarabel cannot solve at INFO; the SCP handles
+        # those itself (smaller trust region), so they are not the user's business.
+        logging.getLogger("drake").setLevel(logging.WARNING)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
         errors = _user_errors()
     except Exception:  # pragma: no cover - import problems surface below
         errors = (UserError,)

@@ -25,6 +25,7 @@ from . import geometry
 from .nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems, discrete_dynamics,
                   solve_nlp, worst_family)
 from .platform import Platform
+from .polish import window_polish
 from .scenario import Scenario
 from .scp import ScpProgram, minimum_time_scp, time_scale
 from .trajectory import Trajectory, jsonable, knot_count, minimum_jerk
@@ -32,6 +33,9 @@ from .trajectory import Trajectory, jsonable, knot_count, minimum_jerk
 MARGIN_ROUNDS = 3          # continuous-time re-solves
 COIL_MARGIN_M = 0.01       # per-knot coil sets: made at radius + margin, remade past the margin
 CONTINUOUS_TOL_M = 1e-6
+WINDOW_MIN_ACTIVATIONS = 6000   # fine problems with more activation variables are repaired
+                                # window by window from the refined coarse solution (polish.py)
+WINDOW_WARM_TRUST_MM = 3.0      # their SCP's initial trust radius (the whole-problem warm start: 1 mm)
 KNOT_MARGIN_M = 1e-4       # added to the knot constraints: the arcs between knots bulge ~h^2 a / 8
 
 
@@ -334,19 +338,46 @@ def _continuous(platform, circles, sol: NlpSolution, drag: float = 0.0):
 
 
 RRT_FALLBACK_MARGIN_FRACTION = 1.0 / 3.0   # reduced-margin RRTConnect when RRT* finds no path
+MULTI_BALL_DETOUR_M = 0.02                 # sideways detour of the multi-ball fallback seed
+
+
+@dataclass
+class DetourPath:
+    """The multi-ball fallback seed (no RRT*): a joint path (P, M, 2) [m], not
+    necessarily clear (the SCP repairs it), so no clearance to check the fit against."""
+
+    path: np.ndarray
+    clearance: object = None
 
 
 def _initial_path(name, platform, circles, starts, goals, cfg, progress, report):
     """RRT* at the full margin (cfg.rrt_iterations iterations if set, else cfg.rrt_time_s);
-    if that finds no path, RRTConnect at a third of the margin (crowded multi-ball tasks:
-    the NLP then enforces the full margin).  Returns the RrtResult and an info dict."""
+    if that finds no path: for several balls the straight lines with a sideways detour
+    (:data:`MULTI_BALL_DETOUR_M`, the SCP repairs the keep-out constraints), for one ball
+    RRTConnect at a third of the margin (the NLP then enforces the full margin).  Returns
+    the RrtResult (or :class:`DetourPath`) and an info dict."""
     from . import rrt
     budget = cfg.rrt_time_s if cfg.rrt_iterations is None else max(cfg.rrt_time_s, 120.0)
     attempts = [("rrtstar", cfg.safety_margin)]
     if cfg.safety_margin > 0:
         attempts.append(("rrtconnect", cfg.safety_margin * RRT_FALLBACK_MARGIN_FRACTION))
+    if len(starts) > 1 and cfg.safety_margin > 0 and not circles:
+        # Many balls: a sideways detour of the straight lines (every ball keeps to the same
+        # side) breaks the head-on symmetry; the SCP's keep-out repair then makes it clear
+        # at the full margin.  Tried before the reduced-margin RRTConnect.
+        attempts.insert(1, ("detour", cfg.safety_margin))
     errors = []
     for planner_name, margin in attempts:
+        if planner_name == "detour":
+            _say(progress, f"initial path: straight lines with a {MULTI_BALL_DETOUR_M * 1e3:.0f} mm "
+                           f"sideways detour (RRT* found no path at the full margin)")
+            path = detour_paths(starts, goals, None, detours=(("bump", MULTI_BALL_DETOUR_M),))[1][1]
+            res = DetourPath(path=path)
+            return res, {"planner": "detour", "margin_m": 0.0, "solve_time_s": 0.0,
+                         "length_m": float(np.sum(np.linalg.norm(np.diff(path, axis=0).reshape(
+                             path.shape[0] - 1, -1), axis=1))),
+                         "waypoints": int(path.shape[0]), "iterations": 0, "straight": False,
+                         "reduced_margin": True, "rrt_star_failed": errors[0] if errors else None}
         try:
             res = rrt.rrt_star_path(platform, circles, starts, goals, margin, seed=cfg.seed,
                                     time_budget_s=budget, max_iterations=cfg.rrt_iterations,
@@ -446,6 +477,10 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     options = dict(cfg.solver_options)
     multires = bool(options.pop("multires", True))   # planner option: coarse-to-fine (scp)
     multistart = bool(options.pop("min_time_starts", True))  # planner option: multi-start phase 1
+    fine_mode = str(options.pop("fine_solve", "auto"))     # planner option: auto | full | window
+    if fine_mode not in ("auto", "full", "window"):
+        _fail(f"{name}: plan.solver_options.fine_solve must be auto, full or window, got {fine_mode!r}", report)
+    from_coarse = False
     phases = []
 
     # ---- minimum time: phase 1
@@ -502,6 +537,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
             if sc.success:
                 guess = refine_solution(platform, sc, m, cfg.model_drag_n_s_per_m)
+                from_coarse = True
             elif closest is not None:
                 # The coarse grid (forces held 3-6x longer) is more restrictive than the fine
                 # one: hand the fine solve the shortest feasible coarse horizon, re-timed to T.
@@ -524,7 +560,14 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                        f"{len(circles)} circles, {cfg.solver}, cost {cfg.cost}"
                        + (f", eta {cfg.force_derivative_weight:g}" if cfg.force_derivative_weight else "")
                        + (f" (margin round {rnd}: +{extra_sep * 1e3:.2f} mm)" if rnd else ""))
-        sol = _solve_fixed(problem, guess, cfg.solver, options, progress)
+        windowed = (from_coarse and fine_mode != "full" and guess.u is not None
+                    and (fine_mode == "window" or int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS))
+        if windowed:
+            wopts = {"warm_trust_radius_mm": WINDOW_WARM_TRUST_MM, **options}
+            sol = window_polish(problem, guess,
+                                lambda sub, g: _solve_fixed(sub, g, cfg.solver, wopts, None), progress=progress)
+        else:
+            sol = _solve_fixed(problem, guess, cfg.solver, options, progress)
         phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(),
                        "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr})
         _say(progress, f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "
