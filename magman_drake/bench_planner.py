@@ -29,8 +29,8 @@ QUICK = [("thesis_simple_force", "scp"), ("thesis_simple_current", "scp"),
          ("thesis_env3_rrt", "scp"), ("thesis_min_time", "scp")]
 
 
-# Cases whose CasADi reference takes more than ~60 s here: skipped with a notice row.
-CASADI_SKIP = {"thesis_eight_balls": "CasADi reference skipped (takes > 60 s on this task)"}
+# Cases whose CasADi reference takes minutes here (eight balls: about 2 min): run once, not 3 times.
+CASADI_ONCE = {"thesis_eight_balls"}
 
 
 def _cases(quick: bool):
@@ -121,17 +121,16 @@ def rows(quick: bool, progress=None) -> list[dict]:
             out.append({"case": case, "metric": "error", "value": err[:160], "unit": ""})
         if rep.get("horizon_s") is not None:
             out.append({"case": case, "metric": "horizon", "value": rep.get("horizon_s"), "unit": "s"})
-        if have_ref and solver == "scp" and name in CASADI_SKIP:
-            out.append({"case": case, "metric": "casadi_skipped", "value": CASADI_SKIP[name], "unit": ""})
-        elif have_ref and solver == "scp":
+        if have_ref and solver == "scp":
             coils = rep.get("coil_indices") or list(range(64))
             try:
                 ct = []
-                for _ in range(repeats):
+                for _ in range(1 if name in CASADI_ONCE else repeats):
                     ref = run_casadi(name, coils)
                     ct.append(ref["total_s"])
                 cwall = statistics.median(ct)
-                out.append({"case": case, "metric": "casadi_wall_time", "value": cwall, "unit": "s"})
+                out.append({"case": case, "metric": "casadi_wall_time", "value": cwall,
+                            "unit": "s" + (" (1 run)" if name in CASADI_ONCE and repeats > 1 else "")})
                 out.append({"case": case, "metric": "casadi_iterations", "value": ref["iterations"], "unit": "1"})
                 out.append({"case": case, "metric": "casadi_cost", "value": ref["cost"], "unit": "SI"})
                 out.append({"case": case, "metric": "casadi_status", "value": 1 if ref["success"] else 0,

@@ -236,11 +236,17 @@ def collect_log(loop: ClosedLoop, root_context) -> dict:
     """The recorded signals as arrays (see run_closed_loop)."""
     m = loop.num_balls
     out = {}
+    times = {}
     for name, logger in loop.loggers.items():
         data = logger.FindLog(root_context)
         out[name] = data.data().T.copy()
-        out["t"] = data.sample_times().copy()
-    s = out["t"].shape[0]
+        times[name] = data.sample_times().copy()
+    # The loggers publish on the same 10 ms grid, but one that fires at the final
+    # time can hold one sample more than another: keep the common samples.
+    s = min(t.shape[0] for t in times.values())
+    for name in times:
+        out[name] = out[name][:s]
+    out["t"] = next(iter(times.values()))[:s]
     for name in ("x_ref", "x_hat"):
         out[name] = out[name].reshape(s, m, 4)
     out["forces_desired"] = out["forces_desired"].reshape(s, m, 2)

@@ -55,7 +55,8 @@ SUCCESS_MAX_M = 5e-3
 TARGET_RMS_M = 2e-3
 APPROACH_M = 5e-3          # the approach direction is taken from the last plan knot this far from the goal
 IDENT_SCENARIO = "thesis_simple_current"
-PLANNER_SOURCES = ("planner.py", "nlp.py", "scp.py", "rrt.py", "geometry.py", "platform.py", "trajectory.py")
+PLANNER_SOURCES = ("planner.py", "nlp.py", "scp.py", "polish.py", "rrt.py", "geometry.py", "platform.py",
+                   "trajectory.py")
 
 
 class StudyError(ValueError):
@@ -96,7 +97,7 @@ FULL_SCENARIOS = (
 QUICK_SCENARIOS = ("thesis_simple_current", "thesis_simple_force", "thesis_min_time")
 FULL_FIXES = tuple(FIXES)
 QUICK_FIXES = ("baseline", "headroom", "identified", "kalman", "mpc", "all")
-# planning the eight-ball swap takes minutes per plan: only the fixes that reuse the baseline plan, and headroom
+# the eight-ball swap: the fixes that reuse the baseline plan, and headroom (each plan ~20 s)
 FIXES_BY_SCENARIO = {"thesis_eight_balls": ("baseline", "kalman", "mpc", "headroom", "headroom+mpc")}
 
 
@@ -445,12 +446,16 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
             for plant in plants:
                 base = nominal_cfg if plant == "nominal" else realistic_cfg
                 seed_list = [0] if plant == "nominal" else list(range(seeds))
-                recs = []
+                recs, crashed = [], []
                 for seed in seed_list:
                     if traj is None:
                         break
                     cfg = _run_config(base, fix, seed, gain)
-                    m, log, solve = simulate(traj, cfg, ctrl_platform, scen)
+                    try:
+                        m, log, solve = simulate(traj, cfg, ctrl_platform, scen)
+                    except Exception as e:  # noqa: BLE001 - one failed run is a row, not the end of the study
+                        crashed.append({"seed": seed, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"})
+                        continue
                     rec = {"scenario": scen.name, "fix": fname, "plant": plant, "seed": seed, **m}
                     if solve:
                         rec["solve_times_s"] = solve
@@ -461,7 +466,7 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
                         replay = mpc_replay_times(traj, log, ctrl_platform, cfg)
                         rec["solve_cpu_s"] = replay["cpu_s"]
                 runs.extend(recs)
-                row = summarise(scen.name, fname, plant, recs, info)
+                row = summarise(scen.name, fname, plant, recs, info, crashed)
                 summary.append(row)
                 if progress:
                     progress(format_row(row))
@@ -469,11 +474,14 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
                        duration_s=time.perf_counter() - t_start, seeds=seeds, logs=logs)
 
 
-def summarise(scenario: str, fix: str, plant: str, recs: list, info: dict) -> dict:
-    """One table row (SI units; None where there were no runs)."""
-    row = {"scenario": scenario, "fix": fix, "plant": plant, "runs": len(recs),
+def summarise(scenario: str, fix: str, plant: str, recs: list, info: dict, crashed: list | None = None) -> dict:
+    """One table row (SI units; None where there were no runs).  ``crashed``: runs whose
+    simulation raised ({seed, error}); they count as failures in ``success_rate``."""
+    crashed = list(crashed or [])
+    row = {"scenario": scenario, "fix": fix, "plant": plant, "runs": len(recs) + len(crashed),
            "plan_error": info.get("error"), "horizon_s": info.get("horizon_s"),
-           "headroom_method": info.get("headroom_method"), "drag_in": info.get("drag_in")}
+           "headroom_method": info.get("headroom_method"), "drag_in": info.get("drag_in"),
+           "crashed": crashed}
     if not recs:
         row.update(rms_mean_m=None, rms_max_m=None, max_error_m=None, final_error_m=None, overshoot_m=None, lead_m=None,
                    saturated_fraction=None, collisions=None, success_rate=0.0)
@@ -487,7 +495,7 @@ def summarise(scenario: str, fix: str, plant: str, recs: list, info: dict) -> di
         lead_m=float(np.mean([r["lead_m"] for r in recs])),
         saturated_fraction=float(np.mean([r["saturated_fraction"] for r in recs])),
         collisions=int(sum(r["collision"] for r in recs)),
-        success_rate=float(np.mean([r["success"] for r in recs])),
+        success_rate=float(np.sum([r["success"] for r in recs]) / (len(recs) + len(crashed))),
         sim_wall_time_s=float(np.sum([r["wall_time_s"] for r in recs])))
     times = [t for r in recs for t in r.get("solve_times_s", [])]
     if times:
@@ -515,7 +523,8 @@ def format_row(row: dict) -> str:
         return f"{row['scenario']:24s} {row['fix']:20s} {row['plant']:9s} PLAN FAILED: {row['plan_error']}"
     return (f"{row['scenario']:24s} {row['fix']:20s} {row['plant']:9s} T {row['horizon_s']:.2f} s  "
             f"rms {_mm(row['rms_mean_m'])} mm  max {_mm(row['max_error_m'])} mm  "
-            f"overshoot {_mm(row['overshoot_m'])} mm  success {row['success_rate'] * 100:.0f} %")
+            f"overshoot {_mm(row['overshoot_m'])} mm  success {row['success_rate'] * 100:.0f} %"
+            + (f"  ({len(row['crashed'])} run(s) crashed: {row['crashed'][0]['error']})" if row.get("crashed") else ""))
 
 
 HEAD = ("scenario", "fix", "plant", "T [s]", "RMS [mm] mean (worst)", "max [mm]", "overshoot [mm]", "lead [mm]",

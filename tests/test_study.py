@@ -127,6 +127,25 @@ def test_failed_plan_is_a_row(tmp_path, monkeypatch):
     assert "plan failed" in study.markdown_table(res.summary)
 
 
+def test_crashed_run_is_a_failed_run_not_the_end_of_the_study(tmp_path, monkeypatch):
+    real_simulate = study.simulate
+    calls = []
+
+    def sometimes(traj, cfg, *a, **k):
+        calls.append(cfg)
+        if len(calls) == 2:
+            raise RuntimeError("solver blew up (test)\nsecond line")
+        return real_simulate(traj, cfg, *a, **k)
+
+    monkeypatch.setattr(study, "simulate", sometimes)
+    res = study.run_study(["thesis_simple_force"], ["baseline"], 2, tmp_path, plants=("realistic",))
+    (row,) = res.summary
+    assert row["runs"] == 2 and len(res.runs) == 1
+    assert row["crashed"] == [{"seed": 1, "error": "RuntimeError: solver blew up (test)"}]
+    assert row["success_rate"] == pytest.approx(0.5 * res.runs[0]["success"])
+    assert "1 run(s) crashed" in study.format_row(row)
+
+
 def test_bad_arguments():
     with pytest.raises(study.StudyError, match="unknown fix"):
         study.run_study(["thesis_simple_force"], ["nope"], 1, "/tmp/unused")
