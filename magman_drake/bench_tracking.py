@@ -1,7 +1,7 @@
 """Tracking benchmark (issue #6 item 5): per thesis scenario and fix, on the realistic plant.
 
 ``rows(quick)`` returns ``{"case": "<scenario>/<fix>", "metric", "value", "unit"}`` rows:
-``rms_mm`` (mean over seeds of the RMS position error), ``max_mm`` (largest
+``rms_mm`` (mean over seeds of the RMS position error), ``rms_worst_seed_mm``, ``max_mm`` (largest
 error over every seed), ``success_rate`` (share of seeds with no collision,
 final error < 2 mm and maximal error < 5 mm, study.run_succeeded),
 ``collisions`` (seeds with a collision), ``horizon`` (planned T) and, for the
@@ -25,12 +25,12 @@ from pathlib import Path
 from . import study
 
 QUICK_SCENARIOS = ("thesis_simple_current", "thesis_min_time")
-QUICK_FIXES = ("baseline", "headroom", "all")
+QUICK_FIXES = ("baseline", "headroom", "headroom_0.5", "all")
 QUICK_SEEDS = 2
 FULL_SCENARIOS = ("thesis_simple_current", "thesis_simple_force", "thesis_min_time", "thesis_complex",
                   "thesis_eta_straight_0", "thesis_eta_straight_01", "thesis_eta_s_0", "thesis_eta_s_01",
                   "thesis_eight_balls")
-FULL_FIXES = ("baseline", "headroom", "identified", "kalman", "mpc", "headroom+mpc", "all")
+FULL_FIXES = ("baseline", "headroom", "headroom_0.5", "identified", "kalman", "mpc", "headroom+mpc", "all")
 FULL_SEEDS = 5
 
 
@@ -51,6 +51,7 @@ def rows(quick: bool = False) -> list[dict]:
             continue
         out += [
             {"case": case, "metric": "rms_mm", "value": r["rms_mean_m"] * 1e3, "unit": "mm"},
+            {"case": case, "metric": "rms_worst_seed_mm", "value": r["rms_max_m"] * 1e3, "unit": "mm"},
             {"case": case, "metric": "max_mm", "value": r["max_error_m"] * 1e3, "unit": "mm"},
             {"case": case, "metric": "success_rate", "value": r["success_rate"], "unit": f"fraction of {r['runs']} seeds"},
             {"case": case, "metric": "collisions", "value": r["collisions"], "unit": "seeds"},

@@ -9,6 +9,7 @@ coil-gain errors, ``plant.seed``, and of the camera noise and dropped frames,
 
 * ``headroom``: plan with ``plan.activation_limit = 0.7`` so the tracker keeps
   30 % of the coils' force authority (minimum time then plans with that margin).
+  ``headroom_0.5`` is the same with half the authority kept (limit 0.5).
   If the planner does not honour the limit (the plan's v exceeds it), the plan
   is redone with the equivalent force-bound scaling (the planner's force
   constant c scaled by 0.7: u = 0.7 G v, v <= 1 is u = G v', v' <= 0.7), and
@@ -49,7 +50,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS_DIR = ROOT / "scenarios"
 SYSTEMS_DIR = ROOT / "systems"
 
-HEADROOM_LIMIT = 0.7
+HEADROOM_LIMIT = 0.7           # the default headroom fix (Fix.headroom_limit)
 SUCCESS_FINAL_M = 2e-3
 SUCCESS_MAX_M = 5e-3
 TARGET_RMS_M = 2e-3
@@ -69,6 +70,7 @@ class Fix:
 
     name: str
     headroom: bool = False
+    headroom_limit: float = HEADROOM_LIMIT   # plan.activation_limit of the headroom fixes
     identified: bool = False
     estimator: str = "filtered_derivative"
     tracker: str = "lqr"
@@ -77,6 +79,7 @@ class Fix:
 FIXES = {f.name: f for f in (
     Fix("baseline"),
     Fix("headroom", headroom=True),
+    Fix("headroom_0.5", headroom=True, headroom_limit=0.5),
     Fix("identified", identified=True),
     Fix("kalman", estimator="kalman"),
     Fix("mpc", tracker="mpc"),
@@ -374,11 +377,12 @@ def _plan_for_fix(scenario, fix: Fix, nominal_params, period_s, cache_dir, ident
         settings.update(force_gain=gain, model_drag_n_s_per_m=drag)
     info = {"headroom_method": None, "drag_in": None}
     if fix.headroom:
-        traj, pinfo = cached_plan(scenario, {**settings, "activation_limit": HEADROOM_LIMIT}, nominal_params,
+        limit = fix.headroom_limit
+        traj, pinfo = cached_plan(scenario, {**settings, "activation_limit": limit}, nominal_params,
                                   period_s, cache_dir, progress)
         info["headroom_method"] = "activation_limit"
-        if traj is not None and traj.v is not None and float(np.max(traj.v)) > HEADROOM_LIMIT + 1e-4:
-            traj, pinfo = cached_plan(scenario, {**settings, "force_scale": HEADROOM_LIMIT}, nominal_params,
+        if traj is not None and traj.v is not None and float(np.max(traj.v)) > limit + 1e-4:
+            traj, pinfo = cached_plan(scenario, {**settings, "force_scale": limit}, nominal_params,
                                       period_s, cache_dir, progress)
             info["headroom_method"] = "force_scale"
     else:
