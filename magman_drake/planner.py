@@ -8,7 +8,18 @@ clearance between the knots (tightening the knot margins and re-solving a
 few rounds if needed), and for ``horizon: min`` the two-phase minimum-time
 scheme (phase 1 with the SCP is a multi-start over the initial path and sideways
 detours of it, :func:`detour_paths` / :func:`min_time_multistart`; the shortest
-feasible T seeds phase 2; ``solver_options: {min_time_starts: false}`` turns it off).  A failed solve raises :class:`PlanningError` (a ValueError) whose
+feasible T seeds phase 2; ``solver_options: {min_time_starts: false}`` turns it off).
+
+Several balls for which RRT* finds no path at the full margin are seeded with
+their straight lines bent sideways (:data:`MULTI_BALL_DETOUR_M`, every ball to
+the same side), which the SCP's keep-out repair makes clear.  Fixed horizons
+are solved coarse-to-fine; a fine problem with more than
+:data:`WINDOW_MIN_ACTIVATIONS` activation variables is not re-solved whole but
+repaired window by window from the refined coarse solution
+(:mod:`magman_drake.polish`; ``solver_options: {fine_solve: full}`` re-solves it
+whole, ``window`` always repairs).
+
+A failed solve raises :class:`PlanningError` (a ValueError) whose
 ``.report`` holds the full report; a trajectory is never handed on unless
 every constraint family holds to tolerance.
 """
