@@ -74,7 +74,7 @@ class AllocationResult:
 # box-constrained least squares
 # ---------------------------------------------------------------------------
 def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None = None,
-                  max_iter: int = 500, murty_after: int | None = None):
+                  max_iter: int | None = None, murty_after: int | None = None):
     """Solve ``min_x 1/2 |A x - b|^2 + mu/2 |x|^2`` s.t. ``0 <= x <= 1``.
 
     Block principal pivoting (Judice & Pires 1994) on the KKT conditions of the
@@ -90,10 +90,11 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
         A: (m, n) matrix, b: (m,) vector, mu: > 0.
         x0: optional (n,) warm start; its active set (x0 <= 0 at 0, x0 >= 1 at
             1, else inside) is the first guess.
+        max_iter: pivoting rounds (default ``murty_after + 10 n``); past them the
+            problem is handed to SciPy's BVLS (exact, slower), so a control
+            loop always gets the minimiser.
     Returns:
-        (x (n,), iterations).
-    Raises:
-        RuntimeError if ``max_iter`` is exceeded (should not happen).
+        (x (n,), iterations) (iterations = max_iter + 1 when BVLS finished it).
     """
     n = A.shape[1]
     if n == 0:
@@ -113,6 +114,8 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
     backups = 3
     if murty_after is None:
         murty_after = 4 * n + 20
+    if max_iter is None:
+        max_iter = murty_after + 10 * n
     for it in range(1, max_iter + 1):
         x = (state == _UPPER).astype(float)
         free = (state == _FREE).nonzero()[0]
@@ -142,7 +145,7 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
                 state[i] = _LOWER if x[i] < 0.0 else _UPPER
             else:
                 state[i] = _FREE
-    raise RuntimeError(f"box QP did not converge in {max_iter} iterations")
+    return _solve_bvls(A, b, mu)[0], max_iter + 1
 
 
 def _solve_bvls(A, b, mu):

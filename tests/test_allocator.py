@@ -97,6 +97,9 @@ def test_box_lsq_matches_bvls_on_random_problems():
         # the pure Murty safeguard path reaches the same optimum
         x3, _ = solve_box_lsq(A, b, mu, murty_after=0)
         assert np.allclose(x3, x, atol=1e-9)
+        # out of pivoting rounds: BVLS finishes the job, never an exception in the loop
+        x4, it4 = solve_box_lsq(A, b, mu, x0=np.full(n, 0.5), max_iter=1)
+        assert np.allclose(x4, ref, atol=1e-7) and it4 in (1, 2)
 
 
 # ---- KKT of eq. 1.17 --------------------------------------------------------
