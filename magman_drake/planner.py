@@ -578,7 +578,10 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             sol = window_polish(problem, guess,
                                 lambda sub, g: _solve_fixed(sub, g, cfg.solver, wopts, None), progress=progress)
         else:
-            sol = _solve_fixed(problem, guess, cfg.solver, options, progress)
+            # Phase 2 of minimum time sits at the edge of feasibility, where lowering the
+            # penalty lets the force defect back in and the SCP cycles: keep mu there.
+            popts = {"penalty_reset": False, **options} if cfg.horizon is None and cfg.solver == "scp" else options
+            sol = _solve_fixed(problem, guess, cfg.solver, popts, progress)
         phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(),
                        "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr})
         _say(progress, f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "

@@ -37,7 +37,7 @@ import numpy as np
 from .nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, cost_si, evaluate, feasible,
                   initial_activations)
 
-WINDOW_PAD_KNOTS = 8       # knots either side of a violating knot
+WINDOW_PAD_KNOTS = 12      # knots either side of a violating knot (8: eight-ball cost +3.3 %, 12: +0.5 %)
 WINDOW_MAX_WIDENINGS = 4
 FORCE_TOL_FRACTION = 0.1   # re-allocate/repair where the defect exceeds this share of the tolerance
 

@@ -58,7 +58,7 @@ DEFAULT_OPTIONS = {
     "trust_expansions": 0,        # (off by default: it stalls eta_s_0) a feasible iterate whose predicted reduction is small only
                                   # because the trust region limited the step: grow it x4 and
                                   # go on (at most this many times) instead of stopping early
-    "penalty_reset": False,       # (off: it stalls env1) once feasible, lower mu to 2 x the largest force-row multiplier
+    "penalty_reset": True,        # once feasible, lower mu to 2 x the largest force-row multiplier
     "initial_activations": "zero",  # without guess.v: "zero" (first QP allocates on the fixed
                                     # path) or "lsq" (bounded least squares on the seed's forces)
 }

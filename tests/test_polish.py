@@ -71,7 +71,7 @@ def test_window_repair_of_a_refined_coarse_solution_is_feasible_and_near_the_fin
     assert np.all(inside[before > 1.0])
     np.testing.assert_array_equal(sol.x[~inside], guess.x[~inside])
     # the cost is within 5 % of the whole fine problem solved from the same guess (windows
-    # with fixed ends are a restriction: measured +3.2 % here, +3.3 % for the eight-ball swap)
+    # with fixed ends are a restriction: measured +3.1 % here, +0.5 % for the eight-ball swap)
     full = solve_scp(fine_pb, Guess(x=guess.x, u=guess.u, v=guess.v, T=1.0))
     assert full.success
     assert full.cost * (1 - 1e-6) <= sol.cost <= full.cost * 1.05
