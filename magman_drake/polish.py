@@ -75,7 +75,7 @@ def reallocate(problem: NlpProblem, x, u, v, threshold: float = FORCE_TOL_FRACTI
     bad = np.flatnonzero(defect > threshold * DEFAULT_TOLERANCES["force_model"])
     if bad.size == 0:
         return v
-    sub = dataclasses.replace(problem, num_knots=bad.size + 1,
+    sub = dataclasses.replace(problem, num_knots=bad.size + 1, moving_circles=None,
                               ball_coils=None if problem.ball_coils is None else problem.ball_coils[bad])
     xs = np.concatenate([x[bad], x[-1:]])
     vb = initial_activations(sub, xs, u[bad], regularisation=0.0)
@@ -129,11 +129,10 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
         for attempt in range(WINDOW_MAX_WIDENINGS + 1):
             if not np.any(knot_violations(problem, x, u, v)[lo:hi + 1] > 1.0):
                 break  # fixed by a neighbouring window
+            moving = None if problem.moving_circles is None else problem.moving_circles[lo:hi + 1]
             sub = dataclasses.replace(problem, x_start=x[lo].copy(), x_goal=x[hi].copy(),
-                                      num_knots=hi - lo + 1, horizon=(hi - lo) * h, ball_coils=None)
-            sub = sub.with_coil_sets(x[lo:hi + 1])
-            if problem.moving_circles is not None:
-                sub = dataclasses.replace(sub, moving_circles=problem.moving_circles[lo:hi + 1])
+                                      num_knots=hi - lo + 1, horizon=(hi - lo) * h, ball_coils=None,
+                                      moving_circles=moving).with_coil_sets(x[lo:hi + 1])
             sol = solve_window(sub, Guess(x=x[lo:hi + 1].copy(), u=u[lo:hi].copy(), v=v[lo:hi].copy(),
                                           T=(hi - lo) * h))
             iterations += sol.iterations
