@@ -300,15 +300,28 @@ class XylophoneBars(LeafSystem):
         self._set_colour(j, LIT_RGB, t)
 
     def _set_colour(self, j: int, rgb, t: float) -> None:
-        meshcat = self._meshcat
+        set_bar_colour(self._meshcat, j, rgb, t)
+
+
+def set_bar_colour(meshcat, j: int, rgb, t: float, live: bool = True) -> None:
+    """Bar ``j`` in ``rgb`` from time ``t`` [s] in the Meshcat recording (and now, with ``live``)."""
+    if live:
         meshcat.SetProperty(bar_path(j), "color", list(rgb) + [1.0])
-        anim = meshcat.get_mutable_recording()
-        frame = int(round(t * anim.frames_per_second()))
-        obj = bar_path(j) + "/<object>"
-        prev = BAR_RGB if tuple(rgb) == tuple(LIT_RGB) else LIT_RGB
-        if frame > 0:
-            anim.SetProperty(frame - 1, obj, "material.color", list(prev))  # hold, then step
-        anim.SetProperty(frame, obj, "material.color", list(rgb))
+    anim = meshcat.get_mutable_recording()
+    frame = int(round(t * anim.frames_per_second()))
+    obj = bar_path(j) + "/<object>"
+    prev = BAR_RGB if tuple(rgb) == tuple(LIT_RGB) else LIT_RGB
+    if frame > 0:
+        anim.SetProperty(frame - 1, obj, "material.color", list(prev))  # hold, then step
+    anim.SetProperty(frame, obj, "material.color", list(rgb))
+
+
+def light_strikes(meshcat, strikes: list[Strike], light_s: float = LIGHT_DURATION_S) -> None:
+    """Light the struck bars in the Meshcat recording after a run (strikes detected from a log,
+    e.g. on hardware where no XylophoneBars system runs): bar ``s.bar`` from ``s.time_s`` for ``light_s``."""
+    for s in sorted(strikes, key=lambda s: s.time_s):
+        set_bar_colour(meshcat, s.bar, LIT_RGB, s.time_s, live=False)
+        set_bar_colour(meshcat, s.bar, BAR_RGB, s.time_s + light_s, live=False)
 
 
 # ---------------------------------------------------------------------------
@@ -331,4 +344,4 @@ def draw_bars(meshcat, bars: list[Bar], height_m: float = BAR_HEIGHT_M) -> None:
 
 
 __all__ = ["Bar", "BarsError", "Strike", "XylophoneBars", "bar_gaps", "contact_forces", "damping_for_restitution",
-           "restitution_of", "draw_bars", "bar_path", "side_of", "SIDES"]
+           "restitution_of", "draw_bars", "bar_path", "side_of", "SIDES", "set_bar_colour", "light_strikes"]

@@ -49,7 +49,7 @@ class ClosedLoop:
 
 def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Trajectory, *,
                       meshcat=None, config_path: str = "<system config>", extra_forces=(),
-                      homing=None) -> ClosedLoop:
+                      homing=None, emulator_bars=None) -> ClosedLoop:
     """Build the closed loop tracking ``trajectory`` on the platform described by ``config``.
 
     Args:
@@ -75,7 +75,7 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         from .hardware import make_hardware_system
 
         return make_hardware_system(config, platform, m, trajectory.x[0][:, [0, 2]], config_path=config_path,
-                                    search_anywhere=homing is not None)
+                                    search_anywhere=homing is not None, emulator_bars=emulator_bars)
 
     if config.kind != "simulation" and homing is not None:
         # The balls are found first; the move home is planned while the coils are off.

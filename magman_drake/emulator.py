@@ -13,7 +13,9 @@ were the RS-485 adapter.  One thread
   ``1 / emulator.physics_rate_hz`` (>= 1 kHz): ``a = F(r, i) / m_eff``
   (platform.forces, eq. 1.7-1.9) held over the step (exact for the double
   integrator), optional rolling damping, plate bounds as inelastic walls and
-  ball-ball contacts (restitution ``emulator.restitution``);
+  ball-ball contacts (restitution ``emulator.restitution``); optionally xylophone bars
+  (rectangles beyond the plate bounds, ``bars`` of :func:`start_emulator`) that balls bounce off with
+  the instrument's restitution (:func:`bar_bounce`);
 * a second thread renders a frame (camera.SyntheticCamera) of the state every
   ``1 / emulator.frame_rate_hz`` and puts it, stamped with the capture time, in an in-process queue (the
   ``frame_source`` of the hardware camera thread).
@@ -62,18 +64,87 @@ from .camera import SyntheticCamera
 from .coil_protocol import BROADCAST_ADDRESS, CMD_OFF, CMD_SET, make_codec
 
 
-def step_balls(platform, r, v, currents, h, damping=0.0, restitution=0.3):
+def bar_rectangles(bars) -> tuple:
+    """Plain (B, 2) arrays ``(bar_min, bar_max)`` [m] of bars given as objects with ``min``/``max``
+    (bars.Bar), as ``[[x0, y0], [x1, y1]]`` pairs, or as a ``(bar_min, bar_max)`` pair of arrays."""
+    if bars is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    if isinstance(bars, tuple) and len(bars) == 2 and np.ndim(bars[0]) == 2:
+        lo, hi = np.asarray(bars[0], float), np.asarray(bars[1], float)
+    else:
+        rects = [(b.min, b.max) if hasattr(b, "min") and not isinstance(b, np.ndarray) else (b[0], b[1])
+                 for b in bars]
+        lo = np.array([r[0] for r in rects], float).reshape(-1, 2)
+        hi = np.array([r[1] for r in rects], float).reshape(-1, 2)
+    if lo.shape != hi.shape or np.any(hi <= lo):
+        raise ValueError("emulator bars: each rectangle needs max > min (metres)")
+    return lo, hi
+
+
+def bar_bounce(r, v, bar_min, bar_max, ball_radius: float, restitution: float, events=None):
+    """Resolve ball-bar contacts after a step: a ball whose surface is inside a bar rectangle
+    (penetration ``p`` along the contact normal ``n``, bars.bar_gaps) bounces.
+
+    An approaching ball (``v.n < 0``) gets ``v -= (1 + e)(v.n) n`` (normal velocity times -e,
+    tangential kept) and is mirrored out to the gap ``e p`` (where the reflected motion takes it
+    within the step); a ball already leaving is only pushed out to the face.  One bar (the deepest)
+    per ball and step.
+
+    Args:
+        r, v: (M, 2) ball centres [m] and velocities [m/s] (not modified).
+        bar_min, bar_max: (B, 2) rectangles [m]; ball_radius [m]; restitution: e in (0, 1].
+        events: optional list; per bounce ``(ball, bar, approach speed [m/s], time since the
+            contact [s])`` is appended (the time is ``p / |v.n|``).
+    Returns:
+        (r, v, normal_axes): new arrays and an (M, 2) bool mask of the axes a bar handled
+        (the plate walls leave those alone in :func:`step_balls`).
+    """
+    from .bars import bar_gaps  # plain NumPy (imported in the Emulator's constructor already)
+
+    r = np.array(r, float)
+    v = np.array(v, float)
+    handled = np.zeros(r.shape, bool)
+    if np.asarray(bar_min).size == 0 or r.shape[0] == 0:
+        return r, v, handled
+    gap, n = bar_gaps(r, bar_min, bar_max, ball_radius)
+    for k in np.flatnonzero(gap.min(axis=1) < 0):
+        j = int(np.argmin(gap[k]))
+        nk, pen = n[k, j], float(-gap[k, j])
+        vn = float(v[k] @ nk)
+        if vn < 0:
+            v[k] -= (1.0 + restitution) * vn * nk
+            r[k] += (1.0 + restitution) * pen * nk
+            if events is not None:
+                events.append((int(k), j, -vn, pen / -vn))
+        else:
+            r[k] += pen * nk
+        handled[k] = np.abs(nk) > 1e-9
+    return r, v, handled
+
+
+def step_balls(platform, r, v, currents, h, damping=0.0, restitution=0.3, bars=None, bar_restitution=1.0,
+               events=None):
     """One fixed step of length ``h`` [s] of the balls (r, v: (M, 2) [m], [m/s]); returns new (r, v).
 
-    The force is held over the step: ``r += v h + a h^2 / 2``, ``v += a h``.
+    The force is held over the step: ``r += v h + a h^2 / 2``, ``v += a h``.  Then, with ``bars``
+    (a ``(bar_min, bar_max)`` pair of (B, 2) arrays [m], see :func:`bar_rectangles`), ball-bar
+    bounces with ``bar_restitution`` (:func:`bar_bounce`, ``events`` as there); then the plate
+    bounds as walls (restitution ``restitution``; not on the axes a bar handled); then ball-ball
+    contacts.
     """
     a = platform.forces(r, currents) / platform.m_eff - damping * v
     r = r + v * h + 0.5 * a * h * h
     v = v + a * h
+    handled = None
+    if bars is not None and np.asarray(bars[0]).size:
+        r, v, handled = bar_bounce(r, v, bars[0], bars[1], platform.ball_radius, bar_restitution, events)
     lo, hi = platform.plate_min, platform.plate_max
     below, above = r < lo, r > hi
+    if handled is not None:
+        below &= ~handled
+        above &= ~handled
     if below.any() or above.any():
-        r = np.clip(r, lo, hi)
+        r = np.where(below, lo, np.where(above, hi, r))
         v = np.where(below | above, -restitution * v, v)
     m = r.shape[0]
     if m > 1:
@@ -105,11 +176,26 @@ class Emulator:
     packet acted), ``history`` of (t, r) per frame, ``render_s`` wall time of
     each frame's rendering [s], ``max_backlog_steps`` most physics steps one
     advance had to catch up (about 10 = the 5 ms serial poll when it keeps up).
+
+    ``bars`` (optional, default none: the plate bounds are walls everywhere): xylophone bars as
+    rectangles (see :func:`bar_rectangles`; plain data, so it survives a spawn), which balls
+    bounce off with ``bar_restitution`` (:func:`bar_bounce`); every bounce is recorded in
+    ``bar_strikes`` as ``(t [s, time.monotonic], ball, bar, approach speed [m/s])`` (the
+    emulator's truth, for cross-checks).
     """
 
     def __init__(self, config, platform, initial_positions, colors=None, camera: SyntheticCamera = None,
-                 frame_source=None):
+                 frame_source=None, bars=None, bar_restitution: float = 1.0):
         self.platform = platform
+        lo, hi = bar_rectangles(bars)
+        self.bars = (lo, hi) if lo.shape[0] else None
+        if self.bars is not None:
+            from . import bars as _bars  # noqa: F401  (bar_gaps; imported now, not mid-run)
+
+            if not 0.0 < float(bar_restitution) <= 1.0:
+                raise ValueError(f"emulator bars: restitution must be in (0, 1], got {bar_restitution!r}")
+        self.bar_restitution = float(bar_restitution)
+        self.bar_strikes = []
         ecfg = config.hardware.emulator
         if ecfg.physics_rate_hz < 1000.0:
             raise ValueError("hardware.emulator.physics_rate_hz must be >= 1000")
@@ -185,9 +271,14 @@ class Emulator:
         n = int((now - self.t_sim) / self.h)
         if n > self.max_backlog_steps:
             self.max_backlog_steps = n
-        for _ in range(n):
+        events = [] if self.bars is not None else None
+        for i in range(n):
             self.r, self.v = step_balls(self.platform, self.r, self.v, self.currents, self.h,
-                                        self.damping, self.restitution)
+                                        self.damping, self.restitution, self.bars, self.bar_restitution, events)
+            if events:
+                t_end = self.t_sim + (i + 1) * self.h
+                self.bar_strikes.extend((t_end - dt, k, j, speed) for k, j, speed, dt in events)
+                events.clear()
         self.t_sim += n * self.h
 
     def _run(self):
@@ -422,13 +513,15 @@ def _emulator_stats(emu, history: bool) -> dict:
         d = dict(r=emu.r.copy(), v=emu.v.copy(), currents=emu.currents.copy(),
                  max_abs_current=emu.max_abs_current, packets=emu.packets, off_commands=emu.off_commands,
                  crc_errors=emu.crc_errors, frames=emu.frames, t_first_set=emu.t_first_set, error=emu.error,
-                 max_backlog_steps=emu.max_backlog_steps, render_s=np.array(emu.render_s))
+                 max_backlog_steps=emu.max_backlog_steps, render_s=np.array(emu.render_s),
+                 bar_strikes=list(emu.bar_strikes))
     if history:
         d["history"] = list(emu.history)
     return d
 
 
-def _emulator_child(conn, event, hardware, platform, initial_positions, colors, ring_name, slots):
+def _emulator_child(conn, event, hardware, platform, initial_positions, colors, ring_name, slots,
+                    bars=None, bar_restitution=1.0):
     """Entry point of the child process (spawn): run an Emulator, serve requests on ``conn``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the parent's to handle (coils off first)
     sys.setswitchinterval(5e-4)  # the serial thread must not wait 5 ms for the render thread
@@ -440,7 +533,7 @@ def _emulator_child(conn, event, hardware, platform, initial_positions, colors, 
         cam = hardware.camera
         ring = FrameRing(cam.height, cam.width, slots, name=ring_name)
         emu = Emulator(SimpleNamespace(hardware=hardware), platform, initial_positions, colors,
-                       frame_source=_RingWriter(ring, event))
+                       frame_source=_RingWriter(ring, event), bars=bars, bar_restitution=bar_restitution)
         calibration_frame = emu.camera.render(np.zeros((0, 2)))
         emu.start()
         conn.send(("ready", emu.port_name, calibration_frame))
@@ -502,14 +595,15 @@ class EmulatorProcess:
     currents)`` (copies, (M, 2) [m], (M, 2) [m/s], (K,) [A]), ``r``,
     statistics ``packets``, ``off_commands``, ``crc_errors``, ``frames``,
     ``max_abs_current`` [A], ``t_first_set`` [s], ``history`` (list of (t, r)
-    per frame), ``render_s``, ``max_backlog_steps``, ``error``; ``stop()``.  Starting waits up to
+    per frame), ``render_s``, ``max_backlog_steps``, ``bar_strikes``, ``error``; ``stop()``.
+    ``bars`` / ``bar_restitution``: as for :class:`Emulator` (sent to the child as arrays).  Starting waits up to
     ``startup_timeout_s`` for the child (it imports numpy and OpenCV).
 
     Raises EmulatorProcessError (one line) if the child cannot start.
     """
 
     def __init__(self, config, platform, initial_positions, colors=None, slots: int = 4,
-                 startup_timeout_s: float = 60.0):
+                 startup_timeout_s: float = 60.0, bars=None, bar_restitution: float = 1.0):
         import multiprocessing as mp
 
         hw = config.hardware
@@ -517,6 +611,8 @@ class EmulatorProcess:
             raise ValueError("hardware.emulator.physics_rate_hz must be >= 1000")
         cols = colors if colors is not None else hw.vision.colors()
         r0 = np.array(initial_positions, dtype=float).reshape(-1, 2)
+        lo, hi = bar_rectangles(bars)
+        rects = (lo, hi) if lo.shape[0] else None
         self.ring = None
         self.process = None
         self.conn = None
@@ -531,7 +627,8 @@ class EmulatorProcess:
             self.conn, child_conn = ctx.Pipe(duplex=True)
             self.process = ctx.Process(
                 target=_emulator_child, name="magman-emulator", daemon=True,
-                args=(child_conn, self.event, hw, platform, r0, list(cols), self.ring.name, slots))
+                args=(child_conn, self.event, hw, platform, r0, list(cols), self.ring.name, slots,
+                      rects, float(bar_restitution)))
             with _spawn_without_main():
                 self.process.start()
             child_conn.close()
@@ -594,6 +691,8 @@ class EmulatorProcess:
     history = property(lambda self: self._stats(history=True)["history"])
     max_backlog_steps = property(lambda self: self._stats()["max_backlog_steps"])
     render_s = property(lambda self: self._stats()["render_s"].copy(), doc="Render time of each frame [s].")
+    bar_strikes = property(lambda self: list(self._stats()["bar_strikes"]),
+                           doc="Ball-bar bounces (t [s, time.monotonic], ball, bar, approach speed [m/s]).")
 
     @property
     def error(self):
@@ -639,18 +738,23 @@ class EmulatorProcess:
         if self._final is None:
             self._final = dict(r=np.zeros((0, 2)), v=np.zeros((0, 2)), currents=np.zeros(0), max_abs_current=0.0,
                                packets=0, off_commands=0, crc_errors=0, frames=0, t_first_set=None,
-                               max_backlog_steps=0, render_s=np.zeros(0),
+                               max_backlog_steps=0, render_s=np.zeros(0), bar_strikes=[],
                                error="emulator process ended without its final state", history=[])
 
 
-def start_emulator(config, platform, initial_positions, colors=None, separate_process=None):
+def start_emulator(config, platform, initial_positions, colors=None, separate_process=None, bars=None,
+                   bar_restitution=None):
     """Create and start the emulated platform for a SystemConfig (its ``hardware:`` section).
 
     ``separate_process`` (default ``hardware.emulator.separate_process``): an
-    :class:`EmulatorProcess`, else an in-process :class:`Emulator`.
+    :class:`EmulatorProcess`, else an in-process :class:`Emulator`.  ``bars`` /
+    ``bar_restitution`` (default none): xylophone bars the balls bounce off (any form
+    :func:`bar_rectangles` takes).
     """
+    bar_restitution = 1.0 if bar_restitution is None else float(bar_restitution)
     if separate_process is None:
         separate_process = bool(getattr(config.hardware.emulator, "separate_process", True))
     if separate_process:
-        return EmulatorProcess(config, platform, initial_positions, colors)
-    return Emulator(config, platform, initial_positions, colors).start()
+        return EmulatorProcess(config, platform, initial_positions, colors, bars=bars,
+                               bar_restitution=bar_restitution)
+    return Emulator(config, platform, initial_positions, colors, bars=bars, bar_restitution=bar_restitution).start()

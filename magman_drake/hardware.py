@@ -306,6 +306,7 @@ class HardwareSession:
         self.emulator = emulator
         self.calibration = calibration
         self.fault = None
+        self.frame_ages = []  # (loop time [s], age [s] of the frame behind each measurement update)
         self._closed = False
         atexit.register(self.close)
 
@@ -408,6 +409,7 @@ class MagmanHardware(LeafSystem):
                 lost = np.nonzero(~m.found)[0].tolist()
                 self._fail(f"vision: ball {lost} lost (hardware.vision.max_missed_frames exceeded)")
             self._last_t_capture = m.t_capture
+            self.session.frame_ages.append((context.get_time(), age))
             discrete_state.get_mutable_vector(self._state).SetFromVector(m.positions.ravel())
         except HardwareError:
             raise
@@ -438,7 +440,8 @@ class MagmanHardware(LeafSystem):
 # factory
 # ---------------------------------------------------------------------------
 def make_hardware_system(config, platform, num_balls: int, initial_positions,
-                         config_path: str = "systems/hardware.yaml", search_anywhere: bool = False):
+                         config_path: str = "systems/hardware.yaml", search_anywhere: bool = False,
+                         emulator_bars=None):
     """Build the hardware block for a SystemConfig of kind ``hardware`` or ``emulated``.
 
     Opens the serial port (for ``emulated`` the emulator's pty), the camera and
@@ -446,6 +449,8 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
     ``initial_positions`` (M, 2) [m] (with ``search_anywhere``, anywhere on the plate:
     the first frame's detections are assigned to the nearest initial positions, for
     homing).  ``session.initial_positions`` holds the first measurement (M, 2) [m].
+    ``emulator_bars``: for ``emulated`` only, ``(bars, restitution)`` of xylophone bars the
+    emulated balls bounce off (emulator.start_emulator).
     Returns ``(MagmanHardware, HardwareSession)``;
     use the session as a context manager so the coils go off on every exit.
     Raises HardwareError / CalibrationError (one line) on set-up errors.
@@ -464,7 +469,8 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
 
             offset = np.asarray(config.hardware.emulator.initial_offset_m, dtype=float)
             try:  # a child process (hardware.emulator.separate_process) or threads here
-                emulator = start_emulator(config, platform, r0 + offset[None, :])
+                bars, e = emulator_bars if emulator_bars is not None else (None, None)
+                emulator = start_emulator(config, platform, r0 + offset[None, :], bars=bars, bar_restitution=e)
             except EmulatorProcessError as e:
                 raise HardwareError(f"{config_path}: hardware.emulator: {e}") from None
             import dataclasses

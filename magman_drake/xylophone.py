@@ -51,6 +51,13 @@ strike (zero planned force) cannot be sped up by the tracker, and every velocity
 deficit at the last coil row (the planner's held force fades as the ball crosses
 the row) and every backward pull of another ball's coils makes it late and slow.
 With a planned braking force the tracker can brake less or more, both ways.
+
+On ``emulated`` and ``hardware`` systems :func:`play` runs the same plan in real time
+(``magman run``'s settings; the session closes, coils off, on every exit path).  The
+emulator is given the bars (``build_closed_loop(emulator_bars=...)``: balls bounce off them with the
+instrument's restitution); the strikes are detected from what the real platform has, the
+logged camera positions (:func:`detect_strikes`: a bounce at the strike plane, onset at
+the intersection of line fits to the approach and the rebound, minus the camera delay).
 """
 
 from __future__ import annotations
@@ -1123,6 +1130,127 @@ def check_plan(plan: SongPlan, inst: Instrument, platform: Platform) -> dict:
 # ---------------------------------------------------------------------------
 # After the simulation: strikes -> notes, WAV, report
 
+DETECT_TOLERANCE_M = 0.003    # a bounce counts as a strike within this of the strike point along the normal
+DETECT_MIN_SPEED_MPS = 0.02   # slowest approach that counts as a strike
+DETECT_FIT_SAMPLES = 4        # fresh samples in each of the approach and rebound line fits
+
+
+def _line_fit(t, d):
+    """Least-squares d = a + b t; returns (a, b, residual sum of squares)."""
+    A = np.stack([np.ones_like(t), t], axis=1)
+    coef, *_ = np.linalg.lstsq(A, d, rcond=None)
+    res = d - A @ coef
+    return float(coef[0]), float(coef[1]), float(res @ res)
+
+
+def detect_strikes(t, positions, bars: list[Bar], ball_radius: float, *, tolerance_m: float = DETECT_TOLERANCE_M,
+                   min_speed_mps: float = DETECT_MIN_SPEED_MPS, fit_samples: int = DETECT_FIT_SAMPLES,
+                   delay_s: float = 0.0, drop_repeats: bool = True, sample_delay_s=None) -> list[Strike]:
+    """Strikes found in sampled ball positions (a hardware log: only what the camera saw).
+
+    Per ball and bar side, ``d(t) = (p(t) - s) . n`` is the ball centre's distance past
+    the strike plane (``s`` a bar's strike point, ``n`` its normal: ``d = 0`` touches the
+    face).  A strike is a sample ``i`` where ``d`` has a local maximum above
+    ``-tolerance_m`` between an approach (rising at >= ``min_speed_mps``) and a rebound
+    (falling): lines fitted to the ``fit_samples`` samples before and after the bounce
+    (sample ``i`` goes to the side that puts the lines' intersection in its interval)
+    intersect at the contact, ``onset = t_c - delay_s``, and the approach line's slope is the
+    impact speed.  The intersection must also lie within ``tolerance_m`` of the face.  The
+    bar is the one of that side nearest the contact point along the face (within
+    ``tolerance_m`` of its ends); a bounce beside the bars (off the plate bound) is no strike.
+
+    Args:
+        t: (S,) sample times [s] (e.g. ``log["t"]``, 10 ms apart).
+        positions: (S, M, 2) ball centres [m] (``log["measured"]`` or ``log["x_hat"][..., [0, 2]]``).
+        bars: the instrument's bars (bars.Bar, beyond a plate bound); ball_radius [m].
+        delay_s: subtracted from every onset (the camera's capture-to-sample delay) [s].
+        drop_repeats: ignore a ball's samples that repeat its previous position exactly (the
+            hardware block holds the last measurement when no new frame came).
+        sample_delay_s: optional (S,) age [s] of each sample's frame at its sample time (capture
+            time = t - age), for the fits; better than one mean ``delay_s`` when the camera stalls.
+    Returns:
+        strikes (bars.Strike: time_s, ball, bar index, speed_mps, position (2,)) in time order.
+    """
+    t = np.asarray(t, float)
+    sample_delay = 0.0 if sample_delay_s is None else np.broadcast_to(np.asarray(sample_delay_s, float), t.shape)
+    P = np.asarray(positions, float)
+    if P.ndim == 2:
+        P = P.reshape(P.shape[0], -1, 2)
+    if P.shape[0] != t.shape[0]:
+        raise XylophoneError(f"detect_strikes: {t.shape[0]} times but {P.shape[0]} position samples")
+    n_fit = max(2, int(fit_samples))
+    M = P.shape[1]
+    out = []
+    sides = {}
+    for j, b in enumerate(bars):
+        sides.setdefault(b.side, []).append(j)
+    for side, idx in sides.items():
+        nrm = bars[idx[0]].normal()
+        axis_n = int(np.flatnonzero(nrm)[0])
+        axis_t = 1 - axis_n
+        face = bars[idx[0]].min[axis_n] if nrm[axis_n] > 0 else bars[idx[0]].max[axis_n]
+        plane = face - nrm[axis_n] * ball_radius   # the strike points' coordinate along the normal
+        lo_t = np.array([bars[j].min[axis_t] for j in idx])
+        hi_t = np.array([bars[j].max[axis_t] for j in idx])
+        for k in range(M):
+            tk, Pk = t - sample_delay, P[:, k]
+            if drop_repeats:  # a sample repeating the previous one holds no new frame (a late camera)
+                fresh = np.concatenate([[True], np.any(np.diff(Pk, axis=0) != 0, axis=1)])
+                tk, Pk = tk[fresh], Pk[fresh]
+            d = (Pk[:, axis_n] - plane) * nrm[axis_n]
+            last = -10 ** 9
+            for i in range(n_fit, len(tk) - n_fit):
+                if not (d[i] > -tolerance_m and d[i] >= d[i - 1] and d[i] > d[i + 1]):
+                    continue
+                if np.any(d[max(0, i - n_fit):i + n_fit + 1] > d[i]):  # not the window's maximum (noise)
+                    continue
+                best = None
+                for split in (0, 1):  # 0: sample i on the approach, 1: on the rebound
+                    a_in = slice(i - n_fit + 1 - split, i + 1 - split)
+                    a_out = slice(i + 1 - split, i + 1 - split + n_fit)
+                    a1, b1, r1 = _line_fit(tk[a_in], d[a_in])
+                    a2, b2, r2 = _line_fit(tk[a_out], d[a_out])
+                    if b1 <= b2:
+                        continue
+                    tc = (a2 - a1) / (b1 - b2)
+                    lo_i, hi_i = (i, i + 1) if split == 0 else (i - 1, i)
+                    ok = tk[lo_i] <= tc <= tk[hi_i]
+                    cand = (not ok, r1 + r2, min(max(tc, tk[lo_i]), tk[hi_i]), b1, b2, a1)
+                    if best is None or cand[:2] < best[:2]:
+                        best = cand
+                if best is None:
+                    continue
+                _, _, tc, b1, b2, a1 = best
+                if b1 < min_speed_mps or b2 >= 0 or abs(a1 + b1 * tc) > tolerance_m:
+                    continue
+                if i - last <= n_fit:  # one bounce, one strike
+                    continue
+                # the contact point: the ball's position interpolated at tc
+                pos = np.array([np.interp(tc, tk, Pk[:, 0]), np.interp(tc, tk, Pk[:, 1])])
+                pos[axis_n] = plane
+                gap_t = np.maximum(lo_t - pos[axis_t], 0.0) + np.maximum(pos[axis_t] - hi_t, 0.0)
+                jj = int(np.argmin(gap_t))
+                if gap_t[jj] > tolerance_m:  # off the plate bound beside the bars: no strike
+                    continue
+                last = i
+                out.append(Strike(float(tc - delay_s), int(k), int(idx[jj]), float(b1), pos))
+    out.sort(key=lambda s: s.time_s)
+    return out
+
+
+def strikes_from_log(log: dict, inst: Instrument, platform: Platform, *, source: str = "measured",
+                     delay_s: float = 0.0, **kwargs) -> list[Strike]:
+    """:func:`detect_strikes` on a closed-loop log: ``source`` ``"measured"`` (the camera's
+    positions, ``log["measured"]`` (S, M, 2)) or ``"x_hat"`` (the estimate's positions)."""
+    if source == "measured":
+        pos = np.asarray(log["measured"], float)
+    elif source == "x_hat":
+        pos = np.asarray(log["x_hat"], float)[..., [0, 2]]
+    else:
+        raise XylophoneError(f"strikes_from_log: source must be measured or x_hat, got {source!r}")
+    return detect_strikes(log["t"], pos, inst.bars, platform.ball_radius, delay_s=delay_s, **kwargs)
+
+
 def match_strikes(plan: SongPlan, strikes: list[Strike], window_s: float = MATCH_WINDOW_S) -> dict:
     """Pair each planned note with the first strike of its ball on its bar within ``window_s``.
 
@@ -1178,13 +1306,21 @@ def song_report(plan: SongPlan, strikes: list[Strike], inst: Instrument) -> dict
 
 
 def format_table(report: dict) -> str:
-    lines = [f"{'#':>3} {'pitch':<5} {'ball':>4} {'planned [s]':>11} {'simulated [s]':>13} {'error [ms]':>10} "
-             f"{'speed plan/sim [mm/s]':>22}"]
+    """The per-note table: planned vs simulated (or, on hardware, measured) onset and speed; with the
+    emulator's truth (``true_onset_s``) a last column: detected minus true onset [ms]."""
+    what = "simulated" if report.get("system_kind", "simulation") == "simulation" else "measured"
+    truth = any("true_onset_s" in r for r in report["notes"])
+    lines = [f"{'#':>3} {'pitch':<5} {'ball':>4} {'planned [s]':>11} {what + ' [s]':>13} {'error [ms]':>10} "
+             f"{'speed plan/' + what[:4] + ' [mm/s]':>22}" + (f" {'det-true [ms]':>13}" if truth else "")]
     for r in report["notes"]:
         if r["played"]:
-            lines.append(f"{r['index']:>3} {r['pitch']:<5} {r['ball']:>4} {r['planned_onset_s']:>11.3f} "
-                         f"{r['onset_s']:>13.4f} {r['onset_error_ms']:>10.2f} "
-                         f"{r['planned_speed_mps'] * 1e3:>10.0f} / {r['impact_speed_mps'] * 1e3:<9.1f}")
+            line = (f"{r['index']:>3} {r['pitch']:<5} {r['ball']:>4} {r['planned_onset_s']:>11.3f} "
+                    f"{r['onset_s']:>13.4f} {r['onset_error_ms']:>10.2f} "
+                    f"{r['planned_speed_mps'] * 1e3:>10.0f} / {r['impact_speed_mps'] * 1e3:<9.1f}")
+            if truth:
+                tr = r.get("true_onset_s")
+                line += f" {(r['onset_s'] - tr) * 1e3:>13.2f}" if tr is not None else f" {'-':>13}"
+            lines.append(line)
         else:
             lines.append(f"{r['index']:>3} {r['pitch']:<5} {r['ball']:>4} {r['planned_onset_s']:>11.3f} "
                          f"{'MISSED':>13}")
@@ -1274,9 +1410,95 @@ def _resolve_system(path: str) -> str:
         return path
 
 
+REALTIME_KINDS = ("emulated", "hardware")
+
+
+@dataclass
+class DetectedStrikes:
+    """Strikes of a real-time run (the counterpart of XylophoneBars.strikes): ``strikes`` detected
+    from the log (:func:`strikes_from_log`); ``truth``: the emulator's own bounces (emulated only),
+    in the loop's time [s]."""
+
+    strikes: list
+    truth: list = field(default_factory=list)
+
+
+def _truth_strikes(emulator, command_offset_s: float) -> list[Strike]:
+    """The emulator's recorded bounces on the loop's clock: its first set packet acted at loop time
+    ``command_offset_s`` (the hardware block's first command); ``[]`` without an emulator."""
+    if emulator is None:
+        return []
+    try:
+        events, t0 = emulator.bar_strikes, emulator.t_first_set
+    except Exception:
+        return []
+    if t0 is None:
+        return []
+    return [Strike(float(t - t0 + command_offset_s), int(k), int(j), float(v), np.full(2, np.nan))
+            for t, k, j, v in events]
+
+
+def _add_truth(report: dict, plan, truth: list[Strike]) -> None:
+    """Per note the emulator's true onset and speed beside the detected ones."""
+    m = match_strikes(plan, truth)
+    errs = []
+    for row, tr in zip(report["notes"], m["notes"]):
+        row["true_onset_s"] = tr["onset_s"]
+        row["true_impact_speed_mps"] = tr["impact_speed_mps"]
+        if row["played"] and tr["played"]:
+            errs.append((row["onset_s"] - tr["onset_s"]) * 1e3)
+    report["summary"]["true_played"] = int(sum(r["played"] for r in m["notes"]))
+    report["summary"]["detection_vs_truth_max_ms"] = float(np.max(np.abs(errs))) if errs else None
+    report["summary"]["detection_vs_truth_mean_ms"] = float(np.mean(errs)) if errs else None
+
+
+def _sample_ages(session, t):
+    """(S,) age [s] of the frame behind each log sample, from ``session.frame_ages`` (a list of
+    (loop time [s], frame age [s]) per measurement update) if the hardware session keeps one
+    (see the report: hardware.py does not yet); else None."""
+    ages = getattr(session, "frame_ages", None)
+    if not ages:
+        return None
+    a = np.asarray(ages, float).reshape(-1, 2)
+    return np.interp(np.asarray(t, float), a[:, 0], a[:, 1])
+
+
+def _run_realtime(loop, duration: float) -> dict:
+    """run_closed_loop in real time with cmd_run's settings (one cv2 thread, 0.5 ms GIL switch
+    interval, frozen GC); the session is closed (coils off) on every exit path."""
+    import gc
+
+    from .diagram import run_closed_loop
+
+    session = loop.hardware_session
+    switch = sys.getswitchinterval()
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+        sys.setswitchinterval(5e-4)
+        gc.collect()
+        gc.freeze()
+        return run_closed_loop(loop, duration, realtime_rate=1.0)
+    finally:
+        try:
+            if session is not None:
+                session.close()
+        finally:
+            gc.unfreeze()
+            sys.setswitchinterval(switch)
+
+
 def play(scenario_path: str, system_path: str = "systems/simulation.yaml", *, html: str | None = None,
          meshcat=None, progress=None, use_planner: bool = True):
-    """Plan and simulate a song.  Returns (report dict, SongPlan, XylophoneBars system, log, loop)."""
+    """Plan a song and play it: simulated (kind ``simulation``; strikes from the simulated contact,
+    XylophoneBars) or in real time (kind ``emulated`` / ``hardware``; strikes detected from the
+    logged camera positions, :func:`strikes_from_log`).
+
+    Returns (report dict, SongPlan, strikes holder (``.strikes``: XylophoneBars or DetectedStrikes),
+    log, loop).  Real-time runs add ``report["realtime"]`` (the session's report: overruns,
+    latency, ...) and ``report["detection"]``; emulated runs also the emulator's true onsets.
+    """
     from .bars import XylophoneBars, draw_bars
     from .config import load_system_config
     from .diagram import build_closed_loop, run_closed_loop, scenario_platform
@@ -1286,9 +1508,9 @@ def play(scenario_path: str, system_path: str = "systems/simulation.yaml", *, ht
     scenario = load_scenario(scenario_path, extra_keys=SECTIONS)
     system_path = _resolve_system(system_path)
     config = load_system_config(system_path)
-    if config.kind != "simulation":
-        raise XylophoneError(f"{system_path}: kind is {config.kind!r}; `magman play` needs a simulation system "
-                             f"(strikes are detected from the simulated contact)")
+    if config.kind != "simulation" and config.kind not in REALTIME_KINDS:
+        raise XylophoneError(f"{system_path}: kind is {config.kind!r}; `magman play` needs kind simulation, "
+                             f"emulated or hardware")
     platform = scenario_platform(config, scenario.platform_overrides)
     _, inst, song = load_song_scenario(scenario_path, platform)
     say(f"planning {song.name}: {len(song.notes)} notes, {scenario.num_balls} ball(s), {len(inst.bars)} bars")
@@ -1297,21 +1519,49 @@ def play(scenario_path: str, system_path: str = "systems/simulation.yaml", *, ht
         from .visualization import make_meshcat
 
         meshcat = make_meshcat()
-    bars = XylophoneBars(platform, inst.bars, scenario.num_balls, inst.restitution,
-                         stiffness_n_per_m=inst.stiffness_n_per_m, meshcat=meshcat)
     if meshcat is not None:
         from .visualization import draw_scene
 
         draw_scene(meshcat, platform, [], plan.trajectory)
         draw_bars(meshcat, inst.bars)
-    loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
-                             extra_forces=[bars])
     duration = plan.trajectory.duration + inst.tail_s
-    say(f"simulating {duration:.2f} s")
-    log = run_closed_loop(loop, duration)
-    report = song_report(plan, bars.strikes, inst)
+    if config.kind == "simulation":
+        bars = XylophoneBars(platform, inst.bars, scenario.num_balls, inst.restitution,
+                             stiffness_n_per_m=inst.stiffness_n_per_m, meshcat=meshcat)
+        loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
+                                 extra_forces=[bars])
+        say(f"simulating {duration:.2f} s")
+        log = run_closed_loop(loop, duration)
+        report = song_report(plan, bars.strikes, inst)
+    else:
+        say(f"opening {system_path} ({config.kind})")
+        loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
+                                 emulator_bars=(inst.bars, inst.restitution))  # the emulated balls bounce off them
+        session = loop.hardware_session
+        say(f"playing {duration:.2f} s in real time on {system_path}")
+        log = _run_realtime(loop, duration)
+        rt = dict(session.report()) if session is not None and hasattr(session, "report") else {}
+        # a sample at t holds the newest frame, captured about (latency - command offset) earlier
+        offset = min(5e-4, config.control_period_s / 4)
+        lat = rt.get("latency_mean_s", float("nan"))
+        delay = max(0.0, float(lat) - offset) if lat == lat else 0.0
+        ages = _sample_ages(session, log["t"])  # per-sample frame ages, if the session records them
+        kw = {"sample_delay_s": ages} if ages is not None else {"delay_s": delay}
+        bars = DetectedStrikes(strikes_from_log(log, inst, platform, **kw),
+                               _truth_strikes(getattr(session, "emulator", None), offset))
+        report = song_report(plan, bars.strikes, inst)
+        report["realtime"] = rt
+        report["detection"] = {"source": "measured", "camera_delay_s": delay if ages is None else "per sample",
+                               "tolerance_m": DETECT_TOLERANCE_M, "fit_samples": DETECT_FIT_SAMPLES}
+        if config.kind == "emulated":
+            _add_truth(report, plan, bars.truth)
+        if meshcat is not None:
+            from .bars import light_strikes
+
+            light_strikes(meshcat, bars.strikes)
     report["planning"] = plan.report
     report["simulated_s"] = duration
+    report["system_kind"] = config.kind
     report["wall_time_s"] = float(log["wall_time_s"])
     if loop.visualizer is not None:
         loop.visualizer.finish(html)
@@ -1330,6 +1580,12 @@ def play_command(args) -> int:
     system = getattr(args, "system", None) or "systems/simulation.yaml"
     report, plan, bars, log, loop = play(args.scenario, system, html=getattr(args, "html", None), progress=say)
     say(format_table(report))
+    rt = report.get("realtime")
+    if rt:
+        ms = {k: 1e3 * float(rt.get(k, float("nan"))) for k in ("loop_period_max_s", "latency_mean_s", "latency_max_s")}
+        say(f"real time: {rt.get('overruns')} overrun(s) in {rt.get('ticks')} ticks, period max "
+            f"{ms['loop_period_max_s']:.1f} ms, latency mean {ms['latency_mean_s']:.1f} ms / max "
+            f"{ms['latency_max_s']:.1f} ms" + (f", fault: {rt['fault']}" if rt.get("fault") else ""))
     scenario_duration = report["simulated_s"]
     if getattr(args, "wav", None):
         _, inst, _ = load_song_scenario(args.scenario, loop.platform)
@@ -1354,4 +1610,6 @@ __all__ = ["XylophoneError", "MidiError", "Note", "Song", "Instrument", "TimeEst
            "Lane", "Assignment", "pitch_number", "pitch_name", "pitch_frequency", "parse_xylophone", "parse_song",
            "load_song_scenario", "read_midi", "write_midi", "assign_notes", "plan_song", "check_plan",
            "match_strikes", "song_report", "format_table", "synthesize", "write_wav", "render_strikes_wav",
-           "plot_timing", "play", "play_command", "brake_time", "brake_segment", "brake_force", "max_pure_force"]
+           "plot_timing", "play", "play_command",
+           "detect_strikes", "strikes_from_log", "DetectedStrikes", "brake_time", "brake_segment", "brake_force",
+           "max_pure_force"]

@@ -110,3 +110,38 @@ def test_simulated_bounce_restitution_and_strike_time():
     sim2 = Simulator(diagram)
     sim2.Initialize()
     assert bars.strikes == []
+
+
+class _FakeRecording:
+    def __init__(self):
+        self.calls = []
+
+    def frames_per_second(self):
+        return 50.0
+
+    def SetProperty(self, frame, path, prop, value):
+        self.calls.append((frame, path, prop, tuple(value)))
+
+
+class _FakeMeshcat:
+    def __init__(self):
+        self.rec = _FakeRecording()
+        self.live = []
+
+    def get_mutable_recording(self):
+        return self.rec
+
+    def SetProperty(self, path, prop, value):
+        self.live.append((path, prop))
+
+
+def test_light_strikes_after_a_run_keys_the_recording():
+    from magman_drake.bars import BAR_RGB, LIT_RGB, Strike, bar_path, light_strikes
+
+    mc = _FakeMeshcat()
+    light_strikes(mc, [Strike(1.0, 0, 2, 0.1, np.zeros(2))], light_s=0.2)
+    obj = bar_path(2) + "/<object>"
+    # lit from frame 50 (t = 1.0 s at 50 fps), back to wood from frame 60; each step held one frame before
+    assert mc.rec.calls == [(49, obj, "material.color", BAR_RGB), (50, obj, "material.color", LIT_RGB),
+                            (59, obj, "material.color", LIT_RGB), (60, obj, "material.color", BAR_RGB)]
+    assert mc.live == []  # after the run: the recording only

@@ -297,3 +297,80 @@ def test_emulator_process_crash_and_interrupt_leave_nothing_behind(cfg, plat):
         with session:
             raise KeyboardInterrupt
     assert not emu.process.is_alive() and not shm_exists(emu.ring.name)
+
+
+# ---------------------------------------------------------------------------
+# xylophone bars in the emulator
+
+BAR = ([[0.039, 0.21]], [[0.061, 0.24]])  # one bar beyond y_max = 0.2, face at 0.2 + r_ball
+
+
+def _bars():
+    from magman_drake.emulator import bar_rectangles
+
+    return bar_rectangles((np.array(BAR[0]), np.array(BAR[1])))
+
+
+def test_ball_bounces_off_a_bar_face_with_its_restitution(plat):
+    bars = _bars()
+    zero = np.zeros(plat.num_coils)
+    r, v, h = np.array([[0.05, 0.19995]]), np.array([[0.02, 0.1]]), 1e-3
+    events = []
+    r1, v1 = step_balls(plat, r, v, zero, h, restitution=0.3, bars=bars, bar_restitution=0.6, events=events)
+    a = plat.forces(r, zero)[0] / plat.m_eff
+    assert np.allclose(a, 0.0)
+    pen = 0.19995 + 0.1 * h - 0.2  # 50 um past the strike plane (face - r_ball)
+    assert v1[0] == pytest.approx([0.02, -0.6 * 0.1])  # normal velocity times -e, tangential kept
+    assert r1[0] == pytest.approx([0.05 + 0.02 * h, 0.2 - 0.6 * pen], abs=1e-12)  # mirrored, not clipped
+    assert len(events) == 1 and events[0][:2] == (0, 0)
+    assert events[0][2] == pytest.approx(0.1) and events[0][3] == pytest.approx(pen / 0.1)
+    # beside the bar the plate bound is still a wall with the emulator's restitution
+    r2, v2 = step_balls(plat, np.array([[0.1, 0.19995]]), v, zero, h, restitution=0.3, bars=bars,
+                        bar_restitution=0.6)
+    assert r2[0, 1] == pytest.approx(0.2) and v2[0] == pytest.approx([0.02, -0.03])
+    # no bars: unchanged behaviour
+    r3, v3 = step_balls(plat, r, v, zero, h, restitution=0.3)
+    assert r3[0, 1] == pytest.approx(0.2) and v3[0, 1] == pytest.approx(-0.03)
+
+
+def test_oblique_bounce_many_steps_keeps_the_tangential_velocity(plat):
+    # a ball hits the bar's face at 30 deg; after the bounce v_n' = -e v_n, v_t unchanged, and the
+    # ball never penetrates the face by more than one step of travel
+    bars = _bars()
+    zero = np.zeros(plat.num_coils)
+    r, v = np.array([[0.045, 0.19]]), np.array([[0.05, 0.0866]])
+    worst = 0.0
+    for _ in range(400):
+        r, v = step_balls(plat, r, v, zero, 5e-4, bars=bars, bar_restitution=0.5)
+        worst = max(worst, r[0, 1] - 0.2)
+    assert v[0] == pytest.approx([0.05, -0.5 * 0.0866])
+    assert worst <= 1e-12
+
+
+def test_start_emulator_gives_the_emulator_its_bars(cfg, plat):
+    from magman_drake.emulator import start_emulator
+
+    c2 = replace(cfg, hardware=replace(cfg.hardware, emulator=replace(cfg.hardware.emulator, frame_rate_hz=0.0)))
+    emu = start_emulator(c2, plat, [[0.05, 0.19]], separate_process=False,
+                         bars=[(np.array(BAR[0][0]), np.array(BAR[1][0]))], bar_restitution=0.6)
+    try:
+        assert emu.bar_restitution == 0.6 and emu.bars[0] == pytest.approx(np.array(BAR[0]))
+        with emu.lock:
+            emu.v[:] = [[0.0, 0.1]]
+            t0 = emu.t_sim
+        deadline = time.monotonic() + 2.0
+        while not emu.bar_strikes and time.monotonic() < deadline:  # 10 mm at 0.1 m/s: ~0.1 s
+            time.sleep(0.01)
+        r, v, _ = emu.state()
+        t, k, j, speed = emu.bar_strikes[0]
+        assert (k, j) == (0, 0) and speed == pytest.approx(0.1)
+        assert t - t0 == pytest.approx(0.1, abs=1e-6)  # the interpolated contact time
+        assert v[0, 1] == pytest.approx(-0.06)
+    finally:
+        emu.stop()
+    # outside the block: no bars
+    emu = Emulator(c2, plat, [[0.05, 0.19]])
+    try:
+        assert emu.bars is None
+    finally:
+        emu.stop()

@@ -246,3 +246,109 @@ def test_synthesize_amplitude_follows_speed():
     a2 = np.max(np.abs(sig[int(1.0 * 44100):int(1.01 * 44100)]))
     tail1 = 0.05 * np.exp(-0.9 / 0.4)  # the first tone's decay under the second
     assert a2 / a1 == pytest.approx((0.1 + tail1) / 0.05, rel=0.05)
+
+
+# ---------------------------------------------------------------------------
+# strikes detected from a hardware log (camera positions only)
+
+def _bounce_log(tc, vc, e, a, x, y_plane=0.2, t_end=1.6, h=0.01, d_max=None):
+    """One ball along y: braked at a [m/s^2] towards the strike plane, contact at tc with speed vc,
+    rebound -e vc (still braked).  With d_max it turns back d_max short of the plane instead (no contact)."""
+    t = np.arange(0.0, t_end, h)
+    tau = t - tc
+    if d_max is None:
+        y = np.where(tau < 0, y_plane + vc * tau - 0.5 * a * tau ** 2, y_plane - e * vc * tau - 0.5 * a * tau ** 2)
+    else:  # a smooth turn: y = y_plane + d_max - 0.5 k tau^2
+        y = y_plane + d_max - 0.5 * 2.0 * tau ** 2
+    return t, np.stack([np.full_like(t, x), y], axis=-1)[:, None, :]
+
+
+def test_detect_strikes_closed_form_bounce():
+    inst = X.parse_xylophone(BARS, Platform(), "t.yaml")
+    rb = Platform().ball_radius
+    # constant speed: the line fits are exact
+    t, p = _bounce_log(0.8537, 0.12, 0.6, 0.0, 0.075)
+    (s,) = X.detect_strikes(t, p, inst.bars, rb)
+    assert s.time_s == pytest.approx(0.8537, abs=1e-9) and s.speed_mps == pytest.approx(0.12, abs=1e-9)
+    assert (s.ball, inst.bars[s.bar].name) == (0, "F5") and s.position == pytest.approx([0.075, 0.2], abs=1e-9)
+    # the delay of the camera comes off the onset
+    (s,) = X.detect_strikes(t, p, inst.bars, rb, delay_s=0.004)
+    assert s.time_s == pytest.approx(0.8497, abs=1e-9)
+    # braked (0.2 m/s^2, the planned braking force / m_eff): onset within 0.3 ms, the speed is the
+    # approach fit window's mean, at most a * 3 samples above the impact speed
+    for tc in (0.8501, 0.8537, 0.8599):
+        t, p = _bounce_log(tc, 0.12, 0.6, 0.2, 0.075)
+        (s,) = X.detect_strikes(t, p, inst.bars, rb)
+        assert abs(s.time_s - tc) < 3e-4
+        assert 0.12 <= s.speed_mps <= 0.12 + 0.2 * 0.03
+    # a late camera: the hardware block repeats the last measurement; repeats hold no information
+    t, p = _bounce_log(0.8537, 0.12, 0.6, 0.0, 0.075)
+    i = np.searchsorted(t, 0.8537)
+    p[i - 2:i] = p[i - 3]  # the two samples before the contact repeat the one before them
+    (s,) = X.detect_strikes(t, p, inst.bars, rb)
+    assert s.time_s == pytest.approx(0.8537, abs=1e-9) and s.speed_mps == pytest.approx(0.12, abs=1e-9)
+    (s,) = X.detect_strikes(t, p, inst.bars, rb, drop_repeats=False)
+    assert abs(s.time_s - 0.8537) > 1e-3  # taken at face value, the stalled samples bend the fit
+    # camera noise 0.1 mm: still one strike, onset within 2 ms
+    rng = np.random.default_rng(1)
+    t, p = _bounce_log(0.8537, 0.08, 0.6, 0.2, 0.025)
+    for _ in range(5):
+        (s,) = X.detect_strikes(t, p + rng.normal(0, 1e-4, p.shape), inst.bars, rb)
+        assert abs(s.time_s - 0.8537) < 2e-3 and s.speed_mps == pytest.approx(0.08, abs=0.01)
+        assert inst.bars[s.bar].name == "D5"
+
+
+def test_detect_strikes_ignores_turns_short_of_the_bar_and_bounces_beside_it():
+    inst = X.parse_xylophone(BARS, Platform(), "t.yaml")
+    rb = Platform().ball_radius
+    t, p = _bounce_log(0.85, 0.12, 0.6, 0.0, 0.075, d_max=-0.008)  # turns 8 mm short
+    assert X.detect_strikes(t, p, inst.bars, rb) == []
+    t, p = _bounce_log(0.85, 0.12, 0.6, 0.0, 0.195)  # off the plate bound beyond the last bar (C6 ends at 0.186)
+    assert X.detect_strikes(t, p, inst.bars, rb) == []
+    # two balls, one strike each, from a log dict (the measured positions)
+    t, p1 = _bounce_log(0.5, 0.1, 0.6, 0.0, 0.0)
+    _, p2 = _bounce_log(1.2, 0.15, 0.6, 0.0, 0.15)
+    log = {"t": t, "measured": np.concatenate([p1, p2], axis=1)}
+    got = X.strikes_from_log(log, inst, Platform())
+    assert [(s.ball, inst.bars[s.bar].name) for s in got] == [(0, "C5"), (1, "B5")]
+    assert [s.time_s for s in got] == pytest.approx([0.5, 1.2], abs=1e-9)
+
+
+def test_realtime_run_closes_the_session_on_every_path(monkeypatch):
+    import gc
+    import sys
+
+    import magman_drake.diagram as D
+
+    class Session:
+        closed = 0
+
+        def close(self):
+            Session.closed += 1
+
+    loop = types.SimpleNamespace(hardware_session=Session())
+    switch = sys.getswitchinterval()
+
+    def fail(loop, duration, realtime_rate=0.0):
+        assert realtime_rate == 1.0 and sys.getswitchinterval() == pytest.approx(5e-4) and gc.get_freeze_count() > 0
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(D, "run_closed_loop", fail)
+    with pytest.raises(KeyboardInterrupt):
+        X._run_realtime(loop, 1.0)
+    assert Session.closed == 1 and sys.getswitchinterval() == switch and gc.get_freeze_count() == 0
+    monkeypatch.setattr(D, "run_closed_loop", lambda loop, duration, realtime_rate=0.0: {"t": np.zeros(1)})
+    assert "t" in X._run_realtime(loop, 1.0) and Session.closed == 2
+
+
+def test_detect_strikes_uses_per_sample_frame_ages():
+    # frames of irregular age (a stalling camera): with the ages the fit sees the capture times
+    inst = X.parse_xylophone(BARS, Platform(), "t.yaml")
+    t = np.arange(0.0, 1.6, 0.01)
+    age = 0.005 + 0.009 * (np.sin(7.0 * t) > 0.3)  # 5 or 14 ms old (capture times still increase)
+    tc, vc = 0.8537, 0.12
+    cap = t - age
+    y = np.where(cap < tc, 0.2 + vc * (cap - tc), 0.2 - 0.6 * vc * (cap - tc))
+    p = np.stack([np.full_like(t, 0.075), y], axis=-1)[:, None, :]
+    (s,) = X.detect_strikes(t, p, inst.bars, Platform().ball_radius, sample_delay_s=age)
+    assert s.time_s == pytest.approx(tc, abs=1e-9) and s.speed_mps == pytest.approx(vc, abs=1e-9)
