@@ -7,8 +7,9 @@ cost (SI), status (1 = success), number of coils and, when
 :mod:`magman_drake.casadi_reference` imports (CasADi installed), ``casadi_wall_time``,
 ``casadi_iterations``, ``casadi_cost``, ``casadi_status`` and ``time_ratio`` (Drake /
 CasADi wall time).  CasADi gets the planner's initial guess (the same RRT* path, made
-reproducible by ``plan.rrt_iterations``, sampled at the same knots), the union of the
-coils the planner used and the same horizon; for minimum time, phase 1 (N' knots, T free).
+reproducible by ``plan.rrt_iterations``, sampled at the same knots), the coils the planner
+used with its per-knot coil sets (the same NLP) and the same horizon; for minimum time,
+phase 1 (N' knots, T free, the union of the coils).
 Quick mode: the simple tasks, environment 3 and minimum time, once each (~1-2 min).
 """
 
@@ -41,16 +42,20 @@ def _cases(quick: bool):
     return cases
 
 
-def run_case(name: str, solver: str):
-    """One planning run: (wall time [s], report dict or None, error message or None)."""
+def run_case(name: str, solver: str, with_sets: bool = False):
+    """One planning run: (wall time [s], report dict or None, error message or None), and with
+    ``with_sets`` also the plan's per-knot coil sets ((N-1, K') bool over report["coil_indices"])."""
     scen = load_scenario(SCENARIOS / f"{name}.yaml")
     scen.plan.solver = solver
     t0 = time.perf_counter()
     try:
         res = plan(scen)
-        return time.perf_counter() - t0, res.report, None
+        out = (time.perf_counter() - t0, res.report, None)
+        sets = res.knot_coils
     except PlanningError as e:
-        return time.perf_counter() - t0, e.report, str(e)
+        out = (time.perf_counter() - t0, e.report, str(e))
+        sets = None
+    return out + (sets,) if with_sets else out
 
 
 def initial_guess(scen, platform, period_s: float = 0.01):
@@ -74,14 +79,17 @@ def initial_guess(scen, platform, period_s: float = 0.01):
     return _seed(path, starts4, goals4, platform, N, T, clearance), N, T
 
 
-def run_casadi(name: str, coil_indices):
-    """CasADi reference on the planner's guess: dict (wall_time_s includes building)."""
+def run_casadi(name: str, coil_indices, knot_coils=None):
+    """CasADi reference on the planner's guess: dict (wall_time_s includes building).
+    ``knot_coils``: the planner's per-knot coil sets, so that both solve the same NLP."""
     from .casadi_reference import solve_casadi
     from .platform import Platform
     scen = load_scenario(SCENARIOS / f"{name}.yaml")
     platform = Platform(scen.platform_params())
     x, N, T = initial_guess(scen, platform)
     opts = {"T_guess": 1.0} if T is None else {}
+    if knot_coils is not None and T is not None and np.shape(knot_coils)[0] == N - 1:
+        opts["knot_coils"] = knot_coils
     t0 = time.perf_counter()
     out = solve_casadi(scen, platform, N, T, np.asarray(coil_indices, dtype=int), x, None, None, opts)
     out["total_s"] = time.perf_counter() - t0
@@ -108,7 +116,7 @@ def rows(quick: bool, progress=None) -> list[dict]:
         case = f"{name}/{solver}"
         times, rep, err = [], None, None
         for _ in range(repeats):
-            wall, rep, err = run_case(name, solver)
+            wall, rep, err, sets = run_case(name, solver, with_sets=True)
             times.append(wall)
         rep = rep or {}
         wall = statistics.median(times)
@@ -126,7 +134,7 @@ def rows(quick: bool, progress=None) -> list[dict]:
             try:
                 ct = []
                 for _ in range(1 if name in CASADI_ONCE else repeats):
-                    ref = run_casadi(name, coils)
+                    ref = run_casadi(name, coils, sets)
                     ct.append(ref["total_s"])
                 cwall = statistics.median(ct)
                 out.append({"case": case, "metric": "casadi_wall_time", "value": cwall,

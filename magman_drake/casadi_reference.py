@@ -62,7 +62,7 @@ TOLERANCES = {
 }
 
 # Keys of ``options`` that are not IPOPT options.
-RESERVED_OPTIONS = ("T_guess", "horizon_bounds", "extra_margin_m", "cost", "eta")
+RESERVED_OPTIONS = ("T_guess", "horizon_bounds", "extra_margin_m", "cost", "eta", "knot_coils")
 
 IPOPT_DEFAULTS = {"print_level": 0, "max_iter": 3000, "tol": 1e-7, "sb": "yes"}
 
@@ -166,8 +166,10 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
         options: IPOPT options by name (``print_level`` 0, ``max_iter`` 3000, ``tol`` 1e-7 by
             default), plus the reserved keys ``T_guess`` [s] (minimum time, default
             ``scenario.plan.horizon`` or 1.0), ``horizon_bounds`` ([0.05, 10] s),
-            ``extra_margin_m`` (added to both keep-out distances, default 0), and
-            ``cost`` / ``eta`` to override the scenario's.
+            ``extra_margin_m`` (added to both keep-out distances, default 0),
+            ``knot_coils`` ((N-1, K') bool: per knot the coils that may be active, the
+            planner's per-knot sets; default all K' everywhere), and ``cost`` / ``eta`` to
+            override the scenario's.
     Returns:
         dict with ``x`` (N, M, 4), ``u`` (N-1, M, 2) [N], ``v`` (N-1, K'), ``T`` [s], ``cost``
         (SI, :func:`cost_si`), ``cost_kind``, ``status`` (IPOPT return status), ``success``
@@ -214,6 +216,12 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
                                    f"got {lo_T}, {T_guess}, {hi_T}")
     vmax = float(plan.activation_limit)
     extra = float(opts.pop("extra_margin_m", 0.0))
+    knot_coils = opts.pop("knot_coils", None)
+    if knot_coils is not None:
+        knot_coils = np.asarray(knot_coils, dtype=bool)
+        if knot_coils.shape != (N - 1, K):
+            raise CasadiReferenceError(f"solve_casadi: knot_coils must be (N-1, K') = {(N - 1, K)}, "
+                                       f"got {knot_coils.shape}")
     h_guess = T_guess / (N - 1)
     if u_guess is None:
         u_guess = platform.m_eff * (x_guess[1:, :, [1, 3]] - x_guess[:-1, :, [1, 3]]) / h_guess
@@ -221,6 +229,8 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
     if v_guess is None:
         v_guess = guess_activations(platform, x_guess, u_guess, coils, vmax)
     v_guess = _check_shape("v_guess", v_guess, (N - 1, K))
+    if knot_coils is not None:
+        v_guess = np.where(knot_coils, v_guess, 0.0)
 
     rb, reps = platform.ball_radius, plan.safety_margin
     sep_m = 2 * rb + reps + extra
@@ -302,7 +312,9 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
     lbx_x[0] = ubx_x[0] = xs * POS
     lbx_x[-1] = ubx_x[-1] = xg * POS
     lbx = [lbx_x.ravel(), np.full(U.numel(), -np.inf), np.zeros(V.numel())]
-    ubx = [ubx_x.ravel(), np.full(U.numel(), np.inf), np.full(V.numel(), vmax)]
+    # vec(V) of V (K', N-1) is the C-order ravel of (N-1, K'): a knot's coil set bounds it
+    v_hi = np.full((N - 1, K), vmax) if knot_coils is None else np.where(knot_coils, vmax, 0.0)
+    ubx = [ubx_x.ravel(), np.full(U.numel(), np.inf), v_hi.ravel()]
     x0 = [x_guess.ravel() * POS, u_guess.ravel() * FORCE, np.clip(v_guess, 0.0, vmax).ravel()]
     if min_time:
         lbx.append([lo_T])

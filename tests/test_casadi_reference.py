@@ -152,3 +152,21 @@ def test_missing_casadi_gives_the_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "casadi", None)
     with pytest.raises(ImportError, match=r"pip install magman-drake\[bench\]"):
         solve_casadi(scen, P, N, T, np.arange(64), mj.x)
+
+
+def test_knot_coil_sets_restrict_the_activations_and_cost_at_least_as_much():
+    # The planner's per-knot sets (coils within 50 mm of the ball) as a mask: v is zero
+    # outside it, the solution still holds, and the restriction cannot lower the optimum.
+    from magman_drake.nlp import knot_coil_sets
+    scen, mj = _simple("current")
+    coils = np.arange(P.num_coils)
+    mask = knot_coil_sets(P, coils, mj.x[:-1][:, :, [0, 2]], 0.05).any(axis=1)
+    assert 0 < mask.sum() < mask.size
+    free = solve_casadi(scen, P, N, T, coils, mj.x)
+    sets = solve_casadi(scen, P, N, T, coils, mj.x, options={"knot_coils": mask})
+    assert sets["success"], sets["status"]
+    _check_solution(scen, sets, coils, T)
+    assert np.all(sets["v"][~mask] == 0.0)
+    assert sets["cost"] >= free["cost"] * (1 - 1e-6)
+    with pytest.raises(CasadiReferenceError, match="knot_coils"):
+        solve_casadi(scen, P, N, T, coils, mj.x, options={"knot_coils": mask[:, :10]})
