@@ -9,7 +9,9 @@ coil-gain errors, ``plant.seed``, and of the camera noise and dropped frames,
 
 * ``headroom``: plan with ``plan.activation_limit = 0.7`` so the tracker keeps
   30 % of the coils' force authority (minimum time then plans with that margin).
-  ``headroom_0.5`` is the same with half the authority kept (limit 0.5).
+  ``headroom_0.5`` is the same with half the authority kept (limit 0.5), for the
+  minimum-time scenarios only (their T adapts; the thesis's fixed horizons are mostly
+  infeasible at 0.5).
   If the planner does not honour the limit (the plan's v exceeds it), the plan
   is redone with the equivalent force-bound scaling (the planner's force
   constant c scaled by 0.7: u = 0.7 G v, v <= 1 is u = G v', v' <= 0.7), and
@@ -71,6 +73,7 @@ class Fix:
     name: str
     headroom: bool = False
     headroom_limit: float = HEADROOM_LIMIT   # plan.activation_limit of the headroom fixes
+    min_time_only: bool = False   # only for ``horizon: min`` scenarios (T adapts to the limit)
     identified: bool = False
     estimator: str = "filtered_derivative"
     tracker: str = "lqr"
@@ -79,7 +82,7 @@ class Fix:
 FIXES = {f.name: f for f in (
     Fix("baseline"),
     Fix("headroom", headroom=True),
-    Fix("headroom_0.5", headroom=True, headroom_limit=0.5),
+    Fix("headroom_0.5", headroom=True, headroom_limit=0.5, min_time_only=True),
     Fix("identified", identified=True),
     Fix("kalman", estimator="kalman"),
     Fix("mpc", tracker="mpc"),
@@ -442,7 +445,8 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
     runs, summary, plans, logs = [], [], {}, {}
     for scen in scens:
         params = scen.platform_params(realistic_cfg.platform)
-        for fname in [f for f in fixes if f in restrict.get(scen.name, fixes)]:
+        for fname in [f for f in fixes if f in restrict.get(scen.name, fixes)
+                      and (scen.plan.horizon is None or not FIXES[f].min_time_only)]:
             fix = FIXES[fname]
             traj, gain, info = _plan_for_fix(scen, fix, params, period, cache, ident, progress)
             plans[(scen.name, fname)] = info

@@ -6,11 +6,12 @@ balls:
   - start: [0.0, 0.0]
     goal: [0.175, 0.175]
 obstacles:
-  - rectangle: {min: [-0.025, 0.05], max: [0.11, 0.065]}
-  - rectangle: {min: [0.065, 0.115], max: [0.2, 0.13]}
+  - rectangle: {min: [-0.03, 0.04], max: [0.06, 0.055]}
+  - rectangle: {min: [0.115, 0.12], max: [0.205, 0.135]}
 duration: 2.5
 plan:
   horizon: 2.0
   cost: force
   init: rrt_star
   seed: 0
+  rrt_iterations: 2000
