@@ -148,15 +148,22 @@ def test_emulated_closed_loop_constant_currents(cfg, plat):
     assert emu.max_abs_current == pytest.approx(0.25, abs=1e-4)
     # (1) physics: truth at each frame vs the ODE from the first set packet on
     t0 = emu.t_first_set
-    hist = [(t, r) for t, r in emu.history if t > t0]
-    T = hist[-1][0] - t0
-    sol = ode(plat, I, r0[0], T + 1e-6, t_eval=[t - t0 for t, _ in hist])
-    err_phys = max(np.max(np.abs(r[0] - sol.y[:2, i])) for i, (_, r) in enumerate(hist))
+    hist = [(t, r) for t, r in emu.history if t > t0 + 0.002]
     moved = np.hypot(*(hist[-1][1][0] - r0[0]))
     assert moved > 2e-3  # the ball really moved (mm)
-    # fixed-step integration, and the physics step at which the currents take effect: a VM freeze
-    # while the packet is in flight shifts it (seen: 126 um once in four runs; 5-40 um otherwise)
-    assert err_phys < 2e-4
+
+    def phys_error(onset):
+        T = hist[-1][0] - onset
+        sol = ode(plat, I, r0[0], T + 1e-6, t_eval=[t - onset for t, _ in hist])
+        return max(np.max(np.abs(r[0] - sol.y[:2, i])) for i, (_, r) in enumerate(hist))
+
+    # The emulator integrates in wall-clock time; a VM freeze while the packet is in flight
+    # moves the physics step at which the currents take effect away from the recorded
+    # arrival (seen: up to ~40 ms on this machine).  The trajectory must match the ODE for
+    # an onset in that window, to within the fixed-step integration error.
+    onsets = t0 - np.arange(-0.002, 0.05, 0.0005)
+    errs_phys = [phys_error(o) for o in onsets]
+    assert min(errs_phys) < 1.5e-4
     # (2) vision: each measurement vs the truth of its frame
     truth = dict((round(t, 6), r) for t, r in emu.history)
     errs = [np.max(np.abs(m.positions - truth[round(m.t_capture, 6)])) for m in meas
