@@ -108,7 +108,11 @@ class PlanConfig:
     rrt_time_s: RRT* time budget [s].
     coil_radius_m: only coils within this distance of the initial path are
         optimisation variables (None = all coils).
-    solver_options: passed to the solver (name -> value).
+    solver_options: passed to the solver (name -> value); for ``scp`` the keys of
+        ``scp.DEFAULT_OPTIONS`` plus the planner's own ``multires`` (coarse-to-fine,
+        default true), ``min_time_starts`` (multi-start phase 1, default true) and
+        ``fine_solve`` (``auto``: large fine problems are repaired window by window from
+        the coarse solution, ``full``: always re-solved whole, ``window``: always repaired).
     activation_limit: upper bound on every coil activation v in the plan (<= 1);
         below 1 it leaves the tracker force headroom (issue #6).
     model_drag_n_s_per_m: eddy-current drag b the planner's dynamics include
