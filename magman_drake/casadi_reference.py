@@ -47,19 +47,14 @@ import time
 import numpy as np
 from scipy.optimize import lsq_linear
 
+from .nlp import DEFAULT_TOLERANCES
+
 POS = 1e3    # mm per m
 FORCE = 1e3  # mN per N
 
-# Worst violation accepted per constraint family for ``success`` (SI: m or m/s, N, 1, m, m, m, m or m/s).
-TOLERANCES = {
-    "dynamics": 1e-7,
-    "force_model": 1e-5,
-    "v_bounds": 1e-6,
-    "plate": 1e-6,
-    "separation": 1e-6,
-    "clearance": 1e-6,
-    "boundary": 1e-7,
-}
+# Worst violation accepted per constraint family for ``success``: the planner's own (nlp.py),
+# so that both sides of the benchmark succeed by the same rule.
+TOLERANCES = DEFAULT_TOLERANCES
 
 # Keys of ``options`` that are not IPOPT options.
 RESERVED_OPTIONS = ("T_guess", "horizon_bounds", "extra_margin_m", "cost", "eta", "knot_coils")
