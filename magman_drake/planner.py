@@ -583,7 +583,8 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             popts = {"penalty_reset": False, **options} if cfg.horizon is None and cfg.solver == "scp" else options
             sol = _solve_fixed(problem, guess, cfg.solver, popts, progress)
         phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(),
-                       "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr})
+                       "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr,
+                       "windows": [[int(a), int(b)] for a, b in getattr(sol, "windows", [])] if windowed else None})
         _say(progress, f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "
                        f"cost {sol.cost:.6g}")
         if not sol.success:

@@ -91,6 +91,7 @@ def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
     rep = res.report
     assert rep["rrt"]["planner"] == "detour"
     assert rep["phases"][0]["phase"] == "coarse" and rep["solver"] == "scp/windows"
+    assert rep["phases"][1]["windows"] and all(0 <= a < b <= len(res.trajectory.t) - 1 for a, b in rep["phases"][1]["windows"])
     tr = res.trajectory
     coils = np.array(rep["coil_indices"])
     for n in range(len(tr.t) - 1):
