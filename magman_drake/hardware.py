@@ -4,12 +4,17 @@
 plant + sensor: input ``coil_currents`` (K,) [A], output ``ball_positions``
 (2M,) [m] as ``[x0, y0, x1, y1, ...]``.  Every control period T:
 
-* at ``t = n T`` a discrete update stores the newest camera measurement in the
-  state (faulting when it is older than ``camera.max_frame_age_s`` or a ball is
-  lost), so the output is the measurement of the current tick;
-* at ``t = n T + command_offset`` (a publish event, after the update, so the
-  currents are computed from that measurement) the ``coil_currents`` input is
-  evaluated and sent through the CoilDriver (the single clipping point).
+* at ``t = n T - measure_lead`` (1 ms before the tick) a discrete update stores
+  the newest camera measurement in the state (faulting when it is older than
+  ``camera.max_frame_age_s`` or a ball is lost).  Before the tick, not at it:
+  the estimator, tracker and allocator update at ``n T`` too, and discrete
+  updates at the same instant all read the state from before any of them ran,
+  so a measurement stored at ``n T`` would reach the currents one period late
+  (measured on the emulated xylophone: 22 ms instead of 12 ms from frame to
+  command, onset errors up to 70 ms);
+* at ``t = n T + command_offset`` (a publish event) the ``coil_currents`` input,
+  computed at ``n T`` from that measurement, is evaluated and sent through the
+  CoilDriver (the single clipping point).
 
 Any fault (stale frames, lost ball, serial error, watchdog, an exception in the
 loop) switches the coils off; :class:`HardwareSession` (a context manager)
@@ -362,12 +367,14 @@ class MagmanHardware(LeafSystem):
         num_coils: K.
         initial_positions: (M, 2) [m], the initial output (the first measurement).
         period_s: control period T [s].
-        command_offset_s: delay of the command after the measurement update [s], 0 < offset < T.
+        command_offset_s: delay of the command after the tick [s], 0 < offset < T.
         max_frame_age_s: a measurement older than this at an update faults [s].
+        measure_lead_s: the measurement update runs this long before each tick [s]
+            (module docstring), 0 < lead < T - command_offset.
     """
 
     def __init__(self, session: HardwareSession, num_coils: int, initial_positions, period_s: float,
-                 command_offset_s: float = 5e-4, max_frame_age_s: float = 0.05):
+                 command_offset_s: float = 5e-4, max_frame_age_s: float = 0.05, measure_lead_s: float = 1e-3):
         super().__init__()
         r0 = np.asarray(initial_positions, dtype=float).reshape(-1, 2)
         self.session = session
@@ -376,13 +383,17 @@ class MagmanHardware(LeafSystem):
         self.max_age = float(max_frame_age_s)
         if not 0 < command_offset_s < period_s:
             raise ValueError("command_offset_s must be in (0, control_period_s)")
+        if not 0 < measure_lead_s < period_s - command_offset_s:
+            raise ValueError("measure_lead_s must be in (0, control_period_s - command_offset_s)")
+        self.measure_lead_s = float(measure_lead_s)
+        session.measure_lead_s = self.measure_lead_s  # a log sample at t holds the measurement of t - lead
         self._last_t_capture = np.nan
         self._last_seq = -1
         self._u = self.DeclareVectorInputPort("coil_currents", int(num_coils))
         self._state = self.DeclareDiscreteState(BasicVector(r0.ravel()))
         self._y = self.DeclareVectorOutputPort("ball_positions", 2 * self.num_balls, self._calc_positions,
                                                prerequisites_of_calc={self.discrete_state_ticket(self._state)})
-        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._measure)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, self.period - self.measure_lead_s, self._measure)
         self.DeclarePeriodicPublishEvent(self.period, float(command_offset_s), self._command)
 
     def _calc_positions(self, context, output):

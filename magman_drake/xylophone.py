@@ -1452,20 +1452,19 @@ def _add_truth(report: dict, plan, truth: list[Strike]) -> None:
     report["summary"]["detection_vs_truth_mean_ms"] = float(np.mean(errs)) if errs else None
 
 
-def _sample_ages(session, t, period: float):
+def _sample_ages(session, t, lead: float):
     """(S,) age [s] at each log sample time t of the frame behind that sample, from
     ``session.frame_ages`` ((loop time [s], frame age [s]) per measurement update of the
     hardware block); None if the session keeps none.
 
-    The loggers publish at t before the periodic measurement update of the same t runs
-    (Drake: publish at the end of the step, discrete updates at the start of the next), so
-    the sample at t holds the measurement made at t - period: its frame is that update's
-    age plus one period old."""
+    The hardware block measures ``lead`` = ``session.measure_lead_s`` before each tick,
+    so the sample logged at t holds the measurement made at t - lead: its frame is that
+    update's age plus ``lead`` old."""
     ages = getattr(session, "frame_ages", None)
     if not ages:
         return None
     a = np.asarray(ages, float).reshape(-1, 2)
-    return period + np.interp(np.asarray(t, float) - period, a[:, 0], a[:, 1])
+    return lead + np.interp(np.asarray(t, float) - lead, a[:, 0], a[:, 1])
 
 
 def _run_realtime(loop, duration: float) -> dict:
@@ -1546,13 +1545,13 @@ def play(scenario_path: str, system_path: str = "systems/simulation.yaml", *, ht
         say(f"playing {duration:.2f} s in real time on {system_path}")
         log = _run_realtime(loop, duration)
         rt = dict(session.report()) if session is not None and hasattr(session, "report") else {}
-        # a sample at t holds the measurement of t - period (see _sample_ages), whose frame
-        # was captured about (latency - command offset) before that
-        period = config.control_period_s
-        offset = min(5e-4, period / 4)
+        # a sample at t holds the measurement of t - lead (see _sample_ages); the monitor's
+        # latency runs from that frame's capture to the command at t + offset
+        offset = min(5e-4, config.control_period_s / 4)
+        lead = float(getattr(session, "measure_lead_s", 0.0))
         lat = rt.get("latency_mean_s", float("nan"))
-        delay = period + max(0.0, float(lat) - offset) if lat == lat else period
-        ages = _sample_ages(session, log["t"], period)  # per-sample frame ages
+        delay = max(0.0, float(lat) - offset) if lat == lat else lead
+        ages = _sample_ages(session, log["t"], lead)  # per-sample frame ages
         kw = {"sample_delay_s": ages} if ages is not None else {"delay_s": delay}
         bars = DetectedStrikes(strikes_from_log(log, inst, platform, **kw),
                                _truth_strikes(getattr(session, "emulator", None), offset))

@@ -226,3 +226,45 @@ def test_hardware_kind_with_video_file_and_pty(tmp_path):
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_currents_of_a_tick_are_computed_from_the_measurement_made_just_before_it():
+    # A controller that updates at n T (as the estimator, tracker and allocator do) must
+    # see the measurement stored at n T - lead, not the one of the previous period.
+    class CountingCamera(FakeCamera):
+        calls = 0
+
+        def latest(self):
+            self.calls += 1
+            self.positions = self.positions.copy()
+            self.positions[0, 0] = 0.05 + 1e-3 * self.calls  # ball 0's x encodes the update
+            return super().latest()
+
+    class Controller(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+            self.pos = self.DeclareVectorInputPort("ball_positions", 4)
+            self.DeclarePeriodicDiscreteUpdateEvent(0.01, 0.0, self.update)
+            self.DeclareVectorOutputPort("coil_currents", K, lambda c, o: o.SetFromVector(np.zeros(K)))
+
+        def update(self, context, state):
+            self.seen.append((context.get_time(), self.pos.Eval(context)[0]))
+
+    cam = CountingCamera(((0.05, 0.06), (0.1, 0.12)))
+    driver = CoilDriver(FakePort(), MagmanCodec(ModuleMap(8, 8)), 0.44, watchdog_timeout_s=0)
+    session = HardwareSession(driver, cam, RealtimeMonitor(0.01))
+    hw = MagmanHardware(session, K, cam.positions, 0.01, 5e-4, 0.05, measure_lead_s=1e-3)
+    b = DiagramBuilder()
+    b.AddSystem(hw)
+    ctl = b.AddSystem(Controller())
+    b.Connect(hw.ball_positions_output(), ctl.pos)
+    b.Connect(ctl.get_output_port(0), hw.coil_currents_input())
+    sim = Simulator(b.Build())
+    with session:
+        sim.AdvanceTo(0.045)
+    for t, x in ctl.seen[1:]:  # tick n: the n-th measurement (made at n T - 1 ms)
+        assert x == pytest.approx(0.05 + 1e-3 * round(t / 0.01))
+    assert [round(t, 4) for t, _ in session.frame_ages[:2]] == [0.009, 0.019]
+    with pytest.raises(ValueError, match="measure_lead_s"):
+        MagmanHardware(session, K, cam.positions, 0.01, 5e-4, 0.05, measure_lead_s=0.0097)

@@ -354,9 +354,10 @@ def test_detect_strikes_uses_per_sample_frame_ages():
     assert s.time_s == pytest.approx(tc, abs=1e-9) and s.speed_mps == pytest.approx(vc, abs=1e-9)
 
 
-def test_log_sample_holds_the_previous_measurement_so_its_frame_is_one_period_older():
-    # What _sample_ages relies on: a logger publishing at t sees the periodic discrete
-    # update of t - period (Drake runs the update of t at the start of the next step).
+def test_log_sample_holds_the_measurement_made_lead_before_the_tick():
+    # What _sample_ages relies on: with the hardware block's measurement update at
+    # n T - lead, a logger publishing at n T holds that measurement; and an update at n T
+    # itself would only reach the other updates of n T one period later.
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder, LeafSystem
     from pydrake.systems.primitives import LogVectorOutput
@@ -364,26 +365,27 @@ def test_log_sample_holds_the_previous_measurement_so_its_frame_is_one_period_ol
     from magman_drake.xylophone import _sample_ages
 
     class Stamp(LeafSystem):
-        def __init__(self):
+        def __init__(self, offset):
             super().__init__()
             self.s = self.DeclareDiscreteState(1)
-            self.DeclarePeriodicDiscreteUpdateEvent(0.01, 0.0, self.upd)
+            self.DeclarePeriodicDiscreteUpdateEvent(0.01, offset, self.upd)
             self.DeclareStateOutputPort("y", self.s)
 
         def upd(self, ctx, ds):
             ds.get_mutable_vector(self.s).SetFromVector([ctx.get_time()])
 
-    b = DiagramBuilder()
-    s = b.AddSystem(Stamp())
-    lg = LogVectorOutput(s.get_output_port(), b, 0.01)
-    sim = Simulator(b.Build())
-    sim.Initialize()
-    sim.AdvanceTo(0.05)
-    log = lg.FindLog(sim.get_context())
-    np.testing.assert_allclose(log.data()[0, 1:], log.sample_times()[1:] - 0.01, atol=1e-12)
+    for offset, lag in ((0.009, 0.001), (0.0, 0.01)):
+        b = DiagramBuilder()
+        s = b.AddSystem(Stamp(offset))
+        lg = LogVectorOutput(s.get_output_port(), b, 0.01)
+        sim = Simulator(b.Build())
+        sim.Initialize()
+        sim.AdvanceTo(0.05)
+        log = lg.FindLog(sim.get_context())
+        np.testing.assert_allclose(log.data()[0, 1:], log.sample_times()[1:] - lag, atol=1e-12)
 
     class Session:
-        frame_ages = [(0.0, 0.004), (0.01, 0.006), (0.02, 0.008)]
+        frame_ages = [(0.009, 0.004), (0.019, 0.006), (0.029, 0.008)]
 
-    ages = _sample_ages(Session(), np.array([0.01, 0.02, 0.03]), 0.01)
-    np.testing.assert_allclose(ages, [0.014, 0.016, 0.018])
+    ages = _sample_ages(Session(), np.array([0.01, 0.02, 0.03]), 0.001)
+    np.testing.assert_allclose(ages, [0.005, 0.007, 0.009])
