@@ -443,7 +443,7 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
     from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
 
     if problem.moving_circles is not None:
-        raise ValueError("moving_circles (prioritized planning) are supported by the scp solver only")
+        raise ValueError("moving_circles (keep-out circles that move with the knots) are supported by the scp solver only")
     t0 = time.perf_counter()
     p = problem.platform
     N, M, K = problem.num_knots, problem.M, problem.K

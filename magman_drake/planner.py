@@ -208,51 +208,6 @@ def continuation_solve(make_problem, N: int, T: float, seed, options: dict, prog
     return finish(direct, cur)
 
 
-def prioritized_seed(make_problem, x_seed: np.ndarray, T: float, ball_gap_m: float, options: dict,
-                     order=None, progress=None):
-    """Prioritized planning (a seed for the joint multi-ball solve): the balls are planned
-    one at a time, each a single-ball SCP whose keep-out constraints include the balls
-    already planned as moving circles (radius ``ball_gap_m`` = required separation minus
-    the clearance, positions per knot), seeded by its own column of ``x_seed``.  The coils
-    of one ball also pull on the others (ignored here): that cross-pull is the force-model
-    defect the joint solve then removes.
-
-    make_problem(ball_indices, N, T, x, moving) -> NlpProblem for those balls with the
-    moving circles (N, C, 3) (or None); x_seed (N, M, 4) [m]; order: ball order (default
-    0..M-1).  Returns (Guess for all balls: x, u, v = sum of the per-ball activations
-    clipped to v_max, T; info dict: per-ball status, iterations, wall time)."""
-    N, M = x_seed.shape[0], x_seed.shape[1]
-    order = list(range(M)) if order is None else list(order)
-    x = np.array(x_seed, dtype=float)
-    u = np.zeros((N - 1, M, 2))
-    v = None
-    done = []
-    info = {"order": order, "balls": []}
-    for k in order:
-        moving = None
-        if done:
-            moving = np.concatenate([x[:, done][:, :, [0, 2]], np.full((N, len(done), 1), ball_gap_m)], axis=2)
-
-        def make(Nk, Tk, xk, _k=k, _m=moving):
-            return make_problem([_k], Nk, Tk, xk, _m)
-
-        sol, trials, _ = continuation_solve(make, N, T, lambda Tk, _k=k: x_seed[:, [_k]], options, None,
-                                            f"ball {k} ")
-        info["balls"].append({"ball": k, "success": bool(sol.success), "status": sol.status,
-                              "iterations": int(sol.iterations), "wall_time_s": float(sol.wall_time_s),
-                              "solves": len(trials)})
-        _say(progress, f"  prioritized: ball {k}: {sol.status}, {sol.iterations} it, {sol.wall_time_s:.2f} s")
-        x[:, k] = sol.x[:, 0]
-        u[:, k] = sol.u[:, 0]
-        v = sol.v.copy() if v is None else v + sol.v
-        done.append(k)
-    vmax = make_problem([0], N, T, x[:, [0]], None).v_max
-    info["success"] = all(b["success"] for b in info["balls"])
-    info["wall_time_s"] = sum(b["wall_time_s"] for b in info["balls"])
-    info["iterations"] = sum(b["iterations"] for b in info["balls"])
-    return Guess(x=x, u=u, v=np.clip(v, 0.0, vmax), T=T), info
-
-
 # Multi-start phase 1 (minimum time): detours of the initial path, perpendicular to each
 # ball's start-goal chord, as (label, profile kind, peak offset [m]).  "bump": one via point
 # at mid-path (d sin(pi s)); "plateau": a flat detour (the 12.5 mm ones run over the coil
