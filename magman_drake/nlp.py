@@ -203,7 +203,13 @@ class Guess:
 
 @dataclass
 class NlpSolution:
-    """A solver's answer (SI).  ``success`` is True only when every family holds to tolerance."""
+    """A solver's answer (SI).  ``success`` is True only when every family holds to tolerance.
+
+    Optimality reached (general NLP route, None where not computed), in the scaled problem's
+    units (mm, mm/s, mN, objective O(1)): ``dual_infeasibility`` max |grad of the Lagrangian|,
+    ``kkt_residual`` the same relative to max(1, max |grad f|), ``complementarity`` the
+    largest multiplier times the distance to its bound.  ``iterations`` are the solver's own.
+    """
 
     x: np.ndarray
     u: np.ndarray
@@ -218,14 +224,22 @@ class NlpSolution:
     violations: dict
     history: list = field(default_factory=list)
     ball_coils: np.ndarray | None = None
+    kkt_residual: float | None = None
+    dual_infeasibility: float | None = None
+    complementarity: float | None = None
 
     def report(self) -> dict:
         worst = worst_family(self.violations)
+
+        def opt(val):
+            return None if val is None else float(val)
         return {"solver": self.solver, "status": self.status, "success": bool(self.success),
                 "iterations": int(self.iterations), "wall_time_s": float(self.wall_time_s),
                 "cost": float(self.cost), "horizon_s": float(self.T),
                 "violations": {k: float(v) for k, v in self.violations.items()},
-                "worst_violation": worst}
+                "worst_violation": worst, "kkt_residual": opt(self.kkt_residual),
+                "dual_infeasibility": opt(self.dual_infeasibility),
+                "complementarity": opt(self.complementarity)}
 
 
 # ---------------------------------------------------------------------------
@@ -420,6 +434,50 @@ def initial_activations(problem: NlpProblem, x, u, regularisation: float = 1e-4)
 # ---------------------------------------------------------------------------
 # General NLP through Drake (IPOPT / SNOPT).
 
+# IPOPT through Drake has only a limited-memory Hessian: from the SCP's converged point it
+# gets the primal feasibility to 1e-9 in a few iterations but the dual infeasibility only
+# slowly, so it stops at an "acceptable" point (IPOPT's own criteria, counted as success by
+# Drake) once the objective no longer moves; ``NlpSolution.kkt_residual`` says how close to
+# stationary that point is.  Units of the tolerances: the scaled problem (mm, mm/s, mN,
+# objective O(1)).
+IPOPT_DEFAULTS = {
+    "max_iter": 3000, "tol": 1e-7, "print_level": 0,
+    "constr_viol_tol": 1e-6, "compl_inf_tol": 1e-6,
+    "acceptable_tol": 1e-2, "acceptable_iter": 5, "acceptable_constr_viol_tol": 1e-6,
+    "acceptable_compl_inf_tol": 1e-6, "acceptable_obj_change_tol": 1e-6,
+}
+# From a start that already holds every constraint (a Guess with x, u and v): keep IPOPT from
+# pushing the start into the interior of the bounds (the default bound_push of 1e-2 lifts
+# every inactive coil to 0.01 and breaks u = G(x) v by up to 0.6 mN) and start the barrier
+# small (measured from the SCP's solution: the current cost converges fastest from mu 1e-8,
+# 179 iterations against 448 from 1e-6 and 615 from 1e-4 on a 31-knot task; the force cost
+# from mu 1e-4: 27 iterations against 72 from 1e-8 on the 101-knot simple task, where the
+# SCP's point is 0.25 % above the optimum, but 21 against 2 on a two-ball swap whose SCP
+# point is already optimal; see IPOPT_WARM_MU).  ``warm_start_init_point`` is not used: Drake does not hand IPOPT initial
+# multipliers.
+IPOPT_WARM = {
+    "bound_push": 1e-8, "bound_frac": 1e-8, "slack_bound_push": 1e-8, "slack_bound_frac": 1e-8,
+    "mu_strategy": "monotone",
+}
+IPOPT_WARM_MU = {"current": 1e-8, "force": 1e-4, "time": 1e-4}
+SNOPT_DEFAULTS = {
+    "Major iterations limit": 3000, "Iterations limit": 1000000,
+    "Major feasibility tolerance": 1e-7, "Major optimality tolerance": 1e-6,
+}
+SNOPT_INFO = {
+    1: "optimality conditions satisfied", 2: "feasible point found", 3: "requested accuracy could not be achieved",
+    11: "infeasible linear constraints", 12: "infeasible linear equalities", 13: "nonlinear infeasibilities minimized",
+    14: "infeasibilities minimized", 31: "iteration limit reached", 32: "major iteration limit reached",
+    33: "the superbasics limit is too small", 34: "time limit reached", 41: "current point cannot be improved",
+    42: "singular basis", 43: "cannot satisfy the general constraints", 44: "ill-conditioned null-space basis",
+}
+
+
+class _TimeLimit(Exception):
+    """Raised inside a constraint evaluation once the wall-clock deadline has passed (SNOPT
+    stops when a user function raises; Drake re-raises it from Solve)."""
+
+
 def _ad_wrap(z, fun):
     """Evaluate ``fun(values) -> (value, jacobian)``; for AutoDiff input apply the chain rule."""
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
@@ -430,23 +488,201 @@ def _ad_wrap(z, fun):
     return InitializeAutoDiff(np.atleast_1d(val), J @ ExtractGradient(z)).ravel()
 
 
+def knot_constraint(platform: Platform, coils, M: int, pairs, circles_mm, force: bool, keepout: bool):
+    """All nonlinear constraints of one knot in one binding, with its Jacobian sparsity.
+
+    Variables z (scaled): positions of the M balls [mm] (2M), then if ``force`` the held
+    forces u [mN] (2M) and the activations of the knot's coils ``coils`` (K').  Rows: u_k - G(r_k) v
+    [mN] (2M, equalities) if ``force``; if ``keepout`` the squared pair distances [mm^2]
+    (len(pairs)) and the squared distances of every ball to every circle centre
+    ``circles_mm`` (C, 2) [mm] (M C).  Returns (fun, rows, sparsity): fun(z) -> (value,
+    dense Jacobian), fun(z, jacobian=False) -> (value, None); ``sparsity`` lists the
+    (row, column) pairs that can be non-zero.
+    """
+    cp = platform.coil_positions[np.asarray(coils, dtype=int)]
+    K = cp.shape[0]
+    c, d2 = platform.c * FORCE, platform.d2   # G in mN per unit activation
+    P, C = len(pairs), len(circles_mm) if keepout else 0
+    P = P if keepout else 0
+    nf = 2 * M if force else 0
+    nrow = nf + P + M * C
+    nvar = 2 * M + (2 * M + K if force else 0)
+    pi = np.array([i for i, _ in pairs], dtype=int)
+    pj = np.array([j for _, j in pairs], dtype=int)
+    cc = np.asarray(circles_mm, dtype=float).reshape(-1, 2)
+    eye = np.eye(2)
+    sparsity = []
+    if force:
+        for k in range(M):
+            for a in range(2):
+                row = 2 * k + a
+                sparsity += [(row, 2 * k), (row, 2 * k + 1), (row, 2 * M + 2 * k + a)]
+                sparsity += [(row, 4 * M + n) for n in range(K)]
+    if keepout:
+        for q in range(P):
+            row = nf + q
+            i, j = pi[q], pj[q]
+            sparsity += [(row, 2 * i), (row, 2 * i + 1), (row, 2 * j), (row, 2 * j + 1)]
+        for k in range(M):
+            for ci in range(C):
+                row = nf + P + k * C + ci
+                sparsity += [(row, 2 * k), (row, 2 * k + 1)]
+
+    def fun(z, jacobian=True):
+        val = np.empty(nrow)
+        J = np.zeros((nrow, nvar)) if jacobian else None
+        rm = z[:2 * M].reshape(M, 2)
+        if force:
+            uu = z[2 * M:4 * M].reshape(M, 2)
+            vv = z[4 * M:]
+            delta = rm[:, None, :] / POS - cp[None]          # (M, K, 2) [m]
+            s = np.einsum("mka,mka->mk", delta, delta) + d2  # (M, K) [m^2]
+            s3 = s ** -3
+            g = c * delta * s3[:, :, None]                   # (M, K, 2) [mN]
+            val[:nf] = (uu - np.einsum("mka,k->ma", g, vv)).ravel()
+        if force and jacobian:
+            w3 = s3 * vv
+            w4 = w3 / s
+            # d(G v)/dr [mN/mm] = c (I sum s^-3 v - 6 sum delta delta' s^-4 v) (N/m = mN/mm)
+            Jr = c / FORCE * (eye[None] * w3.sum(axis=1)[:, None, None]
+                              - 6.0 * np.einsum("mka,mkb,mk->mab", delta, delta, w4))
+            for k in range(M):
+                J[2 * k:2 * k + 2, 2 * k:2 * k + 2] = -Jr[k]
+                J[2 * k:2 * k + 2, 2 * M + 2 * k:2 * M + 2 * k + 2] = eye
+                J[2 * k:2 * k + 2, 4 * M:] = -g[k].T
+        if P:
+            d = rm[pi] - rm[pj]                              # (P, 2) [mm]
+            val[nf:nf + P] = np.einsum("pa,pa->p", d, d)
+        if P and jacobian:
+            rows = nf + np.arange(P)
+            J[rows, 2 * pi] = 2 * d[:, 0]
+            J[rows, 2 * pi + 1] = 2 * d[:, 1]
+            J[rows, 2 * pj] = -2 * d[:, 0]
+            J[rows, 2 * pj + 1] = -2 * d[:, 1]
+        if C:
+            d = rm[:, None, :] - cc[None]                    # (M, C, 2) [mm]
+            val[nf + P:] = np.einsum("mca,mca->mc", d, d).ravel()
+        if C and jacobian:
+            for k in range(M):
+                rows = nf + P + k * C + np.arange(C)
+                J[rows, 2 * k] = 2 * d[k, :, 0]
+                J[rows, 2 * k + 1] = 2 * d[k, :, 1]
+        return val, J
+
+    return fun, nrow, sparsity
+
+
+def _print_summary(path: str, solver: str):
+    """(iterations, text) from the solver's print file (None where it is not found)."""
+    import re
+    try:
+        with open(path, errors="replace") as f:
+            text = f.read()
+    except OSError:
+        return None, ""
+    pat = r"Number of Iterations\.*:\s*(\d+)" if solver == "ipopt" else r"No\. of major iterations\s+(\d+)"
+    m = re.findall(pat, text)
+    return (int(m[-1]) if m else None), text
+
+
+def kkt_measures(prog, result) -> dict:
+    """First-order optimality of a Drake solve from its own multipliers (scaled problem units).
+
+    With the shadow-price sign convention of ``MathematicalProgramResult.GetDualSolution``
+    (grad f = sum_i lambda_i grad g_i), returns ``dual_infeasibility`` = max |grad f - J' lambda|,
+    ``kkt_residual`` = that divided by max(1, max |grad f|), ``complementarity`` = max over
+    inequality rows of |lambda_i| times the distance to the bound that lambda's sign selects,
+    and ``multiplier_sign_error`` = the largest multiplier of the wrong sign (a lower bound
+    with lambda < 0 or an upper bound with lambda > 0, equalities excluded).
+    """
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+    z = result.get_x_val()
+    grad = np.zeros(z.size)
+    for b in prog.GetAllCosts():
+        idx = np.asarray(prog.FindDecisionVariableIndices(b.variables()))
+        y = b.evaluator().Eval(InitializeAutoDiff(z[idx]))
+        grad[idx] += ExtractGradient(np.atleast_1d(y))[0]
+    gl = grad.copy()
+    compl = sign = 0.0
+    for b in prog.GetAllConstraints():
+        ev = b.evaluator()
+        idx = np.asarray(prog.FindDecisionVariableIndices(b.variables()))
+        lam = np.asarray(result.GetDualSolution(b), dtype=float).ravel()
+        y = np.atleast_1d(ev.Eval(InitializeAutoDiff(z[idx])))
+        val, J = ExtractValue(y).ravel(), ExtractGradient(y)
+        if lam.size != val.size:
+            continue
+        gl[idx] -= J.T @ lam
+        lb, ub = np.asarray(ev.lower_bound()), np.asarray(ev.upper_bound())
+        eq = lb == ub
+        with np.errstate(invalid="ignore"):
+            gap = np.where(lam >= 0, val - lb, ub - val)
+        gap = np.where(np.isfinite(gap), np.abs(gap), 0.0)
+        ineq = ~eq
+        if np.any(ineq):
+            compl = max(compl, float(np.max(np.abs(lam[ineq]) * gap[ineq])))
+            wrong = np.where(lam > 0, ~np.isfinite(lb), np.where(lam < 0, ~np.isfinite(ub), False))
+            wrong &= ineq
+            if np.any(wrong):
+                sign = max(sign, float(np.max(np.abs(lam[wrong]))))
+    dual = float(np.max(np.abs(gl))) if gl.size else 0.0
+    return {"dual_infeasibility": dual, "kkt_residual": dual / max(1.0, float(np.max(np.abs(grad), initial=0.0))),
+            "complementarity": compl, "multiplier_sign_error": sign}
+
+
 def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options: dict | None = None,
-              progress=None, tolerances: dict | None = None) -> NlpSolution:
+              progress=None, tolerances: dict | None = None, time_limit_s: float | None = None) -> NlpSolution:
     """Solve eq. 4.12 as a general NLP with Drake's IPOPT or SNOPT.
 
-    Dynamics are linear equalities (fixed T) or per-knot nonlinear constraints
-    with analytic gradients (T variable); u = G(x) v, the separation (squared
-    distances) and obstacle clearances are small per-knot, per-ball/pair
-    bindings with analytic Jacobians; the eta penalty is a per-knot cost with
-    its analytic gradient.  ``options`` are passed to the solver verbatim.
-    """
-    from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+    Dynamics are linear equalities (fixed T) or per-knot nonlinear constraints with analytic
+    gradients (T variable).  Every other nonlinear constraint of a knot (u = G(x) v for all its
+    balls, the squared pair distances and the squared distances to the obstacle circles) is
+    one small binding with an analytic Jacobian and its sparsity pattern
+    (:func:`knot_constraint`); costs are per knot (a quadratic cost over all knots would be
+    evaluated in AutoDiff with one derivative per variable); the eta penalty is a per-knot,
+    per-ball cost with its analytic gradient.
 
+    A guess with x, u and v (e.g. the SCP's converged solution, stated on the SCP's final
+    ``ball_coils``) is a warm start for IPOPT (:data:`IPOPT_WARM`); SNOPT uses its defaults
+    from any start.  ``options`` are passed to the solver verbatim over
+    :data:`IPOPT_DEFAULTS` / :data:`SNOPT_DEFAULTS` (``output_file`` for IPOPT or
+    ``print_file`` for SNOPT keeps the solver's print file there).
+    ``time_limit_s`` [s] bounds the wall time of build and solve (IPOPT ``max_wall_time``;
+    SNOPT ``Time limit``, which the bundled SNOPT 7.4 does not enforce, so the Python
+    functions also stop it at the deadline); hitting it returns success False, a status
+    starting "time limit of ... s reached" and the last iterate.  ``iterations`` are the
+    solver's own (IPOPT iterations, SNOPT major iterations, read from its print file);
+    ``kkt_residual`` and friends are computed from the returned multipliers
+    (:func:`kkt_measures`).
+    """
+    import os
+    import shutil
+    import tempfile
+    from pydrake.solvers import (CommonSolverOption, IpoptSolver, IpoptSolverDetails, MathematicalProgram,
+                                 SnoptSolver, SolverOptions)
+
+    if solver not in ("ipopt", "snopt"):
+        raise ValueError(f"solve_nlp: solver must be 'ipopt' or 'snopt', got {solver!r}")
     if problem.moving_circles is not None:
         raise ValueError("moving_circles (keep-out circles that move with the knots) are supported by the scp solver only")
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise ValueError(f"solve_nlp: time_limit_s must be > 0, got {time_limit_s!r}")
     t0 = time.perf_counter()
     p = problem.platform
     N, M, K = problem.num_knots, problem.M, problem.K
+    # SNOPT 7.4 accepts "Time limit" but does not stop on it: every Python function checks
+    # this deadline and raises, which stops SNOPT; the last point it evaluated is returned.
+    deadline = [math.inf]
+
+    def wrap(fun, value_only=False):
+        def f(z):
+            if time.perf_counter() > deadline[0]:
+                raise _TimeLimit()
+            if value_only and z.dtype == float:
+                return fun(z, jacobian=False)[0]
+            return _ad_wrap(z, fun)
+        return f
+
     prog = MathematicalProgram()
     X = prog.NewContinuousVariables(N * M * 4, "x").reshape(N, M, 4)
     U = prog.NewContinuousVariables((N - 1) * M * 2, "u").reshape(N - 1, M, 2)
@@ -479,27 +715,33 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
 
         for n in range(N - 1):
             for k in range(M):
-                prog.AddConstraint(lambda z: _ad_wrap(z, dyn), np.zeros(4), np.zeros(4),
+                prog.AddConstraint(wrap(dyn), np.zeros(4), np.zeros(4),
                                    np.concatenate([X[n, k], X[n + 1, k], U[n, k], [Tvar]]))
         lo, hi = problem.horizon_bounds
         prog.AddBoundingBoxConstraint(lo, hi, Tvar)
         prog.AddLinearCost(np.array([1.0]), 0.0, [Tvar])
 
-    # Force model u = G(x) v, per knot per ball (vars: pos (2), u (2), v of the knot's set).
-    def make_force_model(coils):
-        def force_model(z):
-            r, uu, vv = z[:2] / POS, z[2:4], z[4:]
-            G = p.G(r, coils) * FORCE  # (2, K) mN
-            Jr = np.einsum("abn,n->ab", p.dG(r[None], coils)[0], vv)  # mN/mm
-            val = uu - G @ vv
-            return val, np.hstack([-Jr, np.eye(2), -G])
-        return force_model
-
-    for n in range(N - 1):
-        fmn = make_force_model(problem.coils[cols_n[n]])
-        for k in range(M):
-            prog.AddConstraint(lambda z, f=fmn: _ad_wrap(z, f), np.zeros(2), np.zeros(2),
-                               np.concatenate([X[n, k, [0, 2]], U[n, k], Vn[n]]))
+    # Per knot: u = G(x) v for every ball, separation (squared distances, mm^2) and clearance
+    # (squared distances to the circle centres) in one binding with its sparsity pattern.
+    pairs = problem.pairs
+    cc = problem.circles[:, :2] * POS
+    need2 = ((problem.circles[:, 2] + problem.clearance_m) * POS) ** 2
+    rmin2 = (problem.separation_m * POS) ** 2
+    keep_lb = np.concatenate([np.full(len(pairs), rmin2), np.tile(need2, M)])
+    for n in range(N):
+        force = n < N - 1
+        keepout = 0 < n < N - 1 and keep_lb.size > 0
+        if not (force or keepout):
+            continue
+        fun, nrow, sparsity = knot_constraint(p, problem.coils[cols_n[n]] if force else [], M, pairs, cc,
+                                              force, keepout)
+        lb = np.concatenate([np.zeros(2 * M if force else 0), keep_lb if keepout else []])
+        ub = np.concatenate([np.zeros(2 * M if force else 0), np.full(keep_lb.size if keepout else 0, np.inf)])
+        zvars = [X[n][:, [0, 2]].ravel()]
+        if force:
+            zvars += [U[n].ravel(), Vn[n]]
+        binding = prog.AddConstraint(wrap(fun, value_only=True), lb, ub, np.concatenate(zvars))
+        binding.evaluator().SetGradientSparsityPattern(sparsity)
 
     # Bounds.
     for n in range(N - 1):
@@ -512,39 +754,13 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
     prog.AddBoundingBoxConstraint(problem.x_start.ravel() * POS, problem.x_start.ravel() * POS, X[0].ravel())
     prog.AddBoundingBoxConstraint(problem.x_goal.ravel() * POS, problem.x_goal.ravel() * POS, X[-1].ravel())
 
-    # Separation (squared distance, mm^2) per pair per knot.
-    rmin2 = (problem.separation_m * POS) ** 2
-
-    def sep(z):
-        d = z[:2] - z[2:]
-        return np.array([d @ d]), np.concatenate([2 * d, -2 * d])[None, :]
-
-    for n in range(1, N - 1):
-        for i, j in problem.pairs:
-            prog.AddConstraint(lambda z: _ad_wrap(z, sep), [rmin2], [np.inf],
-                               np.concatenate([X[n, i, [0, 2]], X[n, j, [0, 2]]]))
-
-    # Clearance: squared distance to each circle centre, per ball per knot.
-    if len(problem.circles):
-        cc = problem.circles[:, :2] * POS
-        need2 = ((problem.circles[:, 2] + problem.clearance_m) * POS) ** 2
-
-        def clr(z):
-            d = z[None, :] - cc
-            return np.sum(d * d, axis=1), 2 * d
-
-        for n in range(1, N - 1):
-            for k in range(M):
-                prog.AddConstraint(lambda z: _ad_wrap(z, clr), need2, np.full(len(need2), np.inf),
-                                   X[n, k, [0, 2]])
-
-    # Costs.
+    # Costs, per knot.
     if not problem.min_time:
         scale = problem.cost_scale
         if problem.cost == "force":
             w = 1.0 / (FORCE ** 2 * scale)
-            prog.AddQuadraticCost(2 * w * np.eye((N - 1) * M * 2), np.zeros((N - 1) * M * 2), U.ravel(),
-                                  is_convex=True)
+            for n in range(N - 1):
+                prog.AddQuadraticCost(2 * w * np.eye(2 * M), np.zeros(2 * M), U[n].ravel(), is_convex=True)
         else:
             w = 1.0 / scale
             for n in range(N - 1):
@@ -578,9 +794,10 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
     prog.SetInitialGuess(X.ravel(), xg.ravel())
     if guess.u is not None:
         prog.SetInitialGuess(U.ravel(), (guess.u * FORCE).ravel())
+    warm = guess.u is not None and guess.v is not None
     vg = guess.v if guess.v is not None else (
         initial_activations(problem, guess.x, guess.u) if guess.u is not None else np.zeros((N - 1, K)))
-    vg = np.asarray(vg)
+    vg = np.clip(np.asarray(vg), 0.0, problem.v_max)
     for n in range(N - 1):
         prog.SetInitialGuess(Vn[n], vg[n, cols_n[n]])
     if Tvar is not None:
@@ -594,30 +811,100 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
             now = time.perf_counter()
             if now - last[0] > 1.0:
                 last[0] = now
-                progress(f"  {solver}: {calls[0]} iterations, {now - t0:.1f} s")
+                progress(f"  {solver}: {calls[0]} function evaluations, {now - t0:.1f} s")
         prog.AddVisualizationCallback(cb, X[N // 2].ravel())
 
+    all_vars = prog.decision_variables()
+    last_z = [None]
+    if solver == "snopt":
+        def keep(z):
+            last_z[0] = np.array(z, dtype=float)
+        prog.AddVisualizationCallback(keep, all_vars)
+
     opts = SolverOptions()
+    user = dict(options or {})
+    tmpdir = tempfile.mkdtemp(prefix="magman_nlp_")
+    print_file = os.path.join(tmpdir, f"{solver}.out")
+    remaining = None
+    if time_limit_s is not None:
+        remaining = max(time_limit_s - (time.perf_counter() - t0), 1e-3)
     if solver == "ipopt":
         sid = IpoptSolver.id()
-        defaults = {"max_iter": 3000, "tol": 1e-7, "print_level": 0}
+        settings = dict(IPOPT_DEFAULTS)
+        if warm:
+            kind = "time" if problem.min_time else problem.cost
+            settings.update(IPOPT_WARM, mu_init=IPOPT_WARM_MU[kind])
+        if remaining is not None:
+            settings["max_wall_time"] = remaining
+        if "output_file" in user:
+            print_file = str(user["output_file"])
+        else:
+            settings.update({"output_file": print_file, "file_print_level": 3})
         impl = IpoptSolver()
-    elif solver == "snopt":
-        sid = SnoptSolver.id()
-        defaults = {"Major iterations limit": 3000, "Major feasibility tolerance": 1e-7}
-        impl = SnoptSolver()
     else:
-        raise ValueError(f"solve_nlp: solver must be 'ipopt' or 'snopt', got {solver!r}")
-    for k, v in {**defaults, **(options or {})}.items():
+        sid = SnoptSolver.id()
+        settings = dict(SNOPT_DEFAULTS)
+        if remaining is not None:
+            settings["Time limit"] = remaining
+            deadline[0] = t0 + time_limit_s
+        if "print_file" in user:
+            print_file = str(user.pop("print_file"))
+        opts.SetOption(CommonSolverOption.kPrintFileName, print_file)
+        impl = SnoptSolver()
+    for k, v in {**settings, **user}.items():
         if isinstance(v, bool):
             v = int(v)
         opts.SetOption(sid, k, v)
-    result = impl.Solve(prog, None, opts)
+    result = None
+    try:
+        result = impl.Solve(prog, None, opts)
+    except RuntimeError as err:
+        if "_TimeLimit" not in str(err) or last_z[0] is None:
+            raise
+    finally:
+        deadline[0] = math.inf
+        iterations, _ = _print_summary(print_file, solver)
+        shutil.rmtree(tmpdir, ignore_errors=True)
+    elapsed = time.perf_counter() - t0
+    if result is None:   # SNOPT stopped by the deadline: the last point it evaluated
+        sol_z = last_z[0]
+
+        def value(vars_):
+            return sol_z[np.asarray(prog.FindDecisionVariableIndices(np.atleast_1d(vars_)))]
+        u = value(U.ravel()).reshape(U.shape) / FORCE
+        v = np.zeros((N - 1, K))
+        for n in range(N - 1):
+            v[n, cols_n[n]] = value(Vn[n])
+        if Tvar is not None:
+            T = float(value(Tvar)[0])
+            x = value(X.ravel()).reshape(X.shape) / POS
+        else:
+            # SNOPT hands the user functions only its nonlinear variables (the others read 0
+            # there): the states are the held forces rolled out from the start.
+            T = problem.horizon
+            x = np.empty(X.shape)
+            x[0] = problem.x_start
+            for n in range(N - 1):
+                x[n + 1] = x[n] @ Ad.T + u[n] @ Bd.T
+        viol = evaluate(problem, x, u, v, T)
+        status = (f"time limit of {time_limit_s:g} s reached after {elapsed:.1f} s "
+                  f"(snopt stopped after {iterations if iterations is not None else '?'} major iterations)")
+        return NlpSolution(x=x, u=u, v=v, T=T, solver=solver, status=status, success=False,
+                           iterations=int(iterations) if iterations is not None else calls[0],
+                           wall_time_s=time.perf_counter() - t0, cost=cost_si(problem, x, u, v, T),
+                           violations=viol, ball_coils=problem.ball_coils)
     details = result.get_solver_details()
     if solver == "ipopt":
-        status = f"{result.get_solution_result().name} (ipopt status {details.status})"
+        status = f"{result.get_solution_result().name} (ipopt: {IpoptSolverDetails.ConvertStatusToString(details)})"
+        timed_out = "wall" in IpoptSolverDetails.ConvertStatusToString(details).lower() or \
+            "cpu" in IpoptSolverDetails.ConvertStatusToString(details).lower()
     else:
-        status = f"{result.get_solution_result().name} (snopt info {details.info})"
+        info = int(details.info)
+        status = f"{result.get_solution_result().name} (snopt info {info}: {SNOPT_INFO.get(info, 'see the SNOPT manual')})"
+        timed_out = info == 34
+    if time_limit_s is not None and not result.is_success() and (timed_out or elapsed >= time_limit_s):
+        timed_out = True
+        status = f"time limit of {time_limit_s:g} s reached after {elapsed:.1f} s: " + status
     x = result.GetSolution(X.ravel()).reshape(X.shape) / POS
     u = result.GetSolution(U.ravel()).reshape(U.shape) / FORCE
     v = np.zeros((N - 1, K))
@@ -625,7 +912,14 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
         v[n, cols_n[n]] = result.GetSolution(Vn[n])
     T = float(result.GetSolution(Tvar)) if Tvar is not None else problem.horizon
     viol = evaluate(problem, x, u, v, T)
-    ok = result.is_success() and feasible(viol, tolerances)
+    ok = result.is_success() and not timed_out and feasible(viol, tolerances)
+    try:
+        kkt = kkt_measures(prog, result)
+    except Exception:  # noqa: BLE001 - optimality measures are a report, never a failure
+        kkt = {}
     return NlpSolution(x=x, u=u, v=v, T=T, solver=solver, status=status, success=ok,
-                       iterations=calls[0], wall_time_s=time.perf_counter() - t0,
-                       cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils)
+                       iterations=int(iterations) if iterations is not None else calls[0],
+                       wall_time_s=time.perf_counter() - t0,
+                       cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils,
+                       kkt_residual=kkt.get("kkt_residual"), dual_infeasibility=kkt.get("dual_infeasibility"),
+                       complementarity=kkt.get("complementarity"))

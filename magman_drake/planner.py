@@ -26,6 +26,7 @@ every constraint family holds to tolerance.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -33,8 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import geometry
-from .nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems, discrete_dynamics,
-                  solve_nlp, worst_family)
+from .nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems, cost_si,
+                  discrete_dynamics, evaluate, feasible, solve_nlp, worst_family)
 from .platform import Platform
 from .polish import window_polish
 from .scenario import Scenario
@@ -115,7 +116,100 @@ def _solve_fixed(problem: NlpProblem, guess: Guess, solver: str, options: dict, 
         sol = prog.solve(guess, progress)
         sol.wall_time_s += prog.build_time_s
         return sol
-    return solve_nlp(problem, guess, solver, options, progress)
+    opts = dict(options)
+    deadline = opts.pop("deadline_s", None)
+    limit = None if deadline is None else max(deadline - time.perf_counter(), 1e-3)
+    return solve_nlp(problem, guess, solver, opts, progress, time_limit_s=limit)
+
+
+def _optimality(problem: NlpProblem, sol: NlpSolution):
+    """What the returned plan is known to be optimal to, and the plan with its activations
+    at the per-knot minimum (current cost).  Returns (sol, dict):
+
+    * ``per_knot_min_cost`` / ``allocation_gap``: for the current cost, the cost of the
+      per-knot minimum-current activations for the plan's trajectory
+      (:func:`~magman_drake.knot_allocation.min_current_allocation`) and how far the returned
+      activations are above it, relative (0 = optimal; ``allocation_gap_before``: the
+      solver's own activations, before they were replaced by that minimum);
+    * ``predicted_decrease``: the last SCP step's predicted decrease of the merit, relative
+      to the merit (how much the convex model could still gain within the trust region
+      ``trust_radius_mm`` of that step)."""
+    info = {"cost_before_allocation": float(sol.cost)}
+    problem = _on_solution_sets(problem, sol)
+    if getattr(sol, "kkt_residual", None) is not None:
+        info["kkt_residual"] = float(sol.kkt_residual)
+    from .knot_allocation import separates_by_knot
+    if separates_by_knot(problem):
+        sol, a = _with_min_current(problem, sol)
+        if a.success:
+            info["per_knot_min_cost"] = a.cost
+            info["allocation_gap_before"] = float(info["cost_before_allocation"] / max(a.cost, 1e-300) - 1.0)
+            info["allocation_gap"] = float(sol.cost / max(a.cost, 1e-300) - 1.0)
+    steps = [h for h in sol.history if "pred" in h and h.get("accepted")]
+    if steps:
+        last = steps[-1]
+        info["predicted_decrease"] = float(last["pred"] / max(abs(last["merit"]), 1e-12))
+        info["trust_radius_mm"] = float(last["trust_mm"])
+    return sol, info
+
+
+def _check_deadline(deadline: float | None, limit_s: float, name: str, what: str, report: dict):
+    """Fail cleanly (PlanningError) once ``plan.time_limit_s`` has passed."""
+    if deadline is not None and time.perf_counter() > deadline:
+        report["time_limit_reached"] = True
+        _fail(f"{name}: plan.time_limit_s: planning stopped at the time limit of {limit_s:g} s "
+              f"({what}); raise plan.time_limit_s or simplify the task", report)
+
+
+def _on_solution_sets(problem: NlpProblem, sol: NlpSolution) -> NlpProblem:
+    """The problem with the per-knot coil sets the solver ended with (the SCP remakes them
+    when the balls move past the margin)."""
+    if sol.ball_coils is None or problem.ball_coils is None:
+        return problem
+    return dataclasses.replace(problem, ball_coils=sol.ball_coils)
+
+
+def _with_min_current(problem: NlpProblem, sol: NlpSolution):
+    """``sol`` with its activations replaced by the per-knot minimum-current ones
+    (:func:`~magman_drake.knot_allocation.min_current_allocation`) where they give the held
+    forces, if the result is feasible and cheaper (else ``sol`` itself).  Returns
+    (solution, KnotAllocation)."""
+    from .knot_allocation import min_current_allocation
+    a = min_current_allocation(problem, sol.x, sol.u)
+    if not a.success:
+        return sol, a
+    v = np.where(a.defect_n[:, None] <= 0.1 * DEFAULT_TOLERANCES["force_model"], a.v, sol.v)
+    viol = evaluate(problem, sol.x, sol.u, v, sol.T)
+    cost = cost_si(problem, sol.x, sol.u, v, sol.T)
+    if not (feasible(viol) and cost < sol.cost):
+        return sol, a
+    out = dataclasses.replace(sol, v=v, violations=viol, cost=cost)
+    for k in ("windows", "num_variables", "num_activation_variables", "coil_set_rebuilds"):
+        if hasattr(sol, k):
+            setattr(out, k, getattr(sol, k))
+    return out, a
+
+
+def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: dict, progress) -> NlpSolution:
+    """The whole fine grid re-solved from a feasible repaired solution (current cost):
+    activations first re-allocated knot by knot at their minimum current, then the SCP
+    (with the exact per-knot allocation after each step) from there, 1 mm trust region.
+    Returns the better feasible of the two (``sol`` if the refinement fails)."""
+    problem = _on_solution_sets(problem, sol)
+    start, _ = _with_min_current(problem, sol)
+    if start is not sol:
+        _say(progress, f"  per-knot minimum-current allocation: cost {sol.cost:.6g} -> {start.cost:.6g}")
+    ropts = {**options, "warm_trust_radius_mm": 1.0}
+    ref = _solve_fixed(problem, Guess(x=start.x, u=start.u, v=start.v, T=start.T), "scp", ropts, progress)
+    _say(progress, f"  whole-grid refinement: {ref.status}, {ref.iterations} it, {ref.wall_time_s:.2f} s, "
+                   f"cost {ref.cost:.6g}")
+    best = ref if ref.success and ref.cost <= start.cost else start
+    best.iterations = sol.iterations + ref.iterations
+    best.wall_time_s = sol.wall_time_s + ref.wall_time_s
+    best.status = f"{sol.status}; refined on the whole grid: {ref.status}"
+    if best is ref:
+        best.windows = getattr(sol, "windows", [])
+    return best
 
 
 COARSE_FACTORS = (3, 4, 5, 2)     # fine steps per coarse step (coarse h = 30-60 ms at 10 ms)
@@ -213,7 +307,10 @@ def continuation_solve(make_problem, N: int, T: float, seed, options: dict, prog
 # at mid-path (d sin(pi s)); "plateau": a flat detour (the 12.5 mm ones run over the coil
 # rows of a path between two rows, 25 mm pitch); "S": two via points on opposite sides.
 MIN_TIME_DETOURS = (("bump", 0.010), ("bump", 0.015), ("bump", 0.020), ("plateau", 0.0125), ("S", 0.015))
-MIN_TIME_BUDGET_S = 20.0     # no new start after this much phase-1 wall time
+MIN_TIME_BUDGET_ITERATIONS = 1600   # no new start after this many phase-1 SCP iterations (an
+                                    # iteration count, not wall time, so that the plan does not
+                                    # depend on the machine's load; the simple task's 11 starts
+                                    # take about 1400)
 MIN_TIME_PATH_SAMPLES = 41
 
 
@@ -262,10 +359,10 @@ def detour_paths(starts: np.ndarray, goals: np.ndarray, base: np.ndarray | None 
 
 
 def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: dict, T_seed: float = 1.0,
-                        budget_s: float = MIN_TIME_BUDGET_S, progress=None):
+                        budget_iterations: int = MIN_TIME_BUDGET_ITERATIONS, progress=None):
     """Phase 1 of Algorithm 2 from several initial paths: :func:`minimum_time_scp` (bisection
     over T with fixed-horizon feasibility solves) from each path's seed timed at ``T_seed``;
-    paths not started within ``budget_s`` of phase-1 wall time are skipped.
+    paths not started within ``budget_iterations`` SCP iterations of phase 1 are skipped.
 
     problem: the phase-1 problem (horizon None, N' knots); paths: as :func:`detour_paths`.
     Returns (best NlpSolution (shortest feasible T; the first start's solution if none is
@@ -274,10 +371,10 @@ def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: di
     N1 = problem.num_knots
     rows, sols = [], []
     best, best_trials = None, []
-    t0 = time.perf_counter()
+    spent = 0
     for label, path in paths:
-        if sols and time.perf_counter() - t0 > budget_s:
-            rows.append({"path": label, "T_s": None, "status": "skipped (phase-1 time budget)",
+        if sols and spent > budget_iterations:
+            rows.append({"path": label, "T_s": None, "status": "skipped (phase-1 iteration budget)",
                          "success": False, "iterations": 0, "wall_time_s": 0.0})
             sols.append(None)
             continue
@@ -288,6 +385,7 @@ def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: di
                      "success": bool(s.success), "iterations": int(s.iterations),
                      "wall_time_s": float(s.wall_time_s)})
         sols.append(s)
+        spent += int(s.iterations)
         _say(progress, f"  phase 1 from {label}: "
                        + (f"T = {s.T * 1e3:.1f} ms" if s.success else f"failed ({s.status})")
                        + f", {s.iterations} it, {s.wall_time_s:.2f} s")
@@ -324,6 +422,7 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report)
     the RrtResult (or :class:`DetourPath`) and an info dict."""
     from . import rrt
     budget = cfg.rrt_time_s if cfg.rrt_iterations is None else max(cfg.rrt_time_s, 120.0)
+    budget = min(budget, cfg.time_limit_s)
     attempts = [("rrtstar", cfg.safety_margin)]
     if cfg.safety_margin > 0:
         attempts.append(("rrtconnect", cfg.safety_margin * RRT_FALLBACK_MARGIN_FRACTION))
@@ -332,8 +431,17 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report)
         # side) breaks the head-on symmetry; the SCP's keep-out repair then makes it clear
         # at the full margin.  Tried before the reduced-margin RRTConnect.
         attempts.insert(1, ("detour", cfg.safety_margin))
+    if len(starts) > 1 and circles:
+        # Many balls among obstacles: the straight lines, which the SCP's keep-out repair
+        # makes clear (RRT* at 8 balls finds no joint path in 20000 iterations).
+        attempts.append(("straight", cfg.safety_margin))
     errors = []
     for planner_name, margin in attempts:
+        if planner_name == "straight":
+            _say(progress, "initial path: the straight lines (RRT* found no path)")
+            return DetourPath(path=None), {"planner": "straight", "margin_m": 0.0, "solve_time_s": 0.0,
+                                           "straight": True, "reduced_margin": True,
+                                           "rrt_star_failed": errors[0] if errors else None}
         if planner_name == "detour":
             _say(progress, f"initial path: straight lines with a {MULTI_BALL_DETOUR_M * 1e3:.0f} mm "
                            f"sideways detour (RRT* found no path at the full margin)")
@@ -426,7 +534,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                                       progress, report)
         path = res.path
         clearance = res.clearance
-        if rrt_path_out is not None:
+        if rrt_path_out is not None and path is not None:
             np.save(rrt_path_out, path)
     report["rrt"] = rrt_info
 
@@ -441,6 +549,15 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     report["model_drag_n_s_per_m"] = cfg.model_drag_n_s_per_m
     T_seed = cfg.horizon if cfg.horizon is not None else 1.0
     options = dict(cfg.solver_options)
+    deadline = t_start + cfg.time_limit_s
+    # IPOPT and SNOPT start from the SCP's solution (Drake gives them no exact Hessian,
+    # and from a rough seed they need minutes where the SCP needs seconds); their
+    # solver_options are theirs, the SCP runs with its defaults.
+    nlp_solver = None if cfg.solver == "scp" else cfg.solver
+    nlp_options = {}
+    if nlp_solver is not None:
+        nlp_options, options = {**options, "deadline_s": deadline}, {}
+    options["deadline_s"] = deadline
     multires = bool(options.pop("multires", True))   # planner option: coarse-to-fine (scp)
     multistart = bool(options.pop("min_time_starts", True))  # planner option: multi-start phase 1
     fine_mode = str(options.pop("fine_solve", "auto"))     # planner option: auto | full | window
@@ -455,19 +572,26 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         g1 = Guess(x=_seed(path, starts4, goals4, platform, N1, T_seed, clearance), T=T_seed)
         p1 = NlpProblem(platform, starts4, goals4, N1, None, separation_m=sep_req, clearance_m=clr_req,
                         **common).with_coil_sets(g1.x)
-        _say(progress, f"minimum time, phase 1: {N1} knots, {cfg.solver}")
-        if cfg.solver == "scp" and multistart:
+        _say(progress, f"minimum time, phase 1: {N1} knots, scp")
+        if multistart:
             paths = detour_paths(starts4[:, [0, 2]], goals4[:, [0, 2]], path)
             _say(progress, f"  multi-start over {len(paths)} initial paths")
             s1, trials, rows, _ = min_time_multistart(p1, paths, starts4, goals4, options, T_seed,
                                                       progress=progress)
             report["min_time_starts"] = rows
-        elif cfg.solver == "scp":
-            s1, trials = minimum_time_scp(p1, g1, options, progress)
         else:
-            s1 = solve_nlp(p1, g1, cfg.solver, options, progress)
-            trials = []
+            s1, trials = minimum_time_scp(p1, g1, options, progress)
         phases.append({"phase": 1, **s1.report(), "knots": N1, "trials": trials})
+        if nlp_solver is not None and s1.success:
+            n1 = _solve_fixed(_on_solution_sets(p1, s1), Guess(x=s1.x, u=s1.u, v=s1.v, T=s1.T), nlp_solver,
+                              nlp_options, progress)
+            phases.append({"phase": 1, **n1.report(), "knots": N1, "started_from": "scp"})
+            _say(progress, f"phase 1, {nlp_solver} from the SCP's T = {s1.T * 1e3:.1f} ms: {n1.status}"
+                           + (f", T = {n1.T * 1e3:.1f} ms" if n1.success else ""))
+            if n1.success and n1.T <= s1.T + 1e-9:
+                s1 = n1
+        report["phases"] = phases
+        _check_deadline(deadline, cfg.time_limit_s, name, "minimum time, phase 1", report)
         if not s1.success:
             report["phases"] = phases
             _fail(_failure_message(f"{name} (minimum time, phase 1)", s1), report)
@@ -483,7 +607,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         guess = Guess(x=_seed(path, starts4, goals4, platform, N, T, clearance), T=T)
         if path is None:
             guess.u = minimum_jerk(platform, starts4, goals4, T, T / (N - 1)).u
-        m = coarse_factor(N) if cfg.solver == "scp" and multires else None
+        m = coarse_factor(N) if multires else None
         if m is not None:
             # ---- multi-resolution: coarse grid (horizon continuation if needed), then the
             # fine grid seeded by the exactly refined coarse solution
@@ -501,6 +625,8 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             copts = {**options, "max_iterations": min(int(options.get("max_iterations", 60)), 60)}
             sc, trials, closest = continuation_solve(make_coarse, Nc, T, seed_coarse, copts, progress, "coarse ")
             phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
+            report["phases"] = phases
+            _check_deadline(deadline, cfg.time_limit_s, name, "coarse phase", report)
             if sc.success:
                 guess = refine_solution(platform, sc, m, cfg.model_drag_n_s_per_m)
                 from_coarse = True
@@ -523,7 +649,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                              **common).with_coil_sets(guess.x)
         _say(progress, f"solving: {N} knots, T = {T:.3f} s, {M} ball(s), coil radius "
                        f"{'all' if coil_radius is None else f'{coil_radius * 1e3:.0f} mm'}, "
-                       f"{len(circles)} circles, {cfg.solver}, cost {cfg.cost}"
+                       f"{len(circles)} circles, scp, cost {cfg.cost}"
                        + (f", eta {cfg.force_derivative_weight:g}" if cfg.force_derivative_weight else "")
                        + (f" (margin round {rnd}: +{extra_sep * 1e3:.2f} mm)" if rnd else ""))
         windowed = (from_coarse and fine_mode != "full" and guess.u is not None
@@ -531,18 +657,39 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         if windowed:
             wopts = {"warm_trust_radius_mm": WINDOW_WARM_TRUST_MM, **options}
             sol = window_polish(problem, guess,
-                                lambda sub, g: _solve_fixed(sub, g, cfg.solver, wopts, None), progress=progress)
+                                lambda sub, g: _solve_fixed(sub, g, "scp", wopts, None), progress=progress)
+            if sol.success and problem.cost == "current":
+                # Windows repair feasibility only; the current cost is then far above the
+                # fine grid's optimum: refine the whole grid from the repaired plan.
+                sol = _refine_fine(problem, sol, options, progress)
         else:
             # Phase 2 of minimum time sits at the edge of feasibility, where lowering the
             # penalty lets the force defect back in and the SCP cycles: keep mu there.
-            popts = {"penalty_reset": False, **options} if cfg.horizon is None and cfg.solver == "scp" else options
-            sol = _solve_fixed(problem, guess, cfg.solver, popts, progress)
+            popts = {"penalty_reset": False, **options} if cfg.horizon is None else options
+            sol = _solve_fixed(problem, guess, "scp", popts, progress)
+        if nlp_solver is not None and sol.success:
+            phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(), "knots": N,
+                           "role": "start of " + nlp_solver})
+            nsol = _solve_fixed(_on_solution_sets(problem, sol), Guess(x=sol.x, u=sol.u, v=sol.v, T=sol.T),
+                                nlp_solver, nlp_options, progress)
+            _say(progress, f"{nlp_solver} from the SCP's solution (cost {sol.cost:.6g}): {nsol.status}, "
+                           f"{nsol.iterations} iterations, {nsol.wall_time_s:.2f} s, cost {nsol.cost:.6g}")
+            if not nsol.success:
+                phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **nsol.report(), "knots": N})
+                report["phases"] = phases
+                report.update(nsol.report())
+                _check_deadline(deadline, cfg.time_limit_s, name, f"{nlp_solver}, margin round {rnd}", report)
+                _fail(f"{name}: {nlp_solver} did not converge from the SCP's feasible solution "
+                      f"({nsol.status}); solver: scp gives that plan (cost {sol.cost:.6g})", report)
+            sol = nsol
         phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(),
                        "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr,
                        "windows": [[int(a), int(b)] for a, b in getattr(sol, "windows", [])] if windowed else None})
         _say(progress, f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "
                        f"cost {sol.cost:.6g}")
         if not sol.success:
+            report["phases"] = phases
+            _check_deadline(deadline, cfg.time_limit_s, name, f"fine solve, margin round {rnd}", report)
             report["phases"] = phases
             report.update(sol.report())
             _fail(_failure_message(name, sol), report)
@@ -565,6 +712,8 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         _say(progress, f"continuous-time check: separation short by {max(sep_def, 0) * 1e3:.3f} mm, "
                        f"clearance short by {max(clr_def, 0) * 1e3:.3f} mm: tightening and re-solving")
         guess = Guess(x=sol.x, u=sol.u, v=sol.v, T=T)
+
+    sol, report["optimality"] = _optimality(problem, sol)
 
     # ---- coil list of the trajectory: the union of the per-knot sets
     knot_mask = np.ones((N - 1, coils.size), bool) if sol.ball_coils is None else sol.ball_coils.any(axis=1)

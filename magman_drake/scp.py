@@ -49,6 +49,10 @@ DEFAULT_OPTIONS = {
     "defect_tol_mN": 1e-3,        # |u - G(x) v| accepted (1e-6 N)
     "keepout_tol_mm": 1e-4,
     "qp_solver": "clarabel",      # or "osqp"
+    "clarabel_settings": {},      # passed to Clarabel
+    "clarabel_retry_settings": {"static_regularization_constant": 1e-7},  # a QP that Clarabel
+                                  # fails on (NumericalError, seen on large fine-grid QPs) is
+                                  # solved once more with these before the trust region shrinks
     "stop_when_feasible": False,  # feasibility mode (minimum-time search)
     "activation_trust_length_mm": 10.0,  # |dv| <= max(trust radius / this, activation_trust_min)
     "activation_trust_min": 0.0,   # > 0: with r nearly fixed, u = G(x) v is linear in v: dv may move
@@ -59,9 +63,21 @@ DEFAULT_OPTIONS = {
                                   # because the trust region limited the step: grow it x4 and
                                   # go on (at most this many times) instead of stopping early
     "penalty_reset": True,        # once feasible, lower mu to 2 x the largest force-row multiplier
+    "exact_allocation": True,     # current cost: after each QP step, the activations are the
+                                  # per-knot minimum-current allocation at the new (x, u)
+                                  # (knot_allocation), where that gives the held forces
+    "deadline_s": None,           # time.perf_counter() value past which the loop stops
+                                  # ("time limit"); set by the planner from plan.time_limit_s
     "initial_activations": "zero",  # without guess.v: "zero" (first QP allocates on the fixed
                                     # path) or "lsq" (bounded least squares on the seed's forces)
 }
+
+
+# With many balls Clarabel spends most of each QP on equilibration and on the last digits of
+# a 1e-9 gap (a 12-ball, 51-knot QP: 52 interior-point iterations); without equilibration and
+# at 1e-8 the eight-ball swap plans in half the time at the same cost.
+MANY_BALLS = 6
+MANY_BALL_CLARABEL = {"equilibrate_enable": False, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8}
 
 
 class ScpError(RuntimeError):
@@ -330,10 +346,17 @@ class ScpProgram:
         self.solver_options = SolverOptions()
         if name == "clarabel":
             self.qp = ClarabelSolver()
-            for k, v in {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9}.items():
+            settings = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9,
+                        **(MANY_BALL_CLARABEL if M >= MANY_BALLS else {}),
+                        **dict(self.opt["clarabel_settings"])}
+            for k, v in settings.items():
                 self.solver_options.SetOption(ClarabelSolver.id(), k, v)
+            self.retry_options = SolverOptions()
+            for k, v in {**settings, **dict(self.opt["clarabel_retry_settings"])}.items():
+                self.retry_options.SetOption(ClarabelSolver.id(), k, v)
         elif name == "osqp":
             self.qp = OsqpSolver()
+            self.retry_options = None
             for k, v in {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 40000,
                          "adaptive_rho_interval": 25}.items():
                 self.solver_options.SetOption(OsqpSolver.id(), k, v)
@@ -433,6 +456,25 @@ class ScpProgram:
         V = np.zeros((self.N - 1, self.K))
         V[self.mask] = zs[self.iVflat]
         return V
+
+    @property
+    def allocate(self) -> bool:
+        from .knot_allocation import separates_by_knot
+        return bool(self.opt["exact_allocation"]) and separates_by_knot(self.problem)
+
+    def _allocate(self, Xs, Us, Vs):
+        """Vs replaced, knot by knot, by the minimum-current activations that give the held
+        forces at the new positions (:func:`~magman_drake.knot_allocation.min_current_allocation`),
+        where they give them at least as exactly as Vs."""
+        from .knot_allocation import knot_force_matrices, min_current_allocation
+        x, u = Xs / POS, Us / FORCE
+        a = min_current_allocation(self.problem, x, u)
+        if not a.success:
+            return Vs
+        G = knot_force_matrices(self.problem, x)
+        old = np.max(np.abs(np.einsum("nmak,nk->nma", G, Vs) - u), axis=(1, 2))
+        better = a.defect_n <= np.maximum(old, 1e-9)
+        return np.where(better[:, None], a.v, Vs)
 
     def _correct_activations(self, Xs, Us, Vs, sweeps: int = 3):
         """Second-order correction: at the new positions, move v (weighted minimum norm,
@@ -572,7 +614,11 @@ class ScpProgram:
         relinearise = True
         qp_time = 0.0
         expansions = 0
+        deadline = opt["deadline_s"]
         for it in range(1, int(opt["max_iterations"]) + 1):
+            if deadline is not None and time.perf_counter() > deadline:
+                status = "time limit"
+                break
             delta_used = delta
             R = Xs[:, :, [0, 2]]
             if relinearise:
@@ -580,6 +626,9 @@ class ScpProgram:
             self._set_trust(R, delta, Vs)
             tq = time.perf_counter()
             res = self.qp.Solve(self.prog, None, self.solver_options)
+            if not res.is_success() and self.retry_options is not None \
+                    and res.get_solution_result().name == "kSolverSpecificError":
+                res = self.qp.Solve(self.prog, None, self.retry_options)
             qp_time += time.perf_counter() - tq
             if not res.is_success():
                 delta *= 0.3
@@ -597,6 +646,8 @@ class ScpProgram:
             dv_bound = max(delta_used / opt["activation_trust_length_mm"], opt["activation_trust_min"])
             v_limited = dv_bound < pb.v_max and float(np.max(np.abs(Vn - Vs), initial=0.0)) > 0.9 * dv_bound
             Vn = self._correct_activations(Xn, Un, Vn)
+            if self.allocate:
+                Vn = self._allocate(Xn, Un, Vn)
             slack = float(np.sum(zs[self.iSlack]))
             pn = self.merit_parts(Xn, Un, Vn)
             phin = merit(pn)

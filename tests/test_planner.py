@@ -240,3 +240,20 @@ def test_multistart_minimum_time_phase_two_is_feasible():
     T = res.trajectory.duration
     assert T1 <= T + 1e-9 and T - T1 < 0.02 + 1e-9
     assert res.report["violations"]["force_model"] <= 1e-5
+
+
+def test_many_balls_among_obstacles_fall_back_to_the_straight_lines_when_rrt_finds_no_path(monkeypatch):
+    from magman_drake import geometry, rrt
+    from magman_drake.planner import _initial_path
+    from magman_drake.scenario import PlanConfig
+
+    def no_path(*a, **k):
+        raise rrt.RrtError("no collision-free path within the budget")
+
+    monkeypatch.setattr(rrt, "rrt_star_path", no_path)
+    from magman_drake.scenario import Circle
+    circles = geometry.obstacle_circles([Circle(np.array([0.09, 0.09]), 0.01)])
+    starts = np.array([[0.0, 0.0], [0.175, 0.175]])
+    goals = starts[::-1].copy()
+    res, info = _initial_path("t", Platform(), circles, starts, goals, PlanConfig(), None, {})
+    assert info["planner"] == "straight" and res.path is None

@@ -103,3 +103,12 @@ def test_plate_bounds(platform):
     assert platform.on_plate([[-0.025, 0.2], [0.1, 0.1]]).all()
     assert not platform.on_plate([[0.201, 0.1]])[0]
     np.testing.assert_array_equal(platform.coils_near([[0.0, 0.0]], 0.026), [0, 1, 8])
+
+
+def test_a_grid_larger_than_its_plate_is_refused_with_the_plate_to_set():
+    import pytest
+    from magman_drake.platform import Platform, PlatformParams
+    with pytest.raises(ValueError, match=r"plate_max_m.*\[0\.3, 0\.3\]"):
+        Platform(PlatformParams(coil_rows=12, coil_cols=12))
+    big = Platform(PlatformParams(coil_rows=12, coil_cols=12, plate_max_m=[0.3, 0.3]))
+    assert big.num_coils == 144 and big.coil_positions.max() == pytest.approx(0.275)

@@ -101,9 +101,8 @@ def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
 
 
 def test_unknown_fine_solve_mode_is_a_clear_error():
-    from magman_drake.planner import PlanningError
-    scen = parse_scenario({"balls": [{"start": [0.025, 0.0875], "goal": [0.1125, 0.0875]}],
-                           "plan": {"horizon": 1.0, "init": "straight",
-                                    "solver_options": {"fine_solve": "sometimes"}}}, "t.yaml")
-    with pytest.raises(PlanningError, match="fine_solve"):
-        plan(scen, P, period_s=0.05)
+    from magman_drake.scenario import ScenarioError
+    with pytest.raises(ScenarioError, match="t.yaml: plan.solver_options.fine_solve"):
+        parse_scenario({"balls": [{"start": [0.025, 0.0875], "goal": [0.1125, 0.0875]}],
+                        "plan": {"horizon": 1.0, "init": "straight",
+                                 "solver_options": {"fine_solve": "sometimes"}}}, "t.yaml")
