@@ -4,7 +4,8 @@ A provider is a function ``rows(quick: bool) -> list[dict]`` in a module of
 this package; each row is ``{"case": str, "metric": str, "value": float |
 int | str, "unit": str}``.  Providers are registered below as
 ``"module:function"`` strings and addressed by a short name (the module name
-without the ``bench_`` prefix: allocator, sim, planner, vision, tracking).
+without the ``bench_`` prefix: allocator, sim, planner, vision, tracking,
+scaling).
 
 Failure policy: a provider whose module does not exist yet is skipped (one
 line ``skipped <name>: not available``); a provider that raises, or returns
@@ -29,6 +30,7 @@ PROVIDERS = [
     "magman_drake.bench_planner:rows",
     "magman_drake.bench_vision:rows",
     "magman_drake.bench_tracking:rows",
+    "magman_drake.bench_scaling:rows",
 ]
 
 _KEYS = ("case", "metric", "value", "unit")

@@ -12,6 +12,10 @@ Plans are cached (study.cached_plan) in ``$MAGMAN_STUDY_CACHE`` or the system
 temporary directory, keyed by the scenario file, plan settings and planner
 sources, so a repeated run only simulates.
 
+The runs are parallel (study.run_study): a local process pool of ``$MAGMAN_WORKERS`` (default
+os.cpu_count(); 1 is serial) or the Dask scheduler at ``$MAGMAN_CLUSTER``; ``magman bench --workers
+N --cluster ADDRESS`` sets them.  The rows do not depend on either.
+
 Targets (issue #6): thesis_min_time tracked with under 2 mm RMS on the
 realistic plant, and the eight-ball swap without collision on every seed.
 """
@@ -38,11 +42,21 @@ def cache_dir() -> Path:
     return Path(os.environ.get("MAGMAN_STUDY_CACHE") or Path(tempfile.gettempdir()) / "magman_study_cache")
 
 
+def engine_options() -> dict:
+    """``workers`` and ``cluster`` of study.run_study from ``$MAGMAN_WORKERS`` / ``$MAGMAN_CLUSTER``."""
+    w = os.environ.get("MAGMAN_WORKERS", "").strip()
+    try:
+        workers = int(w) if w else None
+    except ValueError:
+        raise study.StudyError(f"MAGMAN_WORKERS must be an integer >= 1, got {w!r}") from None
+    return {"workers": workers, "cluster": os.environ.get("MAGMAN_CLUSTER", "").strip() or None}
+
+
 def rows(quick: bool = False) -> list[dict]:
     scenarios = QUICK_SCENARIOS if quick else FULL_SCENARIOS
     fixes = QUICK_FIXES if quick else FULL_FIXES
     res = study.run_study(scenarios, fixes, QUICK_SEEDS if quick else FULL_SEEDS, cache_dir(),
-                          plants=("realistic",), keep_logs=False)
+                          plants=("realistic",), keep_logs=False, progress_bar=True, **engine_options())
     out = []
     for r in res.summary:
         case = f"{r['scenario']}/{r['fix']}"

@@ -1,8 +1,12 @@
 """The magman command: plan, simulate, run on hardware, play, study, benchmark.
 
 Every user error (bad scenario or config, infeasible plan, missing serial
-port) ends in one line ``magman: error: ...`` on stderr and exit status 2;
-Ctrl+C ends with status 130 after saving what was recorded.
+port, an output path that cannot be written) ends in one line ``magman: error: ...``
+on stderr and exit status 2, before any work.  SIGINT (Ctrl+C), SIGTERM and SIGHUP
+end every command the same way, with status 128 + signum (130, 143, 129); a
+real-time run first switches the coils off and writes its log and report
+(``fault``, ``coils_off_confirmed``).  A real-time run ended by a hardware fault
+exits with status 3.
 """
 
 import argparse
@@ -21,7 +25,15 @@ import numpy as np  # noqa: E402
 
 DEFAULT_SYSTEM = "systems/simulation.yaml"
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 130  # SIGINT; SIGTERM 143, SIGHUP 129 (interrupts.exit_status)
+
+EPILOG = """exit status: 0 success; 1 a song with unplayed notes (play) or a failed benchmark;
+2 a user error (one line: magman: error: FILE: FIELD: message), reported before any work;
+3 a real-time run (run, play --system emulated/hardware) ended by a hardware fault;
+128 + signum when stopped by a signal: 130 SIGINT (Ctrl+C), 143 SIGTERM, 129 SIGHUP.
+A real-time run stopped by a fault or a signal switches the coils off first, says whether
+the off packet was written, and still writes its --log and --report (fields fault,
+coils_off_confirmed)."""
 
 
 class UserError(ValueError):
@@ -33,7 +45,9 @@ def _user_errors():
     from .config import ConfigError
     from .scenario import ScenarioError
 
-    types = [UserError, ScenarioError, ConfigError]
+    from .atomic import OutputError
+
+    types = [UserError, ScenarioError, ConfigError, OutputError]
     for mod, name in (("planner", "PlanningError"), ("rrt", "RrtError"), ("coil_protocol", "HardwareError"),
                       ("xylophone", "XylophoneError"), ("study", "StudyError"),
                       ("identify", "IdentificationError"), ("maps", "MapError"), ("plots", "PlotError"),
@@ -67,13 +81,32 @@ def _resolve_system_path(path: str) -> str:
 def _load(scenario_path: str, system_path: str):
     from .config import load_system_config
     from .diagram import scenario_platform
-    from .scenario import load_scenario
+    from .scenario import check_scenario_period, load_scenario
 
-    scenario = load_scenario(scenario_path)
     system_path = _resolve_system_path(system_path)
-    config = load_system_config(system_path)
-    platform = scenario_platform(config, scenario.platform_overrides)
+    config = load_system_config(system_path)  # the system config first: its errors before any work
+    scenario = load_scenario(scenario_path)
+    check_scenario_period(scenario, config.control_period_s, system_path)
+    try:
+        platform = scenario_platform(config, scenario.platform_overrides)
+    except (ValueError, ArithmeticError) as e:
+        raise UserError(f"{scenario.path}: platform: {e} (with {system_path}'s platform)") from None
     return scenario, config, system_path, platform
+
+
+DURATION_RANGE_S = (0.01, 600.0)
+
+
+def _check_duration(args) -> None:
+    """--duration in DURATION_RANGE_S (simulated or real-time seconds)."""
+    import math
+
+    d = getattr(args, "duration", None)
+    if d is None:
+        return
+    lo, hi = DURATION_RANGE_S
+    if not math.isfinite(d) or not lo <= d <= hi:
+        raise UserError(f"--duration: must be in [{lo:g}, {hi:g}] s, got {d!r}")
 
 
 def _reference(args, scenario, platform, period_s):
@@ -106,18 +139,150 @@ def _check_reach(traj, config) -> None:
              "allocator.neighbourhood_radius_m or lower plan.coil_radius_m")
 
 
-def _plan(scenario, platform, period_s):
+def _plan(scenario, platform, period_s, interruptible: bool = True):
     from . import planner
 
     _say(f"planning {scenario.name}: {scenario.num_balls} ball(s), "
          f"horizon {'min' if scenario.plan.horizon is None else f'{scenario.plan.horizon} s'}, "
          f"cost {scenario.plan.cost}, init {scenario.plan.init}, solver {scenario.plan.solver}")
-    result = planner.plan(scenario, platform, period_s=period_s, progress=lambda s: _say(f"  {s}"))
+
+    def work():
+        try:
+            return planner.plan(scenario, platform, period_s=period_s, progress=lambda s: _say(f"  {s}"))
+        except RuntimeError as e:  # IPOPT/SNOPT refuse an option name or value they do not know
+            if scenario.plan.solver in ("ipopt", "snopt") and "option" in str(e).lower():
+                raise UserError(f"{scenario.path}: plan.solver_options: {' '.join(str(e).split())}") from None
+            raise
+
+    try:
+        result = _in_planning_process(work) if interruptible and _can_fork() else work()
+    except planner.PlanningError as e:  # the planner names the scenario by name: the user needs the file
+        msg = str(e)
+        if scenario.path and msg.startswith(f"{scenario.name}: ") and scenario.name != scenario.path:
+            raise planner.PlanningError(f"{scenario.path}: {msg[len(scenario.name) + 2:]}", e.report) from None
+        raise
     rep = result.trajectory.report
     _say(f"planned: T = {result.trajectory.duration:.3f} s, status {rep.get('status')}, "
          f"{rep.get('iterations')} iterations, {rep.get('wall_time_s', float('nan')):.2f} s, "
          f"cost {rep.get('cost', float('nan')):.6g}")
     return result
+
+
+class PlanningInterrupted(KeyboardInterrupt):
+    """A signal stopped the planning process; the message is already printed."""
+
+    def __init__(self, signum: int):
+        from .interrupts import exit_status
+
+        super().__init__(signum)
+        self.exit_status = exit_status(signum)
+
+
+def _can_fork() -> bool:
+    """Planning runs in a child process when this is the main thread of a command whose stderr
+    is the real file descriptor 2 (not a test's in-memory capture); MAGMAN_PLAN_IN_PROCESS=1 keeps
+    it in this process."""
+    import threading
+
+    if not hasattr(os, "fork") or os.environ.get("MAGMAN_PLAN_IN_PROCESS"):
+        return False
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    try:
+        return sys.stderr.fileno() == 2
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
+def _in_planning_process(work):
+    """``work()`` in a forked child; its result (or exception) comes back pickled through a pipe.
+
+    The planner spends most of its time in C++ (Clarabel, IPOPT) holding the GIL, where no Python
+    signal handler can run for many seconds; here this process only waits on the pipe, so
+    SIGINT/SIGTERM/SIGHUP are handled at once: the child is killed, one line is printed and the
+    command exits with 128 + signum (PlanningInterrupted).
+    """
+    import pickle
+    import select
+    import signal
+    import traceback
+
+    from .interrupts import SIGNALS, Interrupted, signal_name
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the planning process
+        code = 0
+        try:
+            os.close(r)
+            for s in SIGNALS:  # Ctrl+C reaches the whole process group: the child just dies
+                signal.signal(s, signal.SIG_DFL)
+            try:
+                import ctypes
+
+                ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the command
+            except Exception:
+                pass
+            try:
+                msg = ("ok", work())
+            except BaseException as e:  # noqa: BLE001 - everything goes back to the command
+                msg = ("error", e, traceback.format_exc())
+            try:
+                data = pickle.dumps(msg)
+            except Exception:
+                data = pickle.dumps(("crash", None, msg[2] if len(msg) > 2 else traceback.format_exc()))
+            view = memoryview(data)
+            while view:
+                n = os.write(w, view)
+                view = view[n:]
+        except BaseException:
+            code = 1
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code)
+    os.close(w)
+    chunks = []
+    try:
+        while True:
+            ready, _, _ = select.select([r], [], [], 0.2)  # a signal interrupts this wait at once
+            if ready:
+                b = os.read(r, 1 << 20)
+                if not b:
+                    break
+                chunks.append(b)
+    except BaseException as e:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        os.waitpid(pid, 0)
+        os.close(r)
+        if isinstance(e, Interrupted) or isinstance(e, KeyboardInterrupt):
+            signum = getattr(e, "signum", signal.SIGINT)
+            extra = "" if signum == signal.SIGINT else f" ({signal_name(signum)})"
+            _say(f"magman: interrupted while planning{extra}")
+            raise PlanningInterrupted(signum) from None
+        raise
+    os.close(r)
+    _, status = os.waitpid(pid, 0)
+    if not chunks:
+        how = (f"signal {signal_name(-os.waitstatus_to_exitcode(status))}"
+               if os.WIFSIGNALED(status) else f"status {os.waitstatus_to_exitcode(status)}")
+        raise RuntimeError(f"the planning process ended with {how} without a result")
+    kind, *rest = pickle.loads(b"".join(chunks))
+    if kind == "ok":
+        return rest[0]
+    if kind == "error" and isinstance(rest[0], Exception):
+        if not isinstance(rest[0], _user_errors()):
+            _say(rest[1].rstrip())  # a bug: the planning process's traceback
+        raise rest[0]
+    _say(rest[1].rstrip())
+    raise RuntimeError("planning failed in the planning process (traceback above)")
 
 
 def _meshcat_for(args, want_live: bool):
@@ -129,9 +294,53 @@ def _meshcat_for(args, want_live: bool):
 
 
 def _write_log(path: str, log: dict) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **{k: np.asarray(v) for k, v in log.items()})
+    from .atomic import save_npz
+
+    save_npz(path, **{k: np.asarray(v) for k, v in log.items()})
     _say(f"wrote log {path}")
+
+
+# output options of each command: option -> (attribute, allowed suffixes or "dir")
+_OUTPUTS = {
+    "sim": {"--html": ("html", (".html", ".htm")), "--plots": ("plots", "dir"), "--log": ("log", (".npz",)),
+            "--metrics": ("metrics", (".json",))},
+    "plan": {"--out": ("out", (".npz",)), "--plots": ("plots", "dir"), "--html": ("html", (".html", ".htm"))},
+    "run": {"--html": ("html", (".html", ".htm")), "--plots": ("plots", "dir"), "--log": ("log", (".npz",)),
+            "--report": ("report", (".json",))},
+    "play": {"--html": ("html", (".html", ".htm")), "--wav": ("wav", (".wav",)),
+             "--report": ("report", (".json",)), "--plots": ("plots", "dir")},
+    "identify": {"--out": ("out", (".yaml", ".yml"))},
+    "calibrate": {"--out": ("out", (".yaml", ".yml", ".json"))},
+    "maps": {"--out": ("out", "dir")},
+    "study": {"--out": ("out", "dir"), "--json": ("json", (".json",))},
+    "bench": {"--json": ("json", (".json",))},
+}
+
+
+def check_outputs(args) -> None:
+    """Every output path of the command checked before any work (atomic.check_output); OutputError."""
+    from .atomic import check_output
+
+    inputs = {}
+    for attr in ("scenario", "trajectory", "system", "image") + (("log",) if args.command == "identify" else ()):
+        value = getattr(args, attr, None)
+        if isinstance(value, str) and value and os.path.exists(value):
+            inputs[os.path.abspath(value)] = attr
+    seen = {}
+    for option, (attr, kind) in _OUTPUTS.get(args.command, {}).items():
+        path = getattr(args, attr, None)
+        if path is None:
+            continue
+        if kind == "dir":
+            check_output(path, option, directory=True)
+        else:
+            check_output(path, option, suffixes=kind)
+        key = os.path.abspath(path)
+        if key in inputs:
+            raise UserError(f"{path}: {option}: is also the {inputs[key]} input; refusing to overwrite it")
+        if key in seen:
+            raise UserError(f"{path}: {option}: also given to {seen[key]}")
+        seen[key] = option
 
 
 def _print_metrics(metrics: dict) -> None:
@@ -152,10 +361,10 @@ def _print_metrics(metrics: dict) -> None:
 def _finish_outputs(args, loop, log, scenario, plan_result=None):
     from .metrics import tracking_metrics
 
-    metrics = tracking_metrics(log, loop.trajectory, loop.platform, scenario.obstacles)
-    _print_metrics(metrics)
     if getattr(args, "log", None):
         _write_log(args.log, log)
+    metrics = tracking_metrics(log, loop.trajectory, loop.platform, scenario.obstacles)
+    _print_metrics(metrics)
     if loop.visualizer is not None:
         loop.visualizer.finish(args.html)
         if args.html:
@@ -173,8 +382,8 @@ def _finish_outputs(args, loop, log, scenario, plan_result=None):
 
 
 def _cover(plan_result):
-    circles = getattr(plan_result, "cover", None) or []
-    return [(c.center, c.radius) for c in circles]
+    """The obstacle cover the planner used: [(center (2,) [m], radius [m])]."""
+    return [(c.center, c.radius) for c in (plan_result.circles or [])]
 
 
 HOMING_SPEED_MPS = 0.05  # average speed of a homing move
@@ -205,7 +414,7 @@ def _homing(args, scenario, platform, period_s, trajectory):
             plan = dataclasses.replace(scenario.plan, horizon=horizon,
                                        init="rrt_star" if scenario.obstacles else "straight")
             home = dataclasses.replace(scenario, name=f"{scenario.name} (homing)", balls=balls, plan=plan)
-            move = _plan(home, platform, period_s).trajectory
+            move = _plan(home, platform, period_s, interruptible=False).trajectory
         _say(f"homing: {horizon:.2f} s move, then the plan")
         return concatenate(move, trajectory)
 
@@ -239,8 +448,9 @@ def cmd_sim(args) -> int:
          f"({duration / max(float(log['wall_time_s']), 1e-9):.1f}x real time)")
     metrics = _finish_outputs(args, loop, log, scenario, plan_result)
     if args.metrics:
-        Path(args.metrics).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.metrics).write_text(json.dumps(metrics, indent=2))
+        from .atomic import write_json
+
+        write_json(args.metrics, metrics)
     if args.wait and meshcat is not None:
         _say(f"Meshcat at {meshcat.web_url()}; press Ctrl+C to quit")
         import time
@@ -253,7 +463,6 @@ def cmd_sim(args) -> int:
 def cmd_plan(args) -> int:
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     result = _plan(scenario, platform, config.control_period_s)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     result.trajectory.save(args.out)
     _say(f"wrote {args.out}")
     if args.plots:
@@ -286,74 +495,105 @@ def cmd_maps(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from . import bench
+    import contextlib
 
-    try:
-        bench.run(json_path=args.json, quick=args.quick, only=args.only)
-    except bench.BenchError as e:
+    from . import bench
+    from .atomic import atomic_path
+
+    from .parallel import EngineError, check_request
+
+    try:  # the tracking provider reads these (bench_tracking.engine_options)
+        os.environ.update(check_request(args.workers, args.cluster))
+    except EngineError as e:
         raise UserError(str(e)) from None
-    except bench.BenchFailed as e:
-        _say(f"magman: bench: {len(e.failed)} provider(s) failed: {', '.join(e.failed)}")
+    failed = None
+    # bench.run writes --json itself: to a temporary name here, renamed when it is complete
+    with (atomic_path(args.json) if args.json else contextlib.nullcontext(None)) as tmp:
+        try:
+            bench.run(json_path=tmp, quick=args.quick, only=args.only)
+        except bench.BenchError as e:
+            raise UserError(str(e)) from None
+        except bench.BenchFailed as e:  # the rows of the providers that ran are written
+            failed = e
+    if failed is not None:
+        _say(f"magman: bench: {len(failed.failed)} provider(s) failed: {', '.join(failed.failed)}")
         return 1
     return 0
 
 
 def cmd_run(args) -> int:
-    from .diagram import build_closed_loop, run_closed_loop
+    from .diagram import build_closed_loop
+    from .interrupts import GUARD
+    from .realtime import run_realtime
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind == "simulation":
         raise UserError(f"{system_path}: kind is simulation; `magman run` drives hardware or emulated systems "
                         "(use `magman sim` for simulation)")
-    import cv2
-
-    cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
-    # The loop, the camera thread (and the emulator's) share the GIL: hand it over every 0.5 ms
-    # instead of Python's default 5 ms, or a busy thread delays the 10 ms tick by up to 5 ms.
-    sys.setswitchinterval(5e-4)
     traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
     _check_reach(traj, config)
     meshcat = _meshcat_for(args, False)
     homing = _homing(args, scenario, platform, config.control_period_s, traj) if args.home else None
+    from .realtime import collect_before_opening
+
+    collect_before_opening()
     loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path, homing=homing)
-    traj = loop.trajectory
-    if meshcat is not None:
-        from .visualization import draw_scene
-
-        draw_scene(meshcat, platform, scenario.obstacles, traj)
-    duration = args.duration or (traj.duration + 0.5 if args.home else None) or scenario.duration \
-        or (traj.duration + 0.5)
     session = loop.hardware_session
-    rate = 1.0
-    _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time rate {rate}")
-    log = None
-    import gc
+    try:  # the port is open from here: a signal or error before the run still closes it, and says so
+        traj = loop.trajectory
+        if meshcat is not None:
+            from .visualization import draw_scene
 
-    gc.collect()
-    gc.freeze()  # what planning and set-up allocated is never scanned again: no long GC pause mid-run
-    try:
-        log = run_closed_loop(loop, duration, realtime_rate=rate)
-    except KeyboardInterrupt:
-        log = getattr(loop, "last_log", None)
-        _say("interrupted: coils off")
+            draw_scene(meshcat, platform, scenario.obstacles, traj)
+        duration = args.duration or (traj.duration + 0.5 if args.home else None) or scenario.duration \
+            or (traj.duration + 0.5)
+        pid = getattr(getattr(session, "emulator", None), "pid", None)
+        _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time "
+             "rate 1.0" + (f" (emulator pid {pid})" if pid else ""))
+    except BaseException:
+        from .realtime import close_session
+
+        with GUARD.deferred():
+            close_session(session, _say)
         raise
-    finally:
-        if session is not None:
-            session.close()
-        if log is None:
-            log = getattr(loop, "last_log", None)
-        if log is not None and args.log:
+    end = run_realtime(loop, duration, say=_say)  # coils off and said before it returns
+    with GUARD.deferred():  # a signal now must not cut the log or the report short
+        log = end.log
+        metrics = None
+        if log is not None and len(np.asarray(log.get("t", []))) > 1:
+            try:
+                metrics = _finish_outputs(args, loop, log, scenario, plan_result)
+            except Exception as e:  # a partial log may be too short for some metric
+                _say(f"warning: outputs of the partial log incomplete ({type(e).__name__}: {e})")
+        elif log is not None and args.log:
             _write_log(args.log, log)
-    metrics = _finish_outputs(args, loop, log, scenario, plan_result)
-    report = dict(session.report() if session is not None and hasattr(session, "report") else {})
-    report.update(tracking_rms_m=metrics["rms_error_m"], final_error_m=metrics["final_error_m"])
-    for k, v in report.items():
-        _say(f"  {k}: {v}")
-    if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(report, indent=2, default=float))
-        _say(f"wrote {args.report}")
-    return 0
+        report = dict(end.report)
+        nan = float("nan")
+        report.update(tracking_rms_m=metrics["rms_error_m"] if metrics else nan,
+                      final_error_m=metrics["final_error_m"] if metrics else nan,
+                      duration_s=float(duration),
+                      logged_s=float(np.asarray(log["t"])[-1]) if log is not None and len(log["t"]) else 0.0)
+        for k, v in report.items():
+            _say(f"  {k}: {v}")
+        if args.report:
+            from .atomic import write_text
+            from .trajectory import jsonable
+
+            # strict JSON: a run cut short has NaN statistics, written as null
+            write_text(args.report, json.dumps(jsonable(report), indent=2, default=float))
+            _say(f"wrote {args.report}")
+    if end.unexpected:
+        raise end.error
+    status = end.exit_status
+    if end.error is not None and status < 128:
+        _say(f"magman: error: run ended by a fault: {end.fault}")
+    elif status >= 128:
+        _say(f"magman: interrupted by {end.fault.removeprefix('signal ')}")
+    pending = GUARD.pending()
+    if pending is not None and status == 0:
+        _say(f"magman: interrupted by {pending.name} after the run")
+        status = pending.exit_status
+    return status
 
 
 def cmd_identify(args) -> int:
@@ -377,7 +617,6 @@ def cmd_identify(args) -> int:
          f"drag {result.viscous_drag_n_s_per_m:.4g} N s/m, rolling resistance {result.rolling_resistance:.4g}, "
          f"current lag {result.current_lag_s * 1e3:.1f} ms, "
          f"residual RMS {result.residual_rms_n * 1e3:.3f} mN")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_identified(result, platform, args.out, args.log)
     _say(f"wrote {args.out}")
     return 0
@@ -403,7 +642,8 @@ def cmd_calibrate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="magman", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="magman", description=__doc__.splitlines()[0], epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-v", "--verbose", action="store_true", help="progress while simulating")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -429,7 +669,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--html", help="write a Meshcat scene with the planned paths")
     s.set_defaults(func=cmd_plan)
 
-    s = sub.add_parser("run", help="run the closed loop in real time on hardware or the emulated platform")
+    s = sub.add_parser("run", help="run the closed loop in real time on hardware or the emulated platform",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     s.add_argument("scenario")
     s.add_argument("--system", default="systems/hardware.yaml")
     s.add_argument("--trajectory")
@@ -443,7 +684,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float)
     s.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("play", help="plan and play a song on the xylophone in the closed loop")
+    s = sub.add_parser("play", help="plan and play a song on the xylophone in the closed loop",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     s.add_argument("scenario")
     s.add_argument("--system", default=DEFAULT_SYSTEM)
     s.add_argument("--html", help="write the Meshcat replay here")
@@ -457,6 +699,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--quick", action="store_true")
     s.add_argument("--json", help="write the table rows here")
+    s.add_argument("--workers", type=int, help="local worker processes (default: the number of CPUs; 1: serial)")
+    s.add_argument("--cluster", metavar="ADDRESS", help="run on this Dask scheduler (pip install -e '.[cluster]')")
+    s.add_argument("--scenarios", nargs="+", help="only these scenarios (names or paths)")
+    s.add_argument("--fixes", nargs="+", help="only these fixes")
     s.set_defaults(func=cmd_study)
 
     s = sub.add_parser("maps", help="write the force maps of thesis fig. 4.1 / 6.2 as PNG")
@@ -468,7 +714,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="benchmarks: allocator, simulation speed, planner, vision")
     s.add_argument("--json", help="write rows {case, metric, value, unit} here")
     s.add_argument("--quick", action="store_true", help="fewer repetitions")
-    s.add_argument("--only", nargs="*", help="providers to run (allocator sim planner vision tracking)")
+    s.add_argument("--only", nargs="*", help="providers to run (allocator sim planner scaling vision tracking)")
+    s.add_argument("--workers", type=int, help="tracking: local worker processes (default: the number of CPUs)")
+    s.add_argument("--cluster", metavar="ADDRESS", help="tracking: run on this Dask scheduler")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("identify", help="fit force gain, drag and rolling resistance to a logged run")
@@ -498,14 +746,44 @@ def main(argv=None) -> int:
         errors = _user_errors()
     except Exception:  # pragma: no cover - import problems surface below
         errors = (UserError,)
+    import threading
+
+    from .interrupts import GUARD, Interrupted
+
+    guard = threading.current_thread() is threading.main_thread()
+    if guard:
+        GUARD.install()
     try:
-        return args.func(args)
+        check_outputs(args)
+        _check_duration(args)
+        rc = args.func(args)
+        pending = GUARD.pending() if guard else None
+        if pending is not None and rc == 0:
+            _say(f"magman: interrupted by {pending.name}")
+            rc = pending.exit_status
+        return rc
+    except PlanningInterrupted as e:  # already said
+        return e.exit_status
+    except Interrupted as e:
+        _say(f"magman: interrupted by {e.name}")
+        return e.exit_status
     except KeyboardInterrupt:
         _say("magman: interrupted")
         return EXIT_INTERRUPTED
     except errors as e:
         _say(f"magman: error: {e}")
         return EXIT_USAGE
+    finally:
+        if guard:
+            GUARD.uninstall()
+            if GUARD.received is not None:
+                import signal
+
+                from .interrupts import SIGNALS
+                # The run is ending by a signal: one more (an impatient user) must not kill
+                # the process between its clean-up and its exit status.
+                for s in SIGNALS:
+                    signal.signal(s, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

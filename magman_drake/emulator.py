@@ -210,6 +210,9 @@ class Emulator:
         self.max_abs_current = 0.0
         self.packets = 0
         self.off_commands = 0
+        # (address, command, currents (4,) [A], time decoded [s, time.monotonic]) of the last packet
+        self.last_packet = None
+        self.record_file = str(getattr(ecfg, "record_file", "") or "")
         self.frames = 0
         self.t_first_set = None  # time.monotonic() of the first set-currents packet
         self.history = collections.deque(maxlen=2000)  # (t, r (M, 2)) of every rendered frame
@@ -257,6 +260,7 @@ class Emulator:
         idx = self.codec.map.index_of_address
         for addr, cmd, cur in packets:
             self.packets += 1
+            self.last_packet = (int(addr), int(cmd), np.asarray(cur, float).copy(), time.monotonic())
             if cmd == CMD_OFF and addr == BROADCAST_ADDRESS:
                 self.currents[:] = 0.0
                 self.off_commands += 1
@@ -362,6 +366,33 @@ class Emulator:
                 os.close(fd)
             except OSError:
                 pass
+        if self.record_file:
+            self._write_record()
+
+    def record(self) -> dict:
+        """The last packet received and the counters (JSON-able; ``record_file``)."""
+        with self.lock:
+            last = self.last_packet
+            return {
+                "packets": int(self.packets), "off_commands": int(self.off_commands),
+                "crc_errors": int(self.decoder.errors),
+                "last_packet": None if last is None else {
+                    "address": last[0], "command": last[1],
+                    "kind": "off" if last[1] == CMD_OFF else "set" if last[1] == CMD_SET else "other",
+                    "currents_a": [float(c) for c in last[2]],
+                    "t_s": last[3]},  # when it was decoded [s, time.monotonic, system-wide]
+                "currents_max_abs_a": float(np.max(np.abs(self.currents))) if self.currents.size else 0.0,
+                "max_abs_current_a": float(self.max_abs_current),
+                "pid": os.getpid(),
+            }
+
+    def _write_record(self):
+        from .atomic import write_json
+
+        try:
+            write_json(self.record_file, self.record())
+        except OSError as e:
+            self.error = f"emulator: cannot write {self.record_file} ({e})"
 
 
 # ---------------------------------------------------------------------------
@@ -523,7 +554,12 @@ def _emulator_stats(emu, history: bool) -> dict:
 def _emulator_child(conn, event, hardware, platform, initial_positions, colors, ring_name, slots,
                     bars=None, bar_restitution=1.0):
     """Entry point of the child process (spawn): run an Emulator, serve requests on ``conn``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C is the parent's to handle (coils off first)
+    # Ctrl+C, a closed terminal (SIGHUP to the process group) or a service manager's SIGTERM to the
+    # whole group are the parent's to handle: it switches the coils off through the pty, then stops
+    # this "device" (which also ends when the parent is gone: its Pipe closes)
+    for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None:
+            signal.signal(sig, signal.SIG_IGN)
     sys.setswitchinterval(5e-4)  # the serial thread must not wait 5 ms for the render thread
     ring = emu = None
     try:
@@ -563,6 +599,27 @@ def _emulator_child(conn, event, hardware, platform, initial_positions, colors, 
         except Exception:
             pass
         ring.close(unlink=False)
+
+
+@contextlib.contextmanager
+def _signals_blocked_for_children():
+    """Block SIGINT, SIGTERM and SIGHUP in this thread while child processes are started.
+
+    A child inherits the blocked mask across exec: multiprocessing's resource tracker (which
+    ignores SIGINT and SIGTERM itself, but not SIGHUP: a closing terminal killed it, and the
+    parent's later unregister calls then printed KeyError tracebacks from a fresh tracker)
+    never receives them, and the emulator child is shielded until it ignores them itself.
+    A signal arriving meanwhile stays pending for this process and is handled after the block.
+    """
+    sigs = {s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None}
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 @contextlib.contextmanager
@@ -622,15 +679,19 @@ class EmulatorProcess:
         self._calibration = None
         try:
             ctx = mp.get_context("spawn")
-            self.ring = FrameRing(hw.camera.height, hw.camera.width, slots)
-            self.event = ctx.Event()
-            self.conn, child_conn = ctx.Pipe(duplex=True)
-            self.process = ctx.Process(
-                target=_emulator_child, name="magman-emulator", daemon=True,
-                args=(child_conn, self.event, hw, platform, r0, list(cols), self.ring.name, slots,
-                      rects, float(bar_restitution)))
-            with _spawn_without_main():
-                self.process.start()
+            with _signals_blocked_for_children():
+                from multiprocessing import resource_tracker
+
+                resource_tracker.ensure_running()  # started here, so it never sees SIGHUP either
+                self.ring = FrameRing(hw.camera.height, hw.camera.width, slots)
+                self.event = ctx.Event()
+                self.conn, child_conn = ctx.Pipe(duplex=True)
+                self.process = ctx.Process(
+                    target=_emulator_child, name="magman-emulator", daemon=True,
+                    args=(child_conn, self.event, hw, platform, r0, list(cols), self.ring.name, slots,
+                          rects, float(bar_restitution)))
+                with _spawn_without_main():
+                    self.process.start()
             child_conn.close()
             atexit.register(self.stop)
             deadline = time.monotonic() + startup_timeout_s
@@ -722,10 +783,7 @@ class EmulatorProcess:
             try:
                 if self.process is not None and self.process.pid is not None:
                     self.process.join(timeout=3.0)
-                    if self.process.is_alive():
-                        self.process.terminate()
-                        self.process.join(timeout=2.0)
-                    if self.process.is_alive():
+                    if self.process.is_alive():  # it ignores SIGTERM (see _emulator_child)
                         self.process.kill()
                         self.process.join(timeout=2.0)
             finally:

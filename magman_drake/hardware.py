@@ -298,9 +298,11 @@ class HardwareSession:
     """Owns the coil driver, the camera thread and (if emulated) the emulator.
 
     ``close()`` switches the coils off and stops the threads; idempotent, also
-    run at interpreter exit and by ``with session:``.  ``stats()`` /
-    ``report()`` give the real-time numbers (RealtimeMonitor.report plus vision
-    processing time).
+    run at interpreter exit and by ``with session:``; it returns (and keeps in
+    ``coils_off_confirmed``) whether the last packet written was the off packet.
+    ``stats()`` / ``report()`` give the real-time numbers (RealtimeMonitor.report
+    plus vision processing time, ``fault``, ``coils_off_confirmed``, the off packets
+    sent and failed, the first write errors, and the emulator's pid and shared memory).
     """
 
     def __init__(self, driver, camera: CameraThread, monitor: RealtimeMonitor, emulator=None,
@@ -312,8 +314,27 @@ class HardwareSession:
         self.calibration = calibration
         self.fault = None
         self.frame_ages = []  # (loop time [s], age [s] of the frame behind each measurement update)
+        self.coils_off_confirmed = None  # set by close(): the last packet written was the off packet
         self._closed = False
         atexit.register(self.close)
+
+    def wait_fresh_frame(self, timeout_s: float = 5.0) -> float:
+        """Before the first tick: wait (at most ``timeout_s``) until the newest measurement is younger
+        than half of ``max_frame_age_s``; returns its age [s] (inf without one).
+
+        The set-up between the first frame and the first tick (the diagram, a loaded machine, the
+        emulator child still warming up) can leave only an old frame, and the first tick would
+        fault on it although the camera is fine.
+        """
+        limit = 0.5 * float(getattr(self, "max_frame_age_s", 0.05))
+        deadline = time.monotonic() + timeout_s
+        age = float("inf")
+        while True:
+            m = self.camera.latest() if self.camera is not None else None
+            age = time.monotonic() - m.t_capture if m is not None else float("inf")
+            if age < limit or self.camera is None or self.camera.error or time.monotonic() > deadline:
+                return age
+            time.sleep(0.002)
 
     def trip(self, reason: str):
         """Latch a fault (first reason kept) and switch the coils off."""
@@ -321,12 +342,13 @@ class HardwareSession:
             self.fault = reason
         self.driver.trip(reason)
 
-    def close(self):
+    def close(self) -> bool:
+        """Coils off, camera and emulator stopped; returns ``coils_off_confirmed`` (idempotent)."""
         if self._closed:
-            return
+            return bool(self.coils_off_confirmed)
         self._closed = True
         try:
-            self.driver.close()
+            self.coils_off_confirmed = bool(self.driver.close())
         finally:
             try:
                 if self.camera is not None:
@@ -338,6 +360,7 @@ class HardwareSession:
                     atexit.unregister(self.close)
                 except Exception:
                     pass
+        return self.coils_off_confirmed
 
     def __enter__(self):
         return self
@@ -351,6 +374,18 @@ class HardwareSession:
         proc = np.asarray(self.camera.processing_s) if self.camera is not None else np.zeros(0)
         r["vision_time_median_s"] = float(np.median(proc)) if proc.size else float("nan")
         r["fault"] = self.fault or self.driver.fault or ""
+        r["coils_off_confirmed"] = self.coils_off_confirmed if self._closed else bool(self.driver.off_confirmed)
+        r["off_packets_sent"] = int(getattr(self.driver, "off_sent", 0))
+        r["off_packets_failed"] = int(getattr(self.driver, "off_failed", 0))
+        r["write_errors"] = list(getattr(self.driver, "write_errors", []))
+        if self.emulator is not None:
+            r["emulator_pid"] = getattr(self.emulator, "pid", None)
+            ring = getattr(self.emulator, "ring", None)
+            r["emulator_shm"] = getattr(ring, "name", None)
+            process = getattr(self.emulator, "process", None)
+            code = getattr(process, "exitcode", None)
+            if code not in (None, 0):  # the child died (a negative code: killed by that signal)
+                r["emulator_exit_code"] = int(code)
         return r
 
     stats = report
@@ -387,6 +422,7 @@ class MagmanHardware(LeafSystem):
             raise ValueError("measure_lead_s must be in (0, control_period_s - command_offset_s)")
         self.measure_lead_s = float(measure_lead_s)
         session.measure_lead_s = self.measure_lead_s  # a log sample at t holds the measurement of t - lead
+        session.max_frame_age_s = self.max_age
         self._last_t_capture = np.nan
         self._last_seq = -1
         self._u = self.DeclareVectorInputPort("coil_currents", int(num_coils))
@@ -512,6 +548,7 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
             tracker.gate = float("inf")
         camera = CameraThread(source, tracker, calibration, monitor)
         session = HardwareSession(driver, camera, monitor, emulator, calibration)
+        session.startup_timeout_s = float(hw.camera.startup_timeout_s)
         camera.start()
         if not camera.wait_first(hw.camera.startup_timeout_s) or camera.latest() is None:
             raise HardwareError(camera.error or f"{config_path}: hardware.camera: no frame within "

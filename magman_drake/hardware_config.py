@@ -75,6 +75,9 @@ class EmulatorConfig:
     separate_process: bool = True
     # the emulated balls start this far [m] from the scenario's start (to exercise `magman run --home`)
     initial_offset_m: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # if set, the emulator writes the last packet it received and its counters here (JSON) when it
+    # stops: what the coils were last told, for tests of the shutdown paths
+    record_file: str = ""
 
 
 @dataclass

@@ -130,5 +130,6 @@ def write_identified(result: Identified, platform: Platform, path: str, source: 
     header = (f"# Identified by `magman identify {source}`: force gain {result.force_gain:.4f}, "
               f"{result.samples} samples, residual RMS {result.residual_rms_n * 1e3:.3f} mN.\n"
               "# Merge these sections into a systems/*.yaml to simulate the identified platform.\n")
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(header + yaml.safe_dump(doc, sort_keys=False))
+    from .atomic import write_text
+
+    write_text(path, header + yaml.safe_dump(doc, sort_keys=False))

@@ -486,9 +486,13 @@ def plot_force_maps(platform: Platform, out_dir: str, resolution_m: float = 0.00
 
 def _save(fig, path: str) -> str:
     import matplotlib.pyplot as plt
+    from .atomic import save_figure
+
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -48,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import save_figure, write_text
+
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS_DIR = ROOT / "scenarios"
 SYSTEMS_DIR = ROOT / "systems"
@@ -224,7 +226,7 @@ def cached_plan(scenario, settings: dict, base_params, period_s: float, cache_di
         traj = plan(scen, Platform(params), period_s=period_s).trajectory
     except PlanningError as e:
         info = {"key": key, "cached": False, "error": str(e), "plan_wall_time_s": time.perf_counter() - t0}
-        fail.write_text(json.dumps(info))
+        write_text(fail, json.dumps(info))
         return None, info
     traj.report["total_wall_time_s"] = time.perf_counter() - t0
     traj.save(str(npz))
@@ -403,9 +405,91 @@ def _plan_for_fix(scenario, fix: Fix, nominal_params, period_s, cache_dir, ident
     return traj, gain, info
 
 
+def _stamp(path) -> tuple:
+    try:
+        st = os.stat(path)
+        return (st.st_mtime_ns, st.st_size)
+    except (OSError, TypeError):
+        return (None, None)
+
+
+@functools.lru_cache(maxsize=64)
+def _task_scenario(path, stamp):
+    return _load_scenario(path)
+
+
+@functools.lru_cache(maxsize=8)
+def _task_configs(nominal, realistic, stamps):
+    return _load_configs(nominal, realistic)
+
+
+def _scenario_for_task(path):
+    """The scenario of a worker task, loaded once per process and file version (the configs and
+    scenarios are only read: every change is a dataclasses.replace copy)."""
+    return _task_scenario(path, _stamp(path))
+
+
+def _configs_for_task(nominal, realistic):
+    return _task_configs(nominal, realistic, (_stamp(nominal), _stamp(realistic)))
+
+
+def _plan_signature(fix: Fix) -> tuple:
+    """What a fix's plan depends on: fixes with the same signature share one plan (the estimator
+    and the tracker do not change the plan)."""
+    return (fix.headroom, fix.headroom_limit if fix.headroom else None, fix.identified)
+
+
+def _plan_task(scen_path, fix_name, params, period_s, cache_dir, ident, progress=None):
+    """Worker task: the plan of one (scenario, plan signature); (Trajectory or None, gain, info)."""
+    scen = _scenario_for_task(scen_path)
+    return _plan_for_fix(scen, FIXES[fix_name], params, period_s, cache_dir, ident, progress)
+
+
+def _ident_task(scen_path, params, config_paths, traj):
+    """Worker task: identify (kappa, b, mu_r) from the realistic run, seed 0, of ``traj`` (see
+    :func:`identify_platform`)."""
+    from .identify import identify
+    from .platform import Platform
+
+    scen = _scenario_for_task(scen_path)
+    _, realistic_cfg = _configs_for_task(*config_paths)
+    platform = Platform(params)
+    _, log, _ = simulate(traj, _run_config(realistic_cfg, FIXES["baseline"], 0, 1.0), platform, scen)
+    out = dataclasses.asdict(identify(log, platform))
+    out["scenario"] = scen.name
+    return out
+
+
+def _sim_task(scen_path, config_paths, plant, fix_name, seed, gain, params, traj, keep_log, replay):
+    """Worker task: one closed-loop run; {"rec": metrics record, "log": first-seed log or None} or
+    {"crashed": {seed, error}}.  Everything Drake is built here from the scenario path, the config
+    paths, the platform parameters and the plan arrays."""
+    from .platform import Platform
+
+    scen = _scenario_for_task(scen_path)
+    nominal_cfg, realistic_cfg = _configs_for_task(*config_paths)
+    base = nominal_cfg if plant == "nominal" else realistic_cfg
+    ctrl_platform = Platform(dataclasses.replace(params, force_c=params.force_c * gain))
+    cfg = _run_config(base, FIXES[fix_name], seed, gain)
+    try:
+        m, log, solve = simulate(traj, cfg, ctrl_platform, scen)
+    except Exception as e:  # noqa: BLE001 - one failed run is a row, not the end of the study
+        return {"crashed": {"seed": seed, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}}
+    rec = {"scenario": scen.name, "fix": fix_name, "plant": plant, "seed": seed, **m}
+    if solve:
+        rec["solve_times_s"] = solve
+    if replay:
+        rec["solve_cpu_s"] = mpc_replay_times(traj, log, ctrl_platform, cfg)["cpu_s"]
+    out = {"rec": rec, "log": None}
+    if keep_log:
+        out["log"] = {"t": log["t"], "x": log["x"], "x_ref": log["x_ref"]}
+    return out
+
+
 def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "realistic"), nominal_config=None,
               realistic_config=None, progress=None, keep_logs: bool = True,
-              fixes_by_scenario: dict | None = None) -> StudyResult:
+              fixes_by_scenario: dict | None = None, workers: int | None = 1, cluster=None,
+              progress_bar: bool = False) -> StudyResult:
     """Plan (cached in ``out_dir/plans``) and track every scenario with every fix.
 
     Args:
@@ -419,8 +503,17 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
         progress: callable taking one-line strings, or None.
         fixes_by_scenario: scenario name -> the fixes it is restricted to (default
             :data:`FIXES_BY_SCENARIO`; ``{}`` runs every fix everywhere).
+        workers: 1 runs everything in this process, in order; N > 1 a local process pool of N
+            (``None``: ``os.cpu_count()``).
+        cluster: a Dask scheduler address (or a ``distributed.Client``): the runs go there.
+        progress_bar: a one-line counter of completed runs on stderr.
+
+    The runs are independent tasks: one plan per (scenario, plan signature), one identification
+    run when a fix needs it, then one simulation per (scenario, fix, plant, seed), each with its
+    own seed.  Results are collected by key and assembled in the serial order, so the tables do
+    not depend on the engine or on the order in which the runs finish.
     """
-    from .platform import Platform
+    from . import parallel
 
     if seeds < 1:
         raise StudyError(f"--seeds must be >= 1, got {seeds}")
@@ -432,52 +525,134 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
         raise StudyError(f"unknown plant {', '.join(bad)}; choose nominal or realistic")
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    cache = out_dir / "plans"
-    nominal_cfg, realistic_cfg = _load_configs(nominal_config, realistic_config)
+    cache = (out_dir / "plans").resolve()
+    config_paths = (None if nominal_config is None else str(Path(nominal_config).resolve()),
+                    None if realistic_config is None else str(Path(realistic_config).resolve()))
+    nominal_cfg, realistic_cfg = _load_configs(*config_paths)
     period = realistic_cfg.control_period_s
     scens = [_load_scenario(s) for s in scenarios]
-    ident = None
-    if any(FIXES[f].identified for f in fixes):
-        src = next((s for s in scens if s.name == IDENT_SCENARIO), None) or _load_scenario(IDENT_SCENARIO)
-        ident = identify_platform(src, src.platform_params(realistic_cfg.platform), realistic_cfg, period,
-                                  cache, progress)
+    paths = [str(Path(s.path).resolve()) for s in scens]
     restrict = FIXES_BY_SCENARIO if fixes_by_scenario is None else fixes_by_scenario
+    todo = [[f for f in fixes if f in restrict.get(scen.name, fixes)
+             and (scen.plan.horizon is None or not FIXES[f].min_time_only)] for scen in scens]
+    seed_lists = {p: [0] if p == "nominal" else list(range(seeds)) for p in plants}
+    params = [scen.platform_params(realistic_cfg.platform) for scen in scens]
+
+    # plan jobs, deduplicated: (scenario path, signature) -> the (scenario index, fix) that use it
+    users: dict[tuple, list] = {}
+    for i, fnames in enumerate(todo):
+        for f in fnames:
+            users.setdefault((paths[i], _plan_signature(FIXES[f])), []).append((i, f))
+    need_ident = any(FIXES[f].identified for f in fixes)
+    ident_key = None
+    if need_ident:
+        j = next((k for k, s in enumerate(scens) if s.name == IDENT_SCENARIO), None)
+        src = scens[j] if j is not None else _load_scenario(IDENT_SCENARIO)
+        src_path, src_params = str(Path(src.path).resolve()), src.platform_params(realistic_cfg.platform)
+        ident_key = (src_path, _plan_signature(FIXES["baseline"]))
+        users.setdefault(ident_key, [])
+    n_sims = sum(len(seed_lists[p]) for fnames in todo for _ in fnames for p in plants)
+    bar = parallel.Progress(len(users) + n_sims + int(need_ident), "study", enabled=progress_bar)
+
+    try:
+        engine = parallel.make_engine(workers, cluster)
+    except parallel.EngineError as e:
+        raise StudyError(str(e)) from None
+    serial = isinstance(engine, parallel.SerialEngine)
+    say = progress if serial else None   # worker processes cannot print through the caller's callable
+    pending: dict = {}
+    plan_out: dict = {}       # (i, fix) -> (traj, gain, info)
+    sim_out: dict = {}        # (i, fix, plant, seed) -> task result
+    rows: dict = {}           # (i, fix, plant) -> summary row
+    left = {(i, f, p): len(seed_lists[p]) for i, fnames in enumerate(todo) for f in fnames for p in plants}
+    ident = None
+
+    def submit_plan(key):
+        i, f = (users[key][0] if users[key] else (None, "baseline"))
+        path, prm = (paths[i], params[i]) if i is not None else (src_path, src_params)
+        fut = engine.submit(_plan_task, path, f, prm, period, str(cache), ident if FIXES[f].identified else None,
+                            say)
+        pending[fut] = ("plan", key)
+
+    def finish_row(i, f, p):
+        recs = [sim_out[(i, f, p, s)]["rec"] for s in seed_lists[p] if "rec" in sim_out.get((i, f, p, s), {})]
+        crashed = [sim_out[(i, f, p, s)]["crashed"] for s in seed_lists[p]
+                   if "crashed" in sim_out.get((i, f, p, s), {})]
+        row = summarise(scens[i].name, f, p, recs, plan_out[(i, f)][2], crashed)
+        rows[(i, f, p)] = row
+        if progress:
+            progress(format_row(row))
+
+    def plan_done(key, result):
+        traj, gain, info = result
+        if key == ident_key:
+            if traj is None:
+                raise StudyError(f"identification run: {info['error']}")
+            fut = engine.submit(_ident_task, src_path, src_params, config_paths, traj)
+            pending[fut] = ("ident", None)
+        for i, f in users[key]:
+            plan_out[(i, f)] = (traj, gain, dict(info))
+            for p in plants:
+                if traj is None:
+                    bar.drop(len(seed_lists[p]))
+                    finish_row(i, f, p)
+                    continue
+                for s in seed_lists[p]:
+                    fut = engine.submit(_sim_task, paths[i], config_paths, p, f, s, gain, params[i], traj,
+                                        keep_logs and s == seed_lists[p][0],
+                                        f == "mpc" and p == "realistic" and s == 0)
+                    pending[fut] = ("sim", (i, f, p, s))
+
+    try:
+        # identification first: every identified plan needs its figures
+        order = sorted(users, key=lambda k: (k != ident_key, k[1][2]))
+        for key in order:
+            if not key[1][2]:
+                submit_plan(key)
+            if key == ident_key and serial:  # as before: a failed identification plan stops the study first
+                (fut,) = [f for f, (_, k) in pending.items() if k == key]
+                if fut.exception() is None and fut.result()[0] is None:
+                    raise StudyError(f"identification run: {fut.result()[2]['error']}")
+        while pending:
+            for fut in engine.wait_any(list(pending)):
+                kind, key = pending.pop(fut)
+                result = fut.result()
+                bar.step()
+                if kind == "plan":
+                    plan_done(key, result)
+                elif kind == "ident":
+                    ident = result
+                    if progress:
+                        progress(f"identified from {ident['scenario']}: force gain {ident['force_gain']:.4f}, "
+                                 f"drag {ident['viscous_drag_n_s_per_m']:.4g} N s/m, rolling resistance "
+                                 f"{ident['rolling_resistance']:.4g}")
+                    for k in order:
+                        if k[1][2]:
+                            submit_plan(k)
+                else:
+                    sim_out[key] = result
+                    i, f, p, _ = key
+                    left[(i, f, p)] -= 1
+                    if left[(i, f, p)] == 0:
+                        finish_row(i, f, p)
+    finally:
+        engine.close()
+        bar.close()
+
+    # assemble in the serial order: scenario, fix, plant, seed
     runs, summary, plans, logs = [], [], {}, {}
-    for scen in scens:
-        params = scen.platform_params(realistic_cfg.platform)
-        for fname in [f for f in fixes if f in restrict.get(scen.name, fixes)
-                      and (scen.plan.horizon is None or not FIXES[f].min_time_only)]:
-            fix = FIXES[fname]
-            traj, gain, info = _plan_for_fix(scen, fix, params, period, cache, ident, progress)
-            plans[(scen.name, fname)] = info
-            ctrl_platform = Platform(dataclasses.replace(params, force_c=params.force_c * gain))
-            for plant in plants:
-                base = nominal_cfg if plant == "nominal" else realistic_cfg
-                seed_list = [0] if plant == "nominal" else list(range(seeds))
-                recs, crashed = [], []
-                for seed in seed_list:
-                    if traj is None:
-                        break
-                    cfg = _run_config(base, fix, seed, gain)
-                    try:
-                        m, log, solve = simulate(traj, cfg, ctrl_platform, scen)
-                    except Exception as e:  # noqa: BLE001 - one failed run is a row, not the end of the study
-                        crashed.append({"seed": seed, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"})
-                        continue
-                    rec = {"scenario": scen.name, "fix": fname, "plant": plant, "seed": seed, **m}
-                    if solve:
-                        rec["solve_times_s"] = solve
-                    recs.append(rec)
-                    if keep_logs and seed == seed_list[0]:
-                        logs[(scen.name, fname, plant)] = {"t": log["t"], "x": log["x"], "x_ref": log["x_ref"]}
-                    if fname == "mpc" and plant == "realistic" and seed == 0:
-                        replay = mpc_replay_times(traj, log, ctrl_platform, cfg)
-                        rec["solve_cpu_s"] = replay["cpu_s"]
-                runs.extend(recs)
-                row = summarise(scen.name, fname, plant, recs, info, crashed)
-                summary.append(row)
-                if progress:
-                    progress(format_row(row))
+    for i, fnames in enumerate(todo):
+        name = scens[i].name
+        for f in fnames:
+            plans[(name, f)] = plan_out[(i, f)][2]
+            for p in plants:
+                for s in seed_lists[p]:
+                    r = sim_out.get((i, f, p, s))
+                    if r and "rec" in r:
+                        runs.append(r["rec"])
+                        if r["log"] is not None:
+                            logs[(name, f, p)] = r["log"]
+                summary.append(rows[(i, f, p)])
     return StudyResult(runs=runs, summary=summary, plans=plans, identified=ident,
                        duration_s=time.perf_counter() - t_start, seeds=seeds, logs=logs)
 
@@ -664,7 +839,7 @@ def write_plots(result: StudyResult, out_dir) -> list[str]:
         axes[1].legend(fontsize=7, loc="lower right")
         fig.tight_layout()
         path = out_dir / f"x_{scen}.png"
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path, dpi=110)
         plt.close(fig)
         files.append(str(path))
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(scenarios) * len(fixes) / 4), 4.5))
@@ -685,7 +860,7 @@ def write_plots(result: StudyResult, out_dir) -> list[str]:
     ax.legend(fontsize=7, ncol=3)
     fig.tight_layout()
     path = out_dir / "rms_by_fix.png"
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     files.append(str(path))
     return files
@@ -714,34 +889,36 @@ def write_outputs(result: StudyResult, out_dir, json_path=None, plots: bool = Tr
     md += ["## Findings", ""] + [f"- {f}" for f in findings(result)] + ["", "## Table", "",
                                                                          markdown_table(result.summary), ""]
     text = "\n".join(md)
-    (out_dir / "study.md").write_text(text)
+    write_text(out_dir / "study.md", text)
     runs = [{k: v for k, v in r.items() if k not in ("solve_times_s", "solve_cpu_s")} for r in result.runs]
     doc = {"duration_s": result.duration_s, "seeds": result.seeds, "identified": result.identified,
            "plans": [{"scenario": k[0], "fix": k[1], **v} for k, v in result.plans.items()],
            "summary": result.summary, "runs": runs}
-    (out_dir / "study.json").write_text(json.dumps(jsonable(doc), indent=1))
+    write_text(out_dir / "study.json", json.dumps(jsonable(doc), indent=1))
     if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(jsonable(result.summary), indent=1))
+        write_text(json_path, json.dumps(jsonable(result.summary), indent=1))
     if plots:
         write_plots(result, out_dir)
     return text
 
 
 def study_command(args) -> int:
-    """``magman study [--out DIR] [--seeds N] [--quick] [--json FILE]``."""
+    """``magman study [--out DIR] [--seeds N] [--quick] [--json FILE] [--workers N] [--cluster ADDRESS]
+    [--scenarios NAME ...] [--fixes NAME ...]``."""
     quick = bool(getattr(args, "quick", False))
     seeds = getattr(args, "seeds", None)
     seeds = (2 if quick else 5) if seeds is None else int(seeds)
     if quick:
         seeds = min(seeds, 2)
     out = Path(getattr(args, "out", None) or "out/study")
+    scenarios = getattr(args, "scenarios", None) or (QUICK_SCENARIOS if quick else FULL_SCENARIOS)
+    fixes = getattr(args, "fixes", None) or (QUICK_FIXES if quick else FULL_FIXES)
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
-    result = run_study(QUICK_SCENARIOS if quick else FULL_SCENARIOS, QUICK_FIXES if quick else FULL_FIXES,
-                       seeds, out, progress=say)
+    result = run_study(scenarios, fixes, seeds, out, progress=say, workers=getattr(args, "workers", None),
+                       cluster=getattr(args, "cluster", None), progress_bar=True)
     text = write_outputs(result, out, getattr(args, "json", None))
     print(text)
     say(f"study: {len(result.runs)} runs in {result.duration_s:.1f} s; wrote {out}/study.md, study.json, plots")

@@ -84,7 +84,9 @@ class Trajectory:
             if getattr(self, k) is not None:
                 arrays[k] = getattr(self, k)
         arrays["report"] = np.array(json.dumps(jsonable(self.report)))
-        np.savez(path, **arrays)
+        from .atomic import save_npz
+
+        save_npz(path, **arrays)  # exactly ``path``, atomically
 
     @classmethod
     def load(cls, path: str) -> "Trajectory":

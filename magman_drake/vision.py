@@ -463,17 +463,15 @@ class Calibration:
         data = {k: getattr(self, k) for k in self.__dataclass_fields__}
         data["H"] = [float(v) for v in np.asarray(self.H, dtype=float).ravel()]
         data["dist_center"] = [float(v) for v in self.dist_center]
-        d = os.path.dirname(path)
-        if d:
-            os.makedirs(d, exist_ok=True)
-        with open(path, "w", encoding="utf-8") as fh:
-            if path.endswith(".json"):
-                json.dump(data, fh, indent=2)
-            else:
-                import yaml
+        from .atomic import write_text
 
-                fh.write("# pixel -> plate [m] homography, written by magman calibrate\n")
-                yaml.safe_dump(data, fh, sort_keys=False)
+        if str(path).endswith(".json"):
+            write_text(path, json.dumps(data, indent=2))
+        else:
+            import yaml
+
+            write_text(path, "# pixel -> plate [m] homography, written by magman calibrate\n"
+                       + yaml.safe_dump(data, sort_keys=False))
 
     @classmethod
     def load(cls, path: str, field_name: str = "calibration file") -> "Calibration":

@@ -18,7 +18,6 @@ publishes the recording and can save a self-contained HTML file.
 from __future__ import annotations
 
 import logging
-import os
 
 import numpy as np
 from pydrake.geometry import Box, Cylinder, Meshcat, MeshcatParams, Rgba, Sphere
@@ -246,13 +245,17 @@ class MeshcatPlatformVisualizer(LeafSystem):
             self._meshcat.StopRecording()
             self._meshcat.PublishRecording()
         if html_path:
-            d = os.path.dirname(os.path.abspath(html_path))
-            os.makedirs(d, exist_ok=True)
-            with open(html_path, "w", encoding="utf-8") as fh:
-                fh.write(self._meshcat.StaticHtml())
+            write_html(self._meshcat, html_path)
             logger.info("Meshcat animation saved to %s", html_path)
         return html_path
 
 
+def write_html(meshcat: Meshcat, path: str) -> str:
+    """The Meshcat scene as it stands (with any published recording) as one self-contained HTML file."""
+    from .atomic import write_text
+
+    return write_text(path, meshcat.StaticHtml())
+
+
 __all__ = ["make_meshcat", "draw_scene", "MeshcatPlatformVisualizer", "coil_rgb", "ball_path", "coil_path",
-           "VisualizationError"]
+           "VisualizationError", "write_html"]

@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import contextlib
 import json
 import math
 import os
@@ -220,7 +221,16 @@ class Instrument:
         return self.estimate.approach(speed) + brake_time(speed, self.brake_depth_m, f, m_eff)
 
 
+SONG_MAX_NOTES = 1000
+SONG_MAX_S = 600.0  # the last onset [s]: a song is simulated (or played) to its end
+
+
 def _num(where, v, positive=False, nonneg=False, unit=False):
+    if isinstance(v, int) and not isinstance(v, bool):
+        try:
+            v = float(v)
+        except OverflowError:
+            v = math.inf
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise XylophoneError(f"{where}: expected a number, got {v!r}")
     if positive and v <= 0:
@@ -362,7 +372,11 @@ def parse_song(raw, path: str = "<scenario>") -> Song:
     transpose = raw.get("transpose", 0)
     if isinstance(transpose, bool) or not isinstance(transpose, int):
         raise XylophoneError(f"{w}.transpose: expected an integer number of semitones, got {transpose!r}")
+    if not -127 <= transpose <= 127:
+        raise XylophoneError(f"{w}.transpose: must be in -127..127 semitones, got {transpose}")
     scale = _num(f"{w}.tempo_scale", raw.get("tempo_scale", 1.0), positive=True)
+    if scale > 100:
+        raise XylophoneError(f"{w}.tempo_scale: must be <= 100, got {scale!r}")
     notes = []
     if "notes" in raw:
         if not isinstance(raw["notes"], list) or not raw["notes"]:
@@ -404,6 +418,11 @@ def parse_song(raw, path: str = "<scenario>") -> Song:
     for i, n in enumerate(notes):
         if not 0 <= n.pitch <= 127:
             raise XylophoneError(f"{w}: note {i}: transposed pitch {n.pitch} is outside 0-127")
+        if n.onset_s > SONG_MAX_S:
+            raise XylophoneError(f"{w}: note {i}: onset {n.onset_s:g} s (after tempo_scale) is past "
+                                 f"{SONG_MAX_S:g} s, the longest song played")
+    if len(notes) > SONG_MAX_NOTES:
+        raise XylophoneError(f"{w}: {len(notes)} notes, at most {SONG_MAX_NOTES}")
     notes.sort(key=lambda n: (n.onset_s, n.pitch))
     return Song(name=name, notes=notes, source=source)
 
@@ -571,8 +590,9 @@ def write_midi(path: str, notes: list[Note], tempo_bpm: float = 120.0, ticks_per
         last = tick
     body += b"\x00\xFF\x2F\x00"
     out = b"MThd" + struct.pack(">IHHH", 6, 0, 1, ticks_per_beat) + b"MTrk" + struct.pack(">I", len(body)) + body
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_bytes(out)
+    from .atomic import write_bytes
+
+    write_bytes(path, out)
 
 
 # ---------------------------------------------------------------------------
@@ -825,7 +845,7 @@ def _segment(lane_platform: Platform, x0, x1, horizon: float, period: float, nam
                       "goal_velocity": [float(x1[1]), float(x1[3])]}],
            "plan": {"horizon": float(horizon), "init": "straight", "cost": "force", "solver": "scp"}}
     if use_planner:
-        sc = parse_scenario(raw, name)
+        sc = parse_scenario(raw, name, limits=False)  # segments may be shorter than a file's horizon
         res = planner.plan(sc, lane_platform, period_s=period)
         traj = res.trajectory
         if traj.x.shape[0] != int(round(horizon / period)) + 1:
@@ -1357,13 +1377,15 @@ def synthesize(strikes, duration_s: float, sample_rate: int = SAMPLE_RATE_HZ, sp
 
 def write_wav(path: str, signal: np.ndarray, sample_rate: int = SAMPLE_RATE_HZ) -> str:
     """16-bit mono PCM WAV of ``signal`` in [-1, 1]."""
+    from .atomic import atomic_path
+
     pcm = np.clip(np.round(np.asarray(signal) * 32767.0), -32768, 32767).astype("<i2")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with wave.open(str(path), "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(int(sample_rate))
-        w.writeframes(pcm.tobytes())
+    with atomic_path(path) as tmp:
+        with wave.open(tmp, "wb") as w:
+            w.setnchannels(1)
+            w.setsampwidth(2)
+            w.setframerate(int(sample_rate))
+            w.writeframes(pcm.tobytes())
     return str(path)
 
 
@@ -1393,8 +1415,12 @@ def plot_timing(report: dict, out_dir: str) -> str:
     fig.suptitle(f"{report.get('song')}: strikes")
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, "xylophone_timing.png")
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from .atomic import save_figure
+
+    try:
+        save_figure(fig, path, dpi=120)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -1468,29 +1494,15 @@ def _sample_ages(session, t, lead: float):
 
 
 def _run_realtime(loop, duration: float) -> dict:
-    """run_closed_loop in real time with cmd_run's settings (one cv2 thread, 0.5 ms GIL switch
-    interval, frozen GC); the session is closed (coils off) on every exit path."""
-    import gc
+    """realtime.run_realtime (cmd_run's settings: one cv2 thread, 0.5 ms GIL switch interval,
+    frozen GC; the session closed, coils off, on every exit path) returning the log, or
+    re-raising what ended the run."""
+    from .realtime import run_realtime
 
-    from .diagram import run_closed_loop
-
-    session = loop.hardware_session
-    switch = sys.getswitchinterval()
-    try:
-        import cv2
-
-        cv2.setNumThreads(1)
-        sys.setswitchinterval(5e-4)
-        gc.collect()
-        gc.freeze()
-        return run_closed_loop(loop, duration, realtime_rate=1.0)
-    finally:
-        try:
-            if session is not None:
-                session.close()
-        finally:
-            gc.unfreeze()
-            sys.setswitchinterval(switch)
+    end = run_realtime(loop, duration)
+    if end.error is not None:
+        raise end.error
+    return end.log
 
 
 def play(scenario_path: str, system_path: str = "systems/simulation.yaml", *, html: str | None = None,
@@ -1529,49 +1541,79 @@ def play(scenario_path: str, system_path: str = "systems/simulation.yaml", *, ht
         draw_scene(meshcat, platform, [], plan.trajectory)
         draw_bars(meshcat, inst.bars)
     duration = plan.trajectory.duration + inst.tail_s
-    if config.kind == "simulation":
-        bars = XylophoneBars(platform, inst.bars, scenario.num_balls, inst.restitution,
-                             stiffness_n_per_m=inst.stiffness_n_per_m, meshcat=meshcat)
-        loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
-                                 extra_forces=[bars])
-        say(f"simulating {duration:.2f} s")
-        log = run_closed_loop(loop, duration)
-        report = song_report(plan, bars.strikes, inst)
-    else:
-        say(f"opening {system_path} ({config.kind})")
-        loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
-                                 emulator_bars=(inst.bars, inst.restitution))  # the emulated balls bounce off them
-        session = loop.hardware_session
-        say(f"playing {duration:.2f} s in real time on {system_path}")
-        log = _run_realtime(loop, duration)
-        rt = dict(session.report()) if session is not None and hasattr(session, "report") else {}
-        # a sample at t holds the measurement of t - lead (see _sample_ages); the monitor's
-        # latency runs from that frame's capture to the command at t + offset
-        offset = min(5e-4, config.control_period_s / 4)
-        lead = float(getattr(session, "measure_lead_s", 0.0))
-        lat = rt.get("latency_mean_s", float("nan"))
-        delay = max(0.0, float(lat) - offset) if lat == lat else lead
-        ages = _sample_ages(session, log["t"], lead)  # per-sample frame ages
-        kw = {"sample_delay_s": ages} if ages is not None else {"delay_s": delay}
-        bars = DetectedStrikes(strikes_from_log(log, inst, platform, **kw),
-                               _truth_strikes(getattr(session, "emulator", None), offset))
-        report = song_report(plan, bars.strikes, inst)
-        report["realtime"] = rt
-        report["detection"] = {"source": "measured", "camera_delay_s": delay if ages is None else "per sample",
-                               "tolerance_m": DETECT_TOLERANCE_M, "fit_samples": DETECT_FIT_SAMPLES}
-        if config.kind == "emulated":
-            _add_truth(report, plan, bars.truth)
-        if meshcat is not None:
-            from .bars import light_strikes
+    from .interrupts import GUARD
 
-            light_strikes(meshcat, bars.strikes)
-    report["planning"] = plan.report
-    report["simulated_s"] = duration
-    report["system_kind"] = config.kind
-    report["wall_time_s"] = float(log["wall_time_s"])
-    if loop.visualizer is not None:
-        loop.visualizer.finish(html)
-    return report, plan, bars, log, loop
+    deferral = contextlib.ExitStack()
+    try:
+        if config.kind == "simulation":
+            bars = XylophoneBars(platform, inst.bars, scenario.num_balls, inst.restitution,
+                                 stiffness_n_per_m=inst.stiffness_n_per_m, meshcat=meshcat)
+            loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
+                                     extra_forces=[bars])
+            say(f"simulating {duration:.2f} s")
+            log = run_closed_loop(loop, duration)
+            report = song_report(plan, bars.strikes, inst)
+        else:
+            say(f"opening {system_path} ({config.kind})")
+            from .realtime import collect_before_opening
+
+            collect_before_opening()
+            loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
+                                     emulator_bars=(inst.bars, inst.restitution))  # the emulated balls bounce off them
+            from .realtime import run_realtime
+
+            session = loop.hardware_session
+            say(f"playing {duration:.2f} s in real time on {system_path}")
+            end = run_realtime(loop, duration, say=say)  # coils off (and said) on every ending
+            # the run happened: a signal from here on must not lose its report (play_command writes it)
+            deferral.enter_context(GUARD.deferred())
+            if end.unexpected:
+                raise end.error
+            log = end.log
+            rt = dict(end.report)
+            # a sample at t holds the measurement of t - lead (see _sample_ages); the monitor's
+            # latency runs from that frame's capture to the command at t + offset
+            offset = min(5e-4, config.control_period_s / 4)
+            lead = float(getattr(session, "measure_lead_s", 0.0))
+            lat = rt.get("latency_mean_s", float("nan"))
+            delay = max(0.0, float(lat) - offset) if lat == lat else lead
+            try:
+                ages = _sample_ages(session, log["t"], lead)  # per-sample frame ages
+                kw = {"sample_delay_s": ages} if ages is not None else {"delay_s": delay}
+                detected = strikes_from_log(log, inst, platform, **kw)
+            except Exception:
+                if not end.fault:
+                    raise
+                detected, ages = [], None  # a run cut short: what it played is not worth a traceback
+            try:
+                truth = _truth_strikes(getattr(session, "emulator", None), offset)
+            except Exception:
+                if not end.fault:
+                    raise
+                truth = []
+            bars = DetectedStrikes(detected, truth)
+            report = song_report(plan, bars.strikes, inst)
+            report["realtime"] = rt
+            report["fault"] = end.fault
+            report["coils_off_confirmed"] = end.coils_off_confirmed
+            report["exit_status"] = end.exit_status
+            report["detection"] = {"source": "measured", "camera_delay_s": delay if ages is None else "per sample",
+                                   "tolerance_m": DETECT_TOLERANCE_M, "fit_samples": DETECT_FIT_SAMPLES}
+            if config.kind == "emulated":
+                _add_truth(report, plan, bars.truth)
+            if meshcat is not None:
+                from .bars import light_strikes
+
+                light_strikes(meshcat, bars.strikes)
+        report["planning"] = plan.report
+        report["simulated_s"] = duration
+        report["system_kind"] = config.kind
+        report["wall_time_s"] = float(log["wall_time_s"]) if log is not None and "wall_time_s" in log else float("nan")
+        if loop.visualizer is not None:
+            loop.visualizer.finish(html)
+        return report, plan, bars, log, loop
+    finally:
+        deferral.close()
 
 
 def play_command(args) -> int:
@@ -1583,8 +1625,20 @@ def play_command(args) -> int:
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    from .interrupts import GUARD
+
     system = getattr(args, "system", None) or "systems/simulation.yaml"
     report, plan, bars, log, loop = play(args.scenario, system, html=getattr(args, "html", None), progress=say)
+    with GUARD.deferred():  # after a real-time run: a signal must not cut the outputs short
+        status = _play_outputs(args, report, bars, log, loop, say)
+    if report.get("exit_status"):
+        say(f"magman: {'interrupted by ' if report['exit_status'] >= 128 else 'error: run ended by a fault: '}"
+            f"{report['fault'].removeprefix('signal ') if report['exit_status'] >= 128 else report['fault']}")
+        return int(report["exit_status"])
+    return status
+
+
+def _play_outputs(args, report, bars, log, loop, say) -> int:
     say(format_table(report))
     rt = report.get("realtime")
     if rt:
@@ -1600,10 +1654,11 @@ def play_command(args) -> int:
     if getattr(args, "html", None):
         say(f"wrote HTML replay {args.html}")
     if getattr(args, "report", None):
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(jsonable(report), indent=2))
+        from .atomic import write_text
+
+        write_text(args.report, json.dumps(jsonable(report), indent=2))
         say(f"wrote {args.report}")
-    if getattr(args, "plots", None):
+    if getattr(args, "plots", None) and log is not None and len(log.get("t", ())) > 1:
         from . import plots
 
         os.makedirs(args.plots, exist_ok=True)

@@ -69,3 +69,21 @@ def test_system_config_accepts_exponents_without_decimal_point(tmp_path):
     p = tmp_path / "sys.yaml"
     p.write_text("kind: simulation\nallocator: {regularization: 1e-7}\n")
     assert load_system_config(str(p)).allocator.regularization == 1e-7
+
+
+def test_plots_get_the_planners_obstacle_cover():
+    """cli._cover reads the PlanResult's circles (it read a missing attribute, so the
+    rectangle cover was never drawn)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from magman_drake.cli import _cover
+    from magman_drake.geometry import obstacle_circles
+    from magman_drake.scenario import Rectangle
+    circles = obstacle_circles([Rectangle(np.array([0.05, 0.0]), np.array([0.06, 0.05]))])
+    cover = _cover(SimpleNamespace(circles=circles))
+    assert len(cover) == len(circles) >= 2
+    assert all(r > 0 for _, r in cover)
+    ys = [c[1] for c, _ in cover]
+    assert min(ys) < 0.02 and max(ys) > 0.03     # the cover spans the rectangle's 50 mm

@@ -39,7 +39,7 @@ def test_simple_is_87_5_mm_along_x():
     (good(obstacles=[{"square": {}}]), "obstacles[0].square: unknown key"),
     (good(obstacles=[{"rectangle": {"min": [0.1, 0.1], "max": [0.05, 0.2]}}]), "obstacles[0].rectangle: max"),
     (good(plan={"cost": "energy"}), "plan.cost: must be one of current, force"),
-    (good(plan={"horizon": -1}), "plan.horizon: must be > 0"),
+    (good(plan={"horizon": -1}), "plan.horizon: must be in [0.05, 60]"),
     (good(plan={"horizn": 1}), "plan.horizn: unknown key"),
     (good(platform={"ball_radius_m": "big"}), "platform.ball_radius_m: expected a finite number"),
     (good(balls=[]), "balls: expected a non-empty list"),
