@@ -33,6 +33,7 @@ timeout; after a fault it refuses further commands (latched).
 """
 
 
+import binascii
 import os
 import threading
 import time
@@ -65,23 +66,9 @@ class FramingError(ProtocolError):
 
 
 def crc16_ccitt(data: bytes, init: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, no reflection, no final xor); check('123456789') = 0x29B1."""
-    crc = init
-    for b in data:
-        crc ^= b << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
-    return crc
-
-
-_CRC_TABLE = [crc16_ccitt(bytes([i]), init=0) for i in range(256)]
-
-
-def _crc16(data: bytes) -> int:
-    crc = 0xFFFF
-    for b in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ b) & 0xFF]
-    return crc
+    """CRC-16/CCITT-FALSE (poly 0x1021, no reflection, no final xor); check('123456789') = 0x29B1.
+    The standard library's ``binascii.crc_hqx`` is this CRC."""
+    return binascii.crc_hqx(bytes(data), init)
 
 
 class ModuleMap:
@@ -148,7 +135,7 @@ class MagmanCodec(CoilCodec):
     @staticmethod
     def pack(address: int, command: int, counts) -> bytes:
         body = bytes([address & 0xFF, command & 0xFF]) + np.asarray(counts, dtype="<i2").tobytes()
-        crc = _crc16(body)
+        crc = crc16_ccitt(body)
         return bytes([START_BYTE]) + body + bytes([crc >> 8, crc & 0xFF])
 
     @staticmethod
@@ -159,7 +146,7 @@ class MagmanCodec(CoilCodec):
         if packet[0] != START_BYTE:
             raise FramingError(f"start byte 0x{packet[0]:02X}, expected 0x{START_BYTE:02X}")
         crc = (packet[11] << 8) | packet[12]
-        if _crc16(packet[1:11]) != crc:
+        if crc16_ccitt(packet[1:11]) != crc:
             raise ChecksumError(f"CRC mismatch in packet for module 0x{packet[1]:02X}")
         if packet[2] not in (CMD_OFF, CMD_SET):
             raise FramingError(f"unknown command 0x{packet[2]:02X}")
@@ -270,6 +257,9 @@ class CoilDriver:
         self.fault = None  # str once a fault latched
         self.packets_sent = 0
         self.off_sent = 0
+        self.off_failed = 0  # off packets that could not be written
+        self.off_confirmed = None  # True while the last packet written is an off packet
+        self.write_errors = []  # the first few write failures (one line each)
         self.last_currents = None
         self._closed = False
         self._stop = threading.Event()
@@ -285,7 +275,11 @@ class CoilDriver:
             self._port.flush()
         except Exception as e:  # serial.SerialException, OSError, ...
             reason = getattr(e, "strerror", None) or str(e).split("\n")[0]
-            raise HardwareError(f"{self.port_name}: write failed ({reason})") from None
+            reason = reason.removeprefix("write failed: ")  # pyserial's own prefix
+            msg = f"{self.port_name}: write failed ({reason})"
+            if msg not in self.write_errors and len(self.write_errors) < 5:
+                self.write_errors.append(msg)
+            raise HardwareError(msg) from None
 
     def send(self, currents) -> np.ndarray:
         """Clip ``currents`` (K,) [A] to the limit and send them; returns what was sent.
@@ -306,18 +300,26 @@ class CoilDriver:
                 self.trip(str(e))
                 raise
             self._last_send = time.monotonic()
+            self.off_confirmed = False  # currents are on until the next off packet is written
             self.packets_sent += 1
             self.last_currents = sent
             return sent
 
     def coils_off(self) -> bool:
-        """Send the all-off command; True if it was written (False if the port is gone)."""
+        """Send the all-off command; True if it was written (False if the port is gone).
+
+        ``off_confirmed`` is True from a written off packet until the next set packet, False
+        after a failed attempt; ``off_failed`` counts the failures.
+        """
         with self._lock:
             try:
                 self._write(self.codec.encode_off())
             except HardwareError:
+                self.off_failed += 1
+                self.off_confirmed = False
                 return False
             self.off_sent += 1
+            self.off_confirmed = True
             self.last_currents = None
             return True
 
@@ -336,12 +338,16 @@ class CoilDriver:
             if last is not None and self.fault is None and time.monotonic() - last > self._watchdog_timeout:
                 self.trip(f"watchdog: no coil command for {self._watchdog_timeout * 1e3:.0f} ms")
 
-    def close(self):
-        """Switch the coils off, stop the watchdog and close the port (idempotent)."""
+    def close(self) -> bool:
+        """Switch the coils off, stop the watchdog and close the port (idempotent).
+
+        Returns whether the last off packet was written (``off_confirmed``): nothing can be
+        sent after it, so True means the coils were told to switch off.
+        """
         self._stop.set()
         with self._lock:
             if self._closed:
-                return
+                return bool(self.off_confirmed)
             self.coils_off()
             self._closed = True
             try:
@@ -350,6 +356,7 @@ class CoilDriver:
                 pass
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
+        return bool(self.off_confirmed)
 
     def __enter__(self):
         return self

@@ -118,9 +118,13 @@ def force_magnitudes(forces) -> np.ndarray:
 
 
 def _save(fig, path: str) -> str:
+    from .atomic import save_figure
+
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -130,6 +134,18 @@ def _colour(k: int):
 
 # ---------------------------------------------------------------------------
 # Simulation logs
+
+MIN_POSITION_SPAN_MM = 1.0   # a coordinate that stays on a line is drawn flat, not as float noise
+MIN_ERROR_SPAN_MM = 0.01
+
+
+def _at_least(ax, span: float):
+    """Widen the y axis about its centre to at least ``span`` (data units)."""
+    lo, hi = ax.get_ylim()
+    if hi - lo < span:
+        mid = 0.5 * (lo + hi)
+        ax.set_ylim(mid - 0.5 * span, mid + 0.5 * span)
+
 
 def plot_tracking(log, out_dir: str) -> list[str]:
     """Reference vs actual positions and the tracking error, per ball, and a top view.
@@ -152,9 +168,11 @@ def plot_tracking(log, out_dir: str) -> list[str]:
             if xh is not None:
                 ax.plot(t, xh[:, k, idx] * 1e3, ":", color="tab:gray", lw=1.0, label=f"{name} estimate")
             ax.set_ylabel(f"{name} [mm]")
+            _at_least(ax, MIN_POSITION_SPAN_MM)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
         axes[2].plot(t, err[:, k], color="tab:red", lw=1.2)
+        axes[2].set_ylim(0.0, max(1.05 * float(err[:, k].max()), MIN_ERROR_SPAN_MM))
         axes[2].set_ylabel("|r - r_ref| [mm]")
         axes[2].set_xlabel("t [s]")
         axes[2].grid(alpha=0.3)

@@ -231,3 +231,18 @@ def test_driver_over_a_real_pty():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_crc_is_the_bitwise_ccitt_false_on_random_packets():
+    """crc16_ccitt (binascii.crc_hqx) against a bit-by-bit CRC-16/CCITT-FALSE written here."""
+    def bitwise(data):
+        crc = 0xFFFF
+        for b in data:
+            crc ^= b << 8
+            for _ in range(8):
+                crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+        return crc
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 10, 37):
+        data = bytes(rng.integers(0, 256, n, dtype=np.uint8))
+        assert crc16_ccitt(data) == bitwise(data)

@@ -120,3 +120,28 @@ def test_plan_activations_from_currents(platform):
     i = np.full((len(ref.t) - 1, platform.num_coils), platform.current_at_full)
     traj = Trajectory(ref.t, ref.x, ref.u, currents=i)
     np.testing.assert_allclose(plots.plan_activations(traj, platform), 1.0, rtol=1e-9)
+
+
+def test_a_ball_on_a_line_is_drawn_flat_not_as_float_noise(tmp_path, platform, monkeypatch):
+    """y stays at 87.5 mm up to 1e-14 m of noise: its axis spans at least 1 mm, and the
+    error axis at least 0.01 mm (it used to zoom onto the noise)."""
+    import matplotlib.pyplot as plt
+    log = synthetic_log(platform)
+    log["x"] = log["x_ref"].copy()
+    log["x"][:, 0, 2] += 1e-14 * np.sin(np.arange(len(log["t"])))
+    log["x_hat"] = log["x"].copy()
+    spans = []
+    real_save = plots._save
+
+    def spy(fig, path):
+        if "tracking_ball0" in path:
+            spans.extend(ax.get_ylim() for ax in fig.axes)
+        return real_save(fig, path)
+
+    monkeypatch.setattr(plots, "_save", spy)
+    plots.plot_tracking(log, str(tmp_path / "flat"))
+    (x_lo, x_hi), (y_lo, y_hi), (e_lo, e_hi) = spans
+    assert y_hi - y_lo >= 1.0 - 1e-9 and y_lo < 87.5 < y_hi
+    assert e_lo == 0.0 and e_hi >= 0.01
+    assert x_hi - x_lo > 80.0          # the moving coordinate keeps its own scale
+    plt.close("all")
