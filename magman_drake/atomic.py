@@ -8,6 +8,7 @@ on one file system), and on any error, including Ctrl+C or a full disk, the temp
 is removed: ``path`` then holds its old content, or does not exist.
 """
 
+from magman_drake.errors import MagmanError
 import contextlib
 import json
 import os
@@ -15,7 +16,7 @@ import tempfile
 from pathlib import Path
 
 
-class OutputError(ValueError):
+class OutputError(MagmanError):
     """An output path that cannot be written; ``str()`` is one line naming the path and option."""
 
 

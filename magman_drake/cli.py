@@ -9,6 +9,7 @@ real-time run first switches the coils off and writes its log and report
 exits with status 3.
 """
 
+from magman_drake.errors import MagmanError
 import argparse
 import json
 import logging
@@ -36,28 +37,8 @@ the off packet was written, and still writes its --log and --report (fields faul
 coils_off_confirmed)."""
 
 
-class UserError(ValueError):
+class UserError(MagmanError):
     """An error to report as one line without a traceback."""
-
-
-def _user_errors():
-    """Exception types that are the user's input, reported as one line."""
-    from .config import ConfigError
-    from .scenario import ScenarioError
-
-    from .atomic import OutputError
-
-    types = [UserError, ScenarioError, ConfigError, OutputError]
-    for mod, name in (("planner", "PlanningError"), ("rrt", "RrtError"), ("coil_protocol", "HardwareError"),
-                      ("xylophone", "XylophoneError"), ("study", "StudyError"),
-                      ("identify", "IdentificationError"), ("maps", "MapError"), ("plots", "PlotError"),
-                      ("visualization", "VisualizationError")):
-        try:
-            module = __import__(f"magman_drake.{mod}", fromlist=[name])
-            types.append(getattr(module, name))
-        except (ImportError, AttributeError):
-            pass
-    return tuple(types)
 
 
 def _say(msg: str) -> None:
@@ -79,9 +60,9 @@ def _resolve_system_path(path: str) -> str:
 
 
 def _load(scenario_path: str, system_path: str):
-    from .config import load_system_config
-    from .diagram import scenario_platform
-    from .scenario import check_scenario_period, load_scenario
+    from magman_drake.config import load_system_config
+    from magman_drake.diagram import scenario_platform
+    from magman_drake.scenario import check_scenario_period, load_scenario
 
     system_path = _resolve_system_path(system_path)
     config = load_system_config(system_path)  # the system config first: its errors before any work
@@ -111,7 +92,7 @@ def _check_duration(args) -> None:
 
 def _reference(args, scenario, platform, period_s):
     """The trajectory to track: --trajectory file, the planner, or the straight minimum-jerk line."""
-    from .trajectory import Trajectory, minimum_jerk
+    from magman_drake.trajectory import Trajectory, minimum_jerk
 
     if getattr(args, "trajectory", None):
         try:
@@ -140,7 +121,7 @@ def _check_reach(traj, config) -> None:
 
 
 def _plan(scenario, platform, period_s, interruptible: bool = True):
-    from . import planner
+    from magman_drake.planning import planner
 
     _say(f"planning {scenario.name}: {scenario.num_balls} ball(s), "
          f"horizon {'min' if scenario.plan.horizon is None else f'{scenario.plan.horizon} s'}, "
@@ -172,7 +153,7 @@ class PlanningInterrupted(KeyboardInterrupt):
     """A signal stopped the planning process; the message is already printed."""
 
     def __init__(self, signum: int):
-        from .interrupts import exit_status
+        from magman_drake.interrupts import exit_status
 
         super().__init__(signum)
         self.exit_status = exit_status(signum)
@@ -207,7 +188,7 @@ def _in_planning_process(work):
     import signal
     import traceback
 
-    from .interrupts import SIGNALS, Interrupted, signal_name
+    from magman_drake.interrupts import SIGNALS, Interrupted, signal_name
 
     sys.stdout.flush()
     sys.stderr.flush()
@@ -278,7 +259,7 @@ def _in_planning_process(work):
     if kind == "ok":
         return rest[0]
     if kind == "error" and isinstance(rest[0], Exception):
-        if not isinstance(rest[0], _user_errors()):
+        if not isinstance(rest[0], MagmanError):
             _say(rest[1].rstrip())  # a bug: the planning process's traceback
         raise rest[0]
     _say(rest[1].rstrip())
@@ -288,13 +269,13 @@ def _in_planning_process(work):
 def _meshcat_for(args, want_live: bool):
     if not (getattr(args, "html", None) or want_live):
         return None
-    from .visualization import make_meshcat
+    from magman_drake.visualization import make_meshcat
 
     return make_meshcat()
 
 
 def _write_log(path: str, log: dict) -> None:
-    from .atomic import save_npz
+    from magman_drake.atomic import save_npz
 
     save_npz(path, **{k: np.asarray(v) for k, v in log.items()})
     _say(f"wrote log {path}")
@@ -319,7 +300,7 @@ _OUTPUTS = {
 
 def check_outputs(args) -> None:
     """Every output path of the command checked before any work (atomic.check_output); OutputError."""
-    from .atomic import check_output
+    from magman_drake.atomic import check_output
 
     inputs = {}
     for attr in ("scenario", "trajectory", "system", "image") + (("log",) if args.command == "identify" else ()):
@@ -359,7 +340,7 @@ def _print_metrics(metrics: dict) -> None:
 
 
 def _finish_outputs(args, loop, log, scenario, plan_result=None):
-    from .metrics import tracking_metrics
+    from magman_drake.analysis.metrics import tracking_metrics
 
     if getattr(args, "log", None):
         _write_log(args.log, log)
@@ -370,7 +351,7 @@ def _finish_outputs(args, loop, log, scenario, plan_result=None):
         if args.html:
             _say(f"wrote HTML replay {args.html}")
     if getattr(args, "plots", None):
-        from . import plots
+        from magman_drake.analysis import plots
 
         os.makedirs(args.plots, exist_ok=True)
         files = plots.plot_tracking(log, args.plots) + [plots.plot_currents(log, args.plots)]
@@ -394,8 +375,8 @@ def _homing(args, scenario, platform, period_s, trajectory):
     """homing(measured (M, 2)) -> a move from the measured positions to the plan's start, then the plan."""
     import dataclasses
 
-    from .scenario import Ball
-    from .trajectory import concatenate, knot_count, minimum_jerk
+    from magman_drake.scenario import Ball
+    from magman_drake.trajectory import concatenate, knot_count, minimum_jerk
 
     def homing(measured):
         start = trajectory.x[0]
@@ -422,7 +403,7 @@ def _homing(args, scenario, platform, period_s, trajectory):
 
 
 def cmd_sim(args) -> int:
-    from .diagram import build_closed_loop, run_closed_loop
+    from magman_drake.diagram import build_closed_loop, run_closed_loop
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind != "simulation":
@@ -431,7 +412,7 @@ def cmd_sim(args) -> int:
     _check_reach(traj, config)
     meshcat = _meshcat_for(args, args.wait)
     if meshcat is not None:
-        from .visualization import draw_scene
+        from magman_drake.visualization import draw_scene
 
         draw_scene(meshcat, platform, scenario.obstacles, traj)
     loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path)
@@ -448,7 +429,7 @@ def cmd_sim(args) -> int:
          f"({duration / max(float(log['wall_time_s']), 1e-9):.1f}x real time)")
     metrics = _finish_outputs(args, loop, log, scenario, plan_result)
     if args.metrics:
-        from .atomic import write_json
+        from magman_drake.atomic import write_json
 
         write_json(args.metrics, metrics)
     if args.wait and meshcat is not None:
@@ -466,14 +447,14 @@ def cmd_plan(args) -> int:
     result.trajectory.save(args.out)
     _say(f"wrote {args.out}")
     if args.plots:
-        from . import plots
+        from magman_drake.analysis import plots
 
         os.makedirs(args.plots, exist_ok=True)
         files = plots.plot_plan(result.trajectory, platform, scenario.obstacles, args.plots,
                                 rrt_path=result.rrt_path, cover=_cover(result))
         _say(f"wrote {len(files)} plots to {args.plots}/")
     if args.html:
-        from .visualization import draw_scene, make_meshcat, write_html
+        from magman_drake.visualization import draw_scene, make_meshcat, write_html
 
         meshcat = make_meshcat()
         draw_scene(meshcat, platform, scenario.obstacles, result.trajectory)
@@ -483,9 +464,9 @@ def cmd_plan(args) -> int:
 
 
 def cmd_maps(args) -> int:
-    from .config import load_system_config
-    from .maps import plot_force_maps
-    from .platform import Platform
+    from magman_drake.config import load_system_config
+    from magman_drake.analysis.maps import plot_force_maps
+    from magman_drake.model.platform import Platform
 
     config = load_system_config(_resolve_system_path(args.system))
     files = plot_force_maps(Platform(config.platform), args.out, resolution_m=args.resolution)
@@ -497,10 +478,10 @@ def cmd_maps(args) -> int:
 def cmd_bench(args) -> int:
     import contextlib
 
-    from . import bench
-    from .atomic import atomic_path
+    from magman_drake.bench import runner as bench
+    from magman_drake.atomic import atomic_path
 
-    from .parallel import EngineError, check_request
+    from magman_drake.study.parallel import EngineError, check_request
 
     try:  # the tracking provider reads these (bench_tracking.engine_options)
         os.environ.update(check_request(args.workers, args.cluster))
@@ -522,9 +503,9 @@ def cmd_bench(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .diagram import build_closed_loop
-    from .interrupts import GUARD
-    from .realtime import run_realtime
+    from magman_drake.diagram import build_closed_loop
+    from magman_drake.interrupts import GUARD
+    from magman_drake.hardware.realtime import run_realtime
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind == "simulation":
@@ -534,7 +515,7 @@ def cmd_run(args) -> int:
     _check_reach(traj, config)
     meshcat = _meshcat_for(args, False)
     homing = _homing(args, scenario, platform, config.control_period_s, traj) if args.home else None
-    from .realtime import collect_before_opening
+    from magman_drake.hardware.realtime import collect_before_opening
 
     collect_before_opening()
     loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path, homing=homing)
@@ -542,7 +523,7 @@ def cmd_run(args) -> int:
     try:  # the port is open from here: a signal or error before the run still closes it, and says so
         traj = loop.trajectory
         if meshcat is not None:
-            from .visualization import draw_scene
+            from magman_drake.visualization import draw_scene
 
             draw_scene(meshcat, platform, scenario.obstacles, traj)
         duration = args.duration or (traj.duration + 0.5 if args.home else None) or scenario.duration \
@@ -551,7 +532,7 @@ def cmd_run(args) -> int:
         _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time "
              "rate 1.0" + (f" (emulator pid {pid})" if pid else ""))
     except BaseException:
-        from .realtime import close_session
+        from magman_drake.hardware.realtime import close_session
 
         with GUARD.deferred():
             close_session(session, _say)
@@ -576,8 +557,8 @@ def cmd_run(args) -> int:
         for k, v in report.items():
             _say(f"  {k}: {v}")
         if args.report:
-            from .atomic import write_text
-            from .trajectory import jsonable
+            from magman_drake.atomic import write_text
+            from magman_drake.trajectory import jsonable
 
             # strict JSON: a run cut short has NaN statistics, written as null
             write_text(args.report, json.dumps(jsonable(report), indent=2, default=float))
@@ -599,9 +580,9 @@ def cmd_run(args) -> int:
 def cmd_identify(args) -> int:
     import numpy as np
 
-    from .config import load_system_config
-    from .identify import identify, write_identified
-    from .platform import Platform
+    from magman_drake.config import load_system_config
+    from magman_drake.analysis.identify import identify, write_identified
+    from magman_drake.model.platform import Platform
 
     try:
         with np.load(args.log) as data:
@@ -623,19 +604,19 @@ def cmd_identify(args) -> int:
 
 
 def cmd_play(args) -> int:
-    from .xylophone import play_command
+    from magman_drake.demos.xylophone import play_command
 
     return play_command(args)
 
 
 def cmd_study(args) -> int:
-    from .study import study_command
+    from magman_drake.study.findings import study_command
 
     return study_command(args)
 
 
 def cmd_calibrate(args) -> int:
-    from .vision import calibrate_command
+    from magman_drake.hardware.vision import calibrate_command
 
     _say(calibrate_command(args.image, args.out))
     return 0
@@ -742,13 +723,9 @@ def main(argv=None) -> int:
         logging.getLogger("drake").setLevel(logging.WARNING)
     except ImportError:  # pragma: no cover
         pass
-    try:
-        errors = _user_errors()
-    except Exception:  # pragma: no cover - import problems surface below
-        errors = (UserError,)
     import threading
 
-    from .interrupts import GUARD, Interrupted
+    from magman_drake.interrupts import GUARD, Interrupted
 
     guard = threading.current_thread() is threading.main_thread()
     if guard:
@@ -770,7 +747,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         _say("magman: interrupted")
         return EXIT_INTERRUPTED
-    except errors as e:
+    except MagmanError as e:
         _say(f"magman: error: {e}")
         return EXIT_USAGE
     finally:
@@ -779,7 +756,7 @@ def main(argv=None) -> int:
             if GUARD.received is not None:
                 import signal
 
-                from .interrupts import SIGNALS
+                from magman_drake.interrupts import SIGNALS
                 # The run is ending by a signal: one more (an impatient user) must not kill
                 # the process between its clean-up and its exit status.
                 for s in SIGNALS:

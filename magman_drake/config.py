@@ -5,6 +5,7 @@ errors are re-raised as one line naming the file (:class:`ConfigError`).
 """
 
 
+from magman_drake.errors import MagmanError
 import dataclasses
 import math
 import typing
@@ -12,11 +13,11 @@ from dataclasses import dataclass, field
 
 import yaml
 
-from .hardware_config import HardwareConfig
-from .platform import PlatformParams
+from magman_drake.hardware.config import HardwareConfig
+from magman_drake.model.platform import PlatformParams
 
 
-class ConfigError(ValueError):
+class ConfigError(MagmanError):
     """A system config that cannot be used; ``str()`` is one line naming the file."""
 
 
@@ -241,7 +242,7 @@ def _check_schema(schema, data, where: str, path: str) -> None:
         hint = hints[key]
         origin = typing.get_origin(hint)
         if schema is PlatformParams:
-            from .scenario import check_platform_value
+            from magman_drake.scenario import check_platform_value
 
             def error(field_name, msg):
                 return ConfigError(f"{path}: {field_name}: {msg}")
@@ -299,7 +300,7 @@ def load_system_config(path: str) -> SystemConfig:
     """Load ``systems/*.yaml`` into a SystemConfig.  Raises ConfigError (one line)."""
     from pydrake.common.yaml import yaml_load_typed
 
-    from .scenario import check_platform_params, read_yaml
+    from magman_drake.scenario import check_platform_params, read_yaml
 
     raw = read_yaml(path, ConfigError)
     _check_schema(SystemConfig, raw if raw is not None else {}, "", path)
@@ -326,7 +327,7 @@ def load_system_config(path: str) -> SystemConfig:
             _check_range(path, name if k is None else f"{name}[{k}]", x, rng)
     check_platform_params(lambda f, m: ConfigError(f"{path}: {f}: {m}"), "platform", cfg.platform)
     try:
-        from .platform import Platform
+        from magman_drake.model.platform import Platform
 
         Platform(cfg.platform)
     except (ValueError, ArithmeticError) as e:

@@ -18,14 +18,14 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Adder, LogVectorOutput
 
-from .allocator import QpAllocator
-from .config import SystemConfig
-from .estimator import FilteredDerivativeEstimator, KalmanEstimator
-from .plant import BallPlant, CoilDriver, CoilForceField, coil_gains
-from .platform import Platform
-from .sensor import PositionSensor
-from .tracker import LqrTracker, MpcProblem, MpcTracker, lqr_gain
-from .trajectory import Trajectory, TrajectorySource
+from magman_drake.control.allocator import QpAllocator
+from magman_drake.config import SystemConfig
+from magman_drake.control.estimator import FilteredDerivativeEstimator, KalmanEstimator
+from magman_drake.model.plant import BallPlant, CoilDriver, CoilForceField, coil_gains
+from magman_drake.model.platform import Platform
+from magman_drake.model.sensor import PositionSensor
+from magman_drake.control.tracker import LqrTracker, MpcProblem, MpcTracker, lqr_gain
+from magman_drake.trajectory import Trajectory, TrajectorySource
 
 
 @dataclass
@@ -72,7 +72,7 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
     hardware_session = None
 
     def open_hardware():
-        from .hardware import make_hardware_system
+        from magman_drake.hardware.block import make_hardware_system
 
         return make_hardware_system(config, platform, m, trajectory.x[0][:, [0, 2]], config_path=config_path,
                                     search_anywhere=homing is not None, emulator_bars=emulator_bars)
@@ -177,7 +177,7 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
 
     visualizer = None
     if meshcat is not None:
-        from .visualization import MeshcatPlatformVisualizer
+        from magman_drake.visualization import MeshcatPlatformVisualizer
 
         visualizer = builder.AddNamedSystem("meshcat_visualizer", MeshcatPlatformVisualizer(
             meshcat, platform, m, frames_per_second=config.visualization.frames_per_second))

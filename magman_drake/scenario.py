@@ -23,6 +23,7 @@ Schema (SI units, metres and seconds)::
 
 from __future__ import annotations
 
+from magman_drake.errors import MagmanError
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -32,10 +33,10 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .platform import Platform, PlatformParams
+from magman_drake.model.platform import Platform, PlatformParams
 
 
-class ScenarioError(ValueError):
+class ScenarioError(MagmanError):
     """A scenario that cannot be used; ``str()`` is one line: file: field: reason."""
 
 
@@ -304,7 +305,7 @@ def _scalar_option(w: _Where, name: str, value: Any):
 
 
 def _scp_options(w: _Where, name: str, raw: dict) -> dict:
-    from .scp import DEFAULT_OPTIONS
+    from magman_drake.planning.scp import DEFAULT_OPTIONS
 
     allowed = (set(DEFAULT_OPTIONS) - SCP_INTERNAL) | set(PLANNER_OPTIONS)
     raw = _mapping(w, name, raw, allowed)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from .platform import Platform
+from magman_drake.model.platform import Platform
 
 
 @dataclass
@@ -84,7 +84,7 @@ class Trajectory:
             if getattr(self, k) is not None:
                 arrays[k] = getattr(self, k)
         arrays["report"] = np.array(json.dumps(jsonable(self.report)))
-        from .atomic import save_npz
+        from magman_drake.atomic import save_npz
 
         save_npz(path, **arrays)  # exactly ``path``, atomically
 

@@ -17,6 +17,7 @@ publishes the recording and can save a self-contained HTML file.
 
 from __future__ import annotations
 
+from magman_drake.errors import MagmanError
 import logging
 
 import numpy as np
@@ -24,8 +25,8 @@ from pydrake.geometry import Box, Cylinder, Meshcat, MeshcatParams, Rgba, Sphere
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from .platform import Platform
-from .scenario import Circle, Rectangle
+from magman_drake.model.platform import Platform
+from magman_drake.scenario import Circle, Rectangle
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ BALL_COLORS = [(0.12, 0.47, 0.71), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74), (0.09
                (0.89, 0.47, 0.76), (0.74, 0.74, 0.13), (0.55, 0.34, 0.29), (0.20, 0.20, 0.20)]
 
 
-class VisualizationError(ValueError):
+class VisualizationError(MagmanError):
     """Bad input to the visualisation (one line naming the argument)."""
 
 
@@ -252,7 +253,7 @@ class MeshcatPlatformVisualizer(LeafSystem):
 
 def write_html(meshcat: Meshcat, path: str) -> str:
     """The Meshcat scene as it stands (with any published recording) as one self-contained HTML file."""
-    from .atomic import write_text
+    from magman_drake.atomic import write_text
 
     return write_text(path, meshcat.StaticHtml())
 

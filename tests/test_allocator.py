@@ -9,9 +9,9 @@ import pytest
 from pydrake.systems.analysis import Simulator
 from scipy.sparse.csgraph import connected_components
 
-from magman_drake.allocator import (AllocationResult, Allocator, AllocatorError, QpAllocator,
+from magman_drake.control.allocator import (AllocationResult, Allocator, AllocatorError, QpAllocator,
                                     solve_box_lsq)
-from magman_drake.platform import Platform
+from magman_drake.model.platform import Platform
 
 LAM = 1e-6
 RADIUS = 0.05
@@ -284,7 +284,7 @@ def test_system_bad_parameters(platform):
 
 # ---- benchmark framework (bench.py) and the allocator provider ------------------
 def test_bench_allocator_rows_consistent():
-    from magman_drake import bench_allocator
+    from magman_drake.bench import allocator as bench_allocator
     rows = bench_allocator.rows(quick=True)
     by = {(r["case"], r["metric"]): r["value"] for r in rows}
     for case in ("1 ball, random", "8 balls, random", "8 balls, path, warm start"):
@@ -296,8 +296,8 @@ def test_bench_allocator_rows_consistent():
 
 
 def test_bench_run_skip_error_only_and_json(tmp_path, capsys):
-    from magman_drake import bench
-    providers = ["magman_drake.bench_allocator:rows", "magman_drake.bench_does_not_exist:rows",
+    from magman_drake.bench import runner as bench
+    providers = ["magman_drake.bench.allocator:rows", "magman_drake.bench_does_not_exist:rows",
                  "math:sqrt"]  # sqrt(quick) returns a float, not rows -> provider error
     assert bench.provider_names(providers) == ["allocator", "does_not_exist", "math"]
     path = tmp_path / "rows.json"

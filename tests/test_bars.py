@@ -6,10 +6,10 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from scipy.integrate import solve_ivp
 
-from magman_drake.bars import (Bar, BarsError, XylophoneBars, bar_gaps, contact_forces, damping_for_restitution,
+from magman_drake.model.bars import (Bar, BarsError, XylophoneBars, bar_gaps, contact_forces, damping_for_restitution,
                                restitution_of, side_of)
-from magman_drake.plant import BallPlant
-from magman_drake.platform import Platform
+from magman_drake.model.plant import BallPlant
+from magman_drake.model.platform import Platform
 
 
 def _bounce_numeric(zeta):
@@ -136,7 +136,7 @@ class _FakeMeshcat:
 
 
 def test_light_strikes_after_a_run_keys_the_recording():
-    from magman_drake.bars import BAR_RGB, LIT_RGB, Strike, bar_path, light_strikes
+    from magman_drake.model.bars import BAR_RGB, LIT_RGB, Strike, bar_path, light_strikes
 
     mc = _FakeMeshcat()
     light_strikes(mc, [Strike(1.0, 0, 2, 0.1, np.zeros(2))], light_s=0.2)

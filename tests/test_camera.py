@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from magman_drake.camera import (COLORS, DEFAULT_MARKERS, SyntheticCamera, apply_homography, color_bgr,
+from magman_drake.hardware.camera import (COLORS, DEFAULT_MARKERS, SyntheticCamera, apply_homography, color_bgr,
                                  distort_points, undistort_points)
 
 

@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from magman_drake.casadi_reference import CasadiReferenceError, solve_casadi  # noqa: E402
-from magman_drake.platform import Platform  # noqa: E402
+from magman_drake.planning.casadi_reference import CasadiReferenceError, solve_casadi  # noqa: E402
+from magman_drake.model.platform import Platform  # noqa: E402
 from magman_drake.scenario import load_scenario, parse_scenario  # noqa: E402
 from magman_drake.trajectory import minimum_jerk  # noqa: E402
 
@@ -64,15 +64,15 @@ def test_simple_task_solution_holds_when_recomputed_with_numpy(cost):
 @pytest.mark.parametrize("cost", ["force", "current"])
 def test_agrees_with_the_drake_scp_route(cost):
     try:
-        from magman_drake.nlp import Guess, NlpProblem
-        from magman_drake.scp import solve_scp
+        from magman_drake.planning.nlp import Guess, NlpProblem
+        from magman_drake.planning.scp import solve_scp
         scen, mj = _simple(cost)
         rb, reps = P.ball_radius, scen.plan.safety_margin
         pb = NlpProblem(P, scen.start_states(), scen.goal_states(), N, T, cost=cost,
                         separation_m=2 * rb + reps, clearance_m=rb + reps)
         ref = solve_scp(pb, Guess(x=mj.x, u=mj.u))
     except (ImportError, TypeError, AttributeError) as e:  # the Drake API is in flux
-        pytest.skip(f"magman_drake.scp not callable as expected: {e}")
+        pytest.skip(f"magman_drake.planning.scp not callable as expected: {e}")
     if not ref.success:
         pytest.skip(f"SCP did not converge: {ref.status}")
     res = solve_casadi(scen, P, N, T, np.arange(P.num_coils), mj.x, mj.u)
@@ -157,7 +157,7 @@ def test_missing_casadi_gives_the_install_hint(monkeypatch):
 def test_knot_coil_sets_restrict_the_activations_and_cost_at_least_as_much():
     # The planner's per-knot sets (coils within 50 mm of the ball) as a mask: v is zero
     # outside it, the solution still holds, and the restriction cannot lower the optimum.
-    from magman_drake.nlp import knot_coil_sets
+    from magman_drake.planning.nlp import knot_coil_sets
     scen, mj = _simple("current")
     coils = np.arange(P.num_coils)
     mask = knot_coil_sets(P, coils, mj.x[:-1][:, :, [0, 2]], 0.05).any(axis=1)

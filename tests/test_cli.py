@@ -79,7 +79,7 @@ def test_plots_get_the_planners_obstacle_cover():
     import numpy as np
 
     from magman_drake.cli import _cover
-    from magman_drake.geometry import obstacle_circles
+    from magman_drake.planning.geometry import obstacle_circles
     from magman_drake.scenario import Rectangle
     circles = obstacle_circles([Rectangle(np.array([0.05, 0.0]), np.array([0.06, 0.05]))])
     cover = _cover(SimpleNamespace(circles=circles))

@@ -7,7 +7,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from magman_drake.coil_protocol import (  # noqa: E402
+from magman_drake.hardware.coil_protocol import (  # noqa: E402
     PACKET_SIZE, ChecksumError, MagmanCodec, ModuleMap, ProtocolError, clip_currents)
 
 CODEC = MagmanCodec(ModuleMap(8, 8), current_lsb_a=1e-4)

@@ -7,7 +7,7 @@ import pytest
 
 from magman_drake.config import load_system_config
 from magman_drake.diagram import build_closed_loop, run_closed_loop, scenario_platform
-from magman_drake.metrics import tracking_metrics
+from magman_drake.analysis.metrics import tracking_metrics
 from magman_drake.scenario import load_scenario
 from magman_drake.trajectory import minimum_jerk
 

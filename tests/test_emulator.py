@@ -12,12 +12,12 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 from scipy.integrate import solve_ivp
 
-from magman_drake.coil_protocol import open_coil_driver
+from magman_drake.hardware.coil_protocol import open_coil_driver
 from magman_drake.config import load_system_config
-from magman_drake.emulator import Emulator, EmulatorProcess, EmulatorProcessError, step_balls
-from magman_drake.hardware import make_hardware_system
-from magman_drake.platform import Platform
-from magman_drake.vision import make_tracker
+from magman_drake.hardware.emulator import Emulator, EmulatorProcess, EmulatorProcessError, step_balls
+from magman_drake.hardware.block import make_hardware_system
+from magman_drake.model.platform import Platform
+from magman_drake.hardware.vision import make_tracker
 
 CFG = "systems/emulated.yaml"
 
@@ -181,7 +181,7 @@ def test_homing_starts_from_the_measured_positions():
 
     from magman_drake.config import load_system_config
     from magman_drake.diagram import build_closed_loop
-    from magman_drake.platform import Platform
+    from magman_drake.model.platform import Platform
     from magman_drake.trajectory import concatenate, minimum_jerk
 
     cfg = load_system_config("systems/emulated.yaml")
@@ -216,7 +216,7 @@ def test_emulated_closed_loop_reaches_the_goal_of_simple():
 
     from magman_drake.config import load_system_config
     from magman_drake.diagram import build_closed_loop, run_closed_loop
-    from magman_drake.metrics import tracking_metrics
+    from magman_drake.analysis.metrics import tracking_metrics
     from magman_drake.scenario import load_scenario
     from magman_drake.trajectory import minimum_jerk
 
@@ -313,7 +313,7 @@ BAR = ([[0.039, 0.21]], [[0.061, 0.24]])  # one bar beyond y_max = 0.2, face at 
 
 
 def _bars():
-    from magman_drake.emulator import bar_rectangles
+    from magman_drake.hardware.emulator import bar_rectangles
 
     return bar_rectangles((np.array(BAR[0]), np.array(BAR[1])))
 
@@ -355,7 +355,7 @@ def test_oblique_bounce_many_steps_keeps_the_tangential_velocity(plat):
 
 
 def test_start_emulator_gives_the_emulator_its_bars(cfg, plat):
-    from magman_drake.emulator import start_emulator
+    from magman_drake.hardware.emulator import start_emulator
 
     c2 = replace(cfg, hardware=replace(cfg.hardware, emulator=replace(cfg.hardware.emulator, frame_rate_hz=0.0)))
     emu = start_emulator(c2, plat, [[0.05, 0.19]], separate_process=False,

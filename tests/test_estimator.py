@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from magman_drake.estimator import FilteredDerivativeEstimator
+from magman_drake.control.estimator import FilteredDerivativeEstimator
 
 
 def run(est, ys):
@@ -65,7 +65,7 @@ def test_rejects_unstable_time_constant():
 def test_kalman_gain_is_the_riccati_filter_gain():
     from scipy.linalg import solve_discrete_are
 
-    from magman_drake.estimator import kalman_gain, kalman_model
+    from magman_drake.control.estimator import kalman_gain, kalman_model
 
     m, h = 0.046, 0.01
     A, B, C = kalman_model(m, h)
@@ -77,7 +77,7 @@ def test_kalman_gain_is_the_riccati_filter_gain():
 
 
 def test_kalman_recovers_velocity_and_a_constant_disturbance_force():
-    from magman_drake.estimator import KalmanEstimator
+    from magman_drake.control.estimator import KalmanEstimator
 
     m, h = 0.046, 0.01
     est = KalmanEstimator(1, m, period_s=h, measurement_std_m=1e-4, force_std_n=1e-3, disturbance_std_n=2e-4)

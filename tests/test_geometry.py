@@ -1,13 +1,13 @@
-"""Circle covers and exact continuous-time minimum distances (magman_drake.geometry)."""
+"""Circle covers and exact continuous-time minimum distances (magman_drake.planning.geometry)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from magman_drake.geometry import (continuous_min_distances, cover_excess, cover_rectangle,
+from magman_drake.planning.geometry import (continuous_min_distances, cover_excess, cover_rectangle,
                                    min_norm_quadratic, obstacle_circles, polyline_min_distances)
-from magman_drake.platform import Platform
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import Circle, Rectangle
 from magman_drake.trajectory import Trajectory
 

@@ -12,15 +12,15 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource
 
-from magman_drake.camera import SyntheticCamera
-from magman_drake.coil_protocol import (BROADCAST_ADDRESS, CMD_OFF, PACKET_SIZE, CoilDriver, HardwareError,
+from magman_drake.hardware.camera import SyntheticCamera
+from magman_drake.hardware.coil_protocol import (BROADCAST_ADDRESS, CMD_OFF, PACKET_SIZE, CoilDriver, HardwareError,
                                         MagmanCodec, ModuleMap)
 from magman_drake.config import SystemConfig
-from magman_drake.hardware import (HardwareSession, MagmanHardware, Measurement, RealtimeMonitor,
+from magman_drake.hardware.block import (HardwareSession, MagmanHardware, Measurement, RealtimeMonitor,
                                    make_hardware_system)
-from magman_drake.hardware_config import CameraConfig, HardwareConfig
-from magman_drake.platform import Platform
-from magman_drake.vision import calibrate
+from magman_drake.hardware.config import CameraConfig, HardwareConfig
+from magman_drake.model.platform import Platform
+from magman_drake.hardware.vision import calibrate
 
 K = 64
 

@@ -76,7 +76,7 @@ def test_bundled_configs_pass():
 def test_negative_watchdog_through_the_command_before_planning(tmp_path, capsys, monkeypatch):
     path = _bad_config(tmp_path, "hardware.watchdog_timeout_s", -1.0)
     monkeypatch.chdir(ROOT)
-    import magman_drake.planner as planner
+    import magman_drake.planning.planner as planner
 
     def no_planning(*a, **k):  # pragma: no cover - reaching it is the failure
         raise AssertionError("planned before the config was checked")

@@ -9,7 +9,7 @@ import yaml
 from magman_drake.cli import main
 from magman_drake.config import PlantEffectsConfig, load_system_config
 from magman_drake.diagram import build_closed_loop, run_closed_loop, scenario_platform
-from magman_drake.identify import IdentificationError, identify
+from magman_drake.analysis.identify import IdentificationError, identify
 from magman_drake.scenario import load_scenario
 from magman_drake.trajectory import minimum_jerk
 

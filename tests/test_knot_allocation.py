@@ -7,16 +7,16 @@ import pytest
 import yaml
 from scipy.optimize import minimize
 
-from magman_drake.knot_allocation import knot_force_matrices, min_current_allocation
-from magman_drake.nlp import Guess, NlpProblem, evaluate, feasible, initial_activations
-from magman_drake.planner import PlanningError, plan
-from magman_drake.platform import Platform
+from magman_drake.planning.knot_allocation import knot_force_matrices, min_current_allocation
+from magman_drake.planning.nlp import Guess, NlpProblem, evaluate, feasible, initial_activations
+from magman_drake.planning.planner import PlanningError, plan
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import parse_scenario as _parse
 
 
 def parse_scenario(text, path):
     return _parse(yaml.safe_load(text), path)
-from magman_drake.scp import solve_scp
+from magman_drake.planning.scp import solve_scp
 
 P = Platform()
 

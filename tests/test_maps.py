@@ -6,8 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from magman_drake import maps
-from magman_drake.platform import Platform, PlatformParams
+from magman_drake.analysis import maps
+from magman_drake.model.platform import Platform, PlatformParams
 
 C = -2.041e-10
 D = 0.0133

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from magman_drake.metrics import saturated_fraction, tracking_metrics
-from magman_drake.platform import Platform
+from magman_drake.analysis.metrics import saturated_fraction, tracking_metrics
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import Circle
 from magman_drake.trajectory import Trajectory
 

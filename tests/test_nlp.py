@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from magman_drake.nlp import Guess, NlpProblem, d2G, evaluate, feasible, solve_nlp
-from magman_drake.platform import Platform
-from magman_drake.scp import dynamic_projection, solve_scp
+from magman_drake.planning.nlp import Guess, NlpProblem, d2G, evaluate, feasible, solve_nlp
+from magman_drake.model.platform import Platform
+from magman_drake.planning.scp import dynamic_projection, solve_scp
 from magman_drake.trajectory import minimum_jerk
 
 P = Platform()
@@ -101,7 +101,7 @@ def test_per_knot_coil_sets_reach_the_all_coil_optimum():
 
 def test_drag_discretisation_matches_solve_ivp():
     from scipy.integrate import solve_ivp
-    from magman_drake.nlp import discrete_dynamics, drag_dynamics_and_derivative
+    from magman_drake.planning.nlp import discrete_dynamics, drag_dynamics_and_derivative
     b, h = 0.05, 0.03
     Ad, Bd = discrete_dynamics(P, h, b)
     x0 = np.array([0.01, 0.2, -0.02, -0.1])

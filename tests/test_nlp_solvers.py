@@ -6,9 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from magman_drake.nlp import Guess, NlpProblem, evaluate, feasible, knot_constraint, solve_nlp
-from magman_drake.platform import Platform
-from magman_drake.scp import solve_scp
+from magman_drake.planning.nlp import Guess, NlpProblem, evaluate, feasible, knot_constraint, solve_nlp
+from magman_drake.model.platform import Platform
+from magman_drake.planning.scp import solve_scp
 from magman_drake.trajectory import minimum_jerk
 
 P = Platform()

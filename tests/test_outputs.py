@@ -24,7 +24,7 @@ def in_repo(monkeypatch):
 
 @pytest.fixture
 def no_planning(monkeypatch):
-    import magman_drake.planner as planner
+    import magman_drake.planning.planner as planner
 
     def fail(*a, **k):  # pragma: no cover - reaching it is the failure
         raise AssertionError("the planner ran before the output paths were checked")
@@ -153,8 +153,8 @@ def test_failed_plot_and_wav_writes_leave_nothing(tmp_path, monkeypatch):
     matplotlib.use("Agg")
     import matplotlib.figure
 
-    from magman_drake.plots import _save
-    from magman_drake.xylophone import write_wav
+    from magman_drake.analysis.plots import _save
+    from magman_drake.demos.xylophone import write_wav
 
     real = matplotlib.figure.Figure.savefig
 

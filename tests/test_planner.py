@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from magman_drake import geometry
-from magman_drake.planner import PlanningError, plan
-from magman_drake.platform import Platform
+from magman_drake.planning import geometry
+from magman_drake.planning.planner import PlanningError, plan
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import parse_scenario
 
 P = Platform()
@@ -163,7 +163,7 @@ def test_four_balls_swap_with_continuous_separation():
 
 
 def test_coarse_to_fine_matches_direct_fine_solve():
-    from magman_drake.planner import coarse_factor
+    from magman_drake.planning.planner import coarse_factor
     scen = _scenario()
     assert coarse_factor(51) == 5
     multi = plan(scen, P, period_s=0.02)
@@ -176,9 +176,9 @@ def test_coarse_to_fine_matches_direct_fine_solve():
 
 
 def test_refined_and_retimed_solutions_keep_exact_dynamics():
-    from magman_drake.nlp import NlpSolution
-    from magman_drake.planner import refine_solution
-    from magman_drake.scp import time_scale
+    from magman_drake.planning.nlp import NlpSolution
+    from magman_drake.planning.planner import refine_solution
+    from magman_drake.planning.scp import time_scale
     tr = plan(_scenario(), P, period_s=0.1).trajectory
     coils = np.array(tr.report["coil_indices"])
     sol = NlpSolution(x=tr.x, u=tr.u, v=tr.v, T=tr.t[-1], solver="", status="", success=True, iterations=0,
@@ -196,7 +196,7 @@ def test_refined_and_retimed_solutions_keep_exact_dynamics():
 
 
 def _phase1_problem(scen, N1):
-    from magman_drake.nlp import NlpProblem
+    from magman_drake.planning.nlp import NlpProblem
     cfg = scen.plan
     rb = P.ball_radius
     return NlpProblem(P, scen.start_states(), scen.goal_states(), N1, None, coils=np.arange(P.num_coils),
@@ -206,9 +206,9 @@ def _phase1_problem(scen, N1):
 
 def test_multistart_never_longer_than_straight_and_each_start_feasible():
     import dataclasses
-    from magman_drake.nlp import Guess, evaluate, feasible
-    from magman_drake.planner import _seed, detour_paths, min_time_multistart
-    from magman_drake.scp import minimum_time_scp
+    from magman_drake.planning.nlp import Guess, evaluate, feasible
+    from magman_drake.planning.planner import _seed, detour_paths, min_time_multistart
+    from magman_drake.planning.scp import minimum_time_scp
     scen = _scenario(horizon="min", cost="current", phase1_knots=12)
     s4, g4 = scen.start_states(), scen.goal_states()
     p1 = _phase1_problem(scen, 12)
@@ -243,8 +243,9 @@ def test_multistart_minimum_time_phase_two_is_feasible():
 
 
 def test_many_balls_among_obstacles_fall_back_to_the_straight_lines_when_rrt_finds_no_path(monkeypatch):
-    from magman_drake import geometry, rrt
-    from magman_drake.planner import _initial_path
+    from magman_drake.planning import geometry
+    from magman_drake.planning import rrt
+    from magman_drake.planning.planner import _initial_path
     from magman_drake.scenario import PlanConfig
 
     def no_path(*a, **k):

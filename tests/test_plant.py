@@ -6,8 +6,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from magman_drake.plant import BallPlant, CoilForceField
-from magman_drake.platform import Platform
+from magman_drake.model.plant import BallPlant, CoilForceField
+from magman_drake.model.platform import Platform
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from magman_drake.config import PlantEffectsConfig, load_system_config
-from magman_drake.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains
-from magman_drake.platform import Platform
+from magman_drake.model.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains
+from magman_drake.model.platform import Platform
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from magman_drake.platform import Platform, PlatformParams
+from magman_drake.model.platform import Platform, PlatformParams
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_plate_bounds(platform):
 
 def test_a_grid_larger_than_its_plate_is_refused_with_the_plate_to_set():
     import pytest
-    from magman_drake.platform import Platform, PlatformParams
+    from magman_drake.model.platform import Platform, PlatformParams
     with pytest.raises(ValueError, match=r"plate_max_m.*\[0\.3, 0\.3\]"):
         Platform(PlatformParams(coil_rows=12, coil_cols=12))
     big = Platform(PlatformParams(coil_rows=12, coil_cols=12, plate_max_m=[0.3, 0.3]))

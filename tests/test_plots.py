@@ -5,8 +5,9 @@ import os
 import numpy as np
 import pytest
 
-from magman_drake import maps, plots
-from magman_drake.platform import Platform
+from magman_drake.analysis import maps
+from magman_drake.analysis import plots
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import Circle, Rectangle
 from magman_drake.trajectory import Trajectory, minimum_jerk
 

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from magman_drake.nlp import Guess, NlpProblem, evaluate, feasible
-from magman_drake.planner import plan, refine_solution
-from magman_drake.platform import Platform
-from magman_drake.polish import _windows, knot_violations, reallocate, window_polish
+from magman_drake.planning.nlp import Guess, NlpProblem, evaluate, feasible
+from magman_drake.planning.planner import plan, refine_solution
+from magman_drake.model.platform import Platform
+from magman_drake.planning.polish import _windows, knot_violations, reallocate, window_polish
 from magman_drake.scenario import parse_scenario
-from magman_drake.scp import solve_scp
+from magman_drake.planning.scp import solve_scp
 from magman_drake.trajectory import minimum_jerk
 
 P = Platform()

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import magman_drake.diagram as D
-import magman_drake.realtime as R
-from magman_drake.coil_protocol import CoilDriver, HardwareError, MagmanCodec, ModuleMap
+import magman_drake.hardware.realtime as R
+from magman_drake.hardware.coil_protocol import CoilDriver, HardwareError, MagmanCodec, ModuleMap
 from magman_drake.interrupts import Interrupted
 
 from fakes import FakePort  # noqa: E402
@@ -138,7 +138,7 @@ def test_overruns_above_the_threshold_warn(monkeypatch, no_rt):
 def test_first_tick_waits_for_a_fresh_frame():
     import time
 
-    from magman_drake.hardware import HardwareSession, Measurement, RealtimeMonitor
+    from magman_drake.hardware.block import HardwareSession, Measurement, RealtimeMonitor
 
     class Camera:
         error = None

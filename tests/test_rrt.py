@@ -1,11 +1,11 @@
-"""RRT* joint paths (OMPL) and the NLP seed (magman_drake.rrt)."""
+"""RRT* joint paths (OMPL) and the NLP seed (magman_drake.planning.rrt)."""
 
 import numpy as np
 import pytest
 
-from magman_drake.geometry import obstacle_circles
-from magman_drake.platform import Platform
-from magman_drake.rrt import RrtError, make_clearance, rrt_star_path, seed_from_path
+from magman_drake.planning.geometry import obstacle_circles
+from magman_drake.model.platform import Platform
+from magman_drake.planning.rrt import RrtError, make_clearance, rrt_star_path, seed_from_path
 from magman_drake.scenario import Circle, Rectangle
 
 MARGIN = 0.005

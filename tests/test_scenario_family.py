@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from magman_drake import scenario_family as fam
-from magman_drake.platform import Platform
+from magman_drake.planning import scenario_family as fam
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import load_scenario
 
 SIZES = [1, 2, 4, 8, 12, 16]
@@ -65,7 +65,7 @@ def test_starts_and_goals_valid(coils, obstacles, seed):
 
 
 def test_obstacles_leave_room_between_them():
-    from magman_drake.scenario_family import _obstacle_gap
+    from magman_drake.planning.scenario_family import _obstacle_gap
     for seed in range(5):
         raw = fam.scenario_dict(4, seed, True, 16, 16)
         obs = raw["obstacles"]
@@ -133,7 +133,7 @@ def test_command_line(tmp_path, capsys):
 
 def test_verify_rejects_a_broken_plan():
     """The bench's independent check, on the minimum-jerk straight line (no planner)."""
-    from magman_drake.bench_scaling import verify
+    from magman_drake.bench.scaling import verify
     from magman_drake.trajectory import minimum_jerk
     scen = fam.make_scenario(1, 0, False)
     p = Platform(scen.platform_params())
@@ -152,7 +152,7 @@ def test_verify_rejects_a_broken_plan():
 
 def test_one_ball_plan_verified():
     """The one planning run here: a one-ball case through the bench (child process)."""
-    from magman_drake import bench_scaling
+    from magman_drake.bench import scaling as bench_scaling
     res = bench_scaling.run_case(1, 8, False, 0)
     assert res["ok"], res.get("error")
     assert res["verify"]["ok"], res["verify"]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from magman_drake.sensor import PositionSensor
+from magman_drake.model.sensor import PositionSensor
 
 
 def step(sensor, ctx):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from magman_drake import study
-from magman_drake.platform import Platform, PlatformParams
+from magman_drake.study import findings as study
+from magman_drake.model.platform import Platform, PlatformParams
 from magman_drake.trajectory import Trajectory, minimum_jerk
 
 
@@ -86,7 +86,7 @@ def test_cache_returns_identical_plan(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("planner called although the plan is cached")
 
-    monkeypatch.setattr("magman_drake.planner.plan", boom)
+    monkeypatch.setattr("magman_drake.planning.planner.plan", boom)
     t2, info2 = study.cached_plan(scen, {}, params, 0.01, tmp_path)
     assert info2["cached"] and info2["key"] == info1["key"]
     for k in ("t", "x", "u", "v"):
@@ -115,12 +115,12 @@ def test_tiny_study(tmp_path):
 
 
 def test_failed_plan_is_a_row(tmp_path, monkeypatch):
-    from magman_drake.planner import PlanningError
+    from magman_drake.planning.planner import PlanningError
 
     def fail(*a, **k):
         raise PlanningError("thesis_simple_force: no feasible trajectory (test)")
 
-    monkeypatch.setattr("magman_drake.planner.plan", fail)
+    monkeypatch.setattr("magman_drake.planning.planner.plan", fail)
     res = study.run_study(["thesis_simple_force"], ["baseline"], 1, tmp_path, plants=("realistic",))
     (row,) = res.summary
     assert row["plan_error"].endswith("(test)") and row["runs"] == 0 and row["success_rate"] == 0.0
@@ -177,7 +177,7 @@ def test_mpc_replay_matches_the_closed_loop_force(tmp_path):
 
     from magman_drake.config import SystemConfig
     from magman_drake.diagram import build_closed_loop, run_closed_loop
-    from magman_drake.tracker import MpcProblem
+    from magman_drake.control.tracker import MpcProblem
 
     pf = Platform(PlatformParams())
     cfg = SystemConfig()

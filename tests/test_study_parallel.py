@@ -10,7 +10,9 @@ import sys
 
 import pytest
 
-from magman_drake import cli, parallel, study
+from magman_drake import cli
+from magman_drake.study import parallel
+from magman_drake.study import findings as study
 from magman_drake.trajectory import jsonable
 
 SCEN, FIXES, SEEDS, PLANTS = "thesis_simple_force", ["baseline", "kalman"], 2, ("realistic",)
@@ -136,7 +138,7 @@ def test_table_order_does_not_depend_on_completion_order(tmp_path, monkeypatch):
 
 
 def test_bench_tracking_engine_options(monkeypatch):
-    from magman_drake import bench_tracking
+    from magman_drake.bench import tracking as bench_tracking
 
     monkeypatch.delenv("MAGMAN_WORKERS", raising=False)
     monkeypatch.delenv("MAGMAN_CLUSTER", raising=False)

@@ -5,8 +5,8 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from magman_drake.config import TrackerConfig
-from magman_drake.platform import Platform
-from magman_drake.tracker import LqrTracker, lqr_gain
+from magman_drake.model.platform import Platform
+from magman_drake.control.tracker import LqrTracker, lqr_gain
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_control_law(platform):
 
 
 def mpc_case(platform, H=6):
-    from magman_drake.tracker import MpcProblem
+    from magman_drake.control.tracker import MpcProblem
     from magman_drake.trajectory import minimum_jerk
 
     tr = minimum_jerk(platform, [[0.04, 0, 0.06, 0]], [[0.09, 0, 0.08, 0]], 1.0)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from magman_drake.platform import Platform
+from magman_drake.model.platform import Platform
 from magman_drake.trajectory import Trajectory, TrajectorySource, knot_count, minimum_jerk
 
 

@@ -12,7 +12,7 @@ from pydrake.systems.primitives import TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 
 from magman_drake import visualization as vis
-from magman_drake.platform import Platform
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import Circle, Rectangle
 from magman_drake.trajectory import minimum_jerk
 

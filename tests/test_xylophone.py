@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
-from magman_drake import xylophone as X
-from magman_drake.platform import Platform
+from magman_drake.demos import xylophone as X
+from magman_drake.model.platform import Platform
 from magman_drake.scenario import parse_scenario
 
 BARS = {"edge": "y_max", "bar_width_m": 0.022, "bar_depth_m": 0.03, "restitution": 0.6,
@@ -150,7 +150,7 @@ def test_brake_segment_is_exact_and_brakes():
 
 def test_no_coil_pushes_towards_the_bars_beyond_the_last_row():
     # one coil at the origin: the largest pure force towards it is its full pull, away from it none
-    from magman_drake.platform import PlatformParams
+    from magman_drake.model.platform import PlatformParams
     one = Platform(PlatformParams(coil_rows=1, coil_cols=1))
     r = 0.01
     full = abs(one.c) * r / (r * r + one.d2) ** 3
@@ -362,7 +362,7 @@ def test_log_sample_holds_the_measurement_made_lead_before_the_tick():
     from pydrake.systems.framework import DiagramBuilder, LeafSystem
     from pydrake.systems.primitives import LogVectorOutput
 
-    from magman_drake.xylophone import _sample_ages
+    from magman_drake.demos.xylophone import _sample_ages
 
     class Stamp(LeafSystem):
         def __init__(self, offset):

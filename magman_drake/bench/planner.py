@@ -1,0 +1,238 @@
+"""Planner benchmark: per thesis scenario, the Drake planner (SCP default, and IPOPT and
+SNOPT, which start from the SCP's solution) and the CasADi reference on the same initial
+guess, same machine, same run.
+
+``rows(quick)`` returns a list of ``{"case", "metric", "value", "unit"}`` dicts: for each
+case ``<scenario>/<solver>`` the wall time (median of 3, or 1 run if quick), iterations,
+cost (SI), status (1 = success), number of coils and, when
+:mod:`magman_drake.planning.casadi_reference` imports (CasADi installed), ``casadi_wall_time``,
+``casadi_iterations``, ``casadi_cost``, ``casadi_status`` and ``time_ratio`` (Drake /
+CasADi wall time).  CasADi gets the planner's initial guess (the same RRT* path, made
+reproducible by ``plan.rrt_iterations``, sampled at the same knots), the coils the planner
+used with its per-knot coil sets (the same NLP) and the same horizon.  Minimum time is
+compared phase 1 against phase 1 from the same start: the planner's phase 1 from its
+initial path alone (``phase1_*`` rows; the multi-start's best T is ``horizon``) against
+CasADi's phase 1 (N' knots, T free, the union of the coils) from that path.
+Every run is verified independently of the solver (:func:`verify`: dynamics, force
+model, bounds and, in continuous time, separation and clearance, recomputed from the
+returned trajectory), row ``verified``.
+Quick mode: the simple tasks, environment 3 and minimum time, once each (~1-2 min).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from magman_drake.planning.planner import PlanningError, plan
+from magman_drake.scenario import load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+QUICK = [("thesis_simple_force", "scp"), ("thesis_simple_current", "scp"),
+         ("thesis_env3_rrt", "scp"), ("thesis_min_time", "scp"), ("thesis_simple_current", "ipopt")]
+
+NLP_SOLVERS = ("ipopt", "snopt")   # one run each (they start from the SCP's solution)
+# The scenarios IPOPT and SNOPT run on in the full bench: one and several balls, both costs,
+# obstacles, eta, minimum time (all of them would take about 40 min more).
+NLP_CASES = ("thesis_simple_force", "thesis_simple_current", "thesis_complex", "thesis_env3_rrt",
+             "thesis_eta_s_0005", "thesis_min_time", "four_balls_current", "thesis_eight_balls")
+NLP_TIME_LIMIT_S = 300.0
+
+
+# Cases whose CasADi reference takes minutes here (eight balls: about 2 min): run once, not 3 times.
+CASADI_ONCE = {"thesis_eight_balls"}
+
+
+def _cases(quick: bool):
+    if quick:
+        return QUICK
+    names = [p.stem for p in sorted(SCENARIOS.glob("thesis_*.yaml"))] + ["four_balls_current"]
+    cases = [(n, "scp") for n in names]
+    cases += [(n, s) for s in NLP_SOLVERS for n in NLP_CASES]
+    return cases
+
+
+def verify(scen, res) -> dict:
+    """Independent check of a plan (not the solver's own): the worst violation of each
+    constraint family recomputed from the trajectory with ``platform.G``
+    (:func:`~magman_drake.planning.nlp.evaluate`), and separation and clearance between the knots
+    in continuous time (:func:`~magman_drake.planning.geometry.continuous_min_distances`).
+    Returns {"ok": bool, "worst": family or None, ...}."""
+    from magman_drake.planning import geometry
+    from magman_drake.planning.nlp import NlpProblem, evaluate, worst_family
+    from magman_drake.planning.planner import CONTINUOUS_TOL_M, _circle_array
+    from magman_drake.model.platform import Platform
+    platform = Platform(scen.platform_params())
+    tr, cfg = res.trajectory, scen.plan
+    rb = platform.ball_radius
+    coils = np.asarray(res.report["coil_indices"], dtype=int)
+    circles = geometry.obstacle_circles(scen.obstacles)
+    M = scen.num_balls
+    N = tr.x.shape[0]
+    sets = None if res.knot_coils is None else np.repeat(res.knot_coils[:, None, :], M, axis=1)
+    pb = NlpProblem(platform, scen.start_states(), scen.goal_states(), N, float(tr.t[-1]), cost=cfg.cost,
+                    circles=_circle_array(circles), separation_m=2 * rb + cfg.safety_margin,
+                    clearance_m=rb + cfg.safety_margin, coils=coils, v_max=cfg.activation_limit,
+                    drag=cfg.model_drag_n_s_per_m, ball_coils=sets)
+    viol = evaluate(pb, tr.x, tr.u, tr.v, float(tr.t[-1]))
+    cont = geometry.continuous_min_distances(tr, circles, rb, m_eff=platform.m_eff, plate_min=platform.plate_min,
+                                             plate_max=platform.plate_max, drag=cfg.model_drag_n_s_per_m)
+    worst = worst_family(viol)
+    if worst is None and M > 1 and cont["min_separation_m"] < 2 * rb + cfg.safety_margin - CONTINUOUS_TOL_M:
+        worst = "separation (continuous time)"
+    if worst is None and circles and cont["min_clearance_m"] < rb + cfg.safety_margin - CONTINUOUS_TOL_M:
+        worst = "clearance (continuous time)"
+    return {"ok": worst is None, "worst": worst, "violations": viol, "continuous": cont}
+
+
+def run_case(name: str, solver: str, with_sets: bool = False):
+    """One planning run: (wall time [s], report dict or None, error message or None), and with
+    ``with_sets`` also the plan's per-knot coil sets ((N-1, K') bool over report["coil_indices"])."""
+    scen = load_scenario(SCENARIOS / f"{name}.yaml")
+    scen.plan.solver = solver
+    if solver != "scp":
+        scen.plan.solver_options = {}
+        scen.plan.time_limit_s = min(scen.plan.time_limit_s, NLP_TIME_LIMIT_S)
+    t0 = time.perf_counter()
+    try:
+        res = plan(scen)
+        out = (time.perf_counter() - t0, res.report, None)
+        sets = res.knot_coils
+        check = verify(scen, res)
+        res.report["verified"] = check["ok"]
+        if not check["ok"]:
+            out = (out[0], res.report, f"independent check failed: {check['worst']}")
+    except PlanningError as e:
+        out = (time.perf_counter() - t0, e.report, str(e))
+        sets = None
+    return out + (sets,) if with_sets else out
+
+
+def initial_guess(scen, platform, period_s: float = 0.01):
+    """The planner's initial guess: (x (N, M, 4), N, T); T None for minimum time (N = N')."""
+    from magman_drake.planning import geometry
+    from magman_drake.planning.planner import _seed
+    from magman_drake.trajectory import knot_count
+    cfg = scen.plan
+    starts4, goals4 = scen.start_states(), scen.goal_states()
+    path, clearance = None, None
+    if cfg.init == "rrt_star":
+        from magman_drake.planning.planner import _initial_path
+        res, _ = _initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
+                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, None, {})
+        path, clearance = res.path, res.clearance
+    if cfg.horizon is None:
+        N = cfg.phase1_knots
+        return _seed(path, starts4, goals4, platform, N, 1.0, clearance), N, None
+    T = cfg.horizon
+    N = knot_count(T, period_s)
+    return _seed(path, starts4, goals4, platform, N, T, clearance), N, T
+
+
+def run_casadi(name: str, coil_indices, knot_coils=None):
+    """CasADi reference on the planner's guess: dict (wall_time_s includes building).
+    ``knot_coils``: the planner's per-knot coil sets, so that both solve the same NLP.
+    Minimum time: phase 1 from the planner's initial path (:func:`initial_guess`)."""
+    from magman_drake.planning.casadi_reference import solve_casadi
+    from magman_drake.model.platform import Platform
+    scen = load_scenario(SCENARIOS / f"{name}.yaml")
+    platform = Platform(scen.platform_params())
+    x, N, T = initial_guess(scen, platform)
+    opts = {"T_guess": 1.0} if T is None else {}
+    if knot_coils is not None and T is not None and np.shape(knot_coils)[0] == N - 1:
+        opts["knot_coils"] = knot_coils
+    t0 = time.perf_counter()
+    out = solve_casadi(scen, platform, N, T, np.asarray(coil_indices, dtype=int), x, None, None, opts)
+    out["total_s"] = time.perf_counter() - t0
+    return out
+
+
+def casadi_available() -> bool:
+    try:
+        from magman_drake.planning import casadi_reference  # noqa: F401
+        import casadi  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+def rows(quick: bool, progress=None) -> list[dict]:
+    out = []
+    repeats = 1 if quick else 3
+    have_ref = casadi_available()
+    if not have_ref:
+        print("planner bench: CasADi reference unavailable (casadi or magman_drake.planning.casadi_reference "
+                 "not importable): no reference column")
+    for name, solver in _cases(quick):
+        case = f"{name}/{solver}"
+        times, rep, err = [], None, None
+        for _ in range(repeats if solver == "scp" else 1):
+            wall, rep, err, sets = run_case(name, solver, with_sets=True)
+            times.append(wall)
+        rep = rep or {}
+        wall = statistics.median(times)
+        out.append({"case": case, "metric": "wall_time", "value": wall, "unit": "s"})
+        out.append({"case": case, "metric": "iterations", "value": rep.get("iterations"), "unit": "1"})
+        out.append({"case": case, "metric": "cost", "value": rep.get("cost"), "unit": "SI"})
+        out.append({"case": case, "metric": "num_coils", "value": rep.get("num_coils"), "unit": "1"})
+        out.append({"case": case, "metric": "status", "value": 0 if err else 1, "unit": "1 = success"})
+        if err:
+            out.append({"case": case, "metric": "error", "value": err[:160], "unit": ""})
+        out.append({"case": case, "metric": "verified", "value": 1 if rep.get("verified") else 0,
+                    "unit": "1 = independent check passed"})
+        opt = rep.get("optimality") or {}
+        if opt.get("allocation_gap") is not None:
+            out.append({"case": case, "metric": "allocation_gap", "value": opt["allocation_gap"],
+                        "unit": "plan / per-knot minimum current - 1"})
+        if rep.get("horizon_s") is not None:
+            out.append({"case": case, "metric": "horizon", "value": rep.get("horizon_s"), "unit": "s"})
+        starts = rep.get("min_time_starts") or []
+        if starts:   # phase 1 from the initial path alone: what CasADi's phase 1 is compared with
+            first = starts[0]
+            out.append({"case": case, "metric": "phase1_horizon", "value": first["T_s"], "unit": "s (initial path)"})
+            out.append({"case": case, "metric": "phase1_wall_time", "value": first["wall_time_s"],
+                        "unit": "s (initial path)"})
+        if have_ref and solver == "scp":
+            coils = rep.get("coil_indices") or list(range(64))
+            try:
+                ct = []
+                for _ in range(1 if name in CASADI_ONCE else repeats):
+                    ref = run_casadi(name, coils, sets)
+                    ct.append(ref["total_s"])
+                cwall = statistics.median(ct)
+                out.append({"case": case, "metric": "casadi_wall_time", "value": cwall,
+                            "unit": "s" + (" (1 run)" if name in CASADI_ONCE and repeats > 1 else "")})
+                out.append({"case": case, "metric": "casadi_iterations", "value": ref["iterations"], "unit": "1"})
+                out.append({"case": case, "metric": "casadi_cost", "value": ref["cost"], "unit": "SI"})
+                out.append({"case": case, "metric": "casadi_status", "value": 1 if ref["success"] else 0,
+                            "unit": f"1 = success ({ref['status']})"})
+                if ref.get("T") is not None and rep.get("horizon_s") is not None and name.endswith("min_time"):
+                    out.append({"case": case, "metric": "casadi_horizon", "value": ref["T"], "unit": "s"})
+                if starts:
+                    p1 = starts[0]["wall_time_s"]
+                    out.append({"case": case, "metric": "phase1_time_ratio", "value": p1 / cwall,
+                                "unit": "Drake / CasADi, phase 1 from the same path"})
+                    if starts[0]["T_s"] is not None and ref.get("T"):
+                        out.append({"case": case, "metric": "phase1_horizon_ratio",
+                                    "value": starts[0]["T_s"] / ref["T"], "unit": "Drake / CasADi"})
+                else:
+                    out.append({"case": case, "metric": "time_ratio", "value": wall / cwall,
+                                "unit": "Drake / CasADi"})
+                    if rep.get("cost") and ref.get("cost"):
+                        out.append({"case": case, "metric": "cost_ratio", "value": rep["cost"] / ref["cost"],
+                                    "unit": "Drake / CasADi"})
+            except Exception as e:  # noqa: BLE001 - the reference must not stop the bench
+                out.append({"case": case, "metric": "casadi_error", "value": str(e).splitlines()[0], "unit": ""})
+        if progress:
+            progress(f"  {case}: {wall:.2f} s, {'ok' if not err else 'FAILED'}")
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+    for r in rows("--full" not in sys.argv):
+        print(f"{r['case']:40s} {r['metric']:18s} {r['value']!s:>14} {r['unit']}")

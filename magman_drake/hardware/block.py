@@ -1,0 +1,573 @@
+"""The real (or emulated) MagMan as one Drake system, plus its camera thread and safety.
+
+:class:`MagmanHardware` has the ports of the simulated coil force field + ball
+plant + sensor: input ``coil_currents`` (K,) [A], output ``ball_positions``
+(2M,) [m] as ``[x0, y0, x1, y1, ...]``.  Every control period T:
+
+* at ``t = n T - measure_lead`` (1 ms before the tick) a discrete update stores
+  the newest camera measurement in the state (faulting when it is older than
+  ``camera.max_frame_age_s`` or a ball is lost).  Before the tick, not at it:
+  the estimator, tracker and allocator update at ``n T`` too, and discrete
+  updates at the same instant all read the state from before any of them ran,
+  so a measurement stored at ``n T`` would reach the currents one period late
+  (measured on the emulated xylophone: 22 ms instead of 12 ms from frame to
+  command, onset errors up to 70 ms);
+* at ``t = n T + command_offset`` (a publish event) the ``coil_currents`` input,
+  computed at ``n T`` from that measurement, is evaluated and sent through the
+  CoilDriver (the single clipping point).
+
+Any fault (stale frames, lost ball, serial error, watchdog, an exception in the
+loop) switches the coils off; :class:`HardwareSession` (a context manager)
+switches them off and stops the threads on exit, Ctrl+C or error.
+
+The camera runs in its own thread: frames from a :class:`FrameSource`
+(cv2.VideoCapture of a device index, a video file or a GStreamer pipeline;
+pypylon if importable; or the emulator's frames: emulator.SharedFrameSource from
+its process's shared memory, or an in-process :class:`QueueSource`) are tracked by
+vision.BallTracker and converted to metres with the calibration.
+"""
+
+
+import atexit
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+
+from magman_drake.hardware.coil_protocol import HardwareError, open_coil_driver
+from magman_drake.hardware.vision import Calibration, CalibrationError, make_tracker
+
+# ---------------------------------------------------------------------------
+# real-time statistics
+# ---------------------------------------------------------------------------
+
+
+class RealtimeMonitor:
+    """Loop timing of the control ticks (wall clock).
+
+    ``tick(latency_s)`` is called once per sent command; the report holds the
+    mean and standard deviation (jitter) of the intervals between commands
+    [s], the number of intervals longer than ``period + margin`` (overruns),
+    the mean and max camera-to-command latency [s] and the number of frames in
+    which some ball was not detected.
+    """
+
+    def __init__(self, period_s: float, overrun_margin_s: float = 0.001):
+        self.period = float(period_s)
+        self.margin = float(overrun_margin_s)
+        self.times = []
+        self.latencies = []
+        self.detection_failures = 0
+        self.frames = 0
+
+    def tick(self, latency_s=None, t_wall=None):
+        self.times.append(time.perf_counter() if t_wall is None else float(t_wall))
+        if latency_s is not None and np.isfinite(latency_s):
+            self.latencies.append(float(latency_s))
+
+    def report(self) -> dict:
+        dt = np.diff(self.times) if len(self.times) > 1 else np.zeros(0)
+        lat = np.asarray(self.latencies)
+        return {
+            "loop_period_mean_s": float(dt.mean()) if dt.size else float("nan"),
+            "loop_period_jitter_s": float(dt.std()) if dt.size else float("nan"),
+            "loop_period_max_s": float(dt.max()) if dt.size else float("nan"),
+            "overruns": int((dt > self.period + self.margin).sum()),
+            "ticks": len(self.times),
+            "latency_mean_s": float(lat.mean()) if lat.size else float("nan"),
+            "latency_max_s": float(lat.max()) if lat.size else float("nan"),
+            "detection_failures": int(self.detection_failures),
+            "frames": int(self.frames),
+        }
+
+
+# ---------------------------------------------------------------------------
+# frame sources
+# ---------------------------------------------------------------------------
+class FrameSource:
+    """``read() -> (frame BGR uint8 or None, capture time [s, time.monotonic])``; ``close()``."""
+
+    def read(self):
+        raise NotImplementedError
+
+    def close(self):
+        pass
+
+
+class OpenCVSource(FrameSource):
+    """cv2.VideoCapture of a device index ("0"), a video file or a GStreamer pipeline (contains "!")."""
+
+    def __init__(self, source: str, width: int = 0, height: int = 0, fps: float = 0.0,
+                 config_path: str = "systems/hardware.yaml"):
+        import cv2
+
+        src = source.strip()
+        if src.isdigit():
+            cap = cv2.VideoCapture(int(src))
+            if width:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        elif "!" in src:
+            cap = cv2.VideoCapture(src, cv2.CAP_GSTREAMER)
+        else:
+            cap = cv2.VideoCapture(src)
+        if not cap.isOpened():
+            raise HardwareError(f"{config_path}: hardware.camera.source: cannot open {source!r}")
+        self.cap = cap
+        self.is_file = not src.isdigit() and "!" not in src
+        self.period = 1.0 / fps if (self.is_file and fps > 0) else 0.0
+        self._next = time.monotonic()
+
+    def read(self):
+        if self.period:
+            delay = self._next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            self._next = max(self._next + self.period, time.monotonic() - self.period)
+        ok, frame = self.cap.read()
+        return (frame if ok else None), time.monotonic()
+
+    def close(self):
+        self.cap.release()
+
+
+class PylonSource(FrameSource):
+    """Basler camera through pypylon (only when importable); ``source`` = serial number or ""."""
+
+    def __init__(self, source: str = "", config_path: str = "systems/hardware.yaml"):
+        try:
+            from pypylon import pylon
+        except ImportError:
+            raise HardwareError(f"{config_path}: hardware.camera.backend: pypylon is not installed") from None
+        self._pylon = pylon
+        try:
+            factory = pylon.TlFactory.GetInstance()
+            if source:
+                info = pylon.DeviceInfo()
+                info.SetSerialNumber(source)
+                dev = factory.CreateDevice(info)
+            else:
+                dev = factory.CreateFirstDevice()
+            self.cam = pylon.InstantCamera(dev)
+            self.cam.Open()
+            self.cam.StartGrabbing(pylon.GrabStrategy_LatestImageOnly)
+            self.conv = pylon.ImageFormatConverter()
+            self.conv.OutputPixelFormat = pylon.PixelType_BGR8packed
+        except Exception as e:
+            raise HardwareError(f"{config_path}: hardware.camera.source: cannot open Basler camera "
+                                f"{source or '(first)'} ({str(e).splitlines()[0]})") from None
+
+    def read(self):
+        res = self.cam.RetrieveResult(1000, self._pylon.TimeoutHandling_Return)
+        t = time.monotonic()
+        if res is None or not res.GrabSucceeded():
+            return None, t
+        frame = self.conv.Convert(res).GetArray()
+        res.Release()
+        return frame, t
+
+    def close(self):
+        try:
+            self.cam.StopGrabbing()
+            self.cam.Close()
+        except Exception:
+            pass
+
+
+class QueueSource(FrameSource):
+    """In-process frames: another thread calls ``put(frame, t)``; only the newest frames are kept."""
+
+    def __init__(self, maxsize: int = 2, timeout_s: float = 0.2):
+        self.q = queue.Queue(maxsize=maxsize)
+        self.timeout = timeout_s
+        self.closed = False
+
+    def put(self, frame, t):
+        while True:
+            try:
+                self.q.put_nowait((frame, t))
+                return
+            except queue.Full:
+                try:
+                    self.q.get_nowait()
+                except queue.Empty:
+                    pass
+
+    def read(self):
+        try:
+            return self.q.get(timeout=self.timeout)
+        except queue.Empty:
+            return None, time.monotonic()
+
+    def close(self):
+        self.closed = True
+
+
+def open_frame_source(cam, config_path: str = "systems/hardware.yaml", frame_queue=None) -> FrameSource:
+    """The FrameSource of a CameraConfig ``cam`` (``frame_queue`` for the emulator backend)."""
+    if cam.backend == "opencv":
+        return OpenCVSource(cam.source, cam.width, cam.height, cam.fps, config_path)
+    if cam.backend == "pypylon":
+        return PylonSource(cam.source, config_path)
+    if cam.backend == "emulator":
+        if frame_queue is None:
+            raise HardwareError(f"{config_path}: hardware.camera.backend: 'emulator' needs kind: emulated")
+        return frame_queue
+    raise HardwareError(f"{config_path}: hardware.camera.backend: must be opencv, pypylon or emulator, "
+                        f"got {cam.backend!r}")
+
+
+# ---------------------------------------------------------------------------
+# camera thread
+# ---------------------------------------------------------------------------
+@dataclass
+class Measurement:
+    """Ball positions (M, 2) [m], which were detected in this frame, capture and done times [s], frame no."""
+
+    positions: np.ndarray
+    found: np.ndarray
+    lost: bool
+    t_capture: float
+    t_done: float
+    seq: int
+
+
+class CameraThread(threading.Thread):
+    """Reads frames, tracks the balls, publishes the newest Measurement (``latest()``)."""
+
+    def __init__(self, source: FrameSource, tracker, calibration: Calibration, monitor: RealtimeMonitor):
+        super().__init__(name="magman-camera", daemon=True)
+        self.source = source
+        self.tracker = tracker
+        self.cal = calibration
+        self.monitor = monitor
+        self._latest = None
+        self._lock = threading.Lock()
+        self._halt = threading.Event()
+        self._first = threading.Event()
+        self.error = None
+        self.processing_s = []
+
+    def run(self):
+        seq = 0
+        try:
+            while not self._halt.is_set():
+                frame, t = self.source.read()
+                if frame is None:
+                    if isinstance(self.source, OpenCVSource) and self.source.is_file:
+                        self.error = "camera: end of video file"
+                        return
+                    continue
+                t0 = time.perf_counter()
+                res = self.tracker.update(frame, t)
+                pos = self.cal.pixel_to_plate(res.positions)
+                self.processing_s.append(time.perf_counter() - t0)
+                seq += 1
+                self.monitor.frames += 1
+                if not res.found.all():
+                    self.monitor.detection_failures += 1
+                m = Measurement(pos, res.found, res.lost, t, time.monotonic(), seq)
+                with self._lock:
+                    self._latest = m
+                self._first.set()
+        except Exception as e:  # reported to the control loop, which faults
+            self.error = f"camera thread: {type(e).__name__}: {e}"
+            self._first.set()
+
+    def latest(self):
+        with self._lock:
+            return self._latest
+
+    def wait_first(self, timeout: float) -> bool:
+        return self._first.wait(timeout)
+
+    def stop(self):
+        self._halt.set()
+        if self.is_alive() and self is not threading.current_thread():
+            self.join(timeout=1.0)
+        self.source.close()
+
+
+# ---------------------------------------------------------------------------
+# session
+# ---------------------------------------------------------------------------
+class HardwareSession:
+    """Owns the coil driver, the camera thread and (if emulated) the emulator.
+
+    ``close()`` switches the coils off and stops the threads; idempotent, also
+    run at interpreter exit and by ``with session:``; it returns (and keeps in
+    ``coils_off_confirmed``) whether the last packet written was the off packet.
+    ``stats()`` / ``report()`` give the real-time numbers (RealtimeMonitor.report
+    plus vision processing time, ``fault``, ``coils_off_confirmed``, the off packets
+    sent and failed, the first write errors, and the emulator's pid and shared memory).
+    """
+
+    def __init__(self, driver, camera: CameraThread, monitor: RealtimeMonitor, emulator=None,
+                 calibration=None):
+        self.driver = driver
+        self.camera = camera
+        self.monitor = monitor
+        self.emulator = emulator
+        self.calibration = calibration
+        self.fault = None
+        self.frame_ages = []  # (loop time [s], age [s] of the frame behind each measurement update)
+        self.coils_off_confirmed = None  # set by close(): the last packet written was the off packet
+        self._closed = False
+        atexit.register(self.close)
+
+    def wait_fresh_frame(self, timeout_s: float = 5.0) -> float:
+        """Before the first tick: wait (at most ``timeout_s``) until the newest measurement is younger
+        than half of ``max_frame_age_s``; returns its age [s] (inf without one).
+
+        The set-up between the first frame and the first tick (the diagram, a loaded machine, the
+        emulator child still warming up) can leave only an old frame, and the first tick would
+        fault on it although the camera is fine.
+        """
+        limit = 0.5 * float(getattr(self, "max_frame_age_s", 0.05))
+        deadline = time.monotonic() + timeout_s
+        age = float("inf")
+        while True:
+            m = self.camera.latest() if self.camera is not None else None
+            age = time.monotonic() - m.t_capture if m is not None else float("inf")
+            if age < limit or self.camera is None or self.camera.error or time.monotonic() > deadline:
+                return age
+            time.sleep(0.002)
+
+    def trip(self, reason: str):
+        """Latch a fault (first reason kept) and switch the coils off."""
+        if self.fault is None:
+            self.fault = reason
+        self.driver.trip(reason)
+
+    def close(self) -> bool:
+        """Coils off, camera and emulator stopped; returns ``coils_off_confirmed`` (idempotent)."""
+        if self._closed:
+            return bool(self.coils_off_confirmed)
+        self._closed = True
+        try:
+            self.coils_off_confirmed = bool(self.driver.close())
+        finally:
+            try:
+                if self.camera is not None:
+                    self.camera.stop()
+            finally:
+                if self.emulator is not None:  # after the coils-off packet: the emulator drains it
+                    self.emulator.stop()
+                try:
+                    atexit.unregister(self.close)
+                except Exception:
+                    pass
+        return self.coils_off_confirmed
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def report(self) -> dict:
+        r = self.monitor.report()
+        proc = np.asarray(self.camera.processing_s) if self.camera is not None else np.zeros(0)
+        r["vision_time_median_s"] = float(np.median(proc)) if proc.size else float("nan")
+        r["fault"] = self.fault or self.driver.fault or ""
+        r["coils_off_confirmed"] = self.coils_off_confirmed if self._closed else bool(self.driver.off_confirmed)
+        r["off_packets_sent"] = int(getattr(self.driver, "off_sent", 0))
+        r["off_packets_failed"] = int(getattr(self.driver, "off_failed", 0))
+        r["write_errors"] = list(getattr(self.driver, "write_errors", []))
+        if self.emulator is not None:
+            r["emulator_pid"] = getattr(self.emulator, "pid", None)
+            ring = getattr(self.emulator, "ring", None)
+            r["emulator_shm"] = getattr(ring, "name", None)
+            process = getattr(self.emulator, "process", None)
+            code = getattr(process, "exitcode", None)
+            if code not in (None, 0):  # the child died (a negative code: killed by that signal)
+                r["emulator_exit_code"] = int(code)
+        return r
+
+    stats = report
+
+
+# ---------------------------------------------------------------------------
+# the Drake system
+# ---------------------------------------------------------------------------
+class MagmanHardware(LeafSystem):
+    """The platform as a Drake block: ``coil_currents`` (K,) [A] in, ``ball_positions`` (2M,) [m] out.
+
+    Args:
+        session: the HardwareSession (driver, camera thread).
+        num_coils: K.
+        initial_positions: (M, 2) [m], the initial output (the first measurement).
+        period_s: control period T [s].
+        command_offset_s: delay of the command after the tick [s], 0 < offset < T.
+        max_frame_age_s: a measurement older than this at an update faults [s].
+        measure_lead_s: the measurement update runs this long before each tick [s]
+            (module docstring), 0 < lead < T - command_offset.
+    """
+
+    def __init__(self, session: HardwareSession, num_coils: int, initial_positions, period_s: float,
+                 command_offset_s: float = 5e-4, max_frame_age_s: float = 0.05, measure_lead_s: float = 1e-3):
+        super().__init__()
+        r0 = np.asarray(initial_positions, dtype=float).reshape(-1, 2)
+        self.session = session
+        self.num_balls = r0.shape[0]
+        self.period = float(period_s)
+        self.max_age = float(max_frame_age_s)
+        if not 0 < command_offset_s < period_s:
+            raise ValueError("command_offset_s must be in (0, control_period_s)")
+        if not 0 < measure_lead_s < period_s - command_offset_s:
+            raise ValueError("measure_lead_s must be in (0, control_period_s - command_offset_s)")
+        self.measure_lead_s = float(measure_lead_s)
+        session.measure_lead_s = self.measure_lead_s  # a log sample at t holds the measurement of t - lead
+        session.max_frame_age_s = self.max_age
+        self._last_t_capture = np.nan
+        self._last_seq = -1
+        self._u = self.DeclareVectorInputPort("coil_currents", int(num_coils))
+        self._state = self.DeclareDiscreteState(BasicVector(r0.ravel()))
+        self._y = self.DeclareVectorOutputPort("ball_positions", 2 * self.num_balls, self._calc_positions,
+                                               prerequisites_of_calc={self.discrete_state_ticket(self._state)})
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, self.period - self.measure_lead_s, self._measure)
+        self.DeclarePeriodicPublishEvent(self.period, float(command_offset_s), self._command)
+
+    def _calc_positions(self, context, output):
+        output.SetFromVector(context.get_discrete_state(self._state).get_value())
+
+    def _fail(self, reason: str):
+        self.session.trip(reason)
+        raise HardwareError(reason)
+
+    def _measure(self, context, discrete_state):
+        try:
+            cam = self.session.camera
+            if cam.error:
+                self._fail(cam.error)
+            m = cam.latest()
+            now = time.monotonic()
+            if m is None:
+                self._fail("camera: no frame yet")
+            age = now - m.t_capture
+            if age > self.max_age:
+                self._fail(f"camera: newest frame is {age * 1e3:.0f} ms old "
+                           f"(hardware.camera.max_frame_age_s = {self.max_age * 1e3:.0f} ms)")
+            if m.lost:
+                lost = np.nonzero(~m.found)[0].tolist()
+                self._fail(f"vision: ball {lost} lost (hardware.vision.max_missed_frames exceeded)")
+            self._last_t_capture = m.t_capture
+            self.session.frame_ages.append((context.get_time(), age))
+            discrete_state.get_mutable_vector(self._state).SetFromVector(m.positions.ravel())
+        except HardwareError:
+            raise
+        except Exception as e:
+            self._fail(f"hardware update: {type(e).__name__}: {e}")
+        return EventStatus.Succeeded()
+
+    def _command(self, context):
+        try:
+            currents = self._u.Eval(context)
+            self.session.driver.send(currents)
+            self.session.monitor.tick(time.monotonic() - self._last_t_capture)
+        except HardwareError as e:
+            self.session.trip(str(e))
+            raise
+        except Exception as e:
+            self._fail(f"hardware command: {type(e).__name__}: {e}")
+        return EventStatus.Succeeded()
+
+    def coil_currents_input(self):
+        return self._u
+
+    def ball_positions_output(self):
+        return self._y
+
+
+# ---------------------------------------------------------------------------
+# factory
+# ---------------------------------------------------------------------------
+def make_hardware_system(config, platform, num_balls: int, initial_positions,
+                         config_path: str = "systems/hardware.yaml", search_anywhere: bool = False,
+                         emulator_bars=None):
+    """Build the hardware block for a SystemConfig of kind ``hardware`` or ``emulated``.
+
+    Opens the serial port (for ``emulated`` the emulator's pty), the camera and
+    the calibration, waits for the first frame and identifies the balls near
+    ``initial_positions`` (M, 2) [m] (with ``search_anywhere``, anywhere on the plate:
+    the first frame's detections are assigned to the nearest initial positions, for
+    homing).  ``session.initial_positions`` holds the first measurement (M, 2) [m].
+    ``emulator_bars``: for ``emulated`` only, ``(bars, restitution)`` of xylophone bars the
+    emulated balls bounce off (emulator.start_emulator).
+    Returns ``(MagmanHardware, HardwareSession)``;
+    use the session as a context manager so the coils go off on every exit.
+    Raises HardwareError / CalibrationError (one line) on set-up errors.
+    """
+    hw = config.hardware
+    r0 = np.asarray(initial_positions, dtype=float).reshape(-1, 2)
+    if r0.shape[0] != num_balls:
+        raise ValueError(f"initial_positions has {r0.shape[0]} balls, expected {num_balls}")
+    emulator = None
+    driver = None
+    camera = None
+    monitor = RealtimeMonitor(config.control_period_s, hw.overrun_margin_s)
+    try:
+        if config.kind == "emulated":
+            from magman_drake.hardware.emulator import EmulatorProcessError, start_emulator
+
+            offset = np.asarray(config.hardware.emulator.initial_offset_m, dtype=float)
+            try:  # a child process (hardware.emulator.separate_process) or threads here
+                bars, e = emulator_bars if emulator_bars is not None else (None, None)
+                emulator = start_emulator(config, platform, r0 + offset[None, :], bars=bars, bar_restitution=e)
+            except EmulatorProcessError as e:
+                raise HardwareError(f"{config_path}: hardware.emulator: {e}") from None
+            import dataclasses
+
+            hw = dataclasses.replace(hw, serial_port=emulator.port_name)
+            source = emulator.frame_source
+            calibration = emulator.calibration()
+        elif config.kind == "hardware":
+            source = None
+            try:
+                calibration = Calibration.load(hw.calibration_file,
+                                               f"{config_path}: hardware.calibration_file")
+            except CalibrationError as e:
+                raise HardwareError(str(e)) from None
+        else:
+            raise HardwareError(f"{config_path}: kind: make_hardware_system needs hardware or emulated, "
+                                f"got {config.kind!r}")
+        driver = open_coil_driver(hw, platform, config_path)
+        if source is None:
+            source = open_frame_source(hw.camera, config_path)
+        try:
+            tracker = make_tracker(calibration, r0, hw.vision, platform.ball_radius,
+                                   platform.plate_min, platform.plate_max)
+        except ValueError as e:
+            raise HardwareError(f"{config_path}: hardware.vision: {e}") from None
+        gate_px = tracker.gate
+        if search_anywhere:
+            tracker.gate = float("inf")
+        camera = CameraThread(source, tracker, calibration, monitor)
+        session = HardwareSession(driver, camera, monitor, emulator, calibration)
+        session.startup_timeout_s = float(hw.camera.startup_timeout_s)
+        camera.start()
+        if not camera.wait_first(hw.camera.startup_timeout_s) or camera.latest() is None:
+            raise HardwareError(camera.error or f"{config_path}: hardware.camera: no frame within "
+                                f"{hw.camera.startup_timeout_s:g} s")
+        m = camera.latest()
+        tracker.gate = gate_px
+        if not m.found.all():
+            missing = np.nonzero(~m.found)[0].tolist()
+            raise HardwareError(f"vision: ball(s) {missing} not found near their initial positions "
+                                f"(hardware.vision.gate_m = {hw.vision.gate_m:g} m)")
+        session.initial_positions = np.array(m.positions, dtype=float).reshape(-1, 2)
+        system = MagmanHardware(session, platform.num_coils, m.positions, config.control_period_s,
+                                min(5e-4, config.control_period_s / 4), hw.camera.max_frame_age_s)
+        return system, session
+    except BaseException:
+        if driver is not None:
+            driver.close()
+        if camera is not None:
+            camera.stop()
+        if emulator is not None:
+            emulator.stop()
+        raise

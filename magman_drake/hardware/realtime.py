@@ -1,0 +1,227 @@
+"""One real-time run on hardware or the emulated platform, and how it ends (``magman run``, ``magman play``).
+
+:func:`run_realtime` runs the closed loop at real-time rate 1 and always ends the same way,
+whether the run finished, faulted (HardwareError: stale frame, lost ball, serial write
+failure, emulator gone, watchdog), raised an unexpected exception, or was stopped by
+SIGINT / SIGTERM / SIGHUP (interrupts.Interrupted):
+
+1. the session is closed (coils off, camera stopped, emulator child stopped and its shared
+   memory unlinked) with further signals deferred (interrupts.GUARD);
+2. only then is the state of the coils said on stderr: "coils off" when the off packet was
+   written, otherwise a loud warning with the failed attempts and the write error;
+3. the returned :class:`RealtimeEnd` holds the partial log, the session's report with
+   ``fault`` ("" / the fault / "signal SIGTERM") and ``coils_off_confirmed``, and the exit
+   status the command should end with (0, :data:`EXIT_FAULT`, 128 + signum, 1).
+
+Before the run it asks for real-time scheduling (SCHED_FIFO) of the control thread and,
+when granted, pins it to one CPU; when the OS refuses it says so once (the report's
+``realtime_scheduling``).  After it, a run with more than :data:`OVERRUN_WARN_FRACTION` of
+its periods overrun says so (``overrun_warning`` in the report).
+"""
+
+import gc
+import os
+import sys
+from dataclasses import dataclass, field
+
+from magman_drake.interrupts import GUARD, Interrupted
+
+EXIT_FAULT = 3  # a real-time run ended by a hardware fault (coils off)
+EXIT_ERROR = 1  # an unexpected exception in the loop (a bug: traceback after the report)
+OVERRUN_WARN_FRACTION = 0.05
+RT_PRIORITY = 50
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+@dataclass
+class RealtimeEnd:
+    """How a real-time run ended (module docstring)."""
+
+    log: dict = None
+    error: BaseException = None
+    fault: str = ""
+    exit_status: int = 0
+    coils_off_confirmed: bool = None
+    report: dict = field(default_factory=dict)
+
+    @property
+    def unexpected(self) -> bool:
+        """The run ended by an exception that is neither a fault nor a signal (re-raise it)."""
+        return self.exit_status == EXIT_ERROR
+
+
+def _fault_types():
+    from magman_drake.hardware.coil_protocol import HardwareError
+
+    types = [HardwareError]
+    try:
+        from magman_drake.hardware.emulator import EmulatorProcessError
+
+        types.append(EmulatorProcessError)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from magman_drake.hardware.vision import CalibrationError
+
+        types.append(CalibrationError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(types)
+
+
+def request_realtime_scheduling(priority: int = RT_PRIORITY):
+    """SCHED_FIFO for the calling thread and, if granted, pin it to the last allowed CPU.
+
+    Returns ``(description, restore)``: what was obtained (or why not), and a callable that
+    restores the previous policy and affinity.
+    """
+    if os.environ.get("MAGMAN_REALTIME_SCHED", "1") == "0":
+        return "off (MAGMAN_REALTIME_SCHED=0)", lambda: None
+    if not hasattr(os, "sched_setscheduler"):
+        return "unavailable: this OS has no sched_setscheduler", lambda: None
+    try:
+        old_policy = os.sched_getscheduler(0)
+        old_param = os.sched_getparam(0)
+        old_cpus = os.sched_getaffinity(0)
+    except OSError as e:
+        return f"unavailable: {e.strerror or e}", lambda: None
+    try:
+        prio = min(int(priority), os.sched_get_priority_max(os.SCHED_FIFO))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError as e:
+        return (f"unavailable: SCHED_FIFO refused ({e.strerror or e}; needs CAP_SYS_NICE or an rtprio limit); "
+                "no CPU pinning at normal priority"), lambda: None
+    desc = f"SCHED_FIFO priority {prio}"
+    pinned = None
+    if len(old_cpus) > 1:
+        cpu = max(old_cpus)
+        try:
+            os.sched_setaffinity(0, {cpu})
+            pinned = cpu
+            desc += f", control thread on CPU {cpu}"
+        except OSError as e:
+            desc += f", CPU pinning refused ({e.strerror or e})"
+
+    def restore():
+        try:
+            os.sched_setscheduler(0, old_policy, old_param)
+        except OSError:
+            pass
+        if pinned is not None:
+            try:
+                os.sched_setaffinity(0, old_cpus)
+            except OSError:
+                pass
+
+    return desc, restore
+
+
+def _classify(e, session):
+    """(fault, exit status) of what ended the run (None: it finished)."""
+    if e is None:
+        return "", 0
+    if isinstance(e, Interrupted):
+        return e.fault, e.exit_status
+    if isinstance(e, KeyboardInterrupt):
+        return "signal SIGINT", 130
+    if isinstance(e, _fault_types()):
+        latched = getattr(session, "fault", None) if session is not None else None
+        return latched or str(e), EXIT_FAULT
+    return f"{type(e).__name__}: {e}", EXIT_ERROR
+
+
+def close_session(session, say=_say):
+    """Close the session (coils off first); say the coils' state after the fact; returns confirmed."""
+    if session is None:
+        return None
+    try:
+        confirmed = session.close()
+    except Exception as e:  # closing must not hide the run's own outcome
+        say(f"magman: error while closing the hardware session: {type(e).__name__}: {e}")
+        confirmed = False
+    driver = getattr(session, "driver", None)
+    port = getattr(driver, "port_name", "the serial port")
+    failed = int(getattr(driver, "off_failed", 0) or 0)
+    errors = list(getattr(driver, "write_errors", []) or [])
+    if confirmed:
+        say(f"coils off: off packet written to {port}"
+            + (f" ({failed} earlier off attempt(s) failed)" if failed else ""))
+    else:
+        say("magman: WARNING: COILS MAY STILL BE ON: the off packet could not be written to "
+            f"{port} ({failed} failed off attempt(s){': ' + errors[-1] if errors else ''}); "
+            "switch the coil power supply off")
+    return bool(confirmed)
+
+
+def collect_before_opening() -> None:
+    """A full garbage collection after planning, before the hardware opens (see run_realtime)."""
+    gc.collect()
+
+
+def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
+    """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring)."""
+    from magman_drake.diagram import run_closed_loop
+
+    session = loop.hardware_session
+    switch = sys.getswitchinterval()
+    end = RealtimeEnd()
+    restore = None
+    sched = ""
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
+        # The loop, the camera thread (and the emulator's) share the GIL: hand it over every 0.5 ms
+        # instead of Python's default 5 ms, or a busy thread delays the 10 ms tick by up to 5 ms.
+        sys.setswitchinterval(5e-4)
+        sched, restore = request_realtime_scheduling()
+        if not sched.startswith("SCHED_FIFO"):
+            say(f"real-time scheduling {sched}")
+        # what planning and set-up allocated is never scanned again: no long GC pause mid-run.  The full
+        # collection before it belongs before the port and camera open (collect_before_opening): it
+        # holds the GIL for ~70 ms on a loaded machine, the camera thread stalls, and the first
+        # tick's frame can already be older than camera.max_frame_age_s
+        gc.freeze()
+        if session is not None and hasattr(session, "wait_fresh_frame"):
+            session.wait_fresh_frame(getattr(session, "startup_timeout_s", 5.0))
+        end.log = run_closed_loop(loop, duration_s, realtime_rate=1.0)
+    except BaseException as e:  # noqa: B036 - every ending is handled the same way below
+        end.error = e
+    with GUARD.deferred():
+        try:
+            end.fault, end.exit_status = _classify(end.error, session)
+            if end.error is not None:  # the cause first; the coils' state once it is known
+                say(f"run ended: {end.fault}")
+            end.coils_off_confirmed = close_session(session, say)  # first of all: coils off
+        finally:
+            if restore is not None:
+                restore()
+            gc.unfreeze()
+            sys.setswitchinterval(switch)
+        if end.log is None:
+            end.log = getattr(loop, "last_log", None)
+        report = {}
+        if session is not None and hasattr(session, "report"):
+            try:
+                report = dict(session.report())
+            except Exception as err:  # pragma: no cover - the report must still be written
+                report = {"report_error": f"{type(err).__name__}: {err}"}
+        if end.fault and report.get("fault") and report["fault"] != end.fault:
+            report["fault_detail"] = report["fault"]
+        report["fault"] = end.fault
+        report["coils_off_confirmed"] = end.coils_off_confirmed
+        report["realtime_scheduling"] = sched
+        report["exit_status"] = end.exit_status
+        ticks = int(report.get("ticks", 0) or 0)
+        over = int(report.get("overruns", 0) or 0)
+        report["overrun_fraction"] = over / max(ticks - 1, 1) if ticks > 1 else 0.0
+        if ticks > 1 and report["overrun_fraction"] > OVERRUN_WARN_FRACTION:
+            report["overrun_warning"] = (f"{over} of {ticks - 1} control periods overran "
+                                         f"(> {100 * OVERRUN_WARN_FRACTION:.0f} %); worst period "
+                                         f"{1e3 * float(report.get('loop_period_max_s', float('nan'))):.1f} ms")
+            say(f"warning: {report['overrun_warning']}: the machine is too loaded for the 100 Hz loop")
+        end.report = report
+    return end

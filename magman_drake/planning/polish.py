@@ -1,0 +1,161 @@
+"""Windowed repair of a nearly feasible fine-grid trajectory (large multi-ball problems).
+
+The planner solves big problems on a coarse grid first (forces held 30-60 ms)
+and refines that solution exactly onto the 10 ms grid (:func:`~magman_drake.
+planner.refine_solution`).  The refined trajectory satisfies the dynamics, the
+boundary states, the plate and, up to the knot margin, the keep-out
+constraints; what it misses is the force model ``u = G(x) v`` at the new
+knots between the coarse ones, where a coil that was saturated on the coarse
+grid cannot give the held force at the intermediate positions.
+
+Re-solving the whole fine problem costs seconds per SCP iteration for eight
+balls (about 32k variables).  The defects are local, so instead:
+
+1. the activations are re-allocated per knot (bounded least squares, the
+   allocator's problem) where the repeated coarse activations do not give the
+   held force;
+2. the knots that still violate a constraint family are grouped into windows
+   (``pad`` knots either side, overlapping windows merged);
+3. each window is a fixed-horizon NLP of its own, every ball a variable, the
+   states at the window's ends fixed to the current trajectory, solved by the
+   SCP from the current trajectory; its solution is spliced in.  A window that
+   fails is widened (x2) and retried, up to the whole horizon.
+
+The result satisfies every family on every knot (it is checked on the whole
+trajectory with :func:`~magman_drake.planning.nlp.evaluate`); its cost is that of the
+coarse optimum, locally changed, so it can be a little above the full fine
+optimum.  The SCP on a window is the same code as on the whole problem.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, cost_si, evaluate, feasible,
+                  initial_activations)
+
+WINDOW_PAD_KNOTS = 12      # knots either side of a violating knot (8: eight-ball cost +3.3 %, 12: +0.5 %)
+WINDOW_MAX_WIDENINGS = 4
+FORCE_TOL_FRACTION = 0.1   # re-allocate/repair where the defect exceeds this share of the tolerance
+
+
+def knot_violations(problem: NlpProblem, x, u, v) -> np.ndarray:
+    """Per knot n (N,), the worst violation ratio (violation / tolerance) of the
+    force model (knots 0..N-2), separation and clearance (interior knots); > 1 violates."""
+    p = problem.platform
+    N = problem.num_knots
+    r = x[:, :, [0, 2]]
+    out = np.zeros(N)
+    G = p.G(r[:-1].reshape(-1, 2), problem.coils).reshape(N - 1, problem.M, 2, problem.K)
+    fm = np.max(np.abs(u - np.einsum("nmak,nk->nma", G, v)), axis=(1, 2))
+    out[:-1] = fm / DEFAULT_TOLERANCES["force_model"]
+    for i, j in problem.pairs:
+        d = np.linalg.norm(r[:, i] - r[:, j], axis=-1)
+        out = np.maximum(out, (problem.separation_m - d) / DEFAULT_TOLERANCES["separation"])
+    cc, rads = problem.all_circles()
+    for c, rad in enumerate(rads):
+        d = np.linalg.norm(r - cc[:, None, c], axis=-1) - rad
+        out = np.maximum(out, np.max(problem.clearance_m - d, axis=1) / DEFAULT_TOLERANCES["clearance"])
+    return out
+
+
+def reallocate(problem: NlpProblem, x, u, v, threshold: float = FORCE_TOL_FRACTION) -> np.ndarray:
+    """v with the knots whose force-model defect exceeds ``threshold`` x tolerance
+    re-allocated by bounded least squares (:func:`~magman_drake.planning.nlp.initial_activations`
+    without regularisation) when that lowers their defect.  Returns (N-1, K')."""
+    p = problem.platform
+    N = problem.num_knots
+    r = x[:-1][:, :, [0, 2]]
+    G = p.G(r.reshape(-1, 2), problem.coils).reshape(N - 1, problem.M, 2, problem.K)
+    v = np.where(problem.knot_mask, np.clip(v, 0.0, problem.v_max), 0.0)
+    defect = np.max(np.abs(u - np.einsum("nmak,nk->nma", G, v)), axis=(1, 2))
+    bad = np.flatnonzero(defect > threshold * DEFAULT_TOLERANCES["force_model"])
+    if bad.size == 0:
+        return v
+    sub = dataclasses.replace(problem, num_knots=bad.size + 1, moving_circles=None,
+                              ball_coils=None if problem.ball_coils is None else problem.ball_coils[bad])
+    xs = np.concatenate([x[bad], x[-1:]])
+    vb = initial_activations(sub, xs, u[bad], regularisation=0.0)
+    new = np.max(np.abs(u[bad] - np.einsum("nmak,nk->nma", G[bad], vb)), axis=(1, 2))
+    better = new < defect[bad]
+    v[bad[better]] = vb[better]
+    return v
+
+
+def _windows(bad: np.ndarray, pad: int, N: int) -> list[tuple[int, int]]:
+    """Merged knot windows [a, b] covering each bad knot with ``pad`` knots either side."""
+    out = []
+    for n in np.flatnonzero(bad):
+        a, b = max(0, n - pad), min(N - 1, n + pad + 1)
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
+
+
+def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WINDOW_PAD_KNOTS,
+                  progress=None) -> NlpSolution:
+    """Repair ``guess`` (dynamically exact on the problem's grid, e.g. a refined coarse
+    solution) window by window (module docstring).
+
+    Args:
+        problem: the fine fixed-horizon problem (its coil sets are used for the windows).
+        guess: x (N, M, 4), u (N-1, M, 2), v (N-1, K') [SI], T.
+        solve_window: callable (NlpProblem, Guess) -> NlpSolution (the SCP).
+        pad: initial knots either side of a violating knot.
+    Returns:
+        NlpSolution on the whole grid; ``success`` only if every family holds on every
+        knot; ``status`` says how many windows were solved and, on failure, which did not;
+        ``windows``: the (first, last) knots of each window solved and spliced in.
+    """
+    t0 = time.perf_counter()
+    N = problem.num_knots
+    T = guess.T if guess.T is not None else problem.horizon
+    h = T / (N - 1)
+    x, u = np.array(guess.x, float), np.array(guess.u, float)
+    v = reallocate(problem, x, u, guess.v if guess.v is not None else np.zeros((N - 1, problem.K)))
+    iterations, solved, failed = 0, [], []
+    ratio = knot_violations(problem, x, u, v)
+    windows = _windows(ratio > 1.0, pad, N)
+    if progress:
+        progress(f"  window repair: {int(np.sum(ratio > 1.0))} knot(s) violate a constraint, "
+                 f"{len(windows)} window(s) of +-{pad} knots")
+    for a, b in windows:
+        lo, hi, width = a, b, pad
+        for attempt in range(WINDOW_MAX_WIDENINGS + 1):
+            if not np.any(knot_violations(problem, x, u, v)[lo:hi + 1] > 1.0):
+                break  # fixed by a neighbouring window
+            moving = None if problem.moving_circles is None else problem.moving_circles[lo:hi + 1]
+            sub = dataclasses.replace(problem, x_start=x[lo].copy(), x_goal=x[hi].copy(),
+                                      num_knots=hi - lo + 1, horizon=(hi - lo) * h, ball_coils=None,
+                                      moving_circles=moving).with_coil_sets(x[lo:hi + 1])
+            sol = solve_window(sub, Guess(x=x[lo:hi + 1].copy(), u=u[lo:hi].copy(), v=v[lo:hi].copy(),
+                                          T=(hi - lo) * h))
+            iterations += sol.iterations
+            if progress:
+                progress(f"  window knots {lo}-{hi}: {sol.status}, {sol.iterations} it, "
+                         f"{sol.wall_time_s:.2f} s")
+            if sol.success:
+                x[lo:hi + 1], u[lo:hi], v[lo:hi] = sol.x, sol.u, sol.v
+                solved.append((lo, hi))
+                break
+            width *= 2
+            if lo == 0 and hi == N - 1:
+                failed.append((a, b))
+                break
+            lo, hi = max(0, a - width), min(N - 1, b + width)
+        else:
+            failed.append((a, b))
+    viol = evaluate(problem, x, u, v, T)
+    ok = feasible(viol) and not failed
+    status = (f"converged (window repair: {len(solved)} window(s))" if ok else
+              f"window repair failed at knots {', '.join(f'{a}-{b}' for a, b in failed) or 'after splicing'}")
+    out = NlpSolution(x=x, u=u, v=v, T=T, solver="scp/windows", status=status, success=ok,
+                      iterations=iterations, wall_time_s=time.perf_counter() - t0,
+                      cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils)
+    out.windows = solved
+    return out

@@ -1,0 +1,584 @@
+"""RRT* initial paths for the trajectory optimisation (thesis 4.3.2) and the NLP seed.
+
+:func:`rrt_star_path` plans one path in the joint configuration space of
+all M balls (2M-dimensional, bounded by the plate) with OMPL's RRT* and the
+path-length objective; :func:`seed_from_path` fits the waypoints and
+samples positions and velocities at the NLP's knots (Algorithm 1, line 4).
+
+Validity (eq. 3.7, 3.8, 3.14), with r = ball radius and r_eps = safety margin:
+
+* every ball centre within the plate bounds,
+* centre distance to every circle's centre >= circle radius + r + r_eps,
+* centre distance between every pair of balls >= 2 r + r_eps.
+
+Motions are checked *exactly*: between two joint configurations every ball
+moves on a straight line with a common parameter, so all distances are
+minimised in closed form (:class:`Clearance`, installed as OMPL's motion
+validator); the returned path is re-checked the same way afterwards
+(:func:`magman_drake.planning.geometry.polyline_min_distances`).  Constraints are
+met to within ``Clearance.tol`` = 1 nm (so that starts placed exactly at
+the margin are accepted).
+
+Reproducibility: OMPL's random generator is re-seeded with ``seed + 1``
+before each problem (OMPL ignores seed 0).  With a pure time budget the
+number of iterations, and so the path, depends on the machine's speed;
+give ``max_iterations`` for bit-identical results.
+
+OMPL 2 uses nanobind, which prints "nanobind: leaked ... instances" at
+interpreter exit if OMPL objects are still alive then.  This module keeps
+every OMPL object local to one function call (no references from the
+validity callbacks back to OMPL objects, so no reference cycles through
+C++), so nothing is alive at exit and no warnings appear.  nanobind's
+``set_leak_warnings`` is a C++ function that ompl's module does not export.
+"""
+
+from __future__ import annotations
+
+from magman_drake.errors import MagmanError
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.interpolate import CubicSpline, PchipInterpolator, make_interp_spline
+
+from magman_drake.planning.geometry import circle_arrays, polyline_min_distances
+
+
+class RrtError(MagmanError):
+    """No usable path: ``str()`` is one line naming the ball, constraint or budget."""
+
+
+# ---------------------------------------------------------------------------
+# Validity.
+
+@dataclass
+class Clearance:
+    """The keep-out constraints of the path planner (eq. 3.7, 3.8, 3.14).
+
+    centers (C, 2) [m], radii (C,) [m] of the obstacle circles; ball_radius
+    and safety_margin [m]; plate_min, plate_max (2,) [m]; labels names the
+    circles in messages (default ``circle k``).
+    """
+
+    centers: np.ndarray
+    radii: np.ndarray
+    ball_radius: float
+    safety_margin: float
+    plate_min: np.ndarray
+    plate_max: np.ndarray
+    labels: list[str] = field(default_factory=list)
+    tol: float = 1e-9
+
+    def __post_init__(self):
+        self.centers = np.asarray(self.centers, dtype=float).reshape(-1, 2)
+        self.radii = np.asarray(self.radii, dtype=float).reshape(-1)
+        self.plate_min = np.asarray(self.plate_min, dtype=float)
+        self.plate_max = np.asarray(self.plate_max, dtype=float)
+        if not self.labels:
+            self.labels = [f"circle {k}" for k in range(len(self.radii))]
+        # required centre distances, minus the tolerance, squared
+        self.obstacle_required = self.radii + self.ball_radius + self.safety_margin  # (C,)
+        self.pair_required = 2.0 * self.ball_radius + self.safety_margin
+        self._obs_req2 = np.maximum(self.obstacle_required - self.tol, 0.0) ** 2
+        self._pair_req2 = max(self.pair_required - self.tol, 0.0) ** 2
+        self._lo = self.plate_min - self.tol
+        self._hi = self.plate_max + self.tol
+        self._pairs = None
+
+    def _pair_index(self, m):
+        if self._pairs is None or self._pairs[0] != m:
+            i, j = np.triu_indices(m, 1)
+            self._pairs = (m, i, j)
+        return self._pairs[1], self._pairs[2]
+
+    def configuration_ok(self, q: np.ndarray) -> bool:
+        """Whether the joint configuration q (M, 2) [m] is valid."""
+        if np.any(q < self._lo) or np.any(q > self._hi):
+            return False
+        if self.radii.size:
+            rel = q[:, None, :] - self.centers[None]
+            if np.any(np.einsum("mck,mck->mc", rel, rel) < self._obs_req2):
+                return False
+        i, j = self._pair_index(q.shape[0])
+        if i.size:
+            d = q[i] - q[j]
+            if np.any(np.einsum("pk,pk->p", d, d) < self._pair_req2):
+                return False
+        return True
+
+    def motion_ok(self, qa: np.ndarray, qb: np.ndarray) -> bool:
+        """Whether the straight joint motion qa -> qb ((M, 2) each) is valid, exactly."""
+        if (np.any(qa < self._lo) or np.any(qa > self._hi)
+                or np.any(qb < self._lo) or np.any(qb > self._hi)):
+            return False  # the plate is convex: the ends suffice
+        d = qb - qa
+        if self.radii.size:
+            rel = qa[:, None, :] - self.centers[None]  # (M, C, 2)
+            dd = np.einsum("mk,mk->m", d, d)[:, None]
+            rd = np.einsum("mck,mk->mc", rel, d)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = np.where(dd > 0, np.clip(-rd / dd, 0.0, 1.0), 0.0)
+            w = rel + s[..., None] * d[:, None, :]
+            if np.any(np.einsum("mck,mck->mc", w, w) < self._obs_req2):
+                return False
+        i, j = self._pair_index(qa.shape[0])
+        if i.size:
+            r = qa[i] - qa[j]
+            e = d[i] - d[j]
+            ee = np.einsum("pk,pk->p", e, e)
+            re = np.einsum("pk,pk->p", r, e)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = np.where(ee > 0, np.clip(-re / ee, 0.0, 1.0), 0.0)
+            w = r + s[:, None] * e
+            if np.any(np.einsum("pk,pk->p", w, w) < self._pair_req2):
+                return False
+        return True
+
+    def points_ok(self, q: np.ndarray) -> bool:
+        """Whether every configuration in q (K, M, 2) [m] is valid (vectorised)."""
+        q = np.asarray(q, dtype=float)
+        if np.any(q < self._lo) or np.any(q > self._hi):
+            return False
+        if self.radii.size:
+            rel = q[:, :, None, :] - self.centers[None, None]
+            if np.any(np.einsum("kmcd,kmcd->kmc", rel, rel) < self._obs_req2):
+                return False
+        i, j = self._pair_index(q.shape[1])
+        if i.size:
+            d = q[:, i] - q[:, j]
+            if np.any(np.einsum("kpd,kpd->kp", d, d) < self._pair_req2):
+                return False
+        return True
+
+    def path_report(self, path: np.ndarray) -> dict:
+        """Exact minima along the polyline ``path`` (P, M, 2) and whether it is valid.
+
+        Adds ``valid`` (bool) and the slack of each constraint [m] (>= -tol if valid).
+        """
+        rep = polyline_min_distances(path, self.circles(), plate_min=self.plate_min,
+                                     plate_max=self.plate_max)
+        rep["separation_slack_m"] = rep["min_separation_m"] - self.pair_required
+        # every circle needs r_ball + r_eps beyond its own radius
+        rep["clearance_slack_m"] = rep["min_clearance_m"] - self.ball_radius - self.safety_margin
+        rep["valid"] = bool(rep["separation_slack_m"] >= -self.tol and rep["clearance_slack_m"] >= -self.tol
+                            and rep["min_plate_margin_m"] >= -self.tol)
+        return rep
+
+    def circles(self):
+        from magman_drake.scenario import Circle
+        return [Circle(c.copy(), float(r)) for c, r in zip(self.centers, self.radii)]
+
+    def describe_violation(self, q: np.ndarray, what: str) -> str | None:
+        """One line naming the first violated constraint of configuration q (M, 2), or None.
+
+        ``what`` is ``start`` or ``goal``.
+        """
+        mm = lambda v: "[" + ", ".join(f"{1e3 * c:.1f}" for c in v) + "] mm"  # noqa: E731
+        for k, p in enumerate(q):
+            if np.any(p < self._lo) or np.any(p > self._hi):
+                return (f"{what} of ball {k} at {mm(p)} is off the plate "
+                        f"{mm(self.plate_min)}..{mm(self.plate_max)}")
+        for k, p in enumerate(q):
+            for c in range(self.radii.size):
+                dist = float(np.linalg.norm(p - self.centers[c]))
+                if dist < self.obstacle_required[c] - self.tol:
+                    where = "inside" if dist < self.radii[c] else "too close to"
+                    return (f"{what} of ball {k} at {mm(p)} is {where} {self.labels[c]}: centre distance "
+                            f"{1e3 * dist:.1f} mm to its centre, need >= {1e3 * self.obstacle_required[c]:.1f} mm "
+                            f"(circle radius {1e3 * self.radii[c]:.1f} + ball radius {1e3 * self.ball_radius:.1f}"
+                            f" + safety margin {1e3 * self.safety_margin:.1f} mm)")
+        m = q.shape[0]
+        for a in range(m):
+            for b in range(a + 1, m):
+                dist = float(np.linalg.norm(q[a] - q[b]))
+                if dist < self.pair_required - self.tol:
+                    return (f"{what} positions of balls {a} and {b} are {1e3 * dist:.1f} mm apart, need >= "
+                            f"{1e3 * self.pair_required:.1f} mm (2 x ball radius {1e3 * self.ball_radius:.1f}"
+                            f" + safety margin {1e3 * self.safety_margin:.1f} mm)")
+        return None
+
+
+def make_clearance(platform, circles, safety_margin: float, ball_radius: float | None = None,
+                   circle_labels: Sequence[str] | None = None) -> Clearance:
+    """The :class:`Clearance` for a platform (plate bounds, ball radius) and obstacle circles."""
+    centers, radii = circle_arrays(list(circles))
+    rb = float(platform.ball_radius if ball_radius is None else ball_radius)
+    labels = list(circle_labels) if circle_labels is not None else []
+    if labels and len(labels) != radii.size:
+        raise ValueError(f"circle_labels has {len(labels)} entries for {radii.size} circles")
+    return Clearance(centers, radii, rb, float(safety_margin), platform.plate_min, platform.plate_max, labels)
+
+
+# ---------------------------------------------------------------------------
+# RRT*.
+
+@dataclass
+class RrtResult:
+    """A collision-free joint path.
+
+    path: (P, M, 2) waypoints [m], path[0] = starts, path[-1] = goals exactly.
+    length_m: length in the joint space, sum over segments of the norm over
+        all 2M coordinates [m] (the quantity RRT* minimises).
+    ball_lengths_m: (M,) each ball's own path length [m].
+    solve_time_s: wall time of planning and simplification [s].
+    exact: True (an exact solution; otherwise RrtError is raised).
+    num_vertices: vertices in the RRT* tree (2 for the straight line).
+    iterations: RRT* iterations (0 for the straight line).
+    straight: True if the straight joint segment start -> goal was valid and
+        returned without running RRT* (it is then the shortest path).
+    raw_length_m: joint length before simplification [m].
+    min_separation_m, min_clearance_m, min_plate_margin_m: exact minima along
+        the path (geometry module conventions).
+    clearance: the constraints it was planned for (used by :meth:`seed`).
+    """
+
+    path: np.ndarray
+    length_m: float
+    ball_lengths_m: np.ndarray
+    solve_time_s: float
+    exact: bool
+    num_vertices: int
+    iterations: int
+    straight: bool
+    raw_length_m: float
+    min_separation_m: float
+    min_clearance_m: float
+    min_plate_margin_m: float
+    clearance: Clearance | None = None
+
+    def seed(self, num_knots: int, horizon: float, **kwargs) -> np.ndarray:
+        """:func:`seed_from_path` of this path, verified against its own constraints."""
+        kwargs.setdefault("clearance", self.clearance)
+        return seed_from_path(self.path, num_knots, horizon, **kwargs)
+
+
+def _joint_length(path: np.ndarray) -> float:
+    if path.shape[0] < 2:
+        return 0.0
+    return float(np.sum(np.linalg.norm((path[1:] - path[:-1]).reshape(path.shape[0] - 1, -1), axis=1)))
+
+
+def _dedupe(path: np.ndarray) -> np.ndarray:
+    keep = [0]
+    for k in range(1, path.shape[0]):
+        if np.max(np.abs(path[k] - path[keep[-1]])) > 1e-12:
+            keep.append(k)
+    if keep[-1] != path.shape[0] - 1 and path.shape[0] > 1:
+        keep[-1] = path.shape[0] - 1  # keep the exact goal
+    return path[keep]
+
+
+def _make_validator_class():
+    from ompl import base as ob
+
+    class _ExactMotionValidator(ob.MotionValidator):
+        """Exact straight-motion check; holds only NumPy data (no OMPL references)."""
+
+        def __init__(self, si, clearance: Clearance, m: int):
+            super().__init__(si)
+            self._c = clearance
+            self._n = 2 * m
+            self._m = m
+
+        def checkMotion(self, s1, s2):  # noqa: N802 (OMPL API)
+            n = self._n
+            qa = np.array([s1[i] for i in range(n)]).reshape(self._m, 2)
+            qb = np.array([s2[i] for i in range(n)]).reshape(self._m, 2)
+            return bool(self._c.motion_ok(qa, qb))
+
+    return _ExactMotionValidator
+
+
+_VALIDATOR_CLASS = None
+
+
+_PLANNERS = {"rrtstar": "RRTstar", "informed_rrtstar": "InformedRRTstar", "aorrtc": "AORRTC",
+             "bitstar": "BITstar", "rrtconnect": "RRTConnect"}
+
+
+def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_iterations,
+                range_m, simplify, progress, planner_name="rrtstar"):
+    """Run OMPL; returns plain data only (so no OMPL object outlives this call)."""
+    from ompl import base as ob, geometric as og, util as ou
+
+    global _VALIDATOR_CLASS
+    if _VALIDATOR_CLASS is None:
+        _VALIDATOR_CLASS = _make_validator_class()
+
+    m = starts.shape[0]
+    n = 2 * m
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LOG_NONE)  # "changing seed now" notice and planner chatter
+    try:
+        ou.RNG.setSeed(int(seed) + 1)
+        space = ob.RealVectorStateSpace(n)
+        bounds = ob.RealVectorBounds(n)
+        for k in range(m):
+            for a in range(2):
+                bounds.setLow(2 * k + a, float(clearance.plate_min[a]))
+                bounds.setHigh(2 * k + a, float(clearance.plate_max[a]))
+        space.setBounds(bounds)
+        ss = og.SimpleSetup(space)
+
+        def state_valid(s, _c=clearance, _n=n, _m=m):
+            return bool(_c.configuration_ok(np.array([s[i] for i in range(_n)]).reshape(_m, 2)))
+
+        ss.setStateValidityChecker(state_valid)
+        si = ss.getSpaceInformation()
+        si.setMotionValidator(_VALIDATOR_CLASS(si, clearance, m))
+        space.setup()
+        # Only used by code paths that discretise motions (the motion validator is exact).
+        si.setStateValidityCheckingResolution(min(1.0, 1e-3 / max(space.getMaximumExtent(), 1e-9)))
+        start = space.allocState()
+        goal = space.allocState()
+        for i in range(n):
+            start[i] = float(starts.reshape(-1)[i])
+            goal[i] = float(goals.reshape(-1)[i])
+        ss.setStartAndGoalStates(start, goal)
+        ss.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
+        planner = getattr(og, _PLANNERS[planner_name])(si)
+        if range_m is not None:
+            planner.setRange(float(range_m))
+        ss.setPlanner(planner)
+        ss.setup()
+
+        t0 = time.perf_counter()
+        deadline = t0 + float(time_budget_s)
+        state = {"it": 0, "next_report": t0 + 0.5}
+
+        def stop():
+            state["it"] += 1
+            now = time.perf_counter()
+            if progress is not None and now >= state["next_report"]:
+                state["next_report"] = now + 0.5
+                best = planner.bestCost().value() if hasattr(planner, "bestCost") else math.inf
+                txt = f"path length {best:.3f} m" if math.isfinite(best) else "no path yet"
+                progress(f"RRT*: {now - t0:.2f} s, {state['it']} iterations, {txt}")
+            return now >= deadline or (max_iterations is not None and state["it"] > max_iterations)
+
+        ss.solve(ob.PlannerTerminationCondition(stop))
+        iterations = int(planner.numIterations()) if hasattr(planner, "numIterations") else state["it"]
+        pd = ob.PlannerData(si)
+        planner.getPlannerData(pd)
+        num_vertices = int(pd.numVertices())
+        del pd
+        exact = bool(ss.haveExactSolutionPath())
+        raw = simplified = None
+        if exact:
+            p = ss.getSolutionPath()
+            raw = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
+            if simplify:
+                ss.simplifySolution()
+                p = ss.getSolutionPath()
+                simplified = np.array([[p.getState(k)[i] for i in range(n)]
+                                       for k in range(p.getStateCount())])
+            del p
+        elapsed = time.perf_counter() - t0
+        del ss, si, planner, space, start, goal
+    finally:
+        ou.setLogLevel(level)
+    reshape = (lambda a: None if a is None else a.reshape(a.shape[0], m, 2))  # noqa: E731
+    return exact, reshape(raw), reshape(simplified), iterations, num_vertices, elapsed
+
+
+def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: int = 0,
+                  time_budget_s: float = 1.0, ball_radius: float | None = None, *,
+                  progress: Callable[[str], None] | None = None,
+                  max_iterations: int | None = None, circle_labels: Sequence[str] | None = None,
+                  try_straight: bool = True, simplify: bool = True,
+                  range_m: float | None = None, planner: str = "rrtstar") -> RrtResult:
+    """Shortest collision-free joint path of M balls by RRT* (OMPL, thesis 4.3.2).
+
+    Args:
+        platform: :class:`magman_drake.model.platform.Platform` (plate bounds, ball radius).
+        circles: obstacle circles (:func:`magman_drake.planning.geometry.obstacle_circles`).
+        starts, goals: (M, 2) ball positions [m].
+        safety_margin: r_eps [m] of eq. 3.8 and 3.14.
+        seed: random seed (reproducible; see the module docstring).
+        time_budget_s: RRT* runs (anytime) for this long [s].
+        ball_radius: r_ball [m]; default ``platform.ball_radius``.
+        progress: called with one-line messages, e.g.
+            ``RRT*: 1.00 s, 5120 iterations, 1830 vertices, path length 0.123 m``.
+        max_iterations: also stop after this many iterations (reproducible).
+        circle_labels: names of the circles in error messages, e.g.
+            ``obstacles[1]`` (default ``circle k``).
+        try_straight: return the straight joint segment if it is valid (it is
+            then the shortest path; RRT* is not run).
+        simplify: shortcut/smooth the solution with OMPL's PathSimplifier
+            (every change is checked by the exact motion validator).
+        range_m: RRT* maximum extension [m] (OMPL default: 0.2 x extent).
+        planner: ``rrtstar`` (thesis; default), or ``informed_rrtstar``,
+            ``aorrtc``, ``bitstar``, ``rrtconnect`` (not optimal, but finds
+            first solutions in crowded multi-ball problems far faster; the
+            simplifier then shortens the path).
+    Returns:
+        :class:`RrtResult`.
+    Raises:
+        RrtError: a start or goal violates a constraint (message names the
+            ball and the constraint), or no exact solution was found in time.
+    """
+    starts = np.atleast_2d(np.asarray(starts, dtype=float))
+    goals = np.atleast_2d(np.asarray(goals, dtype=float))
+    if starts.ndim != 2 or starts.shape[1] != 2 or goals.shape != starts.shape:
+        raise RrtError(f"starts and goals must both be (M, 2), got {starts.shape} and {goals.shape}")
+    if not (safety_margin >= 0):
+        raise RrtError(f"safety margin must be >= 0, got {safety_margin!r}")
+    if planner not in _PLANNERS:
+        raise RrtError(f"unknown path planner {planner!r} (one of {', '.join(_PLANNERS)})")
+    if not (time_budget_s > 0):
+        raise RrtError(f"RRT* time budget must be > 0 s, got {time_budget_s!r}")
+    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
+    for what, q in (("start", starts), ("goal", goals)):
+        msg = clearance.describe_violation(q, what)
+        if msg is not None:
+            raise RrtError(msg)
+
+    t0 = time.perf_counter()
+    if try_straight and clearance.motion_ok(starts, goals):
+        path = _dedupe(np.stack([starts, goals]))
+        exact, raw, iterations, num_vertices, straight = True, path, 0, 2, True
+        elapsed = time.perf_counter() - t0
+    else:
+        exact, raw, simplified, iterations, num_vertices, elapsed = _ompl_solve(
+            clearance, starts, goals, seed, time_budget_s, max_iterations, range_m, simplify, progress,
+            planner)
+        straight = False
+        if not exact:
+            raise RrtError(f"no collision-free path found for {starts.shape[0]} ball(s) by {_PLANNERS[planner]} "
+                           f"in {time_budget_s:g} s ({iterations} iterations, safety margin "
+                           f"{1e3 * safety_margin:g} mm); raise the time budget or lower the safety margin, "
+                           f"or check that the goals are reachable")
+        path = raw
+        if simplified is not None:
+            simplified[0], simplified[-1] = starts, goals
+            if clearance.path_report(simplified)["valid"] and _joint_length(simplified) <= _joint_length(raw):
+                path = simplified
+    path = _dedupe(np.asarray(path, dtype=float).copy())
+    if path.shape[0] < 2:  # start == goal: still two waypoints
+        path = np.stack([starts, goals])
+    path[0], path[-1] = starts, goals
+    rep = clearance.path_report(path)
+    if not rep["valid"]:  # should not happen: every motion was checked exactly
+        raise RrtError(f"RRT* returned a path that violates the constraints (separation slack "
+                       f"{rep['separation_slack_m']:.2e} m, clearance slack {rep['clearance_slack_m']:.2e} m, "
+                       f"plate margin {rep['min_plate_margin_m']:.2e} m)")
+    length = _joint_length(path)
+    result = RrtResult(
+        path=path, length_m=length,
+        ball_lengths_m=np.sum(np.linalg.norm(np.diff(path, axis=0), axis=-1), axis=0),
+        solve_time_s=elapsed, exact=exact, num_vertices=num_vertices, iterations=iterations,
+        straight=straight, raw_length_m=_joint_length(raw),
+        min_separation_m=rep["min_separation_m"], min_clearance_m=rep["min_clearance_m"],
+        min_plate_margin_m=rep["min_plate_margin_m"], clearance=clearance)
+    if progress is not None:
+        if straight:
+            progress(f"RRT*: straight line is collision-free, path length {length:.3f} m")
+        else:
+            progress(f"RRT*: {elapsed:.2f} s, {iterations} iterations, {num_vertices} vertices, "
+                     f"path length {length:.3f} m (raw {result.raw_length_m:.3f} m), {path.shape[0]} waypoints")
+    return result
+
+
+# ---------------------------------------------------------------------------
+# NLP seed.
+
+def _smoothstep(tau):
+    """Minimum-jerk time law sigma(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 and d sigma / d tau."""
+    s = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+    ds = 30.0 * tau * tau * (1.0 - tau) ** 2
+    return s, ds
+
+
+def _interpolant(lam, q, method):
+    if method == "cubic":
+        return CubicSpline(lam, q, axis=0, bc_type="not-a-knot" if lam.size > 3 else "natural")
+    if method == "pchip":
+        return PchipInterpolator(lam, q, axis=0)
+    if method == "linear":
+        return make_interp_spline(lam, q, k=1, axis=0)
+    raise ValueError(f"unknown seed interpolation {method!r} (cubic, pchip, linear, auto)")
+
+
+def seed_from_path(path, num_knots: int, horizon: float, *, clearance: Clearance | None = None,
+                   method: str = "auto", dense_per_segment: int = 64, return_method: bool = False):
+    """States at the NLP knots from a joint path: fit, time law, sample (thesis 4.3.2).
+
+    The waypoints are parametrised by the cumulative arc length of the joint
+    path, normalised to lambda in [0, 1], and fitted per coordinate by an
+    interpolant q(lambda).  A minimum-jerk time law lambda = sigma(t / T),
+    sigma = 10 tau^3 - 15 tau^4 + 6 tau^5, gives zero velocity (and
+    acceleration) at both ends; positions q(sigma) and velocities
+    q'(sigma) sigma'(tau) / T are sampled at t = linspace(0, T, N).
+
+    Args:
+        path: (P, M, 2) waypoints [m].
+        num_knots: N >= 2.  horizon: T [s] > 0.
+        clearance: if given, the fit is checked densely against these
+            constraints (``dense_per_segment`` points per waypoint interval,
+            plus the knots); ``auto`` then takes the first valid of cubic
+            spline, PCHIP, linear (the linear fit lies on the path itself).
+        method: ``auto``, ``cubic``, ``pchip`` or ``linear``.  ``auto``
+            without ``clearance`` is ``pchip`` (shape preserving: each
+            coordinate stays between its waypoint values on every interval).
+            RRT* paths hug the obstacles, so with ``clearance`` the result is
+            often ``linear``: positions exactly on the path, velocity
+            direction jumping at the waypoints (speed stays continuous).
+        return_method: also return the method used.
+    Returns:
+        x (N, M, 4) as [x, xd, y, yd] [m, m/s]; x[0] and x[-1] are exactly
+        the path's ends with zero velocity.  With ``return_method``:
+        (x, method).
+    Raises:
+        RrtError if an explicitly requested ``method`` leaves the constraints.
+    """
+    path = np.asarray(path, dtype=float)
+    if path.ndim != 3 or path.shape[2] != 2 or path.shape[0] < 1:
+        raise ValueError(f"path must be (P, M, 2), got {path.shape}")
+    if int(num_knots) < 2:
+        raise ValueError(f"num_knots must be >= 2, got {num_knots}")
+    if not horizon > 0:
+        raise ValueError(f"horizon must be > 0 s, got {horizon!r}")
+    n = int(num_knots)
+    m = path.shape[1]
+    path = _dedupe(path)
+    t = np.linspace(0.0, float(horizon), n)
+    x = np.zeros((n, m, 4))
+    seg = np.linalg.norm(np.diff(path, axis=0).reshape(path.shape[0] - 1, 2 * m), axis=1)
+    total = float(seg.sum())
+    if path.shape[0] < 2 or total <= 0.0:
+        x[:, :, 0] = path[0, :, 0]
+        x[:, :, 2] = path[0, :, 1]
+        return (x, "constant") if return_method else x
+    lam = np.concatenate([[0.0], np.cumsum(seg) / total])
+    lam[-1] = 1.0
+    q = path.reshape(path.shape[0], -1)
+    sigma, dsigma = _smoothstep(t / horizon)
+    sigma[0], sigma[-1] = 0.0, 1.0
+
+    if method == "auto":
+        order = ["cubic", "pchip", "linear"] if clearance is not None else ["pchip"]
+    else:
+        order = [method]
+    dense = None
+    if clearance is not None:
+        dense = np.concatenate([np.linspace(lam[k], lam[k + 1], dense_per_segment, endpoint=False)
+                                for k in range(lam.size - 1)] + [[1.0], sigma])
+    for name in order:
+        f = _interpolant(lam, q, name)
+        if clearance is not None:
+            pts = f(dense).reshape(-1, m, 2)
+            if not clearance.points_ok(pts):
+                if method != "auto" or name == order[-1]:
+                    raise RrtError(f"the {name} fit of the RRT* path leaves the constraints "
+                                   f"(obstacle, ball or plate); use method='linear'")
+                continue
+        pos = f(sigma).reshape(n, m, 2)
+        vel = (f.derivative()(sigma) * (dsigma / horizon)[:, None]).reshape(n, m, 2)
+        break
+    pos[0], pos[-1] = path[0], path[-1]
+    vel[0], vel[-1] = 0.0, 0.0
+    x[:, :, 0], x[:, :, 2] = pos[:, :, 0], pos[:, :, 1]
+    x[:, :, 1], x[:, :, 3] = vel[:, :, 0], vel[:, :, 1]
+    return (x, name) if return_method else x
