@@ -1,4 +1,4 @@
-"""Output paths (issue 13, items 4-5): the path given is the path written, bad paths are one
+"""Output paths: the path given is the path written, bad paths are one
 line before any work, every file is written atomically through magman_drake.atomic."""
 
 import base64

@@ -30,7 +30,7 @@ def test_configurable_grid():
 def test_ball_mass_and_effective_mass(platform):
     m = 4 / 3 * math.pi * 0.01 ** 3 * 7850
     assert platform.ball_mass == pytest.approx(m)
-    assert platform.ball_mass == pytest.approx(0.0329, abs=1e-4)  # DESIGN.md: 32.9 g
+    assert platform.ball_mass == pytest.approx(0.0329, abs=1e-4)  # 10 mm steel ball: 32.9 g
     assert platform.m_eff == pytest.approx(1.4 * m)
 
 

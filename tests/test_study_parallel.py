@@ -1,4 +1,4 @@
-"""The study's runs in parallel (issue 13 item 8): a process pool and a Dask cluster give the serial tables.
+"""The study's runs in parallel: a process pool and a Dask cluster give the serial tables.
 
 One scenario, two fixes that share a plan (baseline, kalman), the realistic plant, two seeds: one
 plan and four simulations per study (~15 s serial here).  Every number of the table and of every

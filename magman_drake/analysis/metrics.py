@@ -40,7 +40,7 @@ def saturated_fraction(log: dict, platform) -> float:
 
 
 def tracking_metrics(log: dict, trajectory, platform, obstacles=()) -> dict:
-    """Metrics of issue #6 from a log, SI units.
+    """Tracking metrics of one run from its log, SI units.
 
     rms_error_m, max_error_m: |r - r*| over every sample and ball;
     final_error_m: largest distance of a ball from its final planned position at the end;

@@ -1,4 +1,4 @@
-"""Tracking benchmark (issue #6 item 5): per thesis scenario and fix, on the realistic plant.
+"""Tracking benchmark: per thesis scenario and fix, on the realistic plant.
 
 ``rows(quick)`` returns ``{"case": "<scenario>/<fix>", "metric", "value", "unit"}`` rows:
 ``rms_mm`` (mean over seeds of the RMS position error), ``rms_worst_seed_mm``, ``max_mm`` (largest
@@ -16,7 +16,7 @@ The runs are parallel (study.run_study): a local process pool of ``$MAGMAN_WORKE
 os.cpu_count(); 1 is serial) or the Dask scheduler at ``$MAGMAN_CLUSTER``; ``magman bench --workers
 N --cluster ADDRESS`` sets them.  The rows do not depend on either.
 
-Targets (issue #6): thesis_min_time tracked with under 2 mm RMS on the
+Targets: thesis_min_time tracked with under 2 mm RMS on the
 realistic plant, and the eight-ball swap without collision on every seed.
 """
 

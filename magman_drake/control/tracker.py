@@ -75,7 +75,7 @@ def _dare_cost(platform: Platform, period_s: float, cfg: TrackerConfig) -> np.nd
 
 
 class MpcProblem:
-    """Short-horizon tracking MPC over coil activations for one ball (issue #6 fix).
+    """Short-horizon tracking MPC over coil activations for one ball.
 
     Every control period, for the horizon j = 0..H-1:
 

@@ -23,7 +23,7 @@ class PlatformParams:
     """Constants of the platform; every field may be overridden in a config.
 
     Defaults are the thesis's values (1.2.1, 1.2.2, eq. 3.7) and this
-    project's ball (10 mm steel ball, DESIGN.md).
+    project's ball (a 10 mm steel ball).
     """
 
     coil_rows: int = 8

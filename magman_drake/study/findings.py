@@ -1,4 +1,4 @@
-"""The tracking study of issue #6: the thesis's tracking findings (ch. 6) on the realistic plant, with fixes.
+"""The tracking study: the thesis's tracking findings (ch. 6) on the realistic plant, with fixes.
 
 Each study scenario is planned once per plan setting (cached as .npz in
 ``<out>/plans``), then tracked in the simulated closed loop on the nominal
@@ -873,7 +873,7 @@ def write_outputs(result: StudyResult, out_dir, json_path=None, plots: bool = Tr
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    md = ["# Tracking study (issue #6)", "",
+    md = ["# Tracking study", "",
           f"{result.seeds} realistic-plant seed(s); nominal plant once; {len(result.runs)} runs in "
           f"{result.duration_s:.1f} s.  Success: no collision, final error < 2 mm, max error < 5 mm.  "
           f"Overshoot: past the goal along the final approach direction; lead: ahead of the moving "
