@@ -271,57 +271,8 @@ def max_force_derivative(platform: Platform, points, num_exact_coils: int = 16,
     ip, jp = _pairs(L)
     for s in range(0, P, _CHUNK):
         p_ = pts[s:s + _CHUNK]
-        n = len(p_)
-        rows = np.arange(n)
-        w_all = _derivative_generators(platform, p_)  # (n, K, 3)
-        lens = np.linalg.norm(w_all, axis=-1)  # (n, K)
-        d2 = ((p_[:, None, :] - platform.coil_positions[None]) ** 2).sum(-1)
-        near = np.argsort(d2, axis=1, kind="stable")[:, :L]  # (n, L)
-        w = np.take_along_axis(w_all, near[..., None], axis=1)  # (n, L, 3)
-        scale = np.take_along_axis(lens, near, axis=1).max(axis=1)  # (n,)
-        wp = w + 1e-9 * scale[:, None, None] * pert_dir[near]  # perturbed generators
-
-        # Candidate directions: +-(w_i x w_j) and +-w_i (the latter cover L < 2 and rank-1 cases).
-        dirs = [np.cross(wp[:, ip], wp[:, jp])] if L >= 2 else []
-        dirs.append(wp)
-        cand = np.concatenate(dirs, axis=1)
-        cand = np.concatenate([cand, -cand], axis=1)  # (n, C, 3)
-        # Which two generators define each candidate (or one for +-w_i; -1 = none).
-        own_i = np.concatenate([ip, np.arange(L)]) if L >= 2 else np.arange(L)
-        own_j = np.concatenate([jp, -np.ones(L, dtype=int)]) if L >= 2 else -np.ones(L, dtype=int)
-        own_i = np.concatenate([own_i, own_i])
-        own_j = np.concatenate([own_j, own_j])
-        dots = cand @ np.swapaxes(wp, 1, 2)  # (n, C, L)
-        cols = np.arange(L)
-        is_own = (cols[None, :] == own_i[:, None]) | (cols[None, :] == own_j[:, None])  # (C, L)
-        base = ((dots > 0.0) & ~is_own[None]).astype(float) @ w  # (n, C, 3) true w
-        wi = w[:, own_i]  # (n, C, 3)
-        wj = np.where((own_j >= 0)[None, :, None], w[:, np.maximum(own_j, 0)], 0.0)
-        combos = np.stack([base, base + wi, base + wj, base + wi + wj], axis=2)  # (n, C, 4, 3)
-        cn = _norm(combos).reshape(n, -1)
-        best = np.argmax(cn, axis=1)
-        d_near = cn[rows, best]
-        # Local search over all K coils from the best few near vertices (several starts
-        # because symmetric points have mirror-image near optima that the far coils split).
-        t_starts = int(min(num_starts, cn.shape[1]))
-        flat = combos.reshape(n, -1, 3)
-        order = np.argsort(-cn, axis=1)
-        sv = np.take_along_axis(flat, order[..., None], axis=1)  # vertices by decreasing norm
-        tol = 1e-9 * np.maximum(d_near, 1e-300)[:, None]
-        fresh = np.concatenate([np.ones((n, 1), bool),
-                                np.linalg.norm(np.diff(sv, axis=1), axis=-1) > tol], axis=1)
-        rank = np.where(fresh, np.arange(fresh.shape[1])[None, :], fresh.shape[1])
-        top_pos = np.sort(rank, axis=1)[:, :t_starts]  # positions of the first T distinct vertices
-        top_pos = np.where(top_pos >= fresh.shape[1], 0, top_pos)  # fewer than T: repeat the best
-        bvec = np.take_along_axis(sv, top_pos[..., None], axis=1)  # (n, T, 3)
-        e = bvec / np.maximum(np.linalg.norm(bvec, axis=-1, keepdims=True), 1e-300)
-        v0 = (e @ np.swapaxes(w_all, 1, 2) > 0.0).astype(float)  # (n, T, K)
-        w_rep = np.repeat(w_all, t_starts, axis=0)
-        v_all = _local_search(w_rep, v0.reshape(n * t_starts, -1), max_refine_iterations)
-        vals = _norm(_vertex(v_all, w_rep)).reshape(n, t_starts)
-        pick = np.argmax(vals, axis=1)
-        v = v_all.reshape(n, t_starts, -1)[rows, pick]
-        val = vals[rows, pick]
+        w_all, lens, near, combos, d_near = _near_vertices(platform, p_, L, pert_dir, ip, jp)
+        v, val = _search_all_coils(w_all, combos, d_near, num_starts, max_refine_iterations)
         far_mask = np.ones_like(lens, dtype=bool)
         np.put_along_axis(far_mask, near, False, axis=1)
         value[s:s + _CHUNK] = np.maximum(val, d_near)
@@ -335,6 +286,74 @@ def max_force_derivative(platform: Platform, points, num_exact_coils: int = 16,
     if return_bound:
         out.append(upper)
     return out[0] if len(out) == 1 else tuple(out)
+
+
+def _near_vertices(platform: Platform, p_, L: int, pert_dir, ip, jp):
+    """Step 1 of :func:`max_force_derivative` for a chunk of n points: every candidate vertex
+    of the zonotope of the L nearest coils' generators.
+
+    Returns ``w_all`` (n, K, 3) generators of every coil [N/m], their lengths ``lens`` (n, K),
+    the ``near`` coil indices (n, L), the candidate vertices ``combos`` (n, C, 4, 3) and
+    ``d_near`` (n,), the exact maximum over the near coils [N/m].
+    """
+    n = len(p_)
+    w_all = _derivative_generators(platform, p_)  # (n, K, 3)
+    lens = np.linalg.norm(w_all, axis=-1)  # (n, K)
+    d2 = ((p_[:, None, :] - platform.coil_positions[None]) ** 2).sum(-1)
+    near = np.argsort(d2, axis=1, kind="stable")[:, :L]  # (n, L)
+    w = np.take_along_axis(w_all, near[..., None], axis=1)  # (n, L, 3)
+    scale = np.take_along_axis(lens, near, axis=1).max(axis=1)  # (n,)
+    wp = w + 1e-9 * scale[:, None, None] * pert_dir[near]  # perturbed generators
+
+    # Candidate directions: +-(w_i x w_j) and +-w_i (the latter cover L < 2 and rank-1 cases).
+    dirs = [np.cross(wp[:, ip], wp[:, jp])] if L >= 2 else []
+    dirs.append(wp)
+    cand = np.concatenate(dirs, axis=1)
+    cand = np.concatenate([cand, -cand], axis=1)  # (n, C, 3)
+    # Which two generators define each candidate (or one for +-w_i; -1 = none).
+    own_i = np.concatenate([ip, np.arange(L)]) if L >= 2 else np.arange(L)
+    own_j = np.concatenate([jp, -np.ones(L, dtype=int)]) if L >= 2 else -np.ones(L, dtype=int)
+    own_i = np.concatenate([own_i, own_i])
+    own_j = np.concatenate([own_j, own_j])
+    dots = cand @ np.swapaxes(wp, 1, 2)  # (n, C, L)
+    cols = np.arange(L)
+    is_own = (cols[None, :] == own_i[:, None]) | (cols[None, :] == own_j[:, None])  # (C, L)
+    base = ((dots > 0.0) & ~is_own[None]).astype(float) @ w  # (n, C, 3) true w
+    wi = w[:, own_i]  # (n, C, 3)
+    wj = np.where((own_j >= 0)[None, :, None], w[:, np.maximum(own_j, 0)], 0.0)
+    combos = np.stack([base, base + wi, base + wj, base + wi + wj], axis=2)  # (n, C, 4, 3)
+    d_near = _norm(combos).reshape(n, -1).max(axis=1)
+    return w_all, lens, near, combos, d_near
+
+
+def _search_all_coils(w_all, combos, d_near, num_starts: int, max_iterations: int):
+    """Step 2 of :func:`max_force_derivative`: local search over all K coils from the best
+    ``num_starts`` distinct near vertices (several starts because symmetric points have
+    mirror-image near optima that the far coils split).
+
+    Returns the attaining activations ``v`` (n, K) in {0, 1} and their value (n,) [N/m].
+    """
+    n = len(w_all)
+    rows = np.arange(n)
+    cn = _norm(combos).reshape(n, -1)
+    t_starts = int(min(num_starts, cn.shape[1]))
+    flat = combos.reshape(n, -1, 3)
+    order = np.argsort(-cn, axis=1)
+    sv = np.take_along_axis(flat, order[..., None], axis=1)  # vertices by decreasing norm
+    tol = 1e-9 * np.maximum(d_near, 1e-300)[:, None]
+    fresh = np.concatenate([np.ones((n, 1), bool),
+                            np.linalg.norm(np.diff(sv, axis=1), axis=-1) > tol], axis=1)
+    rank = np.where(fresh, np.arange(fresh.shape[1])[None, :], fresh.shape[1])
+    top_pos = np.sort(rank, axis=1)[:, :t_starts]  # positions of the first T distinct vertices
+    top_pos = np.where(top_pos >= fresh.shape[1], 0, top_pos)  # fewer than T: repeat the best
+    bvec = np.take_along_axis(sv, top_pos[..., None], axis=1)  # (n, T, 3)
+    e = bvec / np.maximum(np.linalg.norm(bvec, axis=-1, keepdims=True), 1e-300)
+    v0 = (e @ np.swapaxes(w_all, 1, 2) > 0.0).astype(float)  # (n, T, K)
+    w_rep = np.repeat(w_all, t_starts, axis=0)
+    v_all = _local_search(w_rep, v0.reshape(n * t_starts, -1), max_iterations)
+    vals = _norm(_vertex(v_all, w_rep)).reshape(n, t_starts)
+    pick = np.argmax(vals, axis=1)
+    return v_all.reshape(n, t_starts, -1)[rows, pick], vals[rows, pick]
 
 
 # ---------------------------------------------------------------------------
