@@ -39,9 +39,11 @@ plant's force input.**
   and continues.  A ball held at rest has zero derivative in ``BallPlant``
   (zero input; rolling resistance, drag and walls all vanish at rest inside the
   plate), so every integrator keeps its state bit-identical during the hold.
-  No ``Initialize()`` after a reset: time has not changed, the RK integrators
-  hold no state across steps (derivatives are re-evaluated from the modified
-  context), and a re-``Initialize()`` would re-run the publish events at ``T``
+  (A ball held outside the plate bounds with ``walls`` on would still feel the
+  plant's internal wall spring, which the gate cannot see.)
+  No ``Initialize()`` after a reset: time has not changed, the error-controlled
+  RK3 integrator carries only its next step size across steps (derivatives are
+  re-evaluated from the modified context, whose cache the write invalidates), and a re-``Initialize()`` would re-run the publish events at ``T``
   (duplicate logger samples).  The reset lands after the publishes at ``T`` and
   before the discrete updates at ``T``, so loggers record x(T-) and samplers see
   x(T+).
@@ -51,6 +53,10 @@ plant's force input.**
   is discrete state of the gate, so resetting the context to its defaults
   rewinds the disturbances with it.
 
+The cost of this choice: the run loop has to call the driver instead of
+``Simulator.AdvanceTo`` (the guard makes forgetting it an error, not a silent
+miss), because no system in a diagram can write another system's state.
+
 Rejected:
 
 * A short force pulse ``p / tau`` over ``[T, T + tau]``: an error-controlled
@@ -58,7 +64,12 @@ Rejected:
   miss it), so the pulse edges would have to be events anyway; and even then it
   is exact only for ``tau -> 0``: the velocity jump carries the other forces'
   ``F tau / m_eff`` and the position is off by ``p tau / (2 m_eff)``, while a
-  tiny ``tau`` means a huge force (50 kN for 0.05 N s over 1 us).
+  tiny ``tau`` means a huge force (50 kN for 0.05 N s over 1 us).  Measured
+  on a free BallPlant with the default RK3: a 1 ms pulse computed from the
+  context time is missed entirely (velocity change 0) at maximum steps of 10 ms
+  and 100 ms; with publish events at both pulse edges the change is still off
+  by 0.02-0.2 %, since a step's last RK3 stage is evaluated at its end time,
+  where the pulse is already off.
 * A hold as a stiff PD force toward the grab point: to keep a ball within
   0.1 mm against the coils' ~0.13 N (one coil at full activation, at the
   strongest offset ``d / sqrt(5)``) it needs ``k >= 1.3e3 N/m``; with
@@ -256,7 +267,9 @@ class DisturbanceStepper:
     (:func:`disturbance_velocity_jump`); after every sub-step the held balls get
     their position back and velocity zero.  Each edge is applied exactly once,
     including edges at ``t1`` and at the start time.  Times are on the
-    disturbances' clock (0 = the start of the run).
+    disturbances' clock (0 = the start of the run).  A held ball is immovable: if
+    the step function moves it (e.g. a ball-ball contact), it is put back, so the
+    other ball takes its share of the separation on the next steps.
     """
 
     def __init__(self, disturbances: Sequence[Disturbance], num_balls: int, m_eff_kg: float,
