@@ -15,7 +15,6 @@ import json
 import logging
 import os
 import sys
-from pathlib import Path
 
 # The matrices here are small (a few hundred rows): BLAS threads only contend for the two
 # cores with the control loop and the camera thread (measured: MPC and whole runs ~5x slower).
@@ -45,26 +44,12 @@ def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _resolve_system_path(path: str) -> str:
-    """A system config path; bare names like ``emulated`` resolve to systems/emulated.yaml."""
-    p = Path(path)
-    if p.exists():
-        return str(p)
-    for cand in (Path("systems") / path, Path("systems") / f"{path}.yaml"):
-        if cand.exists():
-            return str(cand)
-    here = Path(__file__).resolve().parent.parent / "systems" / p.name
-    if here.exists():
-        return str(here)
-    raise UserError(f"{path}: no such system config (see systems/)")
-
-
 def _load(scenario_path: str, system_path: str):
-    from magman_drake.config import load_system_config
+    from magman_drake.config import load_system_config, resolve_system_path
     from magman_drake.diagram import scenario_platform
     from magman_drake.scenario import check_scenario_period, load_scenario
 
-    system_path = _resolve_system_path(system_path)
+    system_path = resolve_system_path(system_path)
     config = load_system_config(system_path)  # the system config first: its errors before any work
     scenario = load_scenario(scenario_path)
     check_scenario_period(scenario, config.control_period_s, system_path)
@@ -464,11 +449,11 @@ def cmd_plan(args) -> int:
 
 
 def cmd_maps(args) -> int:
-    from magman_drake.config import load_system_config
+    from magman_drake.config import load_system_config, resolve_system_path
     from magman_drake.analysis.maps import plot_force_maps
     from magman_drake.model.platform import Platform
 
-    config = load_system_config(_resolve_system_path(args.system))
+    config = load_system_config(resolve_system_path(args.system))
     files = plot_force_maps(Platform(config.platform), args.out, resolution_m=args.resolution)
     for f in files:
         _say(f"wrote {f}")
@@ -580,7 +565,7 @@ def cmd_run(args) -> int:
 def cmd_identify(args) -> int:
     import numpy as np
 
-    from magman_drake.config import load_system_config
+    from magman_drake.config import load_system_config, resolve_system_path
     from magman_drake.analysis.identify import identify, write_identified
     from magman_drake.model.platform import Platform
 
@@ -589,7 +574,7 @@ def cmd_identify(args) -> int:
             log = {k: data[k] for k in data.files}
     except (OSError, ValueError) as e:
         raise UserError(f"{args.log}: cannot read log ({e})") from None
-    platform = Platform(load_system_config(_resolve_system_path(args.system)).platform)
+    platform = Platform(load_system_config(resolve_system_path(args.system)).platform)
     try:
         result = identify(log, platform)
     except ValueError as e:

@@ -417,3 +417,20 @@ def check_hardware(hw, path: str) -> None:
 def with_platform_overrides(cfg: SystemConfig, overrides: dict) -> SystemConfig:
     """A copy of ``cfg`` whose platform has a scenario's overrides applied."""
     return dataclasses.replace(cfg, platform=dataclasses.replace(cfg.platform, **overrides))
+
+
+def resolve_system_path(path: str) -> str:
+    """A system config path; bare names like ``emulated`` resolve to systems/emulated.yaml (in the
+    working directory, else beside the package).  Raises ConfigError if there is none."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.exists():
+        return str(p)
+    for cand in (Path("systems") / path, Path("systems") / f"{path}.yaml"):
+        if cand.exists():
+            return str(cand)
+    here = Path(__file__).resolve().parent.parent / "systems" / p.name
+    if here.exists():
+        return str(here)
+    raise ConfigError(f"{path}: no such system config (see systems/)")
