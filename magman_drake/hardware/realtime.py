@@ -19,6 +19,7 @@ when granted, pins it to one CPU; when the OS refuses it says so once (the repor
 its periods overrun says so (``overrun_warning`` in the report).
 """
 
+import contextlib
 import gc
 import os
 import sys
@@ -161,18 +162,18 @@ def collect_before_opening() -> None:
     gc.collect()
 
 
-def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
-    """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring)."""
-    from magman_drake.diagram import run_closed_loop
-
-    session = loop.hardware_session
+@contextlib.contextmanager
+def realtime_process(say=_say):
+    """The process settings of a real-time run, each restored on exit: one OpenCV thread, a 0.5 ms GIL
+    switch interval, SCHED_FIFO (and CPU pinning) when the OS grants it, and a frozen GC.  Yields the
+    scheduling obtained (:func:`request_realtime_scheduling`); says it when it is not SCHED_FIFO."""
     switch = sys.getswitchinterval()
-    end = RealtimeEnd()
+    cv2_threads = None
     restore = None
-    sched = ""
     try:
         import cv2
 
+        cv2_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
         # The loop, the camera thread (and the emulator's) share the GIL: hand it over every 0.5 ms
         # instead of Python's default 5 ms, or a busy thread delays the 10 ms tick by up to 5 ms.
@@ -185,6 +186,26 @@ def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
         # holds the GIL for ~70 ms on a loaded machine, the camera thread stalls, and the first
         # tick's frame can already be older than camera.max_frame_age_s
         gc.freeze()
+        yield sched
+    finally:
+        if restore is not None:
+            restore()
+        gc.unfreeze()
+        sys.setswitchinterval(switch)
+        if cv2_threads is not None:
+            cv2.setNumThreads(cv2_threads)
+
+
+def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
+    """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring)."""
+    from magman_drake.diagram import run_closed_loop
+
+    session = loop.hardware_session
+    end = RealtimeEnd()
+    process = contextlib.ExitStack()  # closed (settings restored) once the coils are off
+    sched = ""
+    try:
+        sched = process.enter_context(realtime_process(say))
         if session is not None and hasattr(session, "wait_fresh_frame"):
             session.wait_fresh_frame(getattr(session, "startup_timeout_s", 5.0))
         end.log = run_closed_loop(loop, duration_s, realtime_rate=1.0)
@@ -197,10 +218,7 @@ def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
                 say(f"run ended: {end.fault}")
             end.coils_off_confirmed = close_session(session, say)  # first of all: coils off
         finally:
-            if restore is not None:
-                restore()
-            gc.unfreeze()
-            sys.setswitchinterval(switch)
+            process.close()
         if end.log is None:
             end.log = getattr(loop, "last_log", None)
         report = {}
