@@ -40,7 +40,13 @@ def test_pitches():
 
 
 def _vlq(v):
-    return X._encode_vlq(v)
+    """A MIDI variable-length number: 7 bits per byte, most significant first, high bit = more follow."""
+    out = [v & 0x7F]
+    v >>= 7
+    while v:
+        out.append(0x80 | (v & 0x7F))
+        v >>= 7
+    return bytes(reversed(out))
 
 
 def test_midi_hand_assembled_format1_with_tempo_change(tmp_path):
@@ -73,6 +79,64 @@ def test_midi_roundtrip(tmp_path):
     assert [n.pitch for n in back] == [72, 76, 79]
     assert [n.onset_s for n in back] == pytest.approx([0.0, 0.37, 1.111], abs=1e-3)  # 1.4 ms ticks
     assert [n.loudness for n in back] == pytest.approx([64 / 127, 1.0, 32 / 127])
+
+
+def test_midi_written_by_mido_reads_as_the_same_song_as_notes(tmp_path):
+    import mido
+
+    # format 1, 240 ticks per quarter: tempo 120 bpm (0.5 s per quarter), 60 bpm from tick 480 on;
+    # notes on two channels, one off by velocity 0, a controller between them
+    tempo = mido.MidiTrack([mido.MetaMessage("set_tempo", tempo=500000, time=0),
+                            mido.MetaMessage("set_tempo", tempo=1000000, time=480)])
+    notes = mido.MidiTrack([mido.Message("note_on", note=72, velocity=127, time=0),
+                            mido.Message("note_on", note=72, velocity=0, time=120),
+                            mido.Message("note_on", note=74, velocity=64, time=120),
+                            mido.Message("control_change", control=7, value=100, time=60),
+                            mido.Message("note_off", note=74, velocity=0, time=60),
+                            mido.Message("note_on", note=76, velocity=32, channel=3, time=120),
+                            mido.Message("note_on", note=79, velocity=96, time=360)])
+    mido.MidiFile(type=1, ticks_per_beat=240, tracks=[tempo, notes]).save(str(tmp_path / "m.mid"))
+    # note-ons at ticks 0, 240, 480, 840: 0, 0.5, 1.0 s and 1.0 + 360 / 240 * 1.0 = 2.5 s
+    from_midi = X.parse_song({"name": "m", "midi": "m.mid"}, str(tmp_path / "song.yaml"))
+    from_text = X.parse_song({"name": "m", "notes": [["C5", 0.0, 127 / 127], ["D5", 0.5, 64 / 127],
+                                                     ["E5", 1.0, 32 / 127], ["G5", 2.5, 96 / 127]]}, "song.yaml")
+    assert from_midi.name == from_text.name and from_midi.source == str(tmp_path / "m.mid")
+    assert [(n.pitch, n.loudness) for n in from_midi.notes] == [(n.pitch, n.loudness) for n in from_text.notes]
+    assert [n.onset_s for n in from_midi.notes] == pytest.approx([n.onset_s for n in from_text.notes], abs=1e-12)
+    on_3 = X.parse_song({"midi": "m.mid", "midi_channel": 3}, str(tmp_path / "song.yaml"))
+    assert [(n.pitch, n.onset_s) for n in on_3.notes] == [(76, pytest.approx(1.0))]
+
+
+def test_damaged_midi_files_fail_in_one_line(tmp_path):
+    X.write_midi(str(tmp_path / "ok.mid"), [X.Note(72, 0.0, 0.5), X.Note(74, 0.5, 0.5), X.Note(76, 1.0, 0.5)])
+    data = (tmp_path / "ok.mid").read_bytes()
+    cases = {"truncated.mid": data[:len(data) - 7],                      # ends inside the track
+             "garbage.mid": data[:14] + b"MTrk\x00\x00\x00\x08\x00\x3C\x40\x00\x00\xFF\x2F\x00",  # no status
+             "undefined.mid": data[:14] + b"MTrk\x00\x00\x00\x07\x00\xF4\x00\x00\xFF\x2F\x00",  # no such event
+             "long_vlq.mid": data[:14] + b"MTrk\x00\x00\x00\x10" + bytes(range(200, 216)),  # runs past the end
+             "alien.mid": data[:14] + b"XXXX\x00\x00\x00\x00",          # no MTrk chunk where one should be
+             "noise.mid": bytes(range(256)),
+             "empty.mid": b""}
+    for name, payload in cases.items():
+        (tmp_path / name).write_bytes(payload)
+        with pytest.raises(X.MidiError) as info:
+            X.read_midi(str(tmp_path / name))
+        msg = str(info.value)
+        assert "\n" not in msg and msg.startswith(f"{tmp_path / name}: "), msg
+    with pytest.raises(X.MidiError, match=r"truncated\.mid: truncated MIDI file"):
+        X.read_midi(str(tmp_path / "truncated.mid"))
+    with pytest.raises(X.MidiError, match=r"noise\.mid: not a standard MIDI file"):
+        X.read_midi(str(tmp_path / "noise.mid"))
+    with pytest.raises(X.MidiError, match=r"missing\.mid: No such file"):
+        X.read_midi(str(tmp_path / "missing.mid"))
+    # the song section reports the MIDI file's error as it is
+    with pytest.raises(X.MidiError, match=r"garbage\.mid: not a readable MIDI file"):
+        X.parse_song({"midi": "garbage.mid"}, str(tmp_path / "song.yaml"))
+    fmt2 = bytearray(data)
+    fmt2[9] = 2
+    (tmp_path / "fmt2.mid").write_bytes(bytes(fmt2))
+    with pytest.raises(X.MidiError, match=r"MIDI format 2 not supported \(only 0 and 1\)"):
+        X.read_midi(str(tmp_path / "fmt2.mid"))
 
 
 def test_song_from_midi_in_scenario(tmp_path):
@@ -210,7 +274,7 @@ def test_via_points_hold_in_the_plan(short_plan):
         assert traj.x[pn.knot - nb, 0, 2] == pytest.approx(0.2 - inst.brake_depth_m, abs=vy_end * h)
         assert np.all(np.diff(traj.x[pn.knot - nb:pn.knot, 0, 3]) < 0)  # slowing down to the impact speed
     # the ball stays on the plate (so off the bars) at every knot and on every arc
-    arcs = X._arc_samples(traj, m).reshape(-1, 2)
+    arcs = X.arc_samples(traj, m).reshape(-1, 2)
     assert np.max(arcs[:, 1]) <= 0.2 + 1e-7 and np.max(traj.x[:, 0, 2]) <= 0.2 + 1e-9
     assert traj.x[0, 0] == pytest.approx([0.075, 0, 0.16, 0]) and traj.x[-1, 0] == pytest.approx([0.075, 0, 0.16, 0])
 
@@ -315,16 +379,20 @@ def test_detect_strikes_ignores_turns_short_of_the_bar_and_bounces_beside_it():
 
 
 def test_realtime_run_closes_the_session_on_every_path(monkeypatch):
+    # the real-time run that play uses: the process settings hold during the run and are
+    # restored after it, and the session is closed, however the run ends
     import gc
     import sys
 
     import magman_drake.diagram as D
+    from magman_drake.hardware.realtime import realtime_process, run_realtime
 
     class Session:
         closed = 0
 
         def close(self):
             Session.closed += 1
+            return True
 
     loop = types.SimpleNamespace(hardware_session=Session())
     switch = sys.getswitchinterval()
@@ -334,11 +402,17 @@ def test_realtime_run_closes_the_session_on_every_path(monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(D, "run_closed_loop", fail)
-    with pytest.raises(KeyboardInterrupt):
-        X._run_realtime(loop, 1.0)
+    end = run_realtime(loop, 1.0, say=lambda s: None)
+    assert isinstance(end.error, KeyboardInterrupt) and end.exit_status == 130
     assert Session.closed == 1 and sys.getswitchinterval() == switch and gc.get_freeze_count() == 0
     monkeypatch.setattr(D, "run_closed_loop", lambda loop, duration, realtime_rate=0.0: {"t": np.zeros(1)})
-    assert "t" in X._run_realtime(loop, 1.0) and Session.closed == 2
+    end = run_realtime(loop, 1.0, say=lambda s: None)
+    assert "t" in end.log and end.error is None and Session.closed == 2
+    with pytest.raises(RuntimeError):  # the context manager alone restores on an exception too
+        with realtime_process(say=lambda s: None):
+            assert sys.getswitchinterval() == pytest.approx(5e-4)
+            raise RuntimeError
+    assert sys.getswitchinterval() == switch and gc.get_freeze_count() == 0
 
 
 def test_detect_strikes_uses_per_sample_frame_ages():
@@ -355,14 +429,14 @@ def test_detect_strikes_uses_per_sample_frame_ages():
 
 
 def test_log_sample_holds_the_measurement_made_lead_before_the_tick():
-    # What _sample_ages relies on: with the hardware block's measurement update at
+    # What sample_ages relies on: with the hardware block's measurement update at
     # n T - lead, a logger publishing at n T holds that measurement; and an update at n T
     # itself would only reach the other updates of n T one period later.
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder, LeafSystem
     from pydrake.systems.primitives import LogVectorOutput
 
-    from magman_drake.demos.xylophone import _sample_ages
+    from magman_drake.demos.xylophone import sample_ages
 
     class Stamp(LeafSystem):
         def __init__(self, offset):
@@ -387,5 +461,5 @@ def test_log_sample_holds_the_measurement_made_lead_before_the_tick():
     class Session:
         frame_ages = [(0.009, 0.004), (0.019, 0.006), (0.029, 0.008)]
 
-    ages = _sample_ages(Session(), np.array([0.01, 0.02, 0.03]), 0.001)
+    ages = sample_ages(Session(), np.array([0.01, 0.02, 0.03]), 0.001)
     np.testing.assert_allclose(ages, [0.005, 0.007, 0.009])
