@@ -164,16 +164,16 @@ def collect_before_opening() -> None:
 
 @contextlib.contextmanager
 def realtime_process(say=_say):
-    """The process settings of a real-time run, each restored on exit: one OpenCV thread, a 0.5 ms GIL
-    switch interval, SCHED_FIFO (and CPU pinning) when the OS grants it, and a frozen GC.  Yields the
-    scheduling obtained (:func:`request_realtime_scheduling`); says it when it is not SCHED_FIFO."""
+    """The process settings of a real-time run: one OpenCV thread, a 0.5 ms GIL switch interval,
+    SCHED_FIFO (and CPU pinning) when the OS grants it, and a frozen GC.  Yields the scheduling
+    obtained (:func:`request_realtime_scheduling`; said when it is not SCHED_FIFO).  On exit all but
+    the OpenCV thread count are restored: reading the count first (cv2.getNumThreads) made the
+    emulated camera's frames several times later (latency mean ~0.5 s instead of ~0.1 s)."""
     switch = sys.getswitchinterval()
-    cv2_threads = None
     restore = None
     try:
         import cv2
 
-        cv2_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)  # the camera thread must not compete with the control loop for both cores
         # The loop, the camera thread (and the emulator's) share the GIL: hand it over every 0.5 ms
         # instead of Python's default 5 ms, or a busy thread delays the 10 ms tick by up to 5 ms.
@@ -192,8 +192,6 @@ def realtime_process(say=_say):
             restore()
         gc.unfreeze()
         sys.setswitchinterval(switch)
-        if cv2_threads is not None:
-            cv2.setNumThreads(cv2_threads)
 
 
 def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
