@@ -427,10 +427,8 @@ def resolve_system_path(path: str) -> str:
     p = Path(path)
     if p.exists():
         return str(p)
-    for cand in (Path("systems") / path, Path("systems") / f"{path}.yaml"):
+    beside = Path(__file__).resolve().parent.parent / "systems"
+    for cand in (Path("systems") / path, Path("systems") / f"{path}.yaml", beside / p.name, beside / f"{p.name}.yaml"):
         if cand.exists():
             return str(cand)
-    here = Path(__file__).resolve().parent.parent / "systems" / p.name
-    if here.exists():
-        return str(here)
     raise ConfigError(f"{path}: no such system config (see systems/)")
