@@ -47,6 +47,7 @@ def _say(msg: str) -> None:
 def _load(scenario_path: str, system_path: str):
     from magman_drake.config import load_system_config, resolve_system_path
     from magman_drake.diagram import scenario_platform
+    from magman_drake.model.platform import check_grid_within_plate
     from magman_drake.scenario import check_scenario_period, load_scenario
 
     system_path = resolve_system_path(system_path)
@@ -55,6 +56,7 @@ def _load(scenario_path: str, system_path: str):
     check_scenario_period(scenario, config.control_period_s, system_path)
     try:
         platform = scenario_platform(config, scenario.platform_overrides)
+        check_grid_within_plate(platform)
     except (ValueError, ArithmeticError) as e:
         raise UserError(f"{scenario.path}: platform: {e} (with {system_path}'s platform)") from None
     return scenario, config, system_path, platform

@@ -107,8 +107,24 @@ def test_plate_bounds(platform):
 
 def test_a_grid_larger_than_its_plate_is_refused_with_the_plate_to_set():
     import pytest
-    from magman_drake.model.platform import Platform, PlatformParams
+    from magman_drake.model.platform import Platform, PlatformParams, check_grid_within_plate
     with pytest.raises(ValueError, match=r"plate_max_m.*\[0\.3, 0\.3\]"):
-        Platform(PlatformParams(coil_rows=12, coil_cols=12))
+        check_grid_within_plate(Platform(PlatformParams(coil_rows=12, coil_cols=12)))
     big = Platform(PlatformParams(coil_rows=12, coil_cols=12, plate_max_m=[0.3, 0.3]))
+    check_grid_within_plate(big)
+    # a region of the plate on its own (a xylophone lane) may be narrower than the grid
+    lane = Platform(PlatformParams(plate_min_m=[-0.025, -0.025], plate_max_m=[0.0515, 0.2]))
+    assert lane.num_coils == 64
     assert big.num_coils == 144 and big.coil_positions.max() == pytest.approx(0.275)
+
+
+def test_a_scenario_that_enlarges_the_grid_alone_is_one_line(tmp_path, capsys):
+    from magman_drake import cli
+    scen = tmp_path / "big.yaml"
+    scen.write_text("name: big\nplatform: {coil_rows: 12, coil_cols: 12}\n"
+                    "balls:\n  - {start: [0.02, 0.02], goal: [0.1, 0.1]}\nplan: {horizon: 1.0}\n")
+    assert cli.main(["plan", str(scen), "--out", str(tmp_path / "p.npz")]) == cli.EXIT_USAGE
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"magman: error: {scen}: platform: the 12 x 12 coil grid spans")
+    assert "plate_max_m" in err and "\n" not in err
+    assert not (tmp_path / "p.npz").exists()

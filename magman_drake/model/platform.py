@@ -44,6 +44,22 @@ class PlatformParams:
     ball_density_kg_m3: float = 7850.0
 
 
+def check_grid_within_plate(platform: "Platform") -> None:
+    """Refuse (ValueError) a platform description whose coil grid reaches beyond its plate: a
+    grid enlarged without its plate.  Not a property of every Platform: a region of the plate
+    used on its own (a xylophone lane) is narrower than the grid on purpose."""
+    p = platform.params
+    lo, hi = platform.coil_positions.min(axis=0), platform.coil_positions.max(axis=0)
+    if np.any(lo < platform.plate_min - 1e-12) or np.any(hi > platform.plate_max + 1e-12):
+        pitch = p.coil_pitch_m
+        raise ValueError(
+            f"the {p.coil_rows} x {p.coil_cols} coil grid spans {np.round(lo, 4).tolist()} to "
+            f"{np.round(hi, 4).tolist()} m, beyond the plate {platform.plate_min.tolist()} to "
+            f"{platform.plate_max.tolist()} m (the plate does not follow the grid): set plate_min_m and "
+            f"plate_max_m, e.g. {np.round(lo - pitch, 4).tolist()} and {np.round(hi + pitch, 4).tolist()} "
+            f"(one pitch beyond the outer coils)")
+
+
 class Platform:
     """Coil grid, ball and force model of one MagMan configuration.
 
@@ -63,15 +79,6 @@ class Platform:
              jj.ravel() * p.coil_pitch_m + p.coil_origin_m[1]])
         self.plate_min = np.asarray(p.plate_min_m, dtype=float)
         self.plate_max = np.asarray(p.plate_max_m, dtype=float)
-        lo, hi = self.coil_positions.min(axis=0), self.coil_positions.max(axis=0)
-        if np.any(lo < self.plate_min - 1e-12) or np.any(hi > self.plate_max + 1e-12):
-            pitch = p.coil_pitch_m
-            raise ValueError(
-                f"the {p.coil_rows} x {p.coil_cols} coil grid spans {np.round(lo, 4).tolist()} to "
-                f"{np.round(hi, 4).tolist()} m, beyond the plate {self.plate_min.tolist()} to "
-                f"{self.plate_max.tolist()} m (the plate does not follow the grid): set plate_min_m and "
-                f"plate_max_m, e.g. {np.round(lo - pitch, 4).tolist()} and {np.round(hi + pitch, 4).tolist()} "
-                f"(one pitch beyond the outer coils)")
         self.c = float(p.force_c)
         self.d2 = float(p.force_d_m) ** 2
         self.ball_radius = float(p.ball_radius_m)
