@@ -1,20 +1,20 @@
 """System configs: which diagram to build, its rates, gains and noise (``systems/*.yaml``).
 
-Loaded with ``pydrake.common.yaml.yaml_load_typed`` into :class:`SystemConfig`;
-errors are re-raised as one line naming the file (:class:`ConfigError`).
+Loaded through :mod:`magman_drake.typed_config` into :class:`SystemConfig` (with
+``yaml_load_typed``, every field the file leaves out keeps its default); every problem is
+one line naming the file and the field (:class:`ConfigError`).  The ranges of each field are
+registered below the dataclasses; those of ``platform:`` (:data:`PLATFORM_CHECKS`) are shared
+with the scenarios' ``platform:`` overrides, applied by :func:`apply_platform_overrides`.
 """
 
-
-from magman_drake.errors import MagmanError
 import dataclasses
-import math
-import typing
 from dataclasses import dataclass, field
 
-import yaml
-
+from magman_drake import typed_config
+from magman_drake.errors import MagmanError
 from magman_drake.hardware.config import HardwareConfig
-from magman_drake.model.platform import PlatformParams
+from magman_drake.model.platform import Platform, PlatformParams
+from magman_drake.typed_config import Check, register
 
 
 class ConfigError(MagmanError):
@@ -138,282 +138,100 @@ class SystemConfig:
 
 
 SYSTEM_KINDS = ("simulation", "hardware", "emulated")
-
-
-def numeric_string(value):
-    """PyYAML (YAML 1.1) reads ``1e-8`` as a string; return it as a float, else the value unchanged."""
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return value
-    return value
-
-
 SEED_MAX = 2 ** 32 - 1
-# Every number of a system config: dotted field -> (lo, hi, why); ``open`` fields exclude the
-# bound marked: "lo" (lo < x) or "hi" (x < hi).  The platform: section uses scenario.PLATFORM_RANGES.
-RANGES = {
-    "control_period_s": (1e-3, 0.1, "seconds; the loop runs at 100 Hz (0.01 s)"),
-    "sensor.noise_std_m": (0.0, 0.01, "metres"),
-    "sensor.delay_steps": (0, 100, "control periods"),
-    "sensor.drop_probability": (0.0, 1.0, "a probability; 1 would drop every frame", "hi"),
-    "sensor.seed": (0, SEED_MAX, "a 32-bit seed"),
-    "plant.rolling_resistance": (0.0, 1.0, "coefficient mu_r"),
-    "plant.viscous_drag_n_s_per_m": (0.0, 10.0, "N s/m"),
-    "plant.coil_gain_std": (0.0, 0.5, "relative"),
-    "plant.force_model_bias": (-0.9, 2.0, "relative"),
-    "plant.current_lag_s": (0.0, 1.0, "seconds"),
-    "plant.current_quantum_a": (0.0, 0.1, "amperes"),
-    "plant.mass_error": (-0.9, 2.0, "relative"),
-    "plant.seed": (0, SEED_MAX, "a 32-bit seed"),
-    "estimator.time_constant_s": (0.0, 1.0, "seconds", "lo"),
-    "estimator.kalman_measurement_std_m": (0.0, 0.01, "metres", "lo"),
-    "estimator.kalman_force_std_n": (0.0, 1.0, "newtons", "lo"),
-    "estimator.kalman_disturbance_std_n": (0.0, 1.0, "newtons", "lo"),
-    "tracker.mpc_horizon_steps": (1, 200, "control periods"),
-    "tracker.q": (0.0, 1e6, "LQR state weights", "lo"),
-    "tracker.r": (0.0, 1e6, "LQR force weights", "lo"),
-    "tracker.position_unit_m": (0.0, 1.0, "metres", "lo"),
-    "tracker.velocity_unit_mps": (0.0, 10.0, "m/s", "lo"),
-    "tracker.force_unit_n": (0.0, 10.0, "newtons", "lo"),
-    "allocator.regularization": (0.0, 1e3, "N^2"),
-    "allocator.neighbourhood_radius_m": (0.0, 1.0, "metres", "lo"),
-    "visualization.frames_per_second": (0.0, 1000.0, "Hz", "lo"),
-    "hardware.baud_rate": (300, 100_000_000, "bits/s"),
-    "hardware.serial_timeout_s": (0.0, 10.0, "seconds", "lo"),
-    "hardware.first_module_address": (0, 254, "255 is the broadcast address"),
-    "hardware.module_addresses": (0, 254, "255 is the broadcast address"),
-    "hardware.current_lsb_a": (0.0, 0.1, "amperes", "lo"),
-    "hardware.watchdog_timeout_s": (0.0, 10.0, "seconds; 0 or less would disable the watchdog, more than 10 s "
-                                               "would leave the coils on that long after the loop stops", "lo"),
-    "hardware.overrun_margin_s": (0.0, 1.0, "seconds"),
-    "hardware.camera.width": (1, 100_000, "pixels"),
-    "hardware.camera.height": (1, 100_000, "pixels"),
-    "hardware.camera.fps": (0.0, 10_000.0, "frames/s"),
-    "hardware.camera.max_frame_age_s": (0.0, 10.0, "seconds; the loop faults on an older frame", "lo"),
-    "hardware.camera.startup_timeout_s": (0.0, 600.0, "seconds", "lo"),
-    "hardware.vision.downscale": (1, 64, "factor"),
-    "hardware.vision.max_missed_frames": (0, 1000, "frames"),
-    "hardware.vision.gate_m": (0.0, 0.5, "metres", "lo"),
-    "hardware.vision.full_search_every": (0, 100_000, "frames"),
-    "hardware.emulator.physics_rate_hz": (1000.0, 100_000.0, "Hz"),
-    "hardware.emulator.frame_rate_hz": (0.0, 1000.0, "Hz", "lo"),
-    "hardware.emulator.pixel_noise_std": (0.0, 255.0, "grey levels"),
-    "hardware.emulator.blur_sigma_px": (0.0, 50.0, "pixels"),
-    "hardware.emulator.rolling_damping_per_s": (0.0, 100.0, "1/s"),
-    "hardware.emulator.restitution": (0.0, 1.0, "a coefficient of restitution"),
-    "hardware.emulator.device_timeout_s": (0.0, 10.0, "seconds", "lo"),
-    "hardware.emulator.seed": (0, SEED_MAX, "a 32-bit seed"),
-    "hardware.emulator.initial_offset_m": (-0.5, 0.5, "metres"),
+
+
+def _interval(lo, hi, why, open_lo=False, open_hi=False, **kw) -> Check:
+    return Check(lo=lo, hi=hi, why=why, open_lo=open_lo, open_hi=open_hi, **kw)
+
+
+def _seed() -> Check:
+    return _interval(0, SEED_MAX, "a 32-bit seed")
+
+
+# Every PlatformParams field (system configs and the scenarios' platform: overrides).
+PLATFORM_CHECKS = {
+    "coil_rows": _interval(1, 64, "coils per column of the array"),
+    "coil_cols": _interval(1, 64, "coils per row of the array"),
+    "coil_pitch_m": _interval(1e-3, 0.5, "metres between coil centres"),
+    "coil_origin_m": _interval(-10.0, 10.0, "metres", length=2, shape="[x, y] (two numbers in metres)"),
+    "plate_min_m": _interval(-10.0, 10.0, "metres", length=2, shape="[x, y] (two numbers in metres)"),
+    "plate_max_m": _interval(-10.0, 10.0, "metres", length=2, shape="[x, y] (two numbers in metres)"),
+    "force_c": _interval(-1e-6, -1e-16, "N m^5 per unit activation; negative: the coils attract the ball"),
+    "force_d_m": _interval(1e-4, 1.0, "metres"),
+    "scaling_a": _interval(0.64, 10.0, "f(i) = a atan(...) must reach 1, so a > 2/pi"),
+    "scaling_b_per_a": _interval(1e-6, 1e3, "1/A"),
+    "scaling_e_per_a2": _interval(1e-6, 1e4, "1/A^2"),
+    "current_max_a": _interval(1e-3, 10.0, "amperes"),
+    "ball_radius_m": _interval(1e-3, 0.05, "metres"),
+    "ball_density_kg_m3": _interval(100.0, 25000.0, "kg/m^3; steel is 7850"),
 }
-LIST_LENGTHS = {"tracker.q": (4, "[x, xd, y, yd]"), "tracker.r": (2, "[fx, fy]"),
-                "hardware.emulator.initial_offset_m": (2, "[x, y] (metres)")}
 
 
-def _check_range(path: str, name: str, value, rng) -> None:
-    lo, hi, why = rng[:3]
-    open_ = rng[3] if len(rng) > 3 else ""
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ConfigError(f"{path}: {name}: must be a finite number, got {value!r}")
-    bad_lo = value <= lo if open_ == "lo" else value < lo
-    bad_hi = value >= hi if open_ == "hi" else value > hi
-    if bad_lo or bad_hi:
-        if isinstance(lo, int) and isinstance(hi, int):
-            rng_txt = f"in {lo}..{hi}"
-        else:
-            rng_txt = f"in {'(' if open_ == 'lo' else '['}{lo:g}, {hi:g}{')' if open_ == 'hi' else ']'}"
-        raise ConfigError(f"{path}: {name}: must be {rng_txt} ({why}), got {value!r}")
+def _platform_cross(p: PlatformParams, where: str, fail, context) -> None:
+    """The plate is non-empty and the Platform can be built from ``p``."""
+    if p.plate_max_m[0] <= p.plate_min_m[0] or p.plate_max_m[1] <= p.plate_min_m[1]:
+        raise fail(typed_config.dotted(where, "plate_max_m"),
+                   f"{list(p.plate_max_m)} must exceed plate_min_m {list(p.plate_min_m)} in x and y")
+    try:
+        Platform(p)
+    except (ValueError, ArithmeticError) as e:
+        raise fail(where or "platform", str(e)) from None
 
 
-def _check_schema(schema, data, where: str, path: str) -> None:
-    """Walk parsed YAML against a dataclass schema; raise ConfigError naming the first bad field.
-
-    Numeric strings such as ``1e-8`` are converted to floats in place; every number is checked
-    against RANGES (the platform: section against scenario.PLATFORM_RANGES).
-    """
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: {where or 'top level'}: expected a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(schema)
-    for key, value in data.items():
-        name = f"{where}.{key}" if where else str(key)
-        if key not in hints:
-            raise ConfigError(f"{path}: {name}: unknown key (allowed: {', '.join(hints)})")
-        hint = hints[key]
-        origin = typing.get_origin(hint)
-        if schema is PlatformParams:
-            from magman_drake.scenario import check_platform_value
-
-            def error(field_name, msg):
-                return ConfigError(f"{path}: {field_name}: {msg}")
-
-            data[key] = check_platform_value(error, name, key, value, getattr(PlatformParams(), key))
-            continue
-        if dataclasses.is_dataclass(hint):
-            _check_schema(hint, value, name, path)
-        elif origin is list:
-            elem = typing.get_args(hint)[0] if typing.get_args(hint) else float
-            if isinstance(value, list):
-                value = data[key] = [numeric_string(x) for x in value]
-                if elem is float:
-                    value = data[key] = [float(x) if isinstance(x, int) and not isinstance(x, bool)
-                                         and abs(x) < 2 ** 53 else x for x in value]
-            if not isinstance(value, list) or not all(
-                    isinstance(x, elem) and not isinstance(x, bool) for x in value):
-                kind = "integers" if elem is int else "numbers"
-                raise ConfigError(f"{path}: {name}: expected a list of {kind}, got {value!r}")
-            if name in LIST_LENGTHS and len(value) != LIST_LENGTHS[name][0]:
-                n, what = LIST_LENGTHS[name]
-                raise ConfigError(f"{path}: {name}: needs {n} entries {what}, got {len(value)}")
-            if name in RANGES and not name.startswith("hardware."):
-                for k, x in enumerate(value):
-                    _check_range(path, f"{name}[{k}]", x, RANGES[name])
-        elif hint is float:
-            value = data[key] = numeric_string(value)
-            if isinstance(value, int) and not isinstance(value, bool):
-                try:
-                    value = data[key] = float(value)
-                except OverflowError:
-                    value = math.inf
-            if isinstance(value, bool) or not isinstance(value, float):
-                raise ConfigError(f"{path}: {name}: expected a number, got {value!r}")
-            if name in RANGES and not name.startswith("hardware."):
-                _check_range(path, name, value, RANGES[name])
-            elif not math.isfinite(value):
-                raise ConfigError(f"{path}: {name}: must be a finite number, got {value!r}")
-        elif hint is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{path}: {name}: expected an integer, got {value!r}")
-            if name in RANGES and not name.startswith("hardware."):
-                _check_range(path, name, value, RANGES[name])
-            elif not -2 ** 63 <= value < 2 ** 31:
-                raise ConfigError(f"{path}: {name}: out of range, got {value!r}")
-        elif hint is bool:
-            if not isinstance(value, bool):
-                raise ConfigError(f"{path}: {name}: expected true or false, got {value!r}")
-        elif hint is str:
-            if not isinstance(value, str):
-                raise ConfigError(f"{path}: {name}: expected a string, got {value!r}")
+register(PlatformParams, PLATFORM_CHECKS, _platform_cross)
+register(SystemConfig, {"kind": Check(choices=SYSTEM_KINDS),
+                        "control_period_s": _interval(1e-3, 0.1, "seconds; the loop runs at 100 Hz (0.01 s)")})
+register(SensorConfig, {
+    "noise_std_m": _interval(0.0, 0.01, "metres"),
+    "delay_steps": _interval(0, 100, "control periods"),
+    "drop_probability": _interval(0.0, 1.0, "a probability; 1 would drop every frame", open_hi=True),
+    "seed": _seed(),
+})
+register(PlantEffectsConfig, {
+    "rolling_resistance": _interval(0.0, 1.0, "coefficient mu_r"),
+    "viscous_drag_n_s_per_m": _interval(0.0, 10.0, "N s/m"),
+    "coil_gain_std": _interval(0.0, 0.5, "relative"),
+    "force_model_bias": _interval(-0.9, 2.0, "relative"),
+    "current_lag_s": _interval(0.0, 1.0, "seconds"),
+    "current_quantum_a": _interval(0.0, 0.1, "amperes"),
+    "mass_error": _interval(-0.9, 2.0, "relative"),
+    "seed": _seed(),
+})
+register(EstimatorConfig, {
+    "kind": Check(choices=("filtered_derivative", "kalman")),
+    "time_constant_s": _interval(0.0, 1.0, "seconds", open_lo=True),
+    "kalman_measurement_std_m": _interval(0.0, 0.01, "metres", open_lo=True),
+    "kalman_force_std_n": _interval(0.0, 1.0, "newtons", open_lo=True),
+    "kalman_disturbance_std_n": _interval(0.0, 1.0, "newtons", open_lo=True),
+})
+register(TrackerConfig, {
+    "kind": Check(choices=("lqr", "mpc")),
+    "mpc_horizon_steps": _interval(1, 200, "control periods"),
+    "q": _interval(0.0, 1e6, "LQR state weights", open_lo=True, length=4, shape="4 weights [x, xd, y, yd]"),
+    "r": _interval(0.0, 1e6, "LQR force weights", open_lo=True, length=2, shape="2 weights [fx, fy]"),
+    "position_unit_m": _interval(0.0, 1.0, "metres", open_lo=True),
+    "velocity_unit_mps": _interval(0.0, 10.0, "m/s", open_lo=True),
+    "force_unit_n": _interval(0.0, 10.0, "newtons", open_lo=True),
+})
+register(AllocatorConfig, {
+    "regularization": _interval(0.0, 1e3, "N^2"),
+    "neighbourhood_radius_m": _interval(0.0, 1.0, "metres", open_lo=True),
+})
+register(VisualizationConfig, {"frames_per_second": _interval(0.0, 1000.0, "Hz", open_lo=True)})
 
 
 def load_system_config(path: str) -> SystemConfig:
-    """Load ``systems/*.yaml`` into a SystemConfig.  Raises ConfigError (one line)."""
-    from pydrake.common.yaml import yaml_load_typed
-
-    from magman_drake.scenario import check_platform_params, read_yaml
-
-    raw = read_yaml(path, ConfigError)
-    _check_schema(SystemConfig, raw if raw is not None else {}, "", path)
+    """Load ``systems/*.yaml`` into a validated SystemConfig.  Raises ConfigError (one line)."""
+    path = str(path)
+    raw = typed_config.read_yaml(path, ConfigError)
     try:
-        cfg = yaml_load_typed(schema=SystemConfig, data=yaml.safe_dump(raw if raw is not None else {}))
-    except (RuntimeError, TypeError, ValueError, AssertionError) as e:
-        msg = " ".join(str(e).split())
-        raise ConfigError(f"{path}: {msg}") from None
-    if cfg.kind not in SYSTEM_KINDS:
-        raise ConfigError(f"{path}: kind: must be one of {', '.join(SYSTEM_KINDS)}, got {cfg.kind!r}")
-    if cfg.estimator.kind not in ("filtered_derivative", "kalman"):
-        raise ConfigError(f"{path}: estimator.kind: must be filtered_derivative or kalman, got {cfg.estimator.kind!r}")
-    if cfg.tracker.kind not in ("lqr", "mpc"):
-        raise ConfigError(f"{path}: tracker.kind: must be lqr or mpc, got {cfg.tracker.kind!r}")
-    if len(cfg.tracker.q) != 4 or len(cfg.tracker.r) != 2:
-        raise ConfigError(f"{path}: tracker: q needs 4 entries and r needs 2")
-    _check_finite(cfg, "", path)
-    check_hardware(cfg.hardware, path)  # (its messages first, then the upper bounds of RANGES)
-    for name, rng in RANGES.items():  # the defaults too (and anything Drake's loader changed)
-        obj = cfg
-        for part in name.split("."):
-            obj = getattr(obj, part)
-        for k, x in enumerate(obj) if isinstance(obj, list) else [(None, obj)]:
-            _check_range(path, name if k is None else f"{name}[{k}]", x, rng)
-    check_platform_params(lambda f, m: ConfigError(f"{path}: {f}: {m}"), "platform", cfg.platform)
-    try:
-        from magman_drake.model.platform import Platform
-
-        Platform(cfg.platform)
-    except (ValueError, ArithmeticError) as e:
-        raise ConfigError(f"{path}: platform: {e}") from None
-    return cfg
+        return typed_config.load_typed(SystemConfig, {} if raw is None else raw, path, ConfigError)
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply") from None
 
 
-def _check_finite(obj, where: str, path: str) -> None:
-    """Every number of a loaded config is finite (NaN and inf are nonsense for every field)."""
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        name = f"{where}.{f.name}" if where else f.name
-        if dataclasses.is_dataclass(value):
-            _check_finite(value, name, path)
-        elif isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"{path}: {name}: must be a finite number, got {value!r}")
-        elif isinstance(value, list):
-            for k, x in enumerate(value):
-                if isinstance(x, float) and not math.isfinite(x):
-                    raise ConfigError(f"{path}: {name}[{k}]: must be a finite number, got {x!r}")
-
-
-CAMERA_BACKENDS = ("opencv", "pypylon", "emulator")
-
-
-def check_hardware(hw, path: str) -> None:
-    """Ranges of the ``hardware:`` section (HardwareConfig); ConfigError naming the first bad field.
-
-    Safety-relevant: ``watchdog_timeout_s`` must be > 0 (the driver's watchdog treats 0 or less
-    as "no watchdog", which a config must not be able to ask for silently), and every timeout
-    and age limit positive.
-    """
-    def bad(field_name, msg, value):
-        raise ConfigError(f"{path}: hardware.{field_name}: {msg}, got {value!r}")
-
-    positive = {
-        "watchdog_timeout_s": "must be > 0 (the coils go off when no command came for this long; "
-                              "0 or less would disable the watchdog)",
-        "serial_timeout_s": "must be > 0",
-        "current_lsb_a": "must be > 0",
-        "camera.max_frame_age_s": "must be > 0 (the loop faults on an older frame)",
-        "camera.startup_timeout_s": "must be > 0",
-        "vision.gate_m": "must be > 0",
-        "emulator.device_timeout_s": "must be > 0",
-        "emulator.frame_rate_hz": "must be > 0",
-    }
-    nonneg = ("overrun_margin_s", "camera.fps", "emulator.pixel_noise_std", "emulator.blur_sigma_px",
-              "emulator.rolling_damping_per_s", "vision.max_missed_frames", "vision.full_search_every")
-
-    def get(dotted):
-        obj = hw
-        for part in dotted.split("."):
-            obj = getattr(obj, part)
-        return obj
-
-    for name, msg in positive.items():
-        if not get(name) > 0:
-            bad(name, msg, get(name))
-    for name in nonneg:
-        if not get(name) >= 0:
-            bad(name, "must be >= 0", get(name))
-    if hw.baud_rate <= 0:
-        bad("baud_rate", "must be > 0", hw.baud_rate)
-    if hw.watchdog_timeout_s > 10.0:
-        bad("watchdog_timeout_s", "must be <= 10 s (the coils would stay on that long after the loop stops)",
-            hw.watchdog_timeout_s)
-    if not 0 <= hw.first_module_address <= 254:
-        bad("first_module_address", "must be in 0..254 (255 is the broadcast address)", hw.first_module_address)
-    for k, a in enumerate(hw.module_addresses):
-        if a != int(a) or not 0 <= a <= 254:
-            bad(f"module_addresses[{k}]", "must be an integer in 0..254", a)
-    if hw.camera.backend not in CAMERA_BACKENDS:
-        bad("camera.backend", f"must be one of {', '.join(CAMERA_BACKENDS)}", hw.camera.backend)
-    if hw.camera.width <= 0 or hw.camera.height <= 0:
-        bad("camera.width" if hw.camera.width <= 0 else "camera.height", "must be > 0",
-            hw.camera.width if hw.camera.width <= 0 else hw.camera.height)
-    if hw.vision.downscale < 1:
-        bad("vision.downscale", "must be >= 1", hw.vision.downscale)
-    if hw.emulator.physics_rate_hz < 1000.0:
-        bad("emulator.physics_rate_hz", "must be >= 1000", hw.emulator.physics_rate_hz)
-    if not 0.0 <= hw.emulator.restitution <= 1.0:
-        bad("emulator.restitution", "must be in [0, 1]", hw.emulator.restitution)
-    if len(hw.emulator.initial_offset_m) != 2:
-        bad("emulator.initial_offset_m", "needs 2 entries [x, y] (metres)", hw.emulator.initial_offset_m)
-
-
-def with_platform_overrides(cfg: SystemConfig, overrides: dict) -> SystemConfig:
-    """A copy of ``cfg`` whose platform has a scenario's overrides applied."""
-    return dataclasses.replace(cfg, platform=dataclasses.replace(cfg.platform, **overrides))
+def apply_platform_overrides(base: PlatformParams | None, overrides: dict) -> PlatformParams:
+    """A copy of ``base`` (or of the default PlatformParams) with a scenario's ``platform:``
+    overrides (field name -> value) applied.  The one place that combines the two."""
+    return dataclasses.replace(base if base is not None else PlatformParams(), **overrides)

@@ -9,7 +9,6 @@ The simulated platform and the hardware block expose the same ports
 (``coil_currents`` in, ``ball_positions`` out), so one factory builds either.
 """
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -19,7 +18,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import Adder, LogVectorOutput
 
 from magman_drake.control.allocator import QpAllocator
-from magman_drake.config import SystemConfig
+from magman_drake.config import SystemConfig, apply_platform_overrides
 from magman_drake.control.estimator import FilteredDerivativeEstimator, KalmanEstimator
 from magman_drake.model.plant import BallPlant, CoilDriver, CoilForceField, coil_gains
 from magman_drake.model.platform import Platform
@@ -265,4 +264,4 @@ def collect_log(loop: ClosedLoop, root_context) -> dict:
 
 def scenario_platform(config: SystemConfig, overrides: dict) -> Platform:
     """The Platform of ``config`` with a scenario's platform overrides applied."""
-    return Platform(dataclasses.replace(config.platform, **overrides))
+    return Platform(apply_platform_overrides(config.platform, overrides))

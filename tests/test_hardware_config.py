@@ -1,4 +1,4 @@
-"""Hardware-config nonsense is one line, exit 2, before any planning (issue 13, item 3)."""
+"""Hardware-config nonsense is one line, exit 2, before any planning."""
 
 import os
 import subprocess
@@ -35,7 +35,7 @@ BAD = [
     ("hardware.serial_timeout_s", -0.05, "must be > 0"),
     ("hardware.current_lsb_a", 0.0, "must be > 0"),
     ("hardware.overrun_margin_s", -0.001, "must be >= 0"),
-    ("hardware.baud_rate", 0, "must be > 0"),
+    ("hardware.baud_rate", 0, "must be >= 300"),
     ("hardware.first_module_address", 255, "0..254"),
     ("hardware.module_addresses", [1, 2, 300], "module_addresses[2]"),
     ("hardware.camera.max_frame_age_s", -0.05, "must be > 0"),

@@ -1,12 +1,15 @@
 """Configuration of the hardware I/O (camera, serial coil driver), part of SystemConfig.
 
 Loaded from the ``hardware:`` section of ``systems/hardware.yaml`` and
-``systems/emulated.yaml`` with ``pydrake.common.yaml.yaml_load_typed`` (hence
-no ``from __future__ import annotations`` here and only simple field types).
+``systems/emulated.yaml`` through :mod:`magman_drake.typed_config` (hence no
+``from __future__ import annotations`` here and only simple field types); the ranges of
+every field are registered at the end of this module.
 """
 
 
 from dataclasses import dataclass, field
+
+from magman_drake.typed_config import Check, register
 
 
 @dataclass
@@ -106,3 +109,59 @@ class HardwareConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
     emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+
+
+CAMERA_BACKENDS = ("opencv", "pypylon", "emulator")
+SEED_MAX = 2 ** 32 - 1
+
+
+def _bounds(lo, hi, why, open_lo=False, **kw) -> Check:
+    """A range reported by the side that is violated (``must be > 0``, ``must be <= 10``)."""
+    return Check(lo=lo, hi=hi, why=why, open_lo=open_lo, bounds_style=True, **kw)
+
+
+def _positive(hi, why, **kw) -> Check:
+    return _bounds(0.0, hi, why, open_lo=True, **kw)
+
+
+# Safety-relevant: the watchdog timeout must be > 0 (the driver's watchdog treats 0 or less as
+# "no watchdog", which a config must not be able to ask for silently) and at most 10 s, and every
+# timeout and age limit is positive.
+register(HardwareConfig, {
+    "baud_rate": _bounds(300, 100_000_000, "bits/s"),
+    "serial_timeout_s": _positive(10.0, "seconds"),
+    "first_module_address": Check(lo=0, hi=254, why="255 is the broadcast address"),
+    "module_addresses": Check(lo=0, hi=254, why="255 is the broadcast address"),
+    "current_lsb_a": _positive(0.1, "amperes"),
+    "watchdog_timeout_s": _positive(
+        10.0, "seconds",
+        low_msg="must be > 0 (the coils go off when no command came for this long; 0 or less would "
+                "disable the watchdog)",
+        high_msg="must be <= 10 s (the coils would stay on that long after the loop stops)"),
+    "overrun_margin_s": _bounds(0.0, 1.0, "seconds"),
+})
+register(CameraConfig, {
+    "backend": Check(choices=CAMERA_BACKENDS),
+    "width": _bounds(0, 100_000, "pixels", open_lo=True),
+    "height": _bounds(0, 100_000, "pixels", open_lo=True),
+    "fps": _bounds(0.0, 10_000.0, "frames/s"),
+    "max_frame_age_s": _positive(10.0, "seconds", low_msg="must be > 0 (the loop faults on an older frame)"),
+    "startup_timeout_s": _positive(600.0, "seconds"),
+})
+register(VisionConfig, {
+    "downscale": _bounds(1, 64, "factor"),
+    "max_missed_frames": _bounds(0, 1000, "frames"),
+    "gate_m": _positive(0.5, "metres"),
+    "full_search_every": _bounds(0, 100_000, "frames"),
+})
+register(EmulatorConfig, {
+    "physics_rate_hz": _bounds(1000.0, 100_000.0, "Hz"),
+    "frame_rate_hz": _positive(1000.0, "Hz"),
+    "pixel_noise_std": _bounds(0.0, 255.0, "grey levels"),
+    "blur_sigma_px": _bounds(0.0, 50.0, "pixels"),
+    "rolling_damping_per_s": _bounds(0.0, 100.0, "1/s"),
+    "restitution": Check(lo=0.0, hi=1.0, why="a coefficient of restitution"),
+    "device_timeout_s": _positive(10.0, "seconds"),
+    "seed": Check(lo=0, hi=SEED_MAX, why="a 32-bit seed"),
+    "initial_offset_m": Check(lo=-0.5, hi=0.5, why="metres", length=2, shape="[x, y] (two numbers in metres)"),
+})
