@@ -171,6 +171,7 @@ class Scenario:
     platform_overrides: dict
     duration: float | None
     extra: dict = field(default_factory=dict)
+    bases: tuple = ()  # the files this one's ``base:`` chain read, nearest first
 
     @property
     def num_balls(self) -> int:
@@ -378,11 +379,14 @@ def parse_scenario(raw: Any, path: str = "<scenario>", extra_keys: set[str] = fr
 def load_scenario(path: str | Path, extra_keys: set[str] = frozenset()) -> Scenario:
     """Read and validate a scenario YAML file (and its ``base:`` chain).  Raises ScenarioError (one line)."""
     path = str(path)
-    raw = typed_config.read_with_bases(path, ScenarioError)
+    bases: list = []
+    raw = typed_config.read_with_bases(path, ScenarioError, bases=bases)
     try:
-        return parse_scenario(raw, path, extra_keys)
+        scenario = parse_scenario(raw, path, extra_keys)
     except RecursionError:
         raise ScenarioError(f"{path}: nested too deeply") from None
+    scenario.bases = tuple(bases)
+    return scenario
 
 
 def check_scenario_period(scenario: Scenario, period_s: float, system_path: str) -> None:

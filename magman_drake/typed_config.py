@@ -118,8 +118,8 @@ def _fmt(x) -> str:
     return str(x) if isinstance(x, int) and not isinstance(x, bool) else f"{x:g}"
 
 
-def _range_text(c: Check) -> str:
-    if isinstance(c.lo, int) and isinstance(c.hi, int) and not (c.open_lo or c.open_hi):
+def _range_text(c: Check, value) -> str:
+    if all(isinstance(x, int) for x in (c.lo, c.hi, value)) and not (c.open_lo or c.open_hi):
         return f"in {c.lo}..{c.hi}"
     return f"in {'(' if c.open_lo else '['}{_fmt(c.lo)}, {_fmt(c.hi)}{')' if c.open_hi else ']'}"
 
@@ -136,7 +136,7 @@ def check_range(value, name: str, c: Check, fail: Fail) -> None:
     elif high and c.high_msg:
         text = c.high_msg
     elif c.lo is not None and c.hi is not None and not c.bounds_style:
-        text = f"must be {_range_text(c)}{why}"
+        text = f"must be {_range_text(c, value)}{why}"
     elif low:
         text = f"must be {'>' if c.open_lo else '>='} {_fmt(c.lo)}{why}"
     else:
@@ -459,10 +459,12 @@ def deep_merge(base, over):
     return out
 
 
-def read_with_bases(path: str, error: type, key: str = "base", _chain: tuple = ()) -> Any:
+def read_with_bases(path: str, error: type, key: str = "base", bases: list | None = None,
+                    _chain: tuple = ()) -> Any:
     """:func:`read_yaml`, then, if the top-level mapping has ``key: other.yaml`` (relative to
     this file), that file read the same way with this file's keys merged on top (:func:`deep_merge`).
-    A cycle or a chain deeper than MAX_BASE_DEPTH is one error line."""
+    The base files read are appended to ``bases`` (nearest first).  A cycle or a chain deeper
+    than MAX_BASE_DEPTH is one error line."""
     data = read_yaml(path, error)
     if not isinstance(data, dict) or key not in data:
         return data
@@ -476,8 +478,10 @@ def read_with_bases(path: str, error: type, key: str = "base", _chain: tuple = (
         raise error(f"{path}: {key}: {ref} is a cycle of base files ({names})")
     if len(chain) >= MAX_BASE_DEPTH:
         raise error(f"{path}: {key}: more than {MAX_BASE_DEPTH} base files in a chain")
+    if bases is not None:
+        bases.append(str(target))
     try:
-        base = read_with_bases(str(target), error, key, chain)
+        base = read_with_bases(str(target), error, key, bases, chain)
     except error as e:
         if _chain:
             raise

@@ -1,12 +1,7 @@
 # Thesis 6.4 (fig. 6.8 b): force-position dependence penalty, near-straight path without obstacles, eta = 0.1.
+# The task is that of thesis_eta_straight_0.yaml; only eta differs.
+base: thesis_eta_straight_0.yaml
 name: thesis_eta_straight_01
 description: "Thesis 6.4, fig. 6.8 (b): near-straight path without obstacles, 1.8 s, current cost, eta = 0.1 (eq. 4.8)."
-balls:
-  - start: [0.0, 0.0625]
-    goal: [0.175, 0.0625]
-duration: 2.3
 plan:
-  horizon: 1.8
-  cost: current
   force_derivative_weight: 0.1
-  init: straight

@@ -1,4 +1,4 @@
-"""A seeded generator of bad scenarios and bad system configs (issue 13, item 9).
+"""A seeded generator of bad scenarios and bad system configs.
 
 Every case is a file's bytes that the loader must reject with one line ``FILE: FIELD: message``;
 ``python tests/fuzz_inputs.py [--scenarios N] [--configs N]`` runs them all through the real
@@ -114,9 +114,15 @@ SCENARIO_TEXT_CASES = {  # raw bytes that are not a valid scenario at all
     "python_tag": b"balls: !!python/object/apply:os.system ['true']\n",
     "alias_loop": b"balls: &a [*a]\n",
     "nul": b"balls:\x00\n",
+    "base_missing": b"base: no_such_base.yaml\nballs: []\n",
+    "base_directory": b"base: .\n",
+    "base_not_a_name": b"base: [a.yaml]\n",
+    "base_empty": b"base: /dev/null\n",
+    "base_number": b"base: 5\n",
 }
 CONFIG_TEXT_CASES = {k: SCENARIO_TEXT_CASES[k] for k in
-                     ("binary", "latin1", "deep_list", "unclosed", "scalar", "list_top", "python_tag")}
+                     ("binary", "latin1", "deep_list", "unclosed", "scalar", "list_top", "python_tag",
+                      "base_missing")}
 CONFIG_TEXT_CASES["duplicate"] = b"kind: simulation\nkind: emulated\n"
 CONFIG_TEXT_CASES["deep_map"] = b"tracker: " + b"{a: " * 5000 + b"1" + b"}" * 5000 + b"\n"
 

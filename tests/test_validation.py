@@ -1,4 +1,4 @@
-"""Validation before work (issue 13, items 3, 4 and the fuzz corpus of 9).
+"""Validation before work: ranges and cross-field checks of scenarios and system configs, the fuzz corpus.
 
 The generated corpus (tests/fuzz_inputs.py) goes through the real loaders in-process (fast); a
 sample of it, and the cross-field and interrupt cases, through the real ``magman`` command.

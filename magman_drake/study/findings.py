@@ -179,10 +179,10 @@ def _planner_digest() -> str:
 
 
 def plan_key(scenario, settings: dict, platform_params, period_s: float) -> str:
-    """Cache key: scenario name + a digest of the scenario file, the plan settings, the platform
-    parameters, the period and the planner's source files."""
+    """Cache key: scenario name + a digest of the scenario file and its base files, the plan
+    settings, the platform parameters, the period and the planner's source files."""
     try:
-        text = Path(scenario.path).read_text(encoding="utf-8")
+        text = "".join(Path(f).read_text(encoding="utf-8") for f in (scenario.path, *scenario.bases))
     except OSError:
         text = repr(scenario)
     blob = json.dumps({"scenario": text, "settings": settings, "period_s": period_s,
