@@ -160,7 +160,13 @@ class PlanConfig:
 
 @dataclass
 class Scenario:
-    """A validated task.  ``platform`` is the Platform with this scenario's overrides."""
+    """A validated task.
+
+    ``platform_overrides``: the PlatformParams fields the file sets (name -> value), applied to
+    a system config's platform by :meth:`platform_params`.  ``duration``: simulated seconds for
+    ``magman sim`` (None: the command's default).  ``extra``: the command sections asked for
+    with ``extra_keys``, as parsed.
+    """
 
     name: str
     path: str
@@ -188,8 +194,6 @@ class Scenario:
     def goal_states(self) -> np.ndarray:
         """(M, 4) goal states."""
         return np.array([b.goal_state() for b in self.balls])
-
-
 
 
 @dataclass

@@ -238,7 +238,8 @@ def _conform_value(hint, value, name: str, c: Check, fail: Fail, free: list, att
             if value == c.null_word:
                 return None
             if value is None:
-                raise fail(name, f"expected a finite number or {c.null_word}, got None")
+                kind = "a finite number" if inner in (float, int) else "a value"
+                raise fail(name, f"expected {kind} or {c.null_word}, got None")
         elif value is None:
             return None
         hint = inner
@@ -335,8 +336,8 @@ def load_typed(schema: type, data, path: str, error: type, context: dict | None 
     free: list = []
     clean = conform(schema, data, "", fail, free)
     try:
-        obj = yaml_load_typed(schema=schema, data=yaml.safe_dump(clean) if clean else "{}",
-                              defaults=schema(), retain_map_defaults=True)
+        obj = yaml_load_typed(schema=schema, data=yaml.safe_dump(clean), defaults=schema(),
+                              retain_map_defaults=True)
     except (RuntimeError, ValueError, TypeError, AssertionError) as e:  # conform should have caught it
         raise fail("", " ".join(str(e).split())) from None
     for attrs, value in free:
