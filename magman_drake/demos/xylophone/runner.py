@@ -146,7 +146,7 @@ def play(scenario_path: str, system_path: str = DEFAULT_SYSTEM, *, html: str | N
 def _plan(scenario_path: str, system_path: str, say, use_planner: bool):
     """Load the scenario and the system config, plan the song: (scenario, config, system path,
     platform, instrument, SongPlan)."""
-    from magman_drake.config import load_system_config, resolve_system_path, with_platform_overrides
+    from magman_drake.config import apply_platform_overrides, load_system_config, resolve_system_path
     from magman_drake.model.platform import Platform
     from magman_drake.scenario import load_scenario
 
@@ -156,7 +156,7 @@ def _plan(scenario_path: str, system_path: str, say, use_planner: bool):
     if config.kind != "simulation" and config.kind not in REALTIME_KINDS:
         raise XylophoneError(f"{system_path}: kind is {config.kind!r}; `magman play` needs kind simulation, "
                              f"emulated or hardware")
-    platform = Platform(with_platform_overrides(config, scenario.platform_overrides).platform)
+    platform = Platform(apply_platform_overrides(config.platform, scenario.platform_overrides))
     _, inst, song = load_song_scenario(scenario_path, platform)
     say(f"planning {song.name}: {len(song.notes)} notes, {scenario.num_balls} ball(s), {len(inst.bars)} bars")
     plan = plan_song(scenario, inst, song, platform, config.control_period_s, progress=say, use_planner=use_planner)
