@@ -122,6 +122,26 @@ class VisualizationConfig:
 
 
 @dataclass
+class ReplanConfig:
+    """When the loop replans from the measured state (``replan:``; off unless ``enabled``).
+
+    error_threshold_m: a ball this far from its plan [m] asks for a new plan.
+    check_separation: also replan when the rest of the plan, moved to where the balls are
+        measured, brings two balls closer than the planned separation.
+    lead_s: a new plan starts this long after it is asked for [s]: its planning budget.
+    min_interval_s: no new request sooner than this after the last one [s].
+    min_horizon_s: the shortest horizon of a new plan [s].
+    """
+
+    enabled: bool = False
+    error_threshold_m: float = 0.004
+    check_separation: bool = True
+    lead_s: float = 0.1
+    min_interval_s: float = 0.3
+    min_horizon_s: float = 0.6
+
+
+@dataclass
 class SystemConfig:
     """One runnable diagram.  ``kind`` is ``simulation``, ``hardware`` or ``emulated``."""
 
@@ -135,6 +155,7 @@ class SystemConfig:
     allocator: AllocatorConfig = field(default_factory=AllocatorConfig)
     visualization: VisualizationConfig = field(default_factory=VisualizationConfig)
     hardware: HardwareConfig = field(default_factory=HardwareConfig)
+    replan: ReplanConfig = field(default_factory=ReplanConfig)
 
 
 SYSTEM_KINDS = ("simulation", "hardware", "emulated")
@@ -219,6 +240,12 @@ register(AllocatorConfig, {
     "neighbourhood_radius_m": _interval(0.0, 1.0, "metres", open_lo=True),
 })
 register(VisualizationConfig, {"frames_per_second": _interval(0.0, 1000.0, "Hz", open_lo=True)})
+register(ReplanConfig, {
+    "error_threshold_m": _interval(0.0, 0.1, "metres", open_lo=True),
+    "lead_s": _interval(0.0, 5.0, "seconds", open_lo=True),
+    "min_interval_s": _interval(0.0, 60.0, "seconds"),
+    "min_horizon_s": _interval(0.05, 60.0, "seconds"),
+})
 
 
 def load_system_config(path: str) -> SystemConfig:

@@ -36,6 +36,7 @@ import numpy as np
 from magman_drake import typed_config
 from magman_drake.config import apply_platform_overrides
 from magman_drake.errors import MagmanError
+from magman_drake.model.disturbances import DisturbanceError, parse_disturbances
 from magman_drake.model.platform import Platform, PlatformParams
 from magman_drake.typed_config import Check, UniqueKeyLoader, register  # noqa: F401 - UniqueKeyLoader re-exported
 
@@ -178,6 +179,7 @@ class Scenario:
     duration: float | None
     extra: dict = field(default_factory=dict)
     bases: tuple = ()  # the files this one's ``base:`` chain read, nearest first
+    disturbances: tuple = ()  # pushes and holds (model.disturbances) applied while it runs
 
     @property
     def num_balls(self) -> int:
@@ -368,16 +370,21 @@ def parse_scenario(raw: Any, path: str = "<scenario>", extra_keys: set[str] = fr
             if key in raw and key not in extra_keys:
                 raise fail(key, f"this section is for `{command}`: run `{command} {path}`")
         extra = {k: raw[k] for k in extra_keys if k in raw}
-        raw = {k: v for k, v in raw.items() if k not in extra}
+        disturbances = raw.get("disturbances")
+        raw = {k: v for k, v in raw.items() if k not in extra and k != "disturbances"}
     else:
-        extra = {}
+        extra, disturbances = {}, None
     spec = typed_config.load_typed(ScenarioFile, raw, path, ScenarioError, {"limits": limits})
+    try:
+        pushes_and_holds = parse_disturbances(disturbances, len(spec.balls), path)
+    except DisturbanceError as e:
+        raise ScenarioError(str(e)) from None
     given = raw.get("platform") or {}
     return Scenario(name=spec.name if spec.name is not None else Path(path).stem, path=path,
                     description=spec.description, balls=spec.balls,
                     obstacles=[o.circle if o.circle is not None else o.rectangle for o in spec.obstacles],
                     plan=spec.plan, platform_overrides={k: getattr(spec.platform, k) for k in given},
-                    duration=spec.duration, extra=extra)
+                    duration=spec.duration, extra=extra, disturbances=pushes_and_holds)
 
 
 def load_scenario(path: str | Path, extra_keys: set[str] = frozenset()) -> Scenario:

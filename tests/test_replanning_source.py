@@ -16,8 +16,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from magman_drake.control.replanning_source import ActivePlan, ReplanningTrajectorySource
-from magman_drake.planning.replan import (Replanner, ReplanSettings, predicted_start, shifted_min_separation,
-                                          tracking_error)
+from magman_drake.config import ReplanConfig
+from magman_drake.planning.replan import Replanner, predicted_start, shifted_min_separation, tracking_error
 from magman_drake.trajectory import Trajectory
 
 PERIOD = 0.01
@@ -95,7 +95,7 @@ def test_the_tick_never_waits_for_the_planner():
         assert release.wait(60)
         return new
 
-    rp = Replanner(_scenario(), PLATFORM, PERIOD, ReplanSettings(blocking=False, lead_s=0.1), plan_fn=slow_plan)
+    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=False, settings=ReplanConfig(lead_s=0.1), plan_fn=slow_plan)
     first = _line([0.0], [0.1])
     d, src, sim = _loop(first, rp, [0.02, 0.0, 0.0, 0.0])  # 20 mm off the plan at t = 0
     sim.AdvanceTo(0.5)  # would never return if a tick waited for the stalled planner
@@ -118,7 +118,7 @@ def test_the_tick_never_waits_for_the_planner():
 
 def test_a_blocking_replanner_switches_at_the_planned_start():
     new = _line([0.03], [0.1], t0=0.1)
-    rp = Replanner(_scenario(), PLATFORM, PERIOD, ReplanSettings(blocking=True, lead_s=0.1),
+    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.1),
                    plan_fn=lambda s, p, per, start_s: new)
     d, src, sim = _loop(_line([0.0], [0.1]), rp, [0.02, 0.0, 0.0, 0.0])
     sim.AdvanceTo(0.3)
@@ -133,7 +133,7 @@ def test_a_failed_plan_keeps_the_old_one():
     def fail(*_):
         raise ValueError("the new plan fails the independent check: separation")
 
-    rp = Replanner(_scenario(), PLATFORM, PERIOD, ReplanSettings(blocking=True, lead_s=0.05, min_interval_s=10),
+    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.05, min_interval_s=10),
                    plan_fn=fail)
     first = _line([0.0], [0.1])
     d, src, sim = _loop(first, rp, [0.02, 0.0, 0.0, 0.0])
@@ -151,7 +151,7 @@ def test_the_request_starts_from_the_predicted_state_on_the_period_grid():
         return _line([0.0], [0.1], t0=start_s)
 
     scen = _scenario()
-    rp = Replanner(scen, PLATFORM, PERIOD, ReplanSettings(blocking=True, lead_s=0.045), plan_fn=capture)
+    rp = Replanner(scen, PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.045), plan_fn=capture)
     state = np.array([[0.02, 0.1, 0.01, -0.2]])
     rp.request(0.33, state, _line([0.0], [0.1]), "test")
     rp.poll(1.0)
@@ -167,7 +167,7 @@ def test_the_request_starts_from_the_predicted_state_on_the_period_grid():
 
 
 def test_triggers():
-    rp = Replanner(_scenario(2), PLATFORM, PERIOD, ReplanSettings(error_threshold_m=0.004))
+    rp = Replanner(_scenario(2), PLATFORM, PERIOD, ReplanConfig(error_threshold_m=0.004))
     tr = _line([0.0, 0.1], [0.1, 0.0], m=2)  # ball 1 at y = 0.05: never close
     on_plan = np.concatenate([tr.reference_at(0.2)[0]])
     assert rp.trigger(0.2, on_plan, tr) is None

@@ -33,29 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from magman_drake.config import ReplanConfig
 from magman_drake.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ReplanSettings:
-    """When and how to replan.
-
-    error_threshold_m: a ball this far from its plan [m] triggers a replan.
-    check_separation: also replan when the shifted rest of the plan breaks the separation.
-    lead_s: the new plan starts this long after the request [s] (its planning budget).
-    min_interval_s: no new request sooner than this after the last one [s].
-    min_horizon_s: the shortest horizon of a new plan [s].
-    blocking: await each plan at its start time (simulation) or never wait (real time).
-    """
-
-    error_threshold_m: float = 0.004
-    check_separation: bool = True
-    lead_s: float = 0.1
-    min_interval_s: float = 0.3
-    min_horizon_s: float = 0.6
-    blocking: bool = True
 
 
 @dataclass
@@ -142,15 +123,18 @@ class Replanner:
         scenario: the task being run (its goals, obstacles and plan settings).
         platform: the platform model the plans use.
         period_s: control period [s]; plan start times are on its grid.
-        settings: :class:`ReplanSettings`.
+        settings: the system config's ``replan:`` section (:class:`~magman_drake.config.ReplanConfig`).
+        blocking: await each plan at its start time (simulation) or never wait (real time).
         executor: a ``concurrent.futures`` executor for the planning (default: one thread).
         plan_fn: ``plan_fn(scenario, platform, period_s, start_s) -> Trajectory``
             (default :func:`plan_and_verify`).
     """
 
-    def __init__(self, scenario, platform, period_s: float, settings: ReplanSettings = ReplanSettings(),
-                 executor=None, plan_fn=plan_and_verify):
-        self.scenario, self.platform, self.period_s, self.settings = scenario, platform, period_s, settings
+    def __init__(self, scenario, platform, period_s: float, settings: ReplanConfig | None = None,
+                 blocking: bool = True, executor=None, plan_fn=plan_and_verify):
+        self.scenario, self.platform, self.period_s = scenario, platform, period_s
+        self.settings = settings if settings is not None else ReplanConfig(enabled=True)
+        self.blocking = blocking
         self.goals = np.array([b.goal for b in scenario.balls], dtype=float)
         self.records: list[ReplanRecord] = []
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
@@ -217,7 +201,7 @@ class Replanner:
         if p is None or t < p.record.start_s - 1e-9:  # a plan starts at its start time, not before
             return None
         if not p.future.done():
-            if not self.settings.blocking:
+            if not self.blocking:
                 return None
             concurrent.futures.wait([p.future])
         self._pending = None
