@@ -69,7 +69,7 @@ def verify(scen, res) -> dict:
     platform = Platform(scen.platform_params())
     tr, cfg = res.trajectory, scen.plan
     rb = platform.ball_radius
-    coils = np.asarray(res.report["coil_indices"], dtype=int)
+    coils = np.asarray(res.report.coil_indices, dtype=int)
     circles = geometry.obstacle_circles(scen.obstacles)
     M = scen.num_balls
     N = tr.x.shape[0]
@@ -100,12 +100,13 @@ def run_case(name: str, solver: str, with_sets: bool = False):
     t0 = time.perf_counter()
     try:
         res = plan(scen)
-        out = (time.perf_counter() - t0, res.report, None)
+        report = res.trajectory.report
+        out = (time.perf_counter() - t0, report, None)
         sets = res.knot_coils
         check = verify(scen, res)
-        res.report["verified"] = check["ok"]
+        report["verified"] = check["ok"]
         if not check["ok"]:
-            out = (out[0], res.report, f"independent check failed: {check['worst']}")
+            out = (out[0], report, f"independent check failed: {check['worst']}")
     except PlanningError as e:
         out = (time.perf_counter() - t0, e.report, str(e))
         sets = None
@@ -122,8 +123,9 @@ def initial_guess(scen, platform, period_s: float = 0.01):
     path, clearance = None, None
     if cfg.init == "rrt_star":
         from magman_drake.planning.planner import _initial_path
+        from magman_drake.planning.report import PlanReport
         res, _ = _initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
-                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, None, {})
+                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, None, PlanReport())
         path, clearance = res.path, res.clearance
     if cfg.horizon is None:
         N = cfg.phase1_knots

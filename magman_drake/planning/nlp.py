@@ -209,6 +209,12 @@ class NlpSolution:
     units (mm, mm/s, mN, objective O(1)): ``dual_infeasibility`` max |grad of the Lagrangian|,
     ``kkt_residual`` the same relative to max(1, max |grad f|), ``complementarity`` the
     largest multiplier times the distance to its bound.  ``iterations`` are the solver's own.
+
+    SCP only (None otherwise): ``qp_time_s`` [s] spent in the QP solver, ``num_variables`` and
+    ``num_activation_variables`` of the last QP, ``coil_set_rebuilds`` (times the per-knot
+    coil sets were remade), ``repair`` (the keep-out repair's info dict, None if it did not
+    run).  ``windows``: the (first, last) knots of each window that the windowed repair
+    (:func:`~magman_drake.planning.polish.window_polish`) solved and spliced in.
     """
 
     x: np.ndarray
@@ -227,6 +233,12 @@ class NlpSolution:
     kkt_residual: float | None = None
     dual_infeasibility: float | None = None
     complementarity: float | None = None
+    qp_time_s: float | None = None
+    num_variables: int | None = None
+    num_activation_variables: int | None = None
+    coil_set_rebuilds: int | None = None
+    repair: dict | None = None
+    windows: list = field(default_factory=list)
 
     def report(self) -> dict:
         worst = worst_family(self.violations)

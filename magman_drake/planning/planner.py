@@ -38,7 +38,9 @@ from magman_drake.planning import geometry
 from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems, cost_si,
                   discrete_dynamics, evaluate, feasible, solve_nlp, worst_family)
 from magman_drake.model.platform import Platform
+from magman_drake.planning.options import FINE_SOLVE_MODES, PlanOptions, ScpOptions
 from magman_drake.planning.polish import window_polish
+from magman_drake.planning.report import CoilsPerKnot, OptimalityReport, PlanReport, RrtReport
 from magman_drake.scenario import Scenario
 from magman_drake.planning.scp import ScpProgram, minimum_time_scp, time_scale
 from magman_drake.trajectory import Trajectory, jsonable, knot_count, minimum_jerk
@@ -63,13 +65,14 @@ class PlanningError(MagmanError):
 @dataclass
 class PlanResult:
     """trajectory (v, currents (N-1, K'), coils (K', 2) filled; K' = the union of the
-    per-knot coil sets, activations zero outside knot n's set), report (JSON-able),
+    per-knot coil sets, activations zero outside knot n's set; ``trajectory.report`` is
+    ``report.to_dict()``, JSON-able), report (:class:`~magman_drake.planning.report.PlanReport`),
     rrt_path (P, M, 2) [m] or None, circles (obstacle cover used by the NLP),
     knot_coils (N-1, K') bool: the coils that were variables at each knot (columns as
-    ``trajectory.coils``; ``report["coil_indices"]`` are their platform indices)."""
+    ``trajectory.coils``; ``report.coil_indices`` are their platform indices)."""
 
     trajectory: Trajectory
-    report: dict
+    report: PlanReport
     rrt_path: np.ndarray | None = None
     circles: list = field(default_factory=list)
     knot_coils: np.ndarray | None = None
@@ -111,16 +114,19 @@ def _resample(sol: NlpSolution, N2: int, T2: float, v_max: float = 1.0):
     return Guess(x=x2, u=u[idx], v=v[idx], T=T2)
 
 
-def _solve_fixed(problem: NlpProblem, guess: Guess, solver: str, options: dict, progress):
-    if solver == "scp":
-        prog = ScpProgram(problem, options)
-        sol = prog.solve(guess, progress)
-        sol.wall_time_s += prog.build_time_s
-        return sol
-    opts = dict(options)
-    deadline = opts.pop("deadline_s", None)
+def _solve_scp(problem: NlpProblem, guess: Guess, options: ScpOptions, progress) -> NlpSolution:
+    """One fixed-horizon SCP solve; the wall time includes building the QP."""
+    prog = ScpProgram(problem, options)
+    sol = prog.solve(guess, progress)
+    sol.wall_time_s += prog.build_time_s
+    return sol
+
+
+def _solve_nlp(problem: NlpProblem, guess: Guess, solver: str, options: PlanOptions, progress) -> NlpSolution:
+    """One IPOPT/SNOPT solve with the user's options, stopped at the plan's deadline."""
+    deadline = options.deadline_s
     limit = None if deadline is None else max(deadline - time.perf_counter(), 1e-3)
-    return solve_nlp(problem, guess, solver, opts, progress, time_limit_s=limit)
+    return solve_nlp(problem, guess, solver, dict(options.nlp), progress, time_limit_s=limit)
 
 
 def _optimality(problem: NlpProblem, sol: NlpSolution):
@@ -135,29 +141,29 @@ def _optimality(problem: NlpProblem, sol: NlpSolution):
     * ``predicted_decrease``: the last SCP step's predicted decrease of the merit, relative
       to the merit (how much the convex model could still gain within the trust region
       ``trust_radius_mm`` of that step)."""
-    info = {"cost_before_allocation": float(sol.cost)}
+    info = OptimalityReport(cost_before_allocation=float(sol.cost))
     problem = _on_solution_sets(problem, sol)
-    if getattr(sol, "kkt_residual", None) is not None:
-        info["kkt_residual"] = float(sol.kkt_residual)
+    if sol.kkt_residual is not None:
+        info.kkt_residual = float(sol.kkt_residual)
     from magman_drake.planning.knot_allocation import separates_by_knot
     if separates_by_knot(problem):
         sol, a = _with_min_current(problem, sol)
         if a.success:
-            info["per_knot_min_cost"] = a.cost
-            info["allocation_gap_before"] = float(info["cost_before_allocation"] / max(a.cost, 1e-300) - 1.0)
-            info["allocation_gap"] = float(sol.cost / max(a.cost, 1e-300) - 1.0)
+            info.per_knot_min_cost = a.cost
+            info.allocation_gap_before = float(info.cost_before_allocation / max(a.cost, 1e-300) - 1.0)
+            info.allocation_gap = float(sol.cost / max(a.cost, 1e-300) - 1.0)
     steps = [h for h in sol.history if "pred" in h and h.get("accepted")]
     if steps:
         last = steps[-1]
-        info["predicted_decrease"] = float(last["pred"] / max(abs(last["merit"]), 1e-12))
-        info["trust_radius_mm"] = float(last["trust_mm"])
+        info.predicted_decrease = float(last["pred"] / max(abs(last["merit"]), 1e-12))
+        info.trust_radius_mm = float(last["trust_mm"])
     return sol, info
 
 
-def _check_deadline(deadline: float | None, limit_s: float, name: str, what: str, report: dict):
+def _check_deadline(deadline: float | None, limit_s: float, name: str, what: str, report: PlanReport):
     """Fail cleanly (PlanningError) once ``plan.time_limit_s`` has passed."""
     if deadline is not None and time.perf_counter() > deadline:
-        report["time_limit_reached"] = True
+        report.time_limit_reached = True
         _fail(f"{name}: plan.time_limit_s: planning stopped at the time limit of {limit_s:g} s "
               f"({what}); raise plan.time_limit_s or simplify the task", report)
 
@@ -184,14 +190,10 @@ def _with_min_current(problem: NlpProblem, sol: NlpSolution):
     cost = cost_si(problem, sol.x, sol.u, v, sol.T)
     if not (feasible(viol) and cost < sol.cost):
         return sol, a
-    out = dataclasses.replace(sol, v=v, violations=viol, cost=cost)
-    for k in ("windows", "num_variables", "num_activation_variables", "coil_set_rebuilds"):
-        if hasattr(sol, k):
-            setattr(out, k, getattr(sol, k))
-    return out, a
+    return dataclasses.replace(sol, v=v, violations=viol, cost=cost), a
 
 
-def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: dict, progress) -> NlpSolution:
+def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: ScpOptions, progress) -> NlpSolution:
     """The whole fine grid re-solved from a feasible repaired solution (current cost):
     activations first re-allocated knot by knot at their minimum current, then the SCP
     (with the exact per-knot allocation after each step) from there, 1 mm trust region.
@@ -200,8 +202,8 @@ def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: dict, progress)
     start, _ = _with_min_current(problem, sol)
     if start is not sol:
         _say(progress, f"  per-knot minimum-current allocation: cost {sol.cost:.6g} -> {start.cost:.6g}")
-    ropts = {**options, "warm_trust_radius_mm": 1.0}
-    ref = _solve_fixed(problem, Guess(x=start.x, u=start.u, v=start.v, T=start.T), "scp", ropts, progress)
+    ropts = options.override(warm_trust_radius_mm=1.0)
+    ref = _solve_scp(problem, Guess(x=start.x, u=start.u, v=start.v, T=start.T), ropts, progress)
     _say(progress, f"  whole-grid refinement: {ref.status}, {ref.iterations} it, {ref.wall_time_s:.2f} s, "
                    f"cost {ref.cost:.6g}")
     best = ref if ref.success and ref.cost <= start.cost else start
@@ -209,7 +211,7 @@ def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: dict, progress)
     best.wall_time_s = sol.wall_time_s + ref.wall_time_s
     best.status = f"{sol.status}; refined on the whole grid: {ref.status}"
     if best is ref:
-        best.windows = getattr(sol, "windows", [])
+        best.windows = sol.windows
     return best
 
 
@@ -249,7 +251,7 @@ def refine_solution(platform, sol: NlpSolution, factor: int, drag: float = 0.0) 
     return Guess(x=x, u=u, v=np.repeat(sol.v, factor, axis=0), T=sol.T)
 
 
-def continuation_solve(make_problem, N: int, T: float, seed, options: dict, progress=None,
+def continuation_solve(make_problem, N: int, T: float, seed, options: ScpOptions | dict, progress=None,
                        label: str = ""):
     """Fixed-horizon SCP solve at T with horizon continuation as the fallback (idea: the
     force a trajectory needs scales as 1/T^2, and re-timing T1 -> T2 is exact for the
@@ -261,12 +263,13 @@ def continuation_solve(make_problem, N: int, T: float, seed, options: dict, prog
     Returns (NlpSolution, trials list of dicts, closest): the solution is the direct
     attempt's when the continuation does not reach T; ``closest`` is then the successful
     solution at the shortest horizon reached (None if none), a warm start for a finer grid."""
+    options = ScpOptions.parse(options)
     trials = []
     total = {"it": 0, "wall": 0.0}
 
     def run(Tk, guess):
         prob = make_problem(N, Tk, guess.x)
-        sol = _solve_fixed(prob, guess, "scp", options, None)
+        sol = _solve_scp(prob, guess, options, None)
         total["it"] += sol.iterations
         total["wall"] += sol.wall_time_s
         trials.append({"horizon_s": float(Tk), "success": bool(sol.success), "iterations": int(sol.iterations),
@@ -359,7 +362,7 @@ def detour_paths(starts: np.ndarray, goals: np.ndarray, base: np.ndarray | None 
     return out
 
 
-def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: dict, T_seed: float = 1.0,
+def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: ScpOptions | dict, T_seed: float = 1.0,
                         budget_iterations: int = MIN_TIME_BUDGET_ITERATIONS, progress=None):
     """Phase 1 of Algorithm 2 from several initial paths: :func:`minimum_time_scp` (bisection
     over T with fixed-horizon feasibility solves) from each path's seed timed at ``T_seed``;
@@ -415,12 +418,12 @@ class DetourPath:
     clearance: object = None
 
 
-def _initial_path(name, platform, circles, starts, goals, cfg, progress, report):
+def _initial_path(name, platform, circles, starts, goals, cfg, progress, report: PlanReport):
     """RRT* at the full margin (cfg.rrt_iterations iterations if set, else cfg.rrt_time_s);
     if that finds no path: for several balls the straight lines with a sideways detour
     (:data:`MULTI_BALL_DETOUR_M`, the SCP repairs the keep-out constraints), for one ball
     RRTConnect at a third of the margin (the NLP then enforces the full margin).  Returns
-    the RrtResult (or :class:`DetourPath`) and an info dict."""
+    the RrtResult (or :class:`DetourPath`) and its :class:`~magman_drake.planning.report.RrtReport`."""
     from magman_drake.planning import rrt
     budget = cfg.rrt_time_s if cfg.rrt_iterations is None else max(cfg.rrt_time_s, 120.0)
     budget = min(budget, cfg.time_limit_s)
@@ -440,19 +443,18 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report)
     for planner_name, margin in attempts:
         if planner_name == "straight":
             _say(progress, "initial path: the straight lines (RRT* found no path)")
-            return DetourPath(path=None), {"planner": "straight", "margin_m": 0.0, "solve_time_s": 0.0,
-                                           "straight": True, "reduced_margin": True,
-                                           "rrt_star_failed": errors[0] if errors else None}
+            return DetourPath(path=None), RrtReport(planner="straight", margin_m=0.0, solve_time_s=0.0,
+                                                    straight=True, reduced_margin=True,
+                                                    rrt_star_failed=errors[0] if errors else None)
         if planner_name == "detour":
             _say(progress, f"initial path: straight lines with a {MULTI_BALL_DETOUR_M * 1e3:.0f} mm "
                            f"sideways detour (RRT* found no path at the full margin)")
             path = detour_paths(starts, goals, None, detours=(("bump", MULTI_BALL_DETOUR_M),))[1][1]
             res = DetourPath(path=path)
-            return res, {"planner": "detour", "margin_m": 0.0, "solve_time_s": 0.0,
-                         "length_m": float(np.sum(np.linalg.norm(np.diff(path, axis=0).reshape(
-                             path.shape[0] - 1, -1), axis=1))),
-                         "waypoints": int(path.shape[0]), "iterations": 0, "straight": False,
-                         "reduced_margin": True, "rrt_star_failed": errors[0] if errors else None}
+            length = float(np.sum(np.linalg.norm(np.diff(path, axis=0).reshape(path.shape[0] - 1, -1), axis=1)))
+            return res, RrtReport(planner="detour", margin_m=0.0, solve_time_s=0.0, length_m=length,
+                                  waypoints=int(path.shape[0]), iterations=0, straight=False,
+                                  reduced_margin=True, rrt_star_failed=errors[0] if errors else None)
         try:
             res = rrt.rrt_star_path(platform, circles, starts, goals, margin, seed=cfg.seed,
                                     time_budget_s=budget, max_iterations=cfg.rrt_iterations,
@@ -463,18 +465,18 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report)
             errors.append(str(e))
             _say(progress, f"{planner_name} at margin {margin * 1e3:.1f} mm: no path")
             continue
-        info = {"planner": planner_name, "margin_m": margin, "solve_time_s": res.solve_time_s,
-                "length_m": res.length_m, "waypoints": int(res.path.shape[0]),
-                "iterations": res.iterations, "straight": res.straight,
-                "reduced_margin": bool(margin < cfg.safety_margin)}
+        info = RrtReport(planner=planner_name, margin_m=margin, solve_time_s=res.solve_time_s,
+                         length_m=res.length_m, waypoints=int(res.path.shape[0]), iterations=res.iterations,
+                         straight=res.straight, reduced_margin=bool(margin < cfg.safety_margin))
         return res, info
     _fail(f"{name}: RRT*: {errors[0]}", report)
 
 
-def _fail(message: str, report: dict):
-    report["success"] = False
-    report["error"] = message
-    raise PlanningError(message, jsonable(report))
+def _fail(message: str, report: PlanReport):
+    """Raise PlanningError(message) with the report so far (``success`` False, ``error``)."""
+    report.success = False
+    report.error = message
+    raise PlanningError(message, jsonable(report.to_dict()))
 
 
 def _failure_message(name: str, sol: NlpSolution) -> str:
@@ -515,10 +517,10 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     carr = _circle_array(circles)
     rb, reps = platform.ball_radius, cfg.safety_margin
     sep_req, clr_req = 2 * rb + reps, rb + reps
-    report = {"scenario": name, "balls": M, "cost_kind": "time" if cfg.horizon is None else cfg.cost,
-              "eta": cfg.force_derivative_weight, "safety_margin_m": reps, "init": cfg.init,
-              "solver": cfg.solver, "num_circles": len(circles),
-              "required_separation_m": sep_req, "required_clearance_m": clr_req}
+    report = PlanReport(scenario=name, balls=M, cost_kind="time" if cfg.horizon is None else cfg.cost,
+                        eta=cfg.force_derivative_weight, safety_margin_m=reps, init=cfg.init,
+                        solver=cfg.solver, num_circles=len(circles),
+                        required_separation_m=sep_req, required_clearance_m=clr_req)
 
     base = NlpProblem(platform, starts4, goals4, 3, 1.0, cost=cfg.cost, circles=carr,
                       separation_m=sep_req, clearance_m=clr_req)
@@ -537,7 +539,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         clearance = res.clearance
         if rrt_path_out is not None and path is not None:
             np.save(rrt_path_out, path)
-    report["rrt"] = rrt_info
+    report.rrt = rrt_info
 
     # ---- coil sets: per knot, the coils within plan.coil_radius_m of each ball (made at the
     # projected seed and remade by the SCP when the path moves past the margin)
@@ -545,25 +547,20 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     coil_radius = cfg.coil_radius_m
     common = dict(cost=cfg.cost, circles=carr, coils=coils, v_max=cfg.activation_limit,
                   drag=cfg.model_drag_n_s_per_m, coil_radius_m=coil_radius, coil_margin_m=COIL_MARGIN_M)
-    report["coil_radius_m"] = coil_radius
-    report["activation_limit"] = cfg.activation_limit
-    report["model_drag_n_s_per_m"] = cfg.model_drag_n_s_per_m
+    report.coil_radius_m = coil_radius
+    report.activation_limit = cfg.activation_limit
+    report.model_drag_n_s_per_m = cfg.model_drag_n_s_per_m
     T_seed = cfg.horizon if cfg.horizon is not None else 1.0
-    options = dict(cfg.solver_options)
     deadline = t_start + cfg.time_limit_s
     # IPOPT and SNOPT start from the SCP's solution (Drake gives them no exact Hessian,
     # and from a rough seed they need minutes where the SCP needs seconds); their
     # solver_options are theirs, the SCP runs with its defaults.
     nlp_solver = None if cfg.solver == "scp" else cfg.solver
-    nlp_options = {}
-    if nlp_solver is not None:
-        nlp_options, options = {**options, "deadline_s": deadline}, {}
-    options["deadline_s"] = deadline
-    multires = bool(options.pop("multires", True))   # planner option: coarse-to-fine (scp)
-    multistart = bool(options.pop("min_time_starts", True))  # planner option: multi-start phase 1
-    fine_mode = str(options.pop("fine_solve", "auto"))     # planner option: auto | full | window
-    if fine_mode not in ("auto", "full", "window"):
-        _fail(f"{name}: plan.solver_options.fine_solve must be auto, full or window, got {fine_mode!r}", report)
+    if str(cfg.solver_options.get("fine_solve", "auto")) not in FINE_SOLVE_MODES and nlp_solver is None:
+        _fail(f"{name}: plan.solver_options.fine_solve must be auto, full or window, "
+              f"got {str(cfg.solver_options['fine_solve'])!r}", report)
+    popt = PlanOptions.parse(cfg.solver, cfg.solver_options, deadline)
+    options, multires, multistart, fine_mode = popt.scp, popt.multires, popt.min_time_starts, popt.fine_solve
     from_coarse = False
     phases = []
 
@@ -579,27 +576,27 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             _say(progress, f"  multi-start over {len(paths)} initial paths")
             s1, trials, rows, _ = min_time_multistart(p1, paths, starts4, goals4, options, T_seed,
                                                       progress=progress)
-            report["min_time_starts"] = rows
+            report.min_time_starts = rows
         else:
             s1, trials = minimum_time_scp(p1, g1, options, progress)
         phases.append({"phase": 1, **s1.report(), "knots": N1, "trials": trials})
         if nlp_solver is not None and s1.success:
-            n1 = _solve_fixed(_on_solution_sets(p1, s1), Guess(x=s1.x, u=s1.u, v=s1.v, T=s1.T), nlp_solver,
-                              nlp_options, progress)
+            n1 = _solve_nlp(_on_solution_sets(p1, s1), Guess(x=s1.x, u=s1.u, v=s1.v, T=s1.T), nlp_solver,
+                            popt, progress)
             phases.append({"phase": 1, **n1.report(), "knots": N1, "started_from": "scp"})
             _say(progress, f"phase 1, {nlp_solver} from the SCP's T = {s1.T * 1e3:.1f} ms: {n1.status}"
                            + (f", T = {n1.T * 1e3:.1f} ms" if n1.success else ""))
             if n1.success and n1.T <= s1.T + 1e-9:
                 s1 = n1
-        report["phases"] = phases
+        report.phases = phases
         _check_deadline(deadline, cfg.time_limit_s, name, "minimum time, phase 1", report)
         if not s1.success:
-            report["phases"] = phases
+            report.phases = phases
             _fail(_failure_message(f"{name} (minimum time, phase 1)", s1), report)
         T = (knot_count(s1.T, period_s) - 1) * period_s
         N = knot_count(T, period_s)
         guess = _resample(s1, N, T, cfg.activation_limit)
-        report["phase1_horizon_s"] = s1.T
+        report.phase1_horizon_s = s1.T
         _say(progress, f"phase 1: T = {s1.T * 1e3:.1f} ms in {s1.wall_time_s:.2f} s; "
                        f"phase 2 on {N} knots, T = {T * 1e3:.0f} ms")
     else:
@@ -623,10 +620,11 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                 return _seed(path, starts4, goals4, platform, Nc, Tk, clearance)
 
             _say(progress, f"coarse phase: {Nc} knots (h = {T / (Nc - 1) * 1e3:.0f} ms), T = {T:.3f} s")
-            copts = {**options, "max_iterations": min(int(options.get("max_iterations", 60)), 60)}
+            copts = options.override(max_iterations=min(int(options.max_iterations
+                                                            if "max_iterations" in options.explicit else 60), 60))
             sc, trials, closest = continuation_solve(make_coarse, Nc, T, seed_coarse, copts, progress, "coarse ")
             phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
-            report["phases"] = phases
+            report.phases = phases
             _check_deadline(deadline, cfg.time_limit_s, name, "coarse phase", report)
             if sc.success:
                 guess = refine_solution(platform, sc, m, cfg.model_drag_n_s_per_m)
@@ -656,9 +654,9 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         windowed = (from_coarse and fine_mode != "full" and guess.u is not None
                     and (fine_mode == "window" or int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS))
         if windowed:
-            wopts = {"warm_trust_radius_mm": WINDOW_WARM_TRUST_MM, **options}
+            wopts = options.with_defaults(warm_trust_radius_mm=WINDOW_WARM_TRUST_MM)
             sol = window_polish(problem, guess,
-                                lambda sub, g: _solve_fixed(sub, g, "scp", wopts, None), progress=progress)
+                                lambda sub, g: _solve_scp(sub, g, wopts, None), progress=progress)
             if sol.success and problem.cost == "current":
                 # Windows repair feasibility only; the current cost is then far above the
                 # fine grid's optimum: refine the whole grid from the repaired plan.
@@ -666,33 +664,33 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         else:
             # Phase 2 of minimum time sits at the edge of feasibility, where lowering the
             # penalty lets the force defect back in and the SCP cycles: keep mu there.
-            popts = {"penalty_reset": False, **options} if cfg.horizon is None else options
-            sol = _solve_fixed(problem, guess, "scp", popts, progress)
+            popts = options.with_defaults(penalty_reset=False) if cfg.horizon is None else options
+            sol = _solve_scp(problem, guess, popts, progress)
         if nlp_solver is not None and sol.success:
             phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(), "knots": N,
                            "role": "start of " + nlp_solver})
-            nsol = _solve_fixed(_on_solution_sets(problem, sol), Guess(x=sol.x, u=sol.u, v=sol.v, T=sol.T),
-                                nlp_solver, nlp_options, progress)
+            nsol = _solve_nlp(_on_solution_sets(problem, sol), Guess(x=sol.x, u=sol.u, v=sol.v, T=sol.T),
+                              nlp_solver, popt, progress)
             _say(progress, f"{nlp_solver} from the SCP's solution (cost {sol.cost:.6g}): {nsol.status}, "
                            f"{nsol.iterations} iterations, {nsol.wall_time_s:.2f} s, cost {nsol.cost:.6g}")
             if not nsol.success:
                 phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **nsol.report(), "knots": N})
-                report["phases"] = phases
-                report.update(nsol.report())
+                report.phases = phases
+                report.set_solution(nsol)
                 _check_deadline(deadline, cfg.time_limit_s, name, f"{nlp_solver}, margin round {rnd}", report)
                 _fail(f"{name}: {nlp_solver} did not converge from the SCP's feasible solution "
                       f"({nsol.status}); solver: scp gives that plan (cost {sol.cost:.6g})", report)
             sol = nsol
         phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(),
                        "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr,
-                       "windows": [[int(a), int(b)] for a, b in getattr(sol, "windows", [])] if windowed else None})
+                       "windows": [[int(a), int(b)] for a, b in sol.windows] if windowed else None})
         _say(progress, f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "
                        f"cost {sol.cost:.6g}")
         if not sol.success:
-            report["phases"] = phases
+            report.phases = phases
             _check_deadline(deadline, cfg.time_limit_s, name, f"fine solve, margin round {rnd}", report)
-            report["phases"] = phases
-            report.update(sol.report())
+            report.phases = phases
+            report.set_solution(sol)
             _fail(_failure_message(name, sol), report)
         cont = _continuous(platform, circles, sol, cfg.model_drag_n_s_per_m)
         sep_def = sep_req - cont["min_separation_m"] if M > 1 else -1.0
@@ -700,9 +698,9 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         if sep_def <= CONTINUOUS_TOL_M and clr_def <= CONTINUOUS_TOL_M:
             break
         if rnd == MARGIN_ROUNDS:
-            report["phases"] = phases
-            report.update(sol.report())
-            report["continuous"] = cont
+            report.phases = phases
+            report.set_solution(sol)
+            report.continuous = cont
             what = "separation" if sep_def > clr_def else "clearance"
             _fail(f"{name}: continuous-time {what} below the required value by "
                   f"{max(sep_def, clr_def) * 1e3:.3f} mm after {MARGIN_ROUNDS} margin rounds", report)
@@ -714,31 +712,32 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                        f"clearance short by {max(clr_def, 0) * 1e3:.3f} mm: tightening and re-solving")
         guess = Guess(x=sol.x, u=sol.u, v=sol.v, T=T)
 
-    sol, report["optimality"] = _optimality(problem, sol)
+    sol, report.optimality = _optimality(problem, sol)
 
     # ---- coil list of the trajectory: the union of the per-knot sets
     knot_mask = np.ones((N - 1, coils.size), bool) if sol.ball_coils is None else sol.ball_coils.any(axis=1)
     used = np.flatnonzero(knot_mask.any(axis=0))
     counts = knot_mask.sum(axis=1)
     v = sol.v[:, used]
-    report.update(sol.report())
-    report["phases"] = phases
-    report["continuous"] = cont
-    report["knots"] = N
-    report["period_s"] = T / (N - 1)
-    report["num_coils"] = int(used.size)
-    report["coil_indices"] = coils[used].tolist()
-    report["coils_per_knot"] = {"min": int(counts.min()), "mean": float(counts.mean()), "max": int(counts.max())}
-    report["num_variables"] = getattr(sol, "num_variables", None)
-    report["num_activation_variables"] = getattr(sol, "num_activation_variables", int(knot_mask.sum()))
-    report["coil_set_rebuilds"] = getattr(sol, "coil_set_rebuilds", 0)
-    report["max_activation"] = float(v.max()) if v.size else 0.0
-    report["total_wall_time_s"] = time.perf_counter() - t_start
-    report["wall_time_s"] = sum(p["wall_time_s"] for p in phases)
-    report["iterations"] = sum(p["iterations"] for p in phases)
-    report["success"] = True
+    report.set_solution(sol)
+    report.phases = phases
+    report.continuous = cont
+    report.knots = N
+    report.period_s = T / (N - 1)
+    report.num_coils = int(used.size)
+    report.coil_indices = coils[used].tolist()
+    report.coils_per_knot = CoilsPerKnot(min=int(counts.min()), mean=float(counts.mean()), max=int(counts.max()))
+    report.num_variables = sol.num_variables
+    report.num_activation_variables = (sol.num_activation_variables if sol.num_activation_variables is not None
+                                       else int(knot_mask.sum()))
+    report.coil_set_rebuilds = sol.coil_set_rebuilds if sol.coil_set_rebuilds is not None else 0
+    report.max_activation = float(v.max()) if v.size else 0.0
+    report.total_wall_time_s = time.perf_counter() - t_start
+    report.wall_time_s = sum(p["wall_time_s"] for p in phases)
+    report.iterations = sum(p["iterations"] for p in phases)
+    report.success = True
     traj = Trajectory(t=np.linspace(0.0, T, N), x=sol.x, u=sol.u, v=v,
                       currents=platform.activation_to_current(v),
-                      coils=platform.coil_positions[coils[used]], report=jsonable(report))
-    return PlanResult(trajectory=traj, report=traj.report, rrt_path=path, circles=circles,
+                      coils=platform.coil_positions[coils[used]], report=jsonable(report.to_dict()))
+    return PlanResult(trajectory=traj, report=report, rrt_path=path, circles=circles,
                       knot_coils=knot_mask[:, used])

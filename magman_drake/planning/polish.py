@@ -156,6 +156,6 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
               f"window repair failed at knots {', '.join(f'{a}-{b}' for a, b in failed) or 'after splicing'}")
     out = NlpSolution(x=x, u=u, v=v, T=T, solver="scp/windows", status=status, success=ok,
                       iterations=iterations, wall_time_s=time.perf_counter() - t0,
-                      cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils)
-    out.windows = solved
+                      cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils,
+                      windows=solved)
     return out

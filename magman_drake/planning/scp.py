@@ -37,40 +37,8 @@ import scipy.sparse as sp
 
 from magman_drake.planning.nlp import (FORCE, POS, Guess, NlpProblem, NlpSolution, cost_si, d2G, discrete_dynamics, evaluate,
                   feasible, initial_activations)
+from magman_drake.planning.options import DEFAULT_OPTIONS, ScpOptions  # noqa: F401 - DEFAULT_OPTIONS re-exported
 
-DEFAULT_OPTIONS = {
-    "max_iterations": 120,
-    "trust_radius_mm": 10.0,      # initial position trust region
-    "trust_radius_max_mm": 200.0,
-    "trust_radius_min_mm": 1e-4,
-    "penalty": 10.0,              # initial mu (scaled objective per mN / mm of violation)
-    "penalty_max": 1e4,
-    "rtol": 1e-3,                 # predicted merit reduction / merit for convergence
-    "defect_tol_mN": 1e-3,        # |u - G(x) v| accepted (1e-6 N)
-    "keepout_tol_mm": 1e-4,
-    "qp_solver": "clarabel",      # or "osqp"
-    "clarabel_settings": {},      # passed to Clarabel
-    "clarabel_retry_settings": {"static_regularization_constant": 1e-7},  # a QP that Clarabel
-                                  # fails on (NumericalError, seen on large fine-grid QPs) is
-                                  # solved once more with these before the trust region shrinks
-    "stop_when_feasible": False,  # feasibility mode (minimum-time search)
-    "activation_trust_length_mm": 10.0,  # |dv| <= max(trust radius / this, activation_trust_min)
-    "activation_trust_min": 0.0,   # > 0: with r nearly fixed, u = G(x) v is linear in v: dv may move
-    "warm_trust_radius_mm": 1.0,  # initial trust region when the guess has activations
-    "keepout_weight": 100.0,      # penalty per mm of keep-out violation / per mN of force defect
-    "keepout_repair": True,       # phase 0 (keepout_repair) when the projected guess violates keep-out
-    "trust_expansions": 0,        # (off by default: it stalls eta_s_0) a feasible iterate whose predicted reduction is small only
-                                  # because the trust region limited the step: grow it x4 and
-                                  # go on (at most this many times) instead of stopping early
-    "penalty_reset": True,        # once feasible, lower mu to 2 x the largest force-row multiplier
-    "exact_allocation": True,     # current cost: after each QP step, the activations are the
-                                  # per-knot minimum-current allocation at the new (x, u)
-                                  # (knot_allocation), where that gives the held forces
-    "deadline_s": None,           # time.perf_counter() value past which the loop stops
-                                  # ("time limit"); set by the planner from plan.time_limit_s
-    "initial_activations": "zero",  # without guess.v: "zero" (first QP allocates on the fixed
-                                    # path) or "lsq" (bounded least squares on the seed's forces)
-}
 
 
 # With many balls Clarabel spends most of each QP on equilibration and on the last digits of
@@ -154,12 +122,8 @@ class ScpProgram:
     coefficients (used by the minimum-time search).
     """
 
-    def __init__(self, problem: NlpProblem, options: dict | None = None):
-        self.opt = {**DEFAULT_OPTIONS, **(options or {})}
-        unknown = set(self.opt) - set(DEFAULT_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown scp solver_options: {', '.join(sorted(unknown))} "
-                             f"(allowed: {', '.join(sorted(DEFAULT_OPTIONS))})")
+    def __init__(self, problem: NlpProblem, options: ScpOptions | dict | None = None):
+        self.opt = ScpOptions.parse(options)
         self.h = (problem.horizon if problem.horizon is not None else 1.0) / (problem.num_knots - 1)
         self.rebuilds = 0
         t0 = time.perf_counter()
@@ -336,23 +300,23 @@ class ScpProgram:
                 prog.AddQuadraticCost(2 * self.w_cost * np.eye(idx.size), np.zeros(idx.size), z[idx],
                                       is_convex=True)
         self.n_force_slack = 2 * sizes["Sp"]
-        self.penalty_cost = LinearCost(self._penalty_vector(self.opt["penalty"]), 0.0)
+        self.penalty_cost = LinearCost(self._penalty_vector(self.opt.penalty), 0.0)
         prog.AddCost(self.penalty_cost, z[self.iSlack])
         self.num_variables = self.nz
         self.num_v = nV
 
         # ---- solver
-        name = self.opt["qp_solver"]
+        name = self.opt.qp_solver
         self.solver_options = SolverOptions()
         if name == "clarabel":
             self.qp = ClarabelSolver()
             settings = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9,
                         **(MANY_BALL_CLARABEL if M >= MANY_BALLS else {}),
-                        **dict(self.opt["clarabel_settings"])}
+                        **dict(self.opt.clarabel_settings)}
             for k, v in settings.items():
                 self.solver_options.SetOption(ClarabelSolver.id(), k, v)
             self.retry_options = SolverOptions()
-            for k, v in {**settings, **dict(self.opt["clarabel_retry_settings"])}.items():
+            for k, v in {**settings, **dict(self.opt.clarabel_retry_settings)}.items():
                 self.retry_options.SetOption(ClarabelSolver.id(), k, v)
         elif name == "osqp":
             self.qp = OsqpSolver()
@@ -366,7 +330,7 @@ class ScpProgram:
 
     # ------------------------------------------------------------------
     def _penalty_vector(self, mu):
-        w = np.full(len(self.iSlack), mu * self.opt["keepout_weight"])
+        w = np.full(len(self.iSlack), mu * self.opt.keepout_weight)
         w[:self.n_force_slack] = mu
         return w
 
@@ -433,7 +397,7 @@ class ScpProgram:
         pb, N, M = self.problem, self.N, self.M
         vmax = pb.v_max
         # The bilinear error of u = G(x) v is ~ |dG| |dv| |dr|: bound dv with dr / length.
-        dv = max(delta / self.opt["activation_trust_length_mm"], self.opt["activation_trust_min"])
+        dv = max(delta / self.opt.activation_trust_length_mm, self.opt.activation_trust_min)
         Va = V[self.mask]
         if dv < vmax:
             self.vbox.UpdateLowerBound(np.maximum(Va - dv, 0.0))
@@ -460,7 +424,7 @@ class ScpProgram:
     @property
     def allocate(self) -> bool:
         from magman_drake.planning.knot_allocation import separates_by_knot
-        return bool(self.opt["exact_allocation"]) and separates_by_knot(self.problem)
+        return bool(self.opt.exact_allocation) and separates_by_knot(self.problem)
 
     def _allocate(self, Xs, Us, Vs):
         """Vs replaced, knot by knot, by the minimum-current activations that give the held
@@ -571,9 +535,9 @@ class ScpProgram:
         if x0 is None:
             x0, u0 = dynamic_projection(self.problem, guess.x, T)
         self.repair_info = None
-        if guess.v is None and opt["keepout_repair"]:
+        if guess.v is None and opt.keepout_repair:
             v0 = evaluate(self.problem, x0, u0, np.zeros((self.N - 1, self.K)), T)
-            if max(v0["separation"], v0["clearance"]) > 1e-3 * opt["keepout_tol_mm"]:
+            if max(v0["separation"], v0["clearance"]) > 1e-3 * opt.keepout_tol_mm:
                 xr, ur, self.repair_info = keepout_repair(self.problem, x0, T, progress=progress)
                 if ur is not None:
                     x0, u0 = xr, ur
@@ -587,22 +551,22 @@ class ScpProgram:
         Xs = x0 * POS
         Us = u0 * FORCE
         if guess.v is None:
-            if opt["initial_activations"] == "lsq":
+            if opt.initial_activations == "lsq":
                 Vs = initial_activations(pb, x0, u0)
-            elif opt["initial_activations"] == "zero":
+            elif opt.initial_activations == "zero":
                 Vs = np.zeros((N - 1, K))
             else:
                 raise ValueError(f"scp initial_activations must be 'zero' or 'lsq', "
-                                 f"got {opt['initial_activations']!r}")
+                                 f"got {opt.initial_activations!r}")
         else:
             Vs = np.where(self.mask, np.clip(np.asarray(guess.v, float), 0, pb.v_max), 0.0)
-        mu = float(opt["penalty"])
-        delta = float(opt["trust_radius_mm"])
+        mu = float(opt.penalty)
+        delta = float(opt.trust_radius_mm)
         if guess.v is not None:  # warm start from a previous solution: start local
-            delta = min(delta, float(opt["warm_trust_radius_mm"]))
+            delta = min(delta, float(opt.warm_trust_radius_mm))
         self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
 
-        kw = float(opt["keepout_weight"])
+        kw = float(opt.keepout_weight)
 
         def merit(parts):
             return parts[0] + mu * (parts[1] + kw * parts[2])
@@ -614,8 +578,8 @@ class ScpProgram:
         relinearise = True
         qp_time = 0.0
         expansions = 0
-        deadline = opt["deadline_s"]
-        for it in range(1, int(opt["max_iterations"]) + 1):
+        deadline = opt.deadline_s
+        for it in range(1, int(opt.max_iterations) + 1):
             if deadline is not None and time.perf_counter() > deadline:
                 status = "time limit"
                 break
@@ -636,14 +600,14 @@ class ScpProgram:
                 history.append({"iteration": it, "qp": res.get_solution_result().name})
                 if progress:
                     progress(f"  {label} it {it}: QP {res.get_solution_result().name}, trust -> {delta:.3g} mm")
-                if delta < opt["trust_radius_min_mm"]:
+                if delta < opt.trust_radius_min_mm:
                     status = f"QP failed ({res.get_solution_result().name})"
                     break
                 continue
             zs = res.GetSolution(self.z)
             model = float(res.get_optimal_cost())
             Xn, Un, Vn = zs[self.iX], zs[self.iU], np.clip(self._full_v(zs), 0.0, pb.v_max)
-            dv_bound = max(delta_used / opt["activation_trust_length_mm"], opt["activation_trust_min"])
+            dv_bound = max(delta_used / opt.activation_trust_length_mm, opt.activation_trust_min)
             v_limited = dv_bound < pb.v_max and float(np.max(np.abs(Vn - Vs), initial=0.0)) > 0.9 * dv_bound
             Vn = self._correct_activations(Xn, Un, Vn)
             if self.allocate:
@@ -667,7 +631,7 @@ class ScpProgram:
                 Xs, Us, Vs, parts, phi = Xn, Un, Vn, pn, phin
                 relinearise = True
                 if rho > 0.5 and step > 0.9 * delta:
-                    delta = min(2.0 * delta, opt["trust_radius_max_mm"])
+                    delta = min(2.0 * delta, opt.trust_radius_max_mm)
                 if self._sets_stale(Xs):
                     self._rebuild_sets(Xs, Vs)
                     pb = self.problem
@@ -681,39 +645,39 @@ class ScpProgram:
             else:
                 delta = 0.3 * min(delta, max(step, 1e-3))
                 relinearise = False
-            ok = parts[3] <= opt["defect_tol_mN"] and parts[4] <= opt["keepout_tol_mm"]
-            if ok and accepted and opt["penalty_reset"] and not opt["stop_when_feasible"] and self.qp_name == "clarabel":
+            ok = parts[3] <= opt.defect_tol_mN and parts[4] <= opt.keepout_tol_mm
+            if ok and accepted and opt.penalty_reset and not opt.stop_when_feasible and self.qp_name == "clarabel":
                 # An l1 penalty far above the multipliers makes every step that trades cost
                 # against a tiny defect look bad (the SCP stalls short of the optimum);
                 # exactness needs only mu > |lambda|.
                 lam = float(np.max(np.abs(res.GetDualSolution(self.fm_binding)), initial=0.0))
-                mu_new = max(2.0 * lam, float(opt["penalty"]) * 1e-2)
+                mu_new = max(2.0 * lam, float(opt.penalty) * 1e-2)
                 if mu_new < 0.5 * mu:
                     mu = mu_new
                     self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
                     phi = merit(parts)
                     pred = phi  # re-evaluate convergence on the next iteration
-            if ok and opt["stop_when_feasible"]:
+            if ok and opt.stop_when_feasible:
                 status, success = "feasible", True
                 break
-            if ok and abs(pred) <= opt["rtol"] * max(abs(phi), 1e-9):
+            if ok and abs(pred) <= opt.rtol * max(abs(phi), 1e-9):
                 limited = ((step > 0.9 * delta_used or v_limited)
-                           and delta_used < opt["trust_radius_max_mm"])
-                if limited and expansions < int(opt["trust_expansions"]):
+                           and delta_used < opt.trust_radius_max_mm)
+                if limited and expansions < int(opt.trust_expansions):
                     # Small predicted reduction only because the step hit a small trust
                     # region: not yet a KKT point; widen the region and continue.
                     expansions += 1
-                    delta = min(4.0 * max(delta, delta_used), opt["trust_radius_max_mm"])
+                    delta = min(4.0 * max(delta, delta_used), opt.trust_radius_max_mm)
                     continue
                 # The current (feasible) iterate cannot be improved by the model: a KKT point.
                 status, success = "converged", True
                 break
-            if (not ok and slack > 1e-6 and step < 0.5 * delta and mu < opt["penalty_max"]):
+            if (not ok and slack > 1e-6 and step < 0.5 * delta and mu < opt.penalty_max):
                 # The QP preferred violating the linearised constraints: raise the penalty.
-                mu = min(mu * 10.0, opt["penalty_max"])
+                mu = min(mu * 10.0, opt.penalty_max)
                 self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
                 phi = merit(parts)
-            if delta < opt["trust_radius_min_mm"]:
+            if delta < opt.trust_radius_min_mm:
                 status = "converged" if ok else "trust region collapsed (locally infeasible)"
                 success = ok
                 break
@@ -725,12 +689,9 @@ class ScpProgram:
         sol = NlpSolution(x=x, u=u, v=v, T=T, solver=f"scp/{self.qp_name}", status=status,
                           success=success, iterations=it, wall_time_s=time.perf_counter() - t0,
                           cost=cost_si(pb, x, u, v, T) if not pb.min_time else T,
-                          violations=viol, history=history, ball_coils=pb.ball_coils)
-        sol.qp_time_s = qp_time
-        sol.num_variables = self.num_variables
-        sol.num_activation_variables = self.num_v
-        sol.coil_set_rebuilds = self.rebuilds
-        sol.repair = self.repair_info
+                          violations=viol, history=history, ball_coils=pb.ball_coils, qp_time_s=qp_time,
+                          num_variables=self.num_variables, num_activation_variables=self.num_v,
+                          coil_set_rebuilds=self.rebuilds, repair=self.repair_info)
         return sol
 
 
@@ -740,7 +701,7 @@ def _unit(d, fallback):
     return np.where(small, fallback, d / np.where(small, 1.0, n))
 
 
-def solve_scp(problem: NlpProblem, guess: Guess, options: dict | None = None, progress=None) -> NlpSolution:
+def solve_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | dict | None = None, progress=None) -> NlpSolution:
     """Fixed-horizon SCP solve of eq. 4.12 (see the module docstring)."""
     prog = ScpProgram(problem, options)
     sol = prog.solve(guess, progress)
@@ -769,7 +730,7 @@ def force_bound(problem: NlpProblem, samples: int = 40) -> float:
     return 1.25 * float(fb.max())
 
 
-def minimum_time_scp(problem: NlpProblem, guess: Guess, options: dict | None = None, progress=None,
+def minimum_time_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | dict | None = None, progress=None,
                      t_tol: float = 0.002, t_upper: float | None = None):
     """Phase 1 of Algorithm 2 by bisection on T with fixed-horizon SCP feasibility solves.
 
@@ -782,8 +743,7 @@ def minimum_time_scp(problem: NlpProblem, guess: Guess, options: dict | None = N
     if not problem.min_time:
         raise ValueError("minimum_time_scp needs problem.horizon = None")
     t0 = time.perf_counter()
-    opts = {**(options or {}), "stop_when_feasible": True}
-    opts.setdefault("max_iterations", 30)
+    opts = ScpOptions.parse(options).override(stop_when_feasible=True).with_defaults(max_iterations=30)
     prog = ScpProgram(problem, opts)
     p = problem.platform
     dist = float(np.max(np.linalg.norm(problem.x_goal[:, [0, 2]] - problem.x_start[:, [0, 2]], axis=1)))
