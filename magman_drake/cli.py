@@ -11,6 +11,7 @@ exits with status 3.
 
 from magman_drake.errors import MagmanError
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -129,7 +130,8 @@ def _plan(scenario, platform, period_s, interruptible: bool = True):
 
     def work():
         try:
-            return planner.plan(scenario, platform, period_s=period_s, progress=lambda s: _say(f"  {s}"))
+            with _planning_progress():
+                return planner.plan(scenario, platform, period_s=period_s)
         except RuntimeError as e:  # IPOPT/SNOPT refuse an option name or value they do not know
             if scenario.plan.solver in ("ipopt", "snopt") and "option" in str(e).lower():
                 raise UserError(f"{scenario.path}: plan.solver_options: {' '.join(str(e).split())}") from None
@@ -147,6 +149,31 @@ def _plan(scenario, platform, period_s, interruptible: bool = True):
          f"{rep.get('iterations')} iterations, {rep.get('wall_time_s', float('nan')):.2f} s, "
          f"cost {rep.get('cost', float('nan')):.6g}")
     return result
+
+
+class _StderrLines(logging.Handler):
+    """Each record as one line on the current sys.stderr, like _say."""
+
+    def emit(self, record):
+        _say(self.format(record))
+
+
+@contextlib.contextmanager
+def _planning_progress():
+    """The planner's progress (its INFO log lines) on stderr, indented, while planning."""
+    logger = logging.getLogger("magman_drake.planning")
+    handler = _StderrLines()
+    handler.setFormatter(logging.Formatter("  %(message)s"))
+    saved = logger.level, logger.propagate
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(saved[0])
+        logger.propagate = saved[1]
 
 
 class PlanningInterrupted(KeyboardInterrupt):

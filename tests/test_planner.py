@@ -257,5 +257,5 @@ def test_many_balls_among_obstacles_fall_back_to_the_straight_lines_when_rrt_fin
     circles = geometry.obstacle_circles([Circle(np.array([0.09, 0.09]), 0.01)])
     starts = np.array([[0.0, 0.0], [0.175, 0.175]])
     goals = starts[::-1].copy()
-    res, info = _initial_path("t", Platform(), circles, starts, goals, PlanConfig(), None, PlanReport())
+    res, info = _initial_path("t", Platform(), circles, starts, goals, PlanConfig(), PlanReport())
     assert info.planner == "straight" and res.path is None

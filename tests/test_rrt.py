@@ -1,5 +1,7 @@
 """RRT* joint paths (OMPL) and the NLP seed (magman_drake.planning.rrt)."""
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -38,12 +40,13 @@ def dense_check(path, circles, platform, margin, per_segment=400):
     return plate, obs, pair
 
 
-def test_one_ball_around_obstacles_is_valid_and_exact(platform, three_obstacles):
+def test_one_ball_around_obstacles_is_valid_and_exact(platform, three_obstacles, caplog):
     circles, labels = three_obstacles
     start, goal = np.array([[0.0, 0.0875]]), np.array([[0.175, 0.0875]])
-    msgs = []
-    res = rrt_star_path(platform, circles, start, goal, MARGIN, seed=1, time_budget_s=0.3,
-                        circle_labels=labels, progress=msgs.append)
+    with caplog.at_level(logging.INFO, logger="magman_drake.planning.rrt"):
+        res = rrt_star_path(platform, circles, start, goal, MARGIN, seed=1, time_budget_s=0.3,
+                            circle_labels=labels)
+    msgs = [r.getMessage() for r in caplog.records if r.name == "magman_drake.planning.rrt"]
     assert res.exact and not res.straight
     assert res.path.ndim == 3 and res.path.shape[1:] == (1, 2)
     assert np.array_equal(res.path[0], start) and np.array_equal(res.path[-1], goal)

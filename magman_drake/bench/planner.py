@@ -125,7 +125,7 @@ def initial_guess(scen, platform, period_s: float = 0.01):
         from magman_drake.planning.planner import _initial_path
         from magman_drake.planning.report import PlanReport
         res, _ = _initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
-                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, None, PlanReport())
+                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, PlanReport())
         path, clearance = res.path, res.clearance
     if cfg.horizon is None:
         N = cfg.phase1_knots

@@ -45,6 +45,7 @@ Run it niced: ``nice -n 10 magman bench --only scaling``.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import pickle
@@ -168,13 +169,21 @@ def _plan_child(raw: dict, echo: bool, progress_path: str | None = None) -> dict
         if echo:
             print(f"      | {msg}", file=sys.stderr, flush=True)
 
+    class _Lines(logging.Handler):
+        def emit(self, record):
+            progress(record.getMessage())
+
+    planning_log = logging.getLogger("magman_drake.planning")
+    handler = _Lines()
+    planning_log.addHandler(handler)
+    planning_log.setLevel(logging.INFO)
     try:
         from magman_drake.planning.planner import PlanningError, plan
         from magman_drake.scenario import parse_scenario
         scen = parse_scenario(raw, path=f"<{raw['name']}>")
         t0 = time.perf_counter()
         try:
-            res = plan(scen, progress=progress)
+            res = plan(scen)
             wall = time.perf_counter() - t0
             tr = res.trajectory
             out = {"ok": True, "wall": wall, "report": tr.report, "t": tr.t, "x": tr.x, "u": tr.u, "v": tr.v,
@@ -183,6 +192,8 @@ def _plan_child(raw: dict, echo: bool, progress_path: str | None = None) -> dict
             out = {"ok": False, "wall": time.perf_counter() - t0, "report": e.report, "error": str(e)}
     except Exception as e:  # noqa: BLE001 - the parent reports it as a failed row
         out = {"ok": False, "wall": math.nan, "report": {}, "error": f"{type(e).__name__}: {e}"}
+    finally:
+        planning_log.removeHandler(handler)
     out["progress"] = lines
     return out
 

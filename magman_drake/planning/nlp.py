@@ -33,6 +33,7 @@ is O(1).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -40,6 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from magman_drake.model.platform import Platform
+
+log = logging.getLogger(__name__)
 
 POS = 1e3    # mm per m
 FORCE = 1e3  # mN per N
@@ -643,7 +646,7 @@ def kkt_measures(prog, result) -> dict:
 
 
 def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options: dict | None = None,
-              progress=None, tolerances: dict | None = None, time_limit_s: float | None = None) -> NlpSolution:
+              tolerances: dict | None = None, time_limit_s: float | None = None) -> NlpSolution:
     """Solve eq. 4.12 as a general NLP with Drake's IPOPT or SNOPT.
 
     Dynamics are linear equalities (fixed T) or per-knot nonlinear constraints with analytic
@@ -817,13 +820,13 @@ def solve_nlp(problem: NlpProblem, guess: Guess, solver: str = "ipopt", options:
 
     calls = [0]
     last = [time.perf_counter()]
-    if progress is not None:
+    if log.isEnabledFor(logging.INFO):  # a progress line at most every second
         def cb(z):
             calls[0] += 1
             now = time.perf_counter()
             if now - last[0] > 1.0:
                 last[0] = now
-                progress(f"  {solver}: {calls[0]} function evaluations, {now - t0:.1f} s")
+                log.info(f"  {solver}: {calls[0]} function evaluations, {now - t0:.1f} s")
         prog.AddVisualizationCallback(cb, X[N // 2].ravel())
 
     all_vars = prog.decision_variables()

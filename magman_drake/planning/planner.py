@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from magman_drake.errors import MagmanError
 import dataclasses
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -51,6 +52,8 @@ CONTINUOUS_TOL_M = 1e-6
 WINDOW_MIN_ACTIVATIONS = 6000   # fine problems with more activation variables are repaired
                                 # window by window from the refined coarse solution (polish.py)
 WINDOW_WARM_TRUST_MM = 3.0      # their SCP's initial trust radius (the whole-problem warm start: 1 mm)
+log = logging.getLogger(__name__)
+
 KNOT_MARGIN_M = 1e-4       # added to the knot constraints: the arcs between knots bulge ~h^2 a / 8
 
 
@@ -76,11 +79,6 @@ class PlanResult:
     rrt_path: np.ndarray | None = None
     circles: list = field(default_factory=list)
     knot_coils: np.ndarray | None = None
-
-
-def _say(progress, msg):
-    if progress is not None:
-        progress(msg)
 
 
 def _circle_array(circles) -> np.ndarray:
@@ -114,19 +112,20 @@ def _resample(sol: NlpSolution, N2: int, T2: float, v_max: float = 1.0):
     return Guess(x=x2, u=u[idx], v=v[idx], T=T2)
 
 
-def _solve_scp(problem: NlpProblem, guess: Guess, options: ScpOptions, progress) -> NlpSolution:
-    """One fixed-horizon SCP solve; the wall time includes building the QP."""
+def _solve_scp(problem: NlpProblem, guess: Guess, options: ScpOptions, verbose: bool = True) -> NlpSolution:
+    """One fixed-horizon SCP solve; the wall time includes building the QP.  ``verbose``:
+    its iterations are logged at INFO (else DEBUG)."""
     prog = ScpProgram(problem, options)
-    sol = prog.solve(guess, progress)
+    sol = prog.solve(guess, verbose=verbose)
     sol.wall_time_s += prog.build_time_s
     return sol
 
 
-def _solve_nlp(problem: NlpProblem, guess: Guess, solver: str, options: PlanOptions, progress) -> NlpSolution:
+def _solve_nlp(problem: NlpProblem, guess: Guess, solver: str, options: PlanOptions) -> NlpSolution:
     """One IPOPT/SNOPT solve with the user's options, stopped at the plan's deadline."""
     deadline = options.deadline_s
     limit = None if deadline is None else max(deadline - time.perf_counter(), 1e-3)
-    return solve_nlp(problem, guess, solver, dict(options.nlp), progress, time_limit_s=limit)
+    return solve_nlp(problem, guess, solver, dict(options.nlp), time_limit_s=limit)
 
 
 def _optimality(problem: NlpProblem, sol: NlpSolution):
@@ -193,7 +192,7 @@ def _with_min_current(problem: NlpProblem, sol: NlpSolution):
     return dataclasses.replace(sol, v=v, violations=viol, cost=cost), a
 
 
-def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: ScpOptions, progress) -> NlpSolution:
+def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: ScpOptions) -> NlpSolution:
     """The whole fine grid re-solved from a feasible repaired solution (current cost):
     activations first re-allocated knot by knot at their minimum current, then the SCP
     (with the exact per-knot allocation after each step) from there, 1 mm trust region.
@@ -201,10 +200,10 @@ def _refine_fine(problem: NlpProblem, sol: NlpSolution, options: ScpOptions, pro
     problem = _on_solution_sets(problem, sol)
     start, _ = _with_min_current(problem, sol)
     if start is not sol:
-        _say(progress, f"  per-knot minimum-current allocation: cost {sol.cost:.6g} -> {start.cost:.6g}")
+        log.info(f"  per-knot minimum-current allocation: cost {sol.cost:.6g} -> {start.cost:.6g}")
     ropts = options.override(warm_trust_radius_mm=1.0)
-    ref = _solve_scp(problem, Guess(x=start.x, u=start.u, v=start.v, T=start.T), ropts, progress)
-    _say(progress, f"  whole-grid refinement: {ref.status}, {ref.iterations} it, {ref.wall_time_s:.2f} s, "
+    ref = _solve_scp(problem, Guess(x=start.x, u=start.u, v=start.v, T=start.T), ropts)
+    log.info(f"  whole-grid refinement: {ref.status}, {ref.iterations} it, {ref.wall_time_s:.2f} s, "
                    f"cost {ref.cost:.6g}")
     best = ref if ref.success and ref.cost <= start.cost else start
     best.iterations = sol.iterations + ref.iterations
@@ -251,8 +250,7 @@ def refine_solution(platform, sol: NlpSolution, factor: int, drag: float = 0.0) 
     return Guess(x=x, u=u, v=np.repeat(sol.v, factor, axis=0), T=sol.T)
 
 
-def continuation_solve(make_problem, N: int, T: float, seed, options: ScpOptions | dict, progress=None,
-                       label: str = ""):
+def continuation_solve(make_problem, N: int, T: float, seed, options: ScpOptions | dict, label: str = ""):
     """Fixed-horizon SCP solve at T with horizon continuation as the fallback (idea: the
     force a trajectory needs scales as 1/T^2, and re-timing T1 -> T2 is exact for the
     dynamics with u, v scaled by (T1/T2)^2).  First the direct solve from ``seed(T)``; if
@@ -269,12 +267,12 @@ def continuation_solve(make_problem, N: int, T: float, seed, options: ScpOptions
 
     def run(Tk, guess):
         prob = make_problem(N, Tk, guess.x)
-        sol = _solve_scp(prob, guess, options, None)
+        sol = _solve_scp(prob, guess, options, verbose=False)
         total["it"] += sol.iterations
         total["wall"] += sol.wall_time_s
         trials.append({"horizon_s": float(Tk), "success": bool(sol.success), "iterations": int(sol.iterations),
                        "status": sol.status})
-        _say(progress, f"  {label}T = {Tk * 1e3:.0f} ms: {sol.status}, {sol.iterations} it")
+        log.info(f"  {label}T = {Tk * 1e3:.0f} ms: {sol.status}, {sol.iterations} it")
         return sol
 
     def finish(sol, closest=None):
@@ -363,7 +361,7 @@ def detour_paths(starts: np.ndarray, goals: np.ndarray, base: np.ndarray | None 
 
 
 def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: ScpOptions | dict, T_seed: float = 1.0,
-                        budget_iterations: int = MIN_TIME_BUDGET_ITERATIONS, progress=None):
+                        budget_iterations: int = MIN_TIME_BUDGET_ITERATIONS):
     """Phase 1 of Algorithm 2 from several initial paths: :func:`minimum_time_scp` (bisection
     over T with fixed-horizon feasibility solves) from each path's seed timed at ``T_seed``;
     paths not started within ``budget_iterations`` SCP iterations of phase 1 are skipped.
@@ -384,13 +382,13 @@ def min_time_multistart(problem: NlpProblem, paths, starts4, goals4, options: Sc
             continue
         x = _seed(path, starts4, goals4, problem.platform, N1, T_seed)
         g = Guess(x=x, T=T_seed)
-        s, trials = minimum_time_scp(problem.with_coil_sets(x), g, options, None)
+        s, trials = minimum_time_scp(problem.with_coil_sets(x), g, options, verbose=False)
         rows.append({"path": label, "T_s": float(s.T) if s.success else None, "status": s.status,
                      "success": bool(s.success), "iterations": int(s.iterations),
                      "wall_time_s": float(s.wall_time_s)})
         sols.append(s)
         spent += int(s.iterations)
-        _say(progress, f"  phase 1 from {label}: "
+        log.info(f"  phase 1 from {label}: "
                        + (f"T = {s.T * 1e3:.1f} ms" if s.success else f"failed ({s.status})")
                        + f", {s.iterations} it, {s.wall_time_s:.2f} s")
         if best is None or (s.success and (not best.success or s.T < best.T - 1e-12)):
@@ -418,7 +416,7 @@ class DetourPath:
     clearance: object = None
 
 
-def _initial_path(name, platform, circles, starts, goals, cfg, progress, report: PlanReport):
+def _initial_path(name, platform, circles, starts, goals, cfg, report: PlanReport):
     """RRT* at the full margin (cfg.rrt_iterations iterations if set, else cfg.rrt_time_s);
     if that finds no path: for several balls the straight lines with a sideways detour
     (:data:`MULTI_BALL_DETOUR_M`, the SCP repairs the keep-out constraints), for one ball
@@ -442,12 +440,12 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report:
     errors = []
     for planner_name, margin in attempts:
         if planner_name == "straight":
-            _say(progress, "initial path: the straight lines (RRT* found no path)")
+            log.info("initial path: the straight lines (RRT* found no path)")
             return DetourPath(path=None), RrtReport(planner="straight", margin_m=0.0, solve_time_s=0.0,
                                                     straight=True, reduced_margin=True,
                                                     rrt_star_failed=errors[0] if errors else None)
         if planner_name == "detour":
-            _say(progress, f"initial path: straight lines with a {MULTI_BALL_DETOUR_M * 1e3:.0f} mm "
+            log.info(f"initial path: straight lines with a {MULTI_BALL_DETOUR_M * 1e3:.0f} mm "
                            f"sideways detour (RRT* found no path at the full margin)")
             path = detour_paths(starts, goals, None, detours=(("bump", MULTI_BALL_DETOUR_M),))[1][1]
             res = DetourPath(path=path)
@@ -458,12 +456,12 @@ def _initial_path(name, platform, circles, starts, goals, cfg, progress, report:
         try:
             res = rrt.rrt_star_path(platform, circles, starts, goals, margin, seed=cfg.seed,
                                     time_budget_s=budget, max_iterations=cfg.rrt_iterations,
-                                    progress=progress, planner=planner_name)
+                                    planner=planner_name)
         except rrt.RrtError as e:
             if "no collision-free path" not in str(e):
                 _fail(f"{name}: RRT*: {e}", report)
             errors.append(str(e))
-            _say(progress, f"{planner_name} at margin {margin * 1e3:.1f} mm: no path")
+            log.info(f"{planner_name} at margin {margin * 1e3:.1f} mm: no path")
             continue
         info = RrtReport(planner=planner_name, margin_m=margin, solve_time_s=res.solve_time_s,
                          length_m=res.length_m, waypoints=int(res.path.shape[0]), iterations=res.iterations,
@@ -488,7 +486,7 @@ def _failure_message(name: str, sol: NlpSolution) -> str:
             f"({sol.status})")
 
 
-def plan(scenario: Scenario, platform: Platform | None = None, period_s: float = 0.01, progress=None,
+def plan(scenario: Scenario, platform: Platform | None = None, period_s: float = 0.01,
          rrt_path_out: str | None = None) -> PlanResult:
     """Plan the scenario's trajectory (thesis Algorithm 1, or Algorithm 2 for ``horizon: min``).
 
@@ -496,7 +494,6 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         scenario: the task (balls, obstacles, ``plan:`` settings).
         platform: the platform (default: ``Platform(scenario.platform_params())``).
         period_s: control period Ts [s]; the result has knots every <= Ts (eq. 4.16).
-        progress: callable taking one-line strings (e.g. ``print``), or None.
         rrt_path_out: if given, the initial joint path (P, M, 2) [m] is saved there (.npy).
     Returns:
         :class:`PlanResult`.
@@ -534,7 +531,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     clearance = None
     if cfg.init == "rrt_star":
         res, rrt_info = _initial_path(name, platform, circles, starts4[:, [0, 2]], goals4[:, [0, 2]], cfg,
-                                      progress, report)
+                                      report)
         path = res.path
         clearance = res.clearance
         if rrt_path_out is not None and path is not None:
@@ -570,21 +567,20 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         g1 = Guess(x=_seed(path, starts4, goals4, platform, N1, T_seed, clearance), T=T_seed)
         p1 = NlpProblem(platform, starts4, goals4, N1, None, separation_m=sep_req, clearance_m=clr_req,
                         **common).with_coil_sets(g1.x)
-        _say(progress, f"minimum time, phase 1: {N1} knots, scp")
+        log.info(f"minimum time, phase 1: {N1} knots, scp")
         if multistart:
             paths = detour_paths(starts4[:, [0, 2]], goals4[:, [0, 2]], path)
-            _say(progress, f"  multi-start over {len(paths)} initial paths")
-            s1, trials, rows, _ = min_time_multistart(p1, paths, starts4, goals4, options, T_seed,
-                                                      progress=progress)
+            log.info(f"  multi-start over {len(paths)} initial paths")
+            s1, trials, rows, _ = min_time_multistart(p1, paths, starts4, goals4, options, T_seed)
             report.min_time_starts = rows
         else:
-            s1, trials = minimum_time_scp(p1, g1, options, progress)
+            s1, trials = minimum_time_scp(p1, g1, options)
         phases.append({"phase": 1, **s1.report(), "knots": N1, "trials": trials})
         if nlp_solver is not None and s1.success:
             n1 = _solve_nlp(_on_solution_sets(p1, s1), Guess(x=s1.x, u=s1.u, v=s1.v, T=s1.T), nlp_solver,
-                            popt, progress)
+                            popt)
             phases.append({"phase": 1, **n1.report(), "knots": N1, "started_from": "scp"})
-            _say(progress, f"phase 1, {nlp_solver} from the SCP's T = {s1.T * 1e3:.1f} ms: {n1.status}"
+            log.info(f"phase 1, {nlp_solver} from the SCP's T = {s1.T * 1e3:.1f} ms: {n1.status}"
                            + (f", T = {n1.T * 1e3:.1f} ms" if n1.success else ""))
             if n1.success and n1.T <= s1.T + 1e-9:
                 s1 = n1
@@ -597,7 +593,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         N = knot_count(T, period_s)
         guess = _resample(s1, N, T, cfg.activation_limit)
         report.phase1_horizon_s = s1.T
-        _say(progress, f"phase 1: T = {s1.T * 1e3:.1f} ms in {s1.wall_time_s:.2f} s; "
+        log.info(f"phase 1: T = {s1.T * 1e3:.1f} ms in {s1.wall_time_s:.2f} s; "
                        f"phase 2 on {N} knots, T = {T * 1e3:.0f} ms")
     else:
         T = cfg.horizon
@@ -619,10 +615,10 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             def seed_coarse(Tk):
                 return _seed(path, starts4, goals4, platform, Nc, Tk, clearance)
 
-            _say(progress, f"coarse phase: {Nc} knots (h = {T / (Nc - 1) * 1e3:.0f} ms), T = {T:.3f} s")
+            log.info(f"coarse phase: {Nc} knots (h = {T / (Nc - 1) * 1e3:.0f} ms), T = {T:.3f} s")
             copts = options.override(max_iterations=min(int(options.max_iterations
                                                             if "max_iterations" in options.explicit else 60), 60))
-            sc, trials, closest = continuation_solve(make_coarse, Nc, T, seed_coarse, copts, progress, "coarse ")
+            sc, trials, closest = continuation_solve(make_coarse, Nc, T, seed_coarse, copts, "coarse ")
             phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
             report.phases = phases
             _check_deadline(deadline, cfg.time_limit_s, name, "coarse phase", report)
@@ -636,7 +632,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
                 closest = NlpSolution(x=x, u=u, v=v, T=T, solver=closest.solver, status=closest.status,
                                       success=False, iterations=0, wall_time_s=0.0, cost=0.0, violations={})
                 guess = refine_solution(platform, closest, m, cfg.model_drag_n_s_per_m)
-                _say(progress, f"coarse phase reached {trials[-1]['horizon_s'] * 1e3:.0f} ms; fine solve from it")
+                log.info(f"coarse phase reached {trials[-1]['horizon_s'] * 1e3:.0f} ms; fine solve from it")
 
     # ---- fixed horizon (phase 2) with continuous-time margin rounds
     extra_sep = extra_clr = KNOT_MARGIN_M
@@ -646,7 +642,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         problem = NlpProblem(platform, starts4, goals4, N, T, eta=cfg.force_derivative_weight,
                              separation_m=sep_req + extra_sep, clearance_m=clr_req + extra_clr,
                              **common).with_coil_sets(guess.x)
-        _say(progress, f"solving: {N} knots, T = {T:.3f} s, {M} ball(s), coil radius "
+        log.info(f"solving: {N} knots, T = {T:.3f} s, {M} ball(s), coil radius "
                        f"{'all' if coil_radius is None else f'{coil_radius * 1e3:.0f} mm'}, "
                        f"{len(circles)} circles, scp, cost {cfg.cost}"
                        + (f", eta {cfg.force_derivative_weight:g}" if cfg.force_derivative_weight else "")
@@ -656,22 +652,22 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         if windowed:
             wopts = options.with_defaults(warm_trust_radius_mm=WINDOW_WARM_TRUST_MM)
             sol = window_polish(problem, guess,
-                                lambda sub, g: _solve_scp(sub, g, wopts, None), progress=progress)
+                                lambda sub, g: _solve_scp(sub, g, wopts, verbose=False))
             if sol.success and problem.cost == "current":
                 # Windows repair feasibility only; the current cost is then far above the
                 # fine grid's optimum: refine the whole grid from the repaired plan.
-                sol = _refine_fine(problem, sol, options, progress)
+                sol = _refine_fine(problem, sol, options)
         else:
             # Phase 2 of minimum time sits at the edge of feasibility, where lowering the
             # penalty lets the force defect back in and the SCP cycles: keep mu there.
             popts = options.with_defaults(penalty_reset=False) if cfg.horizon is None else options
-            sol = _solve_scp(problem, guess, popts, progress)
+            sol = _solve_scp(problem, guess, popts)
         if nlp_solver is not None and sol.success:
             phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(), "knots": N,
                            "role": "start of " + nlp_solver})
             nsol = _solve_nlp(_on_solution_sets(problem, sol), Guess(x=sol.x, u=sol.u, v=sol.v, T=sol.T),
-                              nlp_solver, popt, progress)
-            _say(progress, f"{nlp_solver} from the SCP's solution (cost {sol.cost:.6g}): {nsol.status}, "
+                              nlp_solver, popt)
+            log.info(f"{nlp_solver} from the SCP's solution (cost {sol.cost:.6g}): {nsol.status}, "
                            f"{nsol.iterations} iterations, {nsol.wall_time_s:.2f} s, cost {nsol.cost:.6g}")
             if not nsol.success:
                 phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **nsol.report(), "knots": N})
@@ -684,7 +680,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         phases.append({"phase": 2 if cfg.horizon is None else 0, "round": rnd, **sol.report(),
                        "knots": N, "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr,
                        "windows": [[int(a), int(b)] for a, b in sol.windows] if windowed else None})
-        _say(progress, f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "
+        log.info(f"{sol.solver}: {sol.status}, {sol.iterations} iterations, {sol.wall_time_s:.2f} s, "
                        f"cost {sol.cost:.6g}")
         if not sol.success:
             report.phases = phases
@@ -708,7 +704,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             extra_sep += 1.5 * sep_def + 1e-4
         if clr_def > CONTINUOUS_TOL_M:
             extra_clr += 1.5 * clr_def + 1e-4
-        _say(progress, f"continuous-time check: separation short by {max(sep_def, 0) * 1e3:.3f} mm, "
+        log.info(f"continuous-time check: separation short by {max(sep_def, 0) * 1e3:.3f} mm, "
                        f"clearance short by {max(clr_def, 0) * 1e3:.3f} mm: tightening and re-solving")
         guess = Guess(x=sol.x, u=sol.u, v=sol.v, T=T)
 

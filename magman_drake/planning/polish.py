@@ -30,6 +30,7 @@ optimum.  The SCP on a window is the same code as on the whole problem.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 
 import numpy as np
@@ -37,7 +38,9 @@ import numpy as np
 from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, cost_si, evaluate, feasible,
                   initial_activations)
 
-WINDOW_PAD_KNOTS = 12      # knots either side of a violating knot (8: eight-ball cost +3.3 %, 12: +0.5 %)
+log = logging.getLogger(__name__)
+
+WINDOW_PAD_KNOTS = 12      # knots either side of a violating knot
 WINDOW_MAX_WIDENINGS = 4
 FORCE_TOL_FRACTION = 0.1   # re-allocate/repair where the defect exceeds this share of the tolerance
 
@@ -97,8 +100,7 @@ def _windows(bad: np.ndarray, pad: int, N: int) -> list[tuple[int, int]]:
     return out
 
 
-def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WINDOW_PAD_KNOTS,
-                  progress=None) -> NlpSolution:
+def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WINDOW_PAD_KNOTS) -> NlpSolution:
     """Repair ``guess`` (dynamically exact on the problem's grid, e.g. a refined coarse
     solution) window by window (module docstring).
 
@@ -121,9 +123,8 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
     iterations, solved, failed = 0, [], []
     ratio = knot_violations(problem, x, u, v)
     windows = _windows(ratio > 1.0, pad, N)
-    if progress:
-        progress(f"  window repair: {int(np.sum(ratio > 1.0))} knot(s) violate a constraint, "
-                 f"{len(windows)} window(s) of +-{pad} knots")
+    log.info(f"  window repair: {int(np.sum(ratio > 1.0))} knot(s) violate a constraint, "
+             f"{len(windows)} window(s) of +-{pad} knots")
     for a, b in windows:
         lo, hi, width = a, b, pad
         for attempt in range(WINDOW_MAX_WIDENINGS + 1):
@@ -136,9 +137,7 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
             sol = solve_window(sub, Guess(x=x[lo:hi + 1].copy(), u=u[lo:hi].copy(), v=v[lo:hi].copy(),
                                           T=(hi - lo) * h))
             iterations += sol.iterations
-            if progress:
-                progress(f"  window knots {lo}-{hi}: {sol.status}, {sol.iterations} it, "
-                         f"{sol.wall_time_s:.2f} s")
+            log.info(f"  window knots {lo}-{hi}: {sol.status}, {sol.iterations} it, {sol.wall_time_s:.2f} s")
             if sol.success:
                 x[lo:hi + 1], u[lo:hi], v[lo:hi] = sol.x, sol.u, sol.v
                 solved.append((lo, hi))

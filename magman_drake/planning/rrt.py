@@ -34,16 +34,19 @@ C++), so nothing is alive at exit and no warnings appear.  nanobind's
 
 from __future__ import annotations
 
-from magman_drake.errors import MagmanError
+import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator, make_interp_spline
 
+from magman_drake.errors import MagmanError
 from magman_drake.planning.geometry import circle_arrays, polyline_min_distances
+
+log = logging.getLogger(__name__)
 
 
 class RrtError(MagmanError):
@@ -299,7 +302,7 @@ _PLANNERS = {"rrtstar": "RRTstar", "informed_rrtstar": "InformedRRTstar", "aorrt
 
 
 def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_iterations,
-                range_m, simplify, progress, planner_name="rrtstar"):
+                range_m, simplify, planner_name="rrtstar"):
     """Run OMPL; returns plain data only (so no OMPL object outlives this call)."""
     from ompl import base as ob, geometric as og, util as ou
 
@@ -351,11 +354,11 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
         def stop():
             state["it"] += 1
             now = time.perf_counter()
-            if progress is not None and now >= state["next_report"]:
+            if now >= state["next_report"] and log.isEnabledFor(logging.INFO):
                 state["next_report"] = now + 0.5
                 best = planner.bestCost().value() if hasattr(planner, "bestCost") else math.inf
                 txt = f"path length {best:.3f} m" if math.isfinite(best) else "no path yet"
-                progress(f"RRT*: {now - t0:.2f} s, {state['it']} iterations, {txt}")
+                log.info(f"RRT*: {now - t0:.2f} s, {state['it']} iterations, {txt}")
             return now >= deadline or (max_iterations is not None and state["it"] > max_iterations)
 
         ss.solve(ob.PlannerTerminationCondition(stop))
@@ -385,7 +388,6 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
 
 def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: int = 0,
                   time_budget_s: float = 1.0, ball_radius: float | None = None, *,
-                  progress: Callable[[str], None] | None = None,
                   max_iterations: int | None = None, circle_labels: Sequence[str] | None = None,
                   try_straight: bool = True, simplify: bool = True,
                   range_m: float | None = None, planner: str = "rrtstar") -> RrtResult:
@@ -399,8 +401,6 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         seed: random seed (reproducible; see the module docstring).
         time_budget_s: RRT* runs (anytime) for this long [s].
         ball_radius: r_ball [m]; default ``platform.ball_radius``.
-        progress: called with one-line messages, e.g.
-            ``RRT*: 1.00 s, 5120 iterations, 1830 vertices, path length 0.123 m``.
         max_iterations: also stop after this many iterations (reproducible).
         circle_labels: names of the circles in error messages, e.g.
             ``obstacles[1]`` (default ``circle k``).
@@ -442,8 +442,7 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         elapsed = time.perf_counter() - t0
     else:
         exact, raw, simplified, iterations, num_vertices, elapsed = _ompl_solve(
-            clearance, starts, goals, seed, time_budget_s, max_iterations, range_m, simplify, progress,
-            planner)
+            clearance, starts, goals, seed, time_budget_s, max_iterations, range_m, simplify, planner)
         straight = False
         if not exact:
             raise RrtError(f"no collision-free path found for {starts.shape[0]} ball(s) by {_PLANNERS[planner]} "
@@ -472,12 +471,11 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         straight=straight, raw_length_m=_joint_length(raw),
         min_separation_m=rep["min_separation_m"], min_clearance_m=rep["min_clearance_m"],
         min_plate_margin_m=rep["min_plate_margin_m"], clearance=clearance)
-    if progress is not None:
-        if straight:
-            progress(f"RRT*: straight line is collision-free, path length {length:.3f} m")
-        else:
-            progress(f"RRT*: {elapsed:.2f} s, {iterations} iterations, {num_vertices} vertices, "
-                     f"path length {length:.3f} m (raw {result.raw_length_m:.3f} m), {path.shape[0]} waypoints")
+    if straight:
+        log.info(f"RRT*: straight line is collision-free, path length {length:.3f} m")
+    else:
+        log.info(f"RRT*: {elapsed:.2f} s, {iterations} iterations, {num_vertices} vertices, "
+                 f"path length {length:.3f} m (raw {result.raw_length_m:.3f} m), {path.shape[0]} waypoints")
     return result
 
 

@@ -30,6 +30,7 @@ below ``rtol`` of the merit.  Scaled units (mm, mm/s, mN) as in
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -46,6 +47,14 @@ from magman_drake.planning.options import DEFAULT_OPTIONS, ScpOptions  # noqa: F
 # at 1e-8 the eight-ball swap plans in half the time at the same cost.
 MANY_BALLS = 6
 MANY_BALL_CLARABEL = {"equilibrate_enable": False, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8}
+
+
+log = logging.getLogger(__name__)
+
+
+def _say(verbose: bool, msg: str) -> None:
+    """Log a progress line at INFO, or at DEBUG for a quiet inner solve."""
+    log.log(logging.INFO if verbose else logging.DEBUG, msg)
 
 
 class ScpError(RuntimeError):
@@ -512,7 +521,7 @@ class ScpProgram:
         self._set_positions = (Xs[:-1][:, :, [0, 2]] / POS).copy()
         self.rebuilds += 1
 
-    def solve(self, guess: Guess, progress=None, label="scp") -> NlpSolution:
+    def solve(self, guess: Guess, label: str = "scp", verbose: bool = True) -> NlpSolution:
         """Run the SCP loop from ``guess`` (SI) for the current horizon.  Never raises for an
         infeasible problem: the returned solution has success False and the reason in status.
 
@@ -520,7 +529,8 @@ class ScpProgram:
         squares of :func:`~magman_drake.planning.nlp.initial_activations` on the held forces of the
         dynamically projected guess, so the initial force defect is what the coils cannot
         produce there.  With per-knot coil sets (``problem.coil_radius_m``) the sets are
-        made at the projected guess and remade whenever a ball moves past the margin."""
+        made at the projected guess and remade whenever a ball moves past the margin.
+        Each iteration is logged (INFO, or DEBUG unless ``verbose``) with ``label``."""
         t0 = time.perf_counter()
         opt = self.opt
         T = self.h * (self.N - 1)
@@ -538,7 +548,7 @@ class ScpProgram:
         if guess.v is None and opt.keepout_repair:
             v0 = evaluate(self.problem, x0, u0, np.zeros((self.N - 1, self.K)), T)
             if max(v0["separation"], v0["clearance"]) > 1e-3 * opt.keepout_tol_mm:
-                xr, ur, self.repair_info = keepout_repair(self.problem, x0, T, progress=progress)
+                xr, ur, self.repair_info = keepout_repair(self.problem, x0, T, verbose=verbose)
                 if ur is not None:
                     x0, u0 = xr, ur
         if self.problem.coil_radius_m is not None:
@@ -598,8 +608,7 @@ class ScpProgram:
                 delta *= 0.3
                 relinearise = False
                 history.append({"iteration": it, "qp": res.get_solution_result().name})
-                if progress:
-                    progress(f"  {label} it {it}: QP {res.get_solution_result().name}, trust -> {delta:.3g} mm")
+                _say(verbose, f"  {label} it {it}: QP {res.get_solution_result().name}, trust -> {delta:.3g} mm")
                 if delta < opt.trust_radius_min_mm:
                     status = f"QP failed ({res.get_solution_result().name})"
                     break
@@ -623,10 +632,9 @@ class ScpProgram:
             history.append({"iteration": it, "merit": phin, "pred": pred, "ared": ared, "rho": rho,
                             "trust_mm": delta, "defect_mN": pn[3], "keepout_mm": pn[4], "mu": mu,
                             "accepted": bool(accepted)})
-            if progress:
-                progress(f"  {label} it {it:2d}: cost {pn[0]:.6g} merit {phin:.6g} "
-                         f"defect {pn[3]:.2e} mN keep-out {pn[4]:.2e} mm trust {delta:.3g} mm "
-                         f"rho {rho:.2f}{'' if accepted else ' (rejected)'}")
+            _say(verbose, f"  {label} it {it:2d}: cost {pn[0]:.6g} merit {phin:.6g} "
+                          f"defect {pn[3]:.2e} mN keep-out {pn[4]:.2e} mm trust {delta:.3g} mm "
+                          f"rho {rho:.2f}{'' if accepted else ' (rejected)'}")
             if accepted:
                 Xs, Us, Vs, parts, phi = Xn, Un, Vn, pn, phin
                 relinearise = True
@@ -639,8 +647,7 @@ class ScpProgram:
                     self.penalty_cost.UpdateCoefficients(self._penalty_vector(mu), 0.0)
                     parts = self.merit_parts(Xs, Us, Vs)
                     phi = merit(parts)
-                    if progress:
-                        progress(f"  {label}: coil sets remade ({self.num_v} activation variables)")
+                    _say(verbose, f"  {label}: coil sets remade ({self.num_v} activation variables)")
                     continue
             else:
                 delta = 0.3 * min(delta, max(step, 1e-3))
@@ -701,10 +708,12 @@ def _unit(d, fallback):
     return np.where(small, fallback, d / np.where(small, 1.0, n))
 
 
-def solve_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | dict | None = None, progress=None) -> NlpSolution:
-    """Fixed-horizon SCP solve of eq. 4.12 (see the module docstring)."""
+def solve_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | dict | None = None,
+              verbose: bool = True) -> NlpSolution:
+    """Fixed-horizon SCP solve of eq. 4.12 (see the module docstring); iterations are
+    logged at INFO (DEBUG unless ``verbose``)."""
     prog = ScpProgram(problem, options)
-    sol = prog.solve(guess, progress)
+    sol = prog.solve(guess, verbose=verbose)
     sol.wall_time_s += prog.build_time_s
     return sol
 
@@ -730,8 +739,8 @@ def force_bound(problem: NlpProblem, samples: int = 40) -> float:
     return 1.25 * float(fb.max())
 
 
-def minimum_time_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | dict | None = None, progress=None,
-                     t_tol: float = 0.002, t_upper: float | None = None):
+def minimum_time_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | dict | None = None,
+                     t_tol: float = 0.002, t_upper: float | None = None, verbose: bool = True):
     """Phase 1 of Algorithm 2 by bisection on T with fixed-horizon SCP feasibility solves.
 
     ``problem.horizon`` must be None.  Starts from ``guess`` (with ``guess.T`` a horizon
@@ -762,12 +771,11 @@ def minimum_time_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | di
         if T_from is not None and u is not None:
             x, u, v = time_scale(x, u, v if v is not None else np.zeros((problem.num_knots - 1, problem.K)),
                                  T_from, T, problem.v_max)
-        sol = prog.solve(Guess(x=x, u=u, v=v), progress, label=f"scp T={T * 1e3:.1f} ms")
+        sol = prog.solve(Guess(x=x, u=u, v=v), label=f"scp T={T * 1e3:.1f} ms", verbose=verbose)
         total_it += sol.iterations
         trials.append((float(T), bool(sol.success)))
-        if progress:
-            progress(f"  min-time: T = {T * 1e3:.1f} ms {'feasible' if sol.success else 'not feasible'} "
-                     f"({sol.iterations} it)")
+        _say(verbose, f"  min-time: T = {T * 1e3:.1f} ms {'feasible' if sol.success else 'not feasible'} "
+                      f"({sol.iterations} it)")
         return sol
 
     # Find a feasible upper bound.
@@ -801,7 +809,7 @@ def minimum_time_scp(problem: NlpProblem, guess: Guess, options: ScpOptions | di
 
 
 def keepout_repair(problem: NlpProblem, x: np.ndarray, T: float, max_iterations: int = 15,
-                   progress=None):
+                   verbose: bool = True):
     """Phase 0 for seeds that violate the keep-out constraints (reduced-margin RRT* paths,
     straight lines through obstacles): the minimum-force double-integrator trajectory
     (forces unconstrained by the coils) with exact dynamics, plate bounds, boundary states
@@ -879,8 +887,7 @@ def keepout_repair(problem: NlpProblem, x: np.ndarray, T: float, max_iterations:
         Xs, Us = Xn, Un
         info["success"] = True
         info["max_force_n"] = float(np.max(np.linalg.norm(Us, axis=-1)))
-        if progress:
-            progress(f"  keep-out repair it {it}: step {step * 1e3:.3f} mm, max force {info['max_force_n'] * 1e3:.1f} mN")
+        _say(verbose, f"  keep-out repair it {it}: step {step * 1e3:.3f} mm, max force {info['max_force_n'] * 1e3:.1f} mN")
         if step < 1e-3 * 1e-3 * 50:  # 50 nm
             break
     if not info["success"]:
