@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from magman_drake.planning.nlp import Guess, NlpProblem, d2G, evaluate, feasible, solve_nlp
+from magman_drake.planning.nlp import Guess, NlpProblem, d2G, evaluate, feasible
+from magman_drake.planning.nlp_solvers import solve_nlp
 from magman_drake.model.platform import Platform
 from magman_drake.planning.scp import dynamic_projection, solve_scp
 from magman_drake.trajectory import minimum_jerk

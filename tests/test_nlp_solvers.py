@@ -1,4 +1,4 @@
-"""IPOPT and SNOPT through Drake (nlp.solve_nlp) started from the SCP's solution, and the time limit."""
+"""IPOPT and SNOPT through Drake (nlp_solvers.solve_nlp) started from the SCP's solution, and the time limit."""
 
 import dataclasses
 import time
@@ -6,7 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from magman_drake.planning.nlp import Guess, NlpProblem, evaluate, feasible, knot_constraint, solve_nlp
+from magman_drake.planning.nlp import Guess, NlpProblem, evaluate, feasible
+from magman_drake.planning.nlp_solvers import knot_constraint, solve_nlp
 from magman_drake.model.platform import Platform
 from magman_drake.planning.scp import solve_scp
 from magman_drake.trajectory import minimum_jerk

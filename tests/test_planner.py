@@ -208,7 +208,8 @@ def _phase1_problem(scen, N1):
 def test_multistart_never_longer_than_straight_and_each_start_feasible():
     import dataclasses
     from magman_drake.planning.nlp import Guess, evaluate, feasible
-    from magman_drake.planning.planner import _seed, detour_paths, min_time_multistart
+    from magman_drake.planning.initial_path import seed_states
+    from magman_drake.planning.planner import detour_paths, min_time_multistart
     from magman_drake.planning.scp import minimum_time_scp
     scen = _scenario(horizon="min", cost="current", phase1_knots=12)
     s4, g4 = scen.start_states(), scen.goal_states()
@@ -219,7 +220,7 @@ def test_multistart_never_longer_than_straight_and_each_start_feasible():
     np.testing.assert_allclose(paths[1][1][:, 0, 0], paths[2][1][:, 0, 0])
     assert abs(np.max(np.abs(paths[1][1][:, 0, 1] - 0.0875)) - 0.015) < 1e-4
     best, _, rows, sols = min_time_multistart(p1, paths, s4, g4, {}, 1.0)
-    x0 = _seed(None, s4, g4, P, 12, 1.0)
+    x0 = seed_states(None, s4, g4, P, 12, 1.0)
     alone, _ = minimum_time_scp(p1.with_coil_sets(x0), Guess(x=x0, T=1.0), {})
     assert alone.success and best.success
     assert best.T <= alone.T + 1e-12
@@ -246,7 +247,7 @@ def test_multistart_minimum_time_phase_two_is_feasible():
 def test_many_balls_among_obstacles_fall_back_to_the_straight_lines_when_rrt_finds_no_path(monkeypatch):
     from magman_drake.planning import geometry
     from magman_drake.planning import rrt
-    from magman_drake.planning.planner import _initial_path
+    from magman_drake.planning.initial_path import initial_path
     from magman_drake.scenario import PlanConfig
 
     def no_path(*a, **k):
@@ -257,5 +258,5 @@ def test_many_balls_among_obstacles_fall_back_to_the_straight_lines_when_rrt_fin
     circles = geometry.obstacle_circles([Circle(np.array([0.09, 0.09]), 0.01)])
     starts = np.array([[0.0, 0.0], [0.175, 0.175]])
     goals = starts[::-1].copy()
-    res, info = _initial_path("t", Platform(), circles, starts, goals, PlanConfig(), PlanReport())
+    res, info = initial_path("t", Platform(), circles, starts, goals, PlanConfig(), PlanReport())
     assert info.planner == "straight" and res.path is None

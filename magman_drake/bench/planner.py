@@ -116,23 +116,22 @@ def run_case(name: str, solver: str, with_sets: bool = False):
 def initial_guess(scen, platform, period_s: float = 0.01):
     """The planner's initial guess: (x (N, M, 4), N, T); T None for minimum time (N = N')."""
     from magman_drake.planning import geometry
-    from magman_drake.planning.planner import _seed
+    from magman_drake.planning.initial_path import initial_path, seed_states
     from magman_drake.trajectory import knot_count
     cfg = scen.plan
     starts4, goals4 = scen.start_states(), scen.goal_states()
     path, clearance = None, None
     if cfg.init == "rrt_star":
-        from magman_drake.planning.planner import _initial_path
         from magman_drake.planning.report import PlanReport
-        res, _ = _initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
+        res, _ = initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
                                starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, PlanReport())
         path, clearance = res.path, res.clearance
     if cfg.horizon is None:
         N = cfg.phase1_knots
-        return _seed(path, starts4, goals4, platform, N, 1.0, clearance), N, None
+        return seed_states(path, starts4, goals4, platform, N, 1.0, clearance), N, None
     T = cfg.horizon
     N = knot_count(T, period_s)
-    return _seed(path, starts4, goals4, platform, N, T, clearance), N, T
+    return seed_states(path, starts4, goals4, platform, N, T, clearance), N, T
 
 
 def run_casadi(name: str, coil_indices, knot_coils=None):

@@ -111,6 +111,10 @@ DEFAULT_OPTIONS = {f.name: (f.default_factory() if f.default_factory is not data
 FINE_SOLVE_MODES = ("auto", "full", "window")
 
 
+class FineSolveError(ValueError):
+    """An unknown ``plan.solver_options.fine_solve`` mode."""
+
+
 @dataclass(frozen=True)
 class PlanOptions:
     """The planner's options for one plan.
@@ -136,7 +140,8 @@ class PlanOptions:
     def parse(cls, solver: str, solver_options: Mapping, deadline_s: float | None) -> "PlanOptions":
         """``plan.solver_options`` for ``solver``: for the SCP its settings and the planner
         switches; for IPOPT / SNOPT that solver's options (the SCP that starts them runs
-        with its defaults).  Raises ValueError for an unknown SCP key or fine_solve mode."""
+        with its defaults).  Raises FineSolveError for an unknown fine_solve mode, ValueError
+        for an unknown SCP key."""
         raw = dict(solver_options)
         nlp = {}
         if solver != "scp":
@@ -145,7 +150,7 @@ class PlanOptions:
         min_time_starts = bool(raw.pop("min_time_starts", True))
         fine_solve = str(raw.pop("fine_solve", "auto"))
         if fine_solve not in FINE_SOLVE_MODES:
-            raise ValueError(f"plan.solver_options.fine_solve must be auto, full or window, got {fine_solve!r}")
+            raise FineSolveError(f"plan.solver_options.fine_solve must be auto, full or window, got {fine_solve!r}")
         scp = ScpOptions.parse({**raw, "deadline_s": deadline_s})
         return cls(multires=multires, min_time_starts=min_time_starts, fine_solve=fine_solve, scp=scp,
                    nlp=nlp, deadline_s=deadline_s)

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
+
+from magman_drake.errors import MagmanError
+from magman_drake.trajectory import jsonable
 
 
 class _NotSet:
@@ -190,3 +193,19 @@ class PlanReport(_Record):
     def set_solution(self, sol) -> None:
         """Copy a solution's summary (:meth:`NlpSolution.report`) into the report."""
         self.update(sol.report())
+
+
+class PlanningError(MagmanError):
+    """Planning failed; ``str()`` is one line, ``.report`` the JSON-able report so far
+    (:meth:`PlanReport.to_dict` of what was reached)."""
+
+    def __init__(self, message: str, report: dict | None = None):
+        super().__init__(message)
+        self.report = report if report is not None else {}
+
+
+def fail(message: str, report: PlanReport) -> NoReturn:
+    """Raise PlanningError(message) with the report so far (``success`` False, ``error``)."""
+    report.success = False
+    report.error = message
+    raise PlanningError(message, jsonable(report.to_dict()))
