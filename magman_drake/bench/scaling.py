@@ -1,4 +1,4 @@
-"""Scaling benchmark (issue 11, item 4): the planner on the generated scenario family.
+"""Scaling benchmark: the planner on the generated scenario family.
 
 ``rows(quick, progress=None, casadi=None)`` plans generated tasks
 (:mod:`magman_drake.planning.scenario_family`: random start-goal permutations, force cost,
@@ -36,9 +36,9 @@ Full mode: 1, 2, 4, 8 balls on 8 x 8 with and without obstacles, seeds 0 and 1;
 12 and 16 balls on 8 x 8 (seed 0, both); 4 and 8 balls on 12 x 12 (and 8 with
 obstacles); 16 balls on 16 x 16 (seed 0, no obstacles).  16 balls do fit on the 8 x 8
 plate at the family's 35 mm spacing (random placement succeeds up to about 24), so
-they are kept: the rows show where the planner stops (on this 2-core machine 12 balls
-on 8 x 8 already exceed the 300 s limit in the coarse phase).  About 30-40 min, most
-of it in the cases that run into the limit.  Progress lines go to ``progress``
+they are kept: the rows show where the planner stops (a case past
+:data:`CASE_TIMEOUT_S` is a failed row).  About 30-40 min, most of it in the cases
+that run into the limit.  Progress lines go to ``progress``
 (default stderr); ``MAGMAN_BENCH_SCALING_ECHO=1`` also echoes the planner's own.
 Run it niced: ``nice -n 10 magman bench --only scaling``.
 """

@@ -42,11 +42,13 @@ imported only when :func:`solve_casadi` runs.
 
 from __future__ import annotations
 
-from magman_drake.errors import MagmanError
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import lsq_linear
+
+from magman_drake.errors import MagmanError
 
 from magman_drake.planning.nlp import DEFAULT_TOLERANCES
 
@@ -178,9 +180,75 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
         ImportError: CasADi is not installed.
     """
     ca = _casadi()
-    from magman_drake.planning.geometry import obstacle_circles
-
     t_build = time.perf_counter()
+    st = _settings(scenario, platform, N, T, coil_indices, x_guess, u_guess, v_guess, options)
+    N, M, K = st.N, st.M, st.K
+    # ---- decision vector z = [vec X, vec U, vec V, (T)]; vec is column-major, so with
+    # X (4, N M), U (2, (N-1) M), V (K', N-1) it equals the C-order ravel of (N, M, 4), ...
+    X = ca.SX.sym("x", 4, N * M)
+    U = ca.SX.sym("u", 2, (N - 1) * M)
+    V = ca.SX.sym("v", K, N - 1)
+    Tv = ca.SX.sym("T") if st.min_time else None
+    z = ca.vertcat(*([ca.vec(X), ca.vec(U), ca.vec(V)] + ([Tv] if st.min_time else [])))
+    g, lbg, ubg, Eta = _constraints(ca, st, platform, X, U, V, Tv)
+    if st.min_time:
+        f = Tv
+    else:
+        scale = (N - 1) * (1e-4 if st.cost == "force" else 1e-2)
+        f = (ca.sumsqr(U) / FORCE ** 2 if st.cost == "force" else ca.sumsqr(V)) / scale
+        if st.eta > 0:
+            f = f + st.eta * ca.sum2(Eta) / scale
+    lbx, ubx, x0 = _bounds(st, platform, U, V)
+    nlp_opts = {"print_time": False, "ipopt": {**IPOPT_DEFAULTS, **st.ipopt}}
+    try:
+        solver = ca.nlpsol("magman_ref", "ipopt", {"x": z, "f": f, "g": ca.vertcat(*g)}, nlp_opts)
+    except RuntimeError as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        raise CasadiReferenceError(f"solve_casadi: IPOPT rejected the options {sorted(st.ipopt)}: "
+                                   f"{lines[-1] if lines else e}") from None
+    build_time = time.perf_counter() - t_build
+
+    t_solve = time.perf_counter()
+    sol = solver(x0=np.concatenate(x0), lbx=np.concatenate(lbx), ubx=np.concatenate(ubx),
+                 lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
+    wall = time.perf_counter() - t_solve
+    out = _result(st, platform, np.asarray(sol["x"]).ravel(), solver.stats())
+    out.update({"wall_time_s": wall, "build_time_s": build_time, "num_variables": int(z.shape[0]),
+                "num_constraints": int(sum(e.shape[0] for e in g)), "coil_indices": st.coils.tolist(),
+                "casadi_version": ca.__version__})
+    return out
+
+
+@dataclass
+class _Settings:
+    """The checked inputs of one :func:`solve_casadi` call (SI; guesses filled in)."""
+
+    N: int
+    M: int
+    K: int
+    T: float | None
+    min_time: bool
+    cost: str
+    eta: float
+    coils: np.ndarray
+    xs: np.ndarray           # (M, 4) start states
+    xg: np.ndarray           # (M, 4) goal states
+    x_guess: np.ndarray
+    u_guess: np.ndarray
+    v_guess: np.ndarray
+    T_guess: float
+    horizon_bounds: tuple
+    vmax: float
+    knot_coils: np.ndarray | None
+    sep_m: float             # required separation [m]
+    clr_m: float             # required clearance [m]
+    circles: np.ndarray      # (C, 3) [cx, cy, radius] [m]
+    ipopt: dict              # the user's IPOPT options
+
+
+def _settings(scenario, platform, N, T, coil_indices, x_guess, u_guess, v_guess, options) -> _Settings:
+    """Check the arguments (CasadiReferenceError) and fill in the default guesses."""
+    from magman_drake.planning.geometry import obstacle_circles
     opts = dict(options or {})
     plan = scenario.plan
     kind_cost = opts.pop("cost", plan.cost)
@@ -227,36 +295,35 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
     v_guess = _check_shape("v_guess", v_guess, (N - 1, K))
     if knot_coils is not None:
         v_guess = np.where(knot_coils, v_guess, 0.0)
-
     rb, reps = platform.ball_radius, plan.safety_margin
-    sep_m = 2 * rb + reps + extra
-    clr_m = rb + reps + extra
     circles = obstacle_circles(scenario.obstacles)
     carr = (np.array([[c.center[0], c.center[1], c.radius] for c in circles], dtype=float)
             if circles else np.zeros((0, 3)))
+    return _Settings(N=N, M=M, K=K, T=T, min_time=min_time, cost=kind_cost, eta=eta, coils=coils, xs=xs, xg=xg,
+                     x_guess=x_guess, u_guess=u_guess, v_guess=v_guess, T_guess=T_guess, horizon_bounds=(lo_T, hi_T),
+                     vmax=vmax, knot_coils=knot_coils, sep_m=2 * rb + reps + extra, clr_m=rb + reps + extra,
+                     circles=carr, ipopt=opts)
 
-    # ---- symbolic force model of one ball against the K' coils (scaled units).
+
+def _force_function(ca, platform, coils, count: int):
+    """The symbolic force model of one ball against the coils (scaled units), mapped over
+    ``count`` (ball, knot) columns: (r [mm], v) -> (G(r) v [mN], ||dG v / dr||_F^2)."""
     cs = platform.c * FORCE / POS ** -5  # c: N m^5 -> mN mm^5
     d2s = platform.d2 * POS ** 2         # mm^2
     cp = platform.coil_positions[coils] * POS
     r = ca.SX.sym("r", 2)
-    vs = ca.SX.sym("v", K)
+    vs = ca.SX.sym("v", len(coils))
     dx = r[0] - ca.DM(cp[:, 0])
     dy = r[1] - ca.DM(cp[:, 1])
     w = cs / (dx ** 2 + dy ** 2 + d2s) ** 3
     F = ca.vertcat(ca.dot(w * dx, vs), ca.dot(w * dy, vs))  # mN
     Jr = ca.jacobian(F, r)                                  # mN/mm = N/m
-    force_fun = ca.Function("gv", [r, vs], [F, ca.sumsqr(Jr)]).map((N - 1) * M)
+    return ca.Function("gv", [r, vs], [F, ca.sumsqr(Jr)]).map(count)
 
-    # ---- decision vector z = [vec X, vec U, vec V, (T)]; vec is column-major, so with
-    # X (4, N M), U (2, (N-1) M), V (K', N-1) it equals the C-order ravel of (N, M, 4), ...
-    X = ca.SX.sym("x", 4, N * M)
-    U = ca.SX.sym("u", 2, (N - 1) * M)
-    V = ca.SX.sym("v", K, N - 1)
-    Tv = ca.SX.sym("T") if min_time else None
-    parts = [ca.vec(X), ca.vec(U), ca.vec(V)] + ([Tv] if min_time else [])
-    z = ca.vertcat(*parts)
 
+def _constraints(ca, st: _Settings, platform, X, U, V, Tv):
+    """Dynamics, force model, separation and clearance rows: (g, lbg, ubg, eta terms)."""
+    N, M = st.N, st.M
     g, lbg, ubg = [], [], []
 
     def add(expr, lo, hi):
@@ -266,8 +333,8 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
         ubg.append(np.broadcast_to(hi, (expr.shape[0],)).astype(float))
 
     Xc, Xn = X[:, :(N - 1) * M], X[:, M:]
-    if not min_time:
-        Ad, Bd = platform.discrete_double_integrator(T / (N - 1))
+    if not st.min_time:
+        Ad, Bd = platform.discrete_double_integrator(st.T / (N - 1))
         add(Xn - ca.mtimes(ca.DM(Ad), Xc) - ca.mtimes(ca.DM(Bd), U), 0.0, 0.0)
     else:
         h = Tv / (N - 1)
@@ -278,7 +345,7 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
 
     R = X[[0, 2], :(N - 1) * M]
     Vrep = V[:, np.repeat(np.arange(N - 1), M).tolist()]
-    Fm, Eta = force_fun(R, Vrep)
+    Fm, Eta = _force_function(ca, platform, st.coils, (N - 1) * M)(R, Vrep)
     add(U - Fm, 0.0, 0.0)
 
     interior = [n * M + k for n in range(1, N - 1) for k in range(M)]
@@ -286,77 +353,56 @@ def solve_casadi(scenario, platform, N, T, coil_indices, x_guess, u_guess=None, 
     if M > 1:
         ii = [n * M + i for n in range(1, N - 1) for i in range(M) for j in range(i)]
         jj = [n * M + j for n in range(1, N - 1) for i in range(M) for j in range(i)]
-        s_mm = sep_m * POS
+        s_mm = st.sep_m * POS
         add(ca.sum1((X[[0, 2], ii] - X[[0, 2], jj]) ** 2) / s_mm, s_mm, np.inf)
-    for cx, cy, rad in carr:
-        c_mm = (rad + clr_m) * POS
+    for cx, cy, rad in st.circles:
+        c_mm = (rad + st.clr_m) * POS
         add(ca.sum1((Rint - ca.DM([cx * POS, cy * POS])) ** 2) / c_mm, c_mm, np.inf)
+    return g, lbg, ubg, Eta
 
-    if min_time:
-        f = Tv
-    else:
-        scale = (N - 1) * (1e-4 if kind_cost == "force" else 1e-2)
-        f = (ca.sumsqr(U) / FORCE ** 2 if kind_cost == "force" else ca.sumsqr(V)) / scale
-        if eta > 0:
-            f = f + eta * ca.sum2(Eta) / scale
 
-    # ---- variable bounds: plate on interior positions, fixed boundary states, v in [0, vmax].
+def _bounds(st: _Settings, platform, U, V):
+    """Variable bounds (plate on interior positions, fixed boundary states, v in [0, vmax]
+    or 0 outside a knot's coil set, the horizon bounds) and the initial point: (lbx, ubx, x0)."""
+    N, M, K = st.N, st.M, st.K
     lbx_x = np.full((N, M, 4), -np.inf)
     ubx_x = np.full((N, M, 4), np.inf)
     lbx_x[1:-1, :, [0, 2]] = platform.plate_min * POS
     ubx_x[1:-1, :, [0, 2]] = platform.plate_max * POS
-    lbx_x[0] = ubx_x[0] = xs * POS
-    lbx_x[-1] = ubx_x[-1] = xg * POS
+    lbx_x[0] = ubx_x[0] = st.xs * POS
+    lbx_x[-1] = ubx_x[-1] = st.xg * POS
     lbx = [lbx_x.ravel(), np.full(U.numel(), -np.inf), np.zeros(V.numel())]
     # vec(V) of V (K', N-1) is the C-order ravel of (N-1, K'): a knot's coil set bounds it
-    v_hi = np.full((N - 1, K), vmax) if knot_coils is None else np.where(knot_coils, vmax, 0.0)
+    v_hi = np.full((N - 1, K), st.vmax) if st.knot_coils is None else np.where(st.knot_coils, st.vmax, 0.0)
     ubx = [ubx_x.ravel(), np.full(U.numel(), np.inf), v_hi.ravel()]
-    x0 = [x_guess.ravel() * POS, u_guess.ravel() * FORCE, np.clip(v_guess, 0.0, vmax).ravel()]
-    if min_time:
-        lbx.append([lo_T])
-        ubx.append([hi_T])
-        x0.append([T_guess])
+    x0 = [st.x_guess.ravel() * POS, st.u_guess.ravel() * FORCE, np.clip(st.v_guess, 0.0, st.vmax).ravel()]
+    if st.min_time:
+        lbx.append([st.horizon_bounds[0]])
+        ubx.append([st.horizon_bounds[1]])
+        x0.append([st.T_guess])
+    return lbx, ubx, x0
 
-    ipopt = {**IPOPT_DEFAULTS, **opts}
-    nlp_opts = {"print_time": False, "ipopt": ipopt}
-    try:
-        solver = ca.nlpsol("magman_ref", "ipopt", {"x": z, "f": f, "g": ca.vertcat(*g)}, nlp_opts)
-    except RuntimeError as e:
-        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        raise CasadiReferenceError(f"solve_casadi: IPOPT rejected the options {sorted(opts)}: "
-                                   f"{lines[-1] if lines else e}") from None
-    build_time = time.perf_counter() - t_build
 
-    t_solve = time.perf_counter()
-    sol = solver(x0=np.concatenate(x0), lbx=np.concatenate(lbx), ubx=np.concatenate(ubx),
-                 lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
-    wall = time.perf_counter() - t_solve
-    stats = solver.stats()
-
-    zs = np.asarray(sol["x"]).ravel()
+def _result(st: _Settings, platform, zs: np.ndarray, stats: dict) -> dict:
+    """The solution (SI), its cost, violations and IPOPT's status."""
+    N, M, K = st.N, st.M, st.K
     nx, nu, nv = N * M * 4, (N - 1) * M * 2, (N - 1) * K
     x = zs[:nx].reshape(N, M, 4) / POS
     u = zs[nx:nx + nu].reshape(N - 1, M, 2) / FORCE
     # IPOPT relaxes bounds by bound_relax_factor (1e-8); project v back into its box (this
     # changes G v by < 1e-8 |G|, i.e. ~1e-9 N, far below the force-model tolerance).
-    v = np.clip(zs[nx + nu:nx + nu + nv].reshape(N - 1, K), 0.0, vmax)
-    T_out = float(zs[-1]) if min_time else float(T)
-    viol = violations(platform, xs, xg, x, u, v, T_out, coils, carr, sep_m, clr_m, vmax)
+    v = np.clip(zs[nx + nu:nx + nu + nv].reshape(N - 1, K), 0.0, st.vmax)
+    T_out = float(zs[-1]) if st.min_time else float(st.T)
+    viol = violations(platform, st.xs, st.xg, x, u, v, T_out, st.coils, st.circles, st.sep_m, st.clr_m, st.vmax)
     ok_solver = bool(stats.get("success", False))
-    kind = "time" if min_time else kind_cost
+    kind = "time" if st.min_time else st.cost
     return {
         "x": x, "u": u, "v": v, "T": T_out,
-        "cost": cost_si(platform, kind, eta, x, u, v, T_out, coils),
+        "cost": cost_si(platform, kind, st.eta, x, u, v, T_out, st.coils),
         "cost_kind": kind,
         "status": str(stats.get("return_status", "unknown")),
         "success": ok_solver and all(viol[k] <= TOLERANCES[k] for k in TOLERANCES),
         "solver_success": ok_solver,
         "violations": viol,
         "iterations": int(stats.get("iter_count", -1)),
-        "wall_time_s": wall,
-        "build_time_s": build_time,
-        "num_variables": int(z.shape[0]),
-        "num_constraints": int(sum(e.shape[0] for e in g)),
-        "coil_indices": coils.tolist(),
-        "casadi_version": ca.__version__,
     }

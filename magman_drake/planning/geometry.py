@@ -347,6 +347,47 @@ def _knot_minima(p, centers, radii, plate_min, plate_max):
     return sep, clr, plate
 
 
+def _arcs(t, x, u, m_eff: float, drag: float):
+    """Per step the arc p(tau) = a + b tau + c tau^2, tau in [0, 1] (the quadratic of the
+    step's initial position, velocity and acceleration), the drag error bound eps [m] and
+    the exact end positions.  Returns (a, b, c, eps, end)."""
+    n = x.shape[0]
+    p = x[:, :, [0, 2]]
+    v = x[:, :, [1, 3]]
+    h = np.diff(t)[:, None, None]
+    a = p[:-1]
+    b = v[:-1] * h
+    if drag > 0:
+        w0 = (u - drag * v[:-1]) / m_eff
+        c = w0 * h * h / 2.0
+        eps = float(np.max(np.linalg.norm(w0, axis=-1) * (drag / m_eff) * h[..., 0] ** 3 / 6.0)) if n > 1 else 0.0
+        al = drag / m_eff
+        g = (1.0 - np.exp(-al * h)) / al
+        end = p[:-1] + g * v[:-1] + u / drag * (h - g)
+    else:
+        c = u * h * h / (2.0 * m_eff)
+        eps = 0.0
+        end = a + b + c
+    return a, b, c, eps, end
+
+
+def _lower_by(seg: dict, eps: float) -> None:
+    """Lower the segment minima by the drag error bound (2 eps for a pair)."""
+    if eps > 0:
+        for key, k in (("sep", 2.0), ("clr", 1.0), ("plate", 1.0)):
+            if seg[key][0] != math.inf:
+                seg[key] = (seg[key][0] - k * eps,) + tuple(seg[key][1:])
+
+
+def _where(t, entry, kind):
+    """(step, ball, [ball or circle,] time [s]) of a segment minimum, or None."""
+    val, sk, i, j, tau = entry
+    if sk is None:
+        return None
+    time = float(t[sk] + tau * (t[sk + 1] - t[sk]))
+    return (sk, i, time) if kind == "plate" else (sk, i, j, time)
+
+
 def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: float,
                              plate_min=_DEFAULT_PLATE_MIN, plate_max=_DEFAULT_PLATE_MAX,
                              drag: float = 0.0) -> dict:
@@ -401,35 +442,11 @@ def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: 
     plate_max = np.asarray(plate_max, dtype=float)
     centers, radii = circle_arrays(circles)
     p = x[:, :, [0, 2]]
-    v = x[:, :, [1, 3]]
-    h = np.diff(t)[:, None, None]
-    a = p[:-1]
-    b = v[:-1] * h
-    if drag > 0:
-        w0 = (u - drag * v[:-1]) / m_eff
-        c = w0 * h * h / 2.0
-        eps = float(np.max(np.linalg.norm(w0, axis=-1) * (drag / m_eff) * h[..., 0] ** 3 / 6.0)) if n > 1 else 0.0
-        al = drag / m_eff
-        g = (1.0 - np.exp(-al * h)) / al
-        end = p[:-1] + g * v[:-1] + u / drag * (h - g)
-    else:
-        c = u * h * h / (2.0 * m_eff)
-        eps = 0.0
-        end = a + b + c
+    a, b, c, eps, end = _arcs(t, x, u, m_eff, drag)
     seg = _minima_of_segments(a, b, c, centers, radii, plate_min, plate_max)
-    if eps > 0:
-        for key, k in (("sep", 2.0), ("clr", 1.0), ("plate", 1.0)):
-            if seg[key][0] != math.inf:
-                seg[key] = (seg[key][0] - k * eps,) + tuple(seg[key][1:])
+    _lower_by(seg, eps)
     knots = _knot_minima(p, centers, radii, plate_min, plate_max)
     defect = float(np.max(np.linalg.norm(end - p[1:], axis=-1))) if n > 1 else 0.0
-
-    def at(entry, kind):
-        val, sk, i, j, tau = entry
-        if sk is None:
-            return None
-        time = float(t[sk] + tau * (t[sk + 1] - t[sk]))
-        return (sk, i, time) if kind == "plate" else (sk, i, j, time)
 
     sep = seg["sep"][0]
     clr = seg["clr"][0]
@@ -438,13 +455,13 @@ def continuous_min_distances(trajectory, circles, ball_radius: float, *, m_eff: 
     sep, clr, plate = min(sep, knots[0]), min(clr, knots[1]), min(plate, knots[2])
     return {
         "min_separation_m": sep,
-        "min_separation_at": at(seg["sep"], "sep"),
+        "min_separation_at": _where(t, seg["sep"], "sep"),
         "min_gap_m": sep - 2.0 * ball_radius,
         "min_clearance_m": clr,
-        "min_clearance_at": at(seg["clr"], "clr"),
+        "min_clearance_at": _where(t, seg["clr"], "clr"),
         "min_obstacle_gap_m": clr - ball_radius,
         "min_plate_margin_m": plate,
-        "min_plate_margin_at": at(seg["plate"], "plate"),
+        "min_plate_margin_at": _where(t, seg["plate"], "plate"),
         "knots_min_separation_m": knots[0],
         "knots_min_clearance_m": knots[1],
         "knots_min_plate_margin_m": knots[2],

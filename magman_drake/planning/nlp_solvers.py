@@ -40,12 +40,9 @@ IPOPT_DEFAULTS = {
 # From a start that already holds every constraint (a Guess with x, u and v): keep IPOPT from
 # pushing the start into the interior of the bounds (the default bound_push of 1e-2 lifts
 # every inactive coil to 0.01 and breaks u = G(x) v by up to 0.6 mN) and start the barrier
-# small (measured from the SCP's solution: the current cost converges fastest from mu 1e-8,
-# 179 iterations against 448 from 1e-6 and 615 from 1e-4 on a 31-knot task; the force cost
-# from mu 1e-4: 27 iterations against 72 from 1e-8 on the 101-knot simple task, where the
-# SCP's point is 0.25 % above the optimum, but 21 against 2 on a two-ball swap whose SCP
-# point is already optimal; see IPOPT_WARM_MU).  ``warm_start_init_point`` is not used: Drake does not hand IPOPT initial
-# multipliers.
+# small, at IPOPT_WARM_MU per cost kind (the current cost's optimum lies on many activation
+# bounds, so it starts lowest).  ``warm_start_init_point`` is not used: Drake does not hand
+# IPOPT initial multipliers.
 IPOPT_WARM = {
     "bound_push": 1e-8, "bound_frac": 1e-8, "slack_bound_push": 1e-8, "slack_bound_frac": 1e-8,
     "mu_strategy": "monotone",
@@ -79,6 +76,28 @@ def _ad_wrap(z, fun):
     return InitializeAutoDiff(np.atleast_1d(val), J @ ExtractGradient(z)).ravel()
 
 
+def _knot_sparsity(M: int, K: int, pi, pj, C: int, force: bool, keepout: bool) -> list:
+    """The (row, column) pairs of :func:`knot_constraint`'s Jacobian that can be non-zero."""
+    nf, P = 2 * M if force else 0, len(pi) if keepout else 0
+    sparsity = []
+    if force:
+        for k in range(M):
+            for a in range(2):
+                row = 2 * k + a
+                sparsity += [(row, 2 * k), (row, 2 * k + 1), (row, 2 * M + 2 * k + a)]
+                sparsity += [(row, 4 * M + n) for n in range(K)]
+    if keepout:
+        for q in range(P):
+            row = nf + q
+            i, j = pi[q], pj[q]
+            sparsity += [(row, 2 * i), (row, 2 * i + 1), (row, 2 * j), (row, 2 * j + 1)]
+        for k in range(M):
+            for ci in range(C):
+                row = nf + P + k * C + ci
+                sparsity += [(row, 2 * k), (row, 2 * k + 1)]
+    return sparsity
+
+
 def knot_constraint(platform: Platform, coils, M: int, pairs, circles_mm, force: bool, keepout: bool):
     """All nonlinear constraints of one knot in one binding, with its Jacobian sparsity.
 
@@ -102,22 +121,7 @@ def knot_constraint(platform: Platform, coils, M: int, pairs, circles_mm, force:
     pj = np.array([j for _, j in pairs], dtype=int)
     cc = np.asarray(circles_mm, dtype=float).reshape(-1, 2)
     eye = np.eye(2)
-    sparsity = []
-    if force:
-        for k in range(M):
-            for a in range(2):
-                row = 2 * k + a
-                sparsity += [(row, 2 * k), (row, 2 * k + 1), (row, 2 * M + 2 * k + a)]
-                sparsity += [(row, 4 * M + n) for n in range(K)]
-    if keepout:
-        for q in range(P):
-            row = nf + q
-            i, j = pi[q], pj[q]
-            sparsity += [(row, 2 * i), (row, 2 * i + 1), (row, 2 * j), (row, 2 * j + 1)]
-        for k in range(M):
-            for ci in range(C):
-                row = nf + P + k * C + ci
-                sparsity += [(row, 2 * k), (row, 2 * k + 1)]
+    sparsity = _knot_sparsity(M, K, pi, pj, C, force, keepout)
 
     def fun(z, jacobian=True):
         val = np.empty(nrow)

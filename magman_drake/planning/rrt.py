@@ -301,6 +301,22 @@ _PLANNERS = {"rrtstar": "RRTstar", "informed_rrtstar": "InformedRRTstar", "aorrt
              "bitstar": "BITstar", "rrtconnect": "RRTConnect"}
 
 
+def _solution_paths(ss, n: int, simplify: bool):
+    """(exact, raw (P, n), simplified (P', n) or None) of a solved OMPL SimpleSetup."""
+    exact = bool(ss.haveExactSolutionPath())
+    raw = simplified = None
+    if exact:
+        p = ss.getSolutionPath()
+        raw = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
+        if simplify:
+            ss.simplifySolution()
+            p = ss.getSolutionPath()
+            simplified = np.array([[p.getState(k)[i] for i in range(n)]
+                                   for k in range(p.getStateCount())])
+        del p
+    return exact, raw, simplified
+
+
 def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_iterations,
                 range_m, simplify, planner_name="rrtstar"):
     """Run OMPL; returns plain data only (so no OMPL object outlives this call)."""
@@ -367,23 +383,35 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
         planner.getPlannerData(pd)
         num_vertices = int(pd.numVertices())
         del pd
-        exact = bool(ss.haveExactSolutionPath())
-        raw = simplified = None
-        if exact:
-            p = ss.getSolutionPath()
-            raw = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
-            if simplify:
-                ss.simplifySolution()
-                p = ss.getSolutionPath()
-                simplified = np.array([[p.getState(k)[i] for i in range(n)]
-                                       for k in range(p.getStateCount())])
-            del p
+        exact, raw, simplified = _solution_paths(ss, n, simplify)
         elapsed = time.perf_counter() - t0
         del ss, si, planner, space, start, goal
     finally:
         ou.setLogLevel(level)
     reshape = (lambda a: None if a is None else a.reshape(a.shape[0], m, 2))  # noqa: E731
     return exact, reshape(raw), reshape(simplified), iterations, num_vertices, elapsed
+
+
+def _checked_task(platform, circles, starts, goals, safety_margin, time_budget_s, ball_radius, circle_labels,
+                  planner):
+    """(starts (M, 2), goals (M, 2), Clearance) after checking the arguments and that the
+    starts and goals satisfy the constraints (RrtError naming the ball and constraint)."""
+    starts = np.atleast_2d(np.asarray(starts, dtype=float))
+    goals = np.atleast_2d(np.asarray(goals, dtype=float))
+    if starts.ndim != 2 or starts.shape[1] != 2 or goals.shape != starts.shape:
+        raise RrtError(f"starts and goals must both be (M, 2), got {starts.shape} and {goals.shape}")
+    if not (safety_margin >= 0):
+        raise RrtError(f"safety margin must be >= 0, got {safety_margin!r}")
+    if planner not in _PLANNERS:
+        raise RrtError(f"unknown path planner {planner!r} (one of {', '.join(_PLANNERS)})")
+    if not (time_budget_s > 0):
+        raise RrtError(f"RRT* time budget must be > 0 s, got {time_budget_s!r}")
+    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
+    for what, q in (("start", starts), ("goal", goals)):
+        msg = clearance.describe_violation(q, what)
+        if msg is not None:
+            raise RrtError(msg)
+    return starts, goals, clearance
 
 
 def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: int = 0,
@@ -419,21 +447,8 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         RrtError: a start or goal violates a constraint (message names the
             ball and the constraint), or no exact solution was found in time.
     """
-    starts = np.atleast_2d(np.asarray(starts, dtype=float))
-    goals = np.atleast_2d(np.asarray(goals, dtype=float))
-    if starts.ndim != 2 or starts.shape[1] != 2 or goals.shape != starts.shape:
-        raise RrtError(f"starts and goals must both be (M, 2), got {starts.shape} and {goals.shape}")
-    if not (safety_margin >= 0):
-        raise RrtError(f"safety margin must be >= 0, got {safety_margin!r}")
-    if planner not in _PLANNERS:
-        raise RrtError(f"unknown path planner {planner!r} (one of {', '.join(_PLANNERS)})")
-    if not (time_budget_s > 0):
-        raise RrtError(f"RRT* time budget must be > 0 s, got {time_budget_s!r}")
-    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
-    for what, q in (("start", starts), ("goal", goals)):
-        msg = clearance.describe_violation(q, what)
-        if msg is not None:
-            raise RrtError(msg)
+    starts, goals, clearance = _checked_task(platform, circles, starts, goals, safety_margin, time_budget_s,
+                                             ball_radius, circle_labels, planner)
 
     t0 = time.perf_counter()
     if try_straight and clearance.motion_ok(starts, goals):
@@ -499,6 +514,17 @@ def _interpolant(lam, q, method):
     raise ValueError(f"unknown seed interpolation {method!r} (cubic, pchip, linear, auto)")
 
 
+def _checked_seed_path(path, num_knots, horizon) -> np.ndarray:
+    path = np.asarray(path, dtype=float)
+    if path.ndim != 3 or path.shape[2] != 2 or path.shape[0] < 1:
+        raise ValueError(f"path must be (P, M, 2), got {path.shape}")
+    if int(num_knots) < 2:
+        raise ValueError(f"num_knots must be >= 2, got {num_knots}")
+    if not horizon > 0:
+        raise ValueError(f"horizon must be > 0 s, got {horizon!r}")
+    return path
+
+
 def seed_from_path(path, num_knots: int, horizon: float, *, clearance: Clearance | None = None,
                    method: str = "auto", dense_per_segment: int = 64, return_method: bool = False):
     """States at the NLP knots from a joint path: fit, time law, sample (thesis 4.3.2).
@@ -531,13 +557,7 @@ def seed_from_path(path, num_knots: int, horizon: float, *, clearance: Clearance
     Raises:
         RrtError if an explicitly requested ``method`` leaves the constraints.
     """
-    path = np.asarray(path, dtype=float)
-    if path.ndim != 3 or path.shape[2] != 2 or path.shape[0] < 1:
-        raise ValueError(f"path must be (P, M, 2), got {path.shape}")
-    if int(num_knots) < 2:
-        raise ValueError(f"num_knots must be >= 2, got {num_knots}")
-    if not horizon > 0:
-        raise ValueError(f"horizon must be > 0 s, got {horizon!r}")
+    path = _checked_seed_path(path, num_knots, horizon)
     n = int(num_knots)
     m = path.shape[1]
     path = _dedupe(path)

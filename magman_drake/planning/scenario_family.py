@@ -1,4 +1,4 @@
-"""A seeded family of random planning tasks for the scaling benchmark (issue 11, item 4).
+"""A seeded family of random planning tasks for the scaling benchmark (magman_drake.bench.scaling).
 
 :func:`make_scenario` draws ``num_balls`` start positions and a goal for each ball
 on a ``coil_rows x coil_cols`` platform (the default pitch, 25 mm), optionally with
@@ -199,6 +199,41 @@ def _derangement(rng, m: int) -> np.ndarray:
             return perm
 
 
+def _check_family_args(num_balls, seed, goals: str, cost: str, coil_rows: int, coil_cols: int) -> None:
+    if isinstance(num_balls, bool) or not isinstance(num_balls, (int, np.integer)) or num_balls < 1:
+        raise FamilyError(f"num_balls must be an integer >= 1, got {num_balls!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise FamilyError(f"seed must be an integer >= 0, got {seed!r}")
+    if goals not in GOAL_MODES:
+        raise FamilyError(f"goals must be one of {', '.join(GOAL_MODES)}, got {goals!r}")
+    if cost not in ("force", "current"):
+        raise FamilyError(f"cost must be force or current, got {cost!r}")
+    if coil_rows < 2 or coil_cols < 2:
+        raise FamilyError(f"need at least a 2 x 2 coil grid, got {coil_rows} x {coil_cols}")
+
+
+def _draw_layout(rng, lo, hi, num_balls: int, num_obstacles: int, spacing: float, obstacle_gap: float,
+                 min_obs_gap: float, goals: str):
+    """(obstacles, starts (M, 2), goals (M, 2)) [m] drawn with up to MAX_RESTARTS restarts,
+    or None."""
+    for _ in range(MAX_RESTARTS):
+        obs = _draw_obstacles(rng, lo, hi, num_obstacles, min_obs_gap) if num_obstacles else []
+        if obs is None:
+            continue
+        starts = _draw_points(rng, lo, hi, num_balls, spacing, obs, obstacle_gap)
+        if starts is None:
+            continue
+        if goals == "permutation" and num_balls > 1:
+            goal_pts = [starts[i] for i in _derangement(rng, num_balls)]
+        else:
+            goal_pts = _draw_points(rng, lo, hi, num_balls, spacing, obs, obstacle_gap,
+                                    min_from=np.array(starts), min_travel=MIN_TRAVEL_M)
+            if goal_pts is None:
+                continue
+        return obs, np.array(starts), np.array(goal_pts)
+    return None
+
+
 def scenario_dict(num_balls: int, seed: int, obstacles: bool = False, coil_rows: int = 8, coil_cols: int = 8,
                   cost: str = "force", horizon_s: float | None = None, *, goals: str = "permutation",
                   safety_margin: float = 0.005, spacing_margin_m: float = SPACING_MARGIN_M,
@@ -224,16 +259,7 @@ def scenario_dict(num_balls: int, seed: int, obstacles: bool = False, coil_rows:
     Raises:
         FamilyError: the balls (or obstacles) do not fit with the required spacing.
     """
-    if isinstance(num_balls, bool) or not isinstance(num_balls, (int, np.integer)) or num_balls < 1:
-        raise FamilyError(f"num_balls must be an integer >= 1, got {num_balls!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise FamilyError(f"seed must be an integer >= 0, got {seed!r}")
-    if goals not in GOAL_MODES:
-        raise FamilyError(f"goals must be one of {', '.join(GOAL_MODES)}, got {goals!r}")
-    if cost not in ("force", "current"):
-        raise FamilyError(f"cost must be force or current, got {cost!r}")
-    if coil_rows < 2 or coil_cols < 2:
-        raise FamilyError(f"need at least a 2 x 2 coil grid, got {coil_rows} x {coil_cols}")
+    _check_family_args(num_balls, seed, goals, cost, coil_rows, coil_cols)
     d = PlatformParams()
     pitch, origin = d.coil_pitch_m, np.asarray(d.coil_origin_m, dtype=float)
     rb = d.ball_radius_m
@@ -254,23 +280,7 @@ def scenario_dict(num_balls: int, seed: int, obstacles: bool = False, coil_rows:
     rng = np.random.default_rng([int(seed), int(num_balls), int(coil_rows), int(coil_cols),
                                  int(bool(obstacles)), GOAL_MODES.index(goals)])
     min_obs_gap = 2 * (rb + safety_margin) + OBSTACLE_GAP_M
-    layout = None
-    for _ in range(MAX_RESTARTS):
-        obs = _draw_obstacles(rng, lo, hi, num_obstacles, min_obs_gap) if num_obstacles else []
-        if obs is None:
-            continue
-        starts = _draw_points(rng, lo, hi, num_balls, spacing, obs, obstacle_gap)
-        if starts is None:
-            continue
-        if goals == "permutation" and num_balls > 1:
-            goal_pts = [starts[i] for i in _derangement(rng, num_balls)]
-        else:
-            goal_pts = _draw_points(rng, lo, hi, num_balls, spacing, obs, obstacle_gap,
-                                    min_from=np.array(starts), min_travel=MIN_TRAVEL_M)
-            if goal_pts is None:
-                continue
-        layout = (obs, np.array(starts), np.array(goal_pts))
-        break
+    layout = _draw_layout(rng, lo, hi, num_balls, num_obstacles, spacing, obstacle_gap, min_obs_gap, goals)
     if layout is None:
         raise FamilyError(f"could not place {num_balls} balls ({spacing * 1e3:.0f} mm apart) "
                           + (f"and {num_obstacles} obstacles " if num_obstacles else "")
