@@ -34,7 +34,6 @@ is O(1).
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np

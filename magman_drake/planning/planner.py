@@ -45,7 +45,7 @@ from magman_drake.planning.refine import (coarse_factor, continuation_solve, on_
                                           refine_fine, refine_solution)
 from magman_drake.planning.report import CoilsPerKnot, PlanReport, PlanningError, fail
 from magman_drake.planning.scp import minimum_time_scp, solve_scp, time_scale
-from magman_drake.scenario import Scenario
+from magman_drake.scenario import PlanConfig, Scenario
 from magman_drake.trajectory import Trajectory, jsonable, knot_count, minimum_jerk
 
 __all__ = ["PlanResult", "PlanningError", "plan", "coarse_factor", "continuation_solve", "detour_paths",
@@ -93,7 +93,7 @@ class _Task:
     being filled and the phase rows."""
 
     name: str
-    cfg: object                  # the scenario's PlanConfig
+    cfg: PlanConfig
     platform: Platform
     starts4: np.ndarray          # (M, 4) [m, m/s]
     goals4: np.ndarray

@@ -37,11 +37,15 @@ import time
 
 import numpy as np
 
-from magman_drake.planning.keepout import (PROJECTION_FORCE_SCALE_N, PROJECTION_POSITION_TOL_M,  # noqa: F401
+from magman_drake.planning.keepout import (PROJECTION_FORCE_SCALE_N, PROJECTION_POSITION_TOL_M,
                                            dynamic_projection, keepout_repair)
 from magman_drake.planning.nlp import Guess, NlpProblem, NlpSolution
-from magman_drake.planning.options import DEFAULT_OPTIONS, ScpOptions  # noqa: F401 - DEFAULT_OPTIONS re-exported
-from magman_drake.planning.scp_program import MANY_BALL_CLARABEL, MANY_BALLS, ScpProgram  # noqa: F401
+from magman_drake.planning.options import DEFAULT_OPTIONS, ScpOptions
+from magman_drake.planning.scp_program import MANY_BALL_CLARABEL, MANY_BALLS, ScpProgram
+
+__all__ = ["ScpProgram", "ScpOptions", "DEFAULT_OPTIONS", "ScpError", "solve_scp", "minimum_time_scp", "time_scale",
+           "force_bound", "dynamic_projection", "keepout_repair", "PROJECTION_POSITION_TOL_M",
+           "PROJECTION_FORCE_SCALE_N", "MANY_BALLS", "MANY_BALL_CLARABEL"]
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,71 @@
+"""The planner's typed report and options (magman_drake.planning.report, .options)."""
+
+import json
+import logging
+import pickle
+
+import pytest
+
+from magman_drake.planning.options import DEFAULT_OPTIONS, FineSolveError, PlanOptions, ScpOptions
+from magman_drake.planning.report import NOT_SET, OptimalityReport, PlanningError, PlanReport, RrtReport, fail
+
+
+def test_to_dict_lists_set_fields_in_declaration_order_and_nests_records():
+    rep = PlanReport(scenario="s", balls=2)
+    rep.rrt = RrtReport(planner="straight", margin_m=0.0, straight=True)
+    rep.optimality = OptimalityReport(cost_before_allocation=1.5)
+    rep.cost = 1.25
+    d = rep.to_dict()
+    assert list(d) == ["scenario", "balls", "rrt", "optimality", "cost"]
+    assert d["rrt"] == {"planner": "straight", "margin_m": 0.0, "straight": True}
+    assert d["optimality"] == {"cost_before_allocation": 1.5}
+    json.dumps(d)
+
+
+def test_none_is_a_value_and_not_set_survives_pickling():
+    rep = PlanReport(rrt=None, num_variables=None)
+    assert rep.to_dict() == {"rrt": None, "num_variables": None}
+    back = pickle.loads(pickle.dumps(rep))
+    assert back.scenario is NOT_SET and back.to_dict() == rep.to_dict()
+
+
+def test_fail_raises_with_the_report_so_far():
+    rep = PlanReport(scenario="s")
+    with pytest.raises(PlanningError, match="^s: boom$") as e:
+        fail("s: boom", rep)
+    assert e.value.report == {"scenario": "s", "success": False, "error": "s: boom"}
+
+
+def test_update_rejects_unknown_fields():
+    with pytest.raises(KeyError):
+        PlanReport().update({"no_such_field": 1})
+
+
+def test_scp_options_defaults_unknown_keys_and_explicit_settings():
+    assert ScpOptions.parse(None) == ScpOptions()
+    assert DEFAULT_OPTIONS["max_iterations"] == 120 and DEFAULT_OPTIONS["clarabel_settings"] == {}
+    with pytest.raises(ValueError, match=r"^unknown scp solver_options: bogus \(allowed: activation_trust_length_mm"):
+        ScpOptions.parse({"bogus": 1})
+    user = ScpOptions.parse({"max_iterations": 7})
+    assert user.with_defaults(max_iterations=30, penalty_reset=False).max_iterations == 7
+    assert user.with_defaults(penalty_reset=False).penalty_reset is False
+    assert user.override(warm_trust_radius_mm=2.0).explicit == {"max_iterations", "warm_trust_radius_mm"}
+
+
+def test_plan_options_split_planner_switches_and_nlp_options():
+    opt = PlanOptions.parse("scp", {"multires": False, "fine_solve": "full", "max_iterations": 50}, 12.0)
+    assert (opt.multires, opt.min_time_starts, opt.fine_solve) == (False, True, "full")
+    assert opt.scp.max_iterations == 50 and opt.scp.deadline_s == 12.0 and opt.nlp == {}
+    nlp = PlanOptions.parse("ipopt", {"max_iter": 5}, 3.0)
+    assert nlp.nlp == {"max_iter": 5} and nlp.scp == ScpOptions(deadline_s=3.0)
+    with pytest.raises(FineSolveError, match="fine_solve must be auto, full or window, got 'half'"):
+        PlanOptions.parse("scp", {"fine_solve": "half"}, None)
+
+
+def test_cli_shows_planning_progress_only_while_planning(capsys):
+    from magman_drake.cli import _planning_progress
+    log = logging.getLogger("magman_drake.planning.planner")
+    with _planning_progress():
+        log.info("coarse phase: 3 knots")
+    log.info("not shown")
+    assert capsys.readouterr().err == "  coarse phase: 3 knots\n"
