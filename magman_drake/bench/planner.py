@@ -124,7 +124,7 @@ def initial_guess(scen, platform, period_s: float = 0.01):
     if cfg.init == "rrt_star":
         from magman_drake.planning.report import PlanReport
         res, _ = initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
-                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, PlanReport())
+                              starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, PlanReport())
         path, clearance = res.path, res.clearance
     if cfg.horizon is None:
         N = cfg.phase1_knots
