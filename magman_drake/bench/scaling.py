@@ -1,4 +1,4 @@
-"""Scaling benchmark (issue 11, item 4): the planner on the generated scenario family.
+"""Scaling benchmark: the planner on the generated scenario family.
 
 ``rows(quick, progress=None, casadi=None)`` plans generated tasks
 (:mod:`magman_drake.planning.scenario_family`: random start-goal permutations, force cost,
@@ -36,15 +36,16 @@ Full mode: 1, 2, 4, 8 balls on 8 x 8 with and without obstacles, seeds 0 and 1;
 12 and 16 balls on 8 x 8 (seed 0, both); 4 and 8 balls on 12 x 12 (and 8 with
 obstacles); 16 balls on 16 x 16 (seed 0, no obstacles).  16 balls do fit on the 8 x 8
 plate at the family's 35 mm spacing (random placement succeeds up to about 24), so
-they are kept: the rows show where the planner stops (on this 2-core machine 12 balls
-on 8 x 8 already exceed the 300 s limit in the coarse phase).  About 30-40 min, most
-of it in the cases that run into the limit.  Progress lines go to ``progress``
+they are kept: the rows show where the planner stops (a case past
+:data:`CASE_TIMEOUT_S` is a failed row).  About 30-40 min, most of it in the cases
+that run into the limit.  Progress lines go to ``progress``
 (default stderr); ``MAGMAN_BENCH_SCALING_ECHO=1`` also echoes the planner's own.
 Run it niced: ``nice -n 10 magman bench --only scaling``.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import pickle
@@ -168,21 +169,31 @@ def _plan_child(raw: dict, echo: bool, progress_path: str | None = None) -> dict
         if echo:
             print(f"      | {msg}", file=sys.stderr, flush=True)
 
+    class _Lines(logging.Handler):
+        def emit(self, record):
+            progress(record.getMessage())
+
+    planning_log = logging.getLogger("magman_drake.planning")
+    handler = _Lines()
+    planning_log.addHandler(handler)
+    planning_log.setLevel(logging.INFO)
     try:
         from magman_drake.planning.planner import PlanningError, plan
         from magman_drake.scenario import parse_scenario
         scen = parse_scenario(raw, path=f"<{raw['name']}>")
         t0 = time.perf_counter()
         try:
-            res = plan(scen, progress=progress)
+            res = plan(scen)
             wall = time.perf_counter() - t0
             tr = res.trajectory
-            out = {"ok": True, "wall": wall, "report": res.report, "t": tr.t, "x": tr.x, "u": tr.u, "v": tr.v,
-                   "coil_indices": res.report["coil_indices"], "knot_coils": res.knot_coils}
+            out = {"ok": True, "wall": wall, "report": tr.report, "t": tr.t, "x": tr.x, "u": tr.u, "v": tr.v,
+                   "coil_indices": res.report.coil_indices, "knot_coils": res.knot_coils}
         except PlanningError as e:
             out = {"ok": False, "wall": time.perf_counter() - t0, "report": e.report, "error": str(e)}
     except Exception as e:  # noqa: BLE001 - the parent reports it as a failed row
         out = {"ok": False, "wall": math.nan, "report": {}, "error": f"{type(e).__name__}: {e}"}
+    finally:
+        planning_log.removeHandler(handler)
     out["progress"] = lines
     return out
 

@@ -34,16 +34,19 @@ C++), so nothing is alive at exit and no warnings appear.  nanobind's
 
 from __future__ import annotations
 
-from magman_drake.errors import MagmanError
+import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator, make_interp_spline
 
+from magman_drake.errors import MagmanError
 from magman_drake.planning.geometry import circle_arrays, polyline_min_distances
+
+log = logging.getLogger(__name__)
 
 
 class RrtError(MagmanError):
@@ -298,8 +301,24 @@ _PLANNERS = {"rrtstar": "RRTstar", "informed_rrtstar": "InformedRRTstar", "aorrt
              "bitstar": "BITstar", "rrtconnect": "RRTConnect"}
 
 
+def _solution_paths(ss, n: int, simplify: bool):
+    """(exact, raw (P, n), simplified (P', n) or None) of a solved OMPL SimpleSetup."""
+    exact = bool(ss.haveExactSolutionPath())
+    raw = simplified = None
+    if exact:
+        p = ss.getSolutionPath()
+        raw = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
+        if simplify:
+            ss.simplifySolution()
+            p = ss.getSolutionPath()
+            simplified = np.array([[p.getState(k)[i] for i in range(n)]
+                                   for k in range(p.getStateCount())])
+        del p
+    return exact, raw, simplified
+
+
 def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_iterations,
-                range_m, simplify, progress, planner_name="rrtstar"):
+                range_m, simplify, planner_name="rrtstar"):
     """Run OMPL; returns plain data only (so no OMPL object outlives this call)."""
     from ompl import base as ob, geometric as og, util as ou
 
@@ -351,11 +370,11 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
         def stop():
             state["it"] += 1
             now = time.perf_counter()
-            if progress is not None and now >= state["next_report"]:
+            if now >= state["next_report"] and log.isEnabledFor(logging.INFO):
                 state["next_report"] = now + 0.5
                 best = planner.bestCost().value() if hasattr(planner, "bestCost") else math.inf
                 txt = f"path length {best:.3f} m" if math.isfinite(best) else "no path yet"
-                progress(f"RRT*: {now - t0:.2f} s, {state['it']} iterations, {txt}")
+                log.info(f"RRT*: {now - t0:.2f} s, {state['it']} iterations, {txt}")
             return now >= deadline or (max_iterations is not None and state["it"] > max_iterations)
 
         ss.solve(ob.PlannerTerminationCondition(stop))
@@ -364,17 +383,7 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
         planner.getPlannerData(pd)
         num_vertices = int(pd.numVertices())
         del pd
-        exact = bool(ss.haveExactSolutionPath())
-        raw = simplified = None
-        if exact:
-            p = ss.getSolutionPath()
-            raw = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
-            if simplify:
-                ss.simplifySolution()
-                p = ss.getSolutionPath()
-                simplified = np.array([[p.getState(k)[i] for i in range(n)]
-                                       for k in range(p.getStateCount())])
-            del p
+        exact, raw, simplified = _solution_paths(ss, n, simplify)
         elapsed = time.perf_counter() - t0
         del ss, si, planner, space, start, goal
     finally:
@@ -383,9 +392,30 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
     return exact, reshape(raw), reshape(simplified), iterations, num_vertices, elapsed
 
 
+def _checked_task(platform, circles, starts, goals, safety_margin, time_budget_s, ball_radius, circle_labels,
+                  planner):
+    """(starts (M, 2), goals (M, 2), Clearance) after checking the arguments and that the
+    starts and goals satisfy the constraints (RrtError naming the ball and constraint)."""
+    starts = np.atleast_2d(np.asarray(starts, dtype=float))
+    goals = np.atleast_2d(np.asarray(goals, dtype=float))
+    if starts.ndim != 2 or starts.shape[1] != 2 or goals.shape != starts.shape:
+        raise RrtError(f"starts and goals must both be (M, 2), got {starts.shape} and {goals.shape}")
+    if not (safety_margin >= 0):
+        raise RrtError(f"safety margin must be >= 0, got {safety_margin!r}")
+    if planner not in _PLANNERS:
+        raise RrtError(f"unknown path planner {planner!r} (one of {', '.join(_PLANNERS)})")
+    if not (time_budget_s > 0):
+        raise RrtError(f"RRT* time budget must be > 0 s, got {time_budget_s!r}")
+    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
+    for what, q in (("start", starts), ("goal", goals)):
+        msg = clearance.describe_violation(q, what)
+        if msg is not None:
+            raise RrtError(msg)
+    return starts, goals, clearance
+
+
 def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: int = 0,
                   time_budget_s: float = 1.0, ball_radius: float | None = None, *,
-                  progress: Callable[[str], None] | None = None,
                   max_iterations: int | None = None, circle_labels: Sequence[str] | None = None,
                   try_straight: bool = True, simplify: bool = True,
                   range_m: float | None = None, planner: str = "rrtstar") -> RrtResult:
@@ -399,8 +429,6 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         seed: random seed (reproducible; see the module docstring).
         time_budget_s: RRT* runs (anytime) for this long [s].
         ball_radius: r_ball [m]; default ``platform.ball_radius``.
-        progress: called with one-line messages, e.g.
-            ``RRT*: 1.00 s, 5120 iterations, 1830 vertices, path length 0.123 m``.
         max_iterations: also stop after this many iterations (reproducible).
         circle_labels: names of the circles in error messages, e.g.
             ``obstacles[1]`` (default ``circle k``).
@@ -419,21 +447,8 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         RrtError: a start or goal violates a constraint (message names the
             ball and the constraint), or no exact solution was found in time.
     """
-    starts = np.atleast_2d(np.asarray(starts, dtype=float))
-    goals = np.atleast_2d(np.asarray(goals, dtype=float))
-    if starts.ndim != 2 or starts.shape[1] != 2 or goals.shape != starts.shape:
-        raise RrtError(f"starts and goals must both be (M, 2), got {starts.shape} and {goals.shape}")
-    if not (safety_margin >= 0):
-        raise RrtError(f"safety margin must be >= 0, got {safety_margin!r}")
-    if planner not in _PLANNERS:
-        raise RrtError(f"unknown path planner {planner!r} (one of {', '.join(_PLANNERS)})")
-    if not (time_budget_s > 0):
-        raise RrtError(f"RRT* time budget must be > 0 s, got {time_budget_s!r}")
-    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
-    for what, q in (("start", starts), ("goal", goals)):
-        msg = clearance.describe_violation(q, what)
-        if msg is not None:
-            raise RrtError(msg)
+    starts, goals, clearance = _checked_task(platform, circles, starts, goals, safety_margin, time_budget_s,
+                                             ball_radius, circle_labels, planner)
 
     t0 = time.perf_counter()
     if try_straight and clearance.motion_ok(starts, goals):
@@ -442,8 +457,7 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         elapsed = time.perf_counter() - t0
     else:
         exact, raw, simplified, iterations, num_vertices, elapsed = _ompl_solve(
-            clearance, starts, goals, seed, time_budget_s, max_iterations, range_m, simplify, progress,
-            planner)
+            clearance, starts, goals, seed, time_budget_s, max_iterations, range_m, simplify, planner)
         straight = False
         if not exact:
             raise RrtError(f"no collision-free path found for {starts.shape[0]} ball(s) by {_PLANNERS[planner]} "
@@ -472,12 +486,11 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         straight=straight, raw_length_m=_joint_length(raw),
         min_separation_m=rep["min_separation_m"], min_clearance_m=rep["min_clearance_m"],
         min_plate_margin_m=rep["min_plate_margin_m"], clearance=clearance)
-    if progress is not None:
-        if straight:
-            progress(f"RRT*: straight line is collision-free, path length {length:.3f} m")
-        else:
-            progress(f"RRT*: {elapsed:.2f} s, {iterations} iterations, {num_vertices} vertices, "
-                     f"path length {length:.3f} m (raw {result.raw_length_m:.3f} m), {path.shape[0]} waypoints")
+    if straight:
+        log.info(f"RRT*: straight line is collision-free, path length {length:.3f} m")
+    else:
+        log.info(f"RRT*: {elapsed:.2f} s, {iterations} iterations, {num_vertices} vertices, "
+                 f"path length {length:.3f} m (raw {result.raw_length_m:.3f} m), {path.shape[0]} waypoints")
     return result
 
 
@@ -499,6 +512,17 @@ def _interpolant(lam, q, method):
     if method == "linear":
         return make_interp_spline(lam, q, k=1, axis=0)
     raise ValueError(f"unknown seed interpolation {method!r} (cubic, pchip, linear, auto)")
+
+
+def _checked_seed_path(path, num_knots, horizon) -> np.ndarray:
+    path = np.asarray(path, dtype=float)
+    if path.ndim != 3 or path.shape[2] != 2 or path.shape[0] < 1:
+        raise ValueError(f"path must be (P, M, 2), got {path.shape}")
+    if int(num_knots) < 2:
+        raise ValueError(f"num_knots must be >= 2, got {num_knots}")
+    if not horizon > 0:
+        raise ValueError(f"horizon must be > 0 s, got {horizon!r}")
+    return path
 
 
 def seed_from_path(path, num_knots: int, horizon: float, *, clearance: Clearance | None = None,
@@ -533,13 +557,7 @@ def seed_from_path(path, num_knots: int, horizon: float, *, clearance: Clearance
     Raises:
         RrtError if an explicitly requested ``method`` leaves the constraints.
     """
-    path = np.asarray(path, dtype=float)
-    if path.ndim != 3 or path.shape[2] != 2 or path.shape[0] < 1:
-        raise ValueError(f"path must be (P, M, 2), got {path.shape}")
-    if int(num_knots) < 2:
-        raise ValueError(f"num_knots must be >= 2, got {num_knots}")
-    if not horizon > 0:
-        raise ValueError(f"horizon must be > 0 s, got {horizon!r}")
+    path = _checked_seed_path(path, num_knots, horizon)
     n = int(num_knots)
     m = path.shape[1]
     path = _dedupe(path)
