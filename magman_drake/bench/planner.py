@@ -57,36 +57,10 @@ def _cases(quick: bool):
 
 
 def verify(scen, res) -> dict:
-    """Independent check of a plan (not the solver's own): the worst violation of each
-    constraint family recomputed from the trajectory with ``platform.G``
-    (:func:`~magman_drake.planning.nlp.evaluate`), and separation and clearance between the knots
-    in continuous time (:func:`~magman_drake.planning.geometry.continuous_min_distances`).
-    Returns {"ok": bool, "worst": family or None, ...}."""
-    from magman_drake.planning import geometry
-    from magman_drake.planning.nlp import NlpProblem, evaluate, worst_family
-    from magman_drake.planning.planner import CONTINUOUS_TOL_M, _circle_array
-    from magman_drake.model.platform import Platform
-    platform = Platform(scen.platform_params())
-    tr, cfg = res.trajectory, scen.plan
-    rb = platform.ball_radius
-    coils = np.asarray(res.report.coil_indices, dtype=int)
-    circles = geometry.obstacle_circles(scen.obstacles)
-    M = scen.num_balls
-    N = tr.x.shape[0]
-    sets = None if res.knot_coils is None else np.repeat(res.knot_coils[:, None, :], M, axis=1)
-    pb = NlpProblem(platform, scen.start_states(), scen.goal_states(), N, float(tr.t[-1]), cost=cfg.cost,
-                    circles=_circle_array(circles), separation_m=2 * rb + cfg.safety_margin,
-                    clearance_m=rb + cfg.safety_margin, coils=coils, v_max=cfg.activation_limit,
-                    drag=cfg.model_drag_n_s_per_m, ball_coils=sets)
-    viol = evaluate(pb, tr.x, tr.u, tr.v, float(tr.t[-1]))
-    cont = geometry.continuous_min_distances(tr, circles, rb, m_eff=platform.m_eff, plate_min=platform.plate_min,
-                                             plate_max=platform.plate_max, drag=cfg.model_drag_n_s_per_m)
-    worst = worst_family(viol)
-    if worst is None and M > 1 and cont["min_separation_m"] < 2 * rb + cfg.safety_margin - CONTINUOUS_TOL_M:
-        worst = "separation (continuous time)"
-    if worst is None and circles and cont["min_clearance_m"] < rb + cfg.safety_margin - CONTINUOUS_TOL_M:
-        worst = "clearance (continuous time)"
-    return {"ok": worst is None, "worst": worst, "violations": viol, "continuous": cont}
+    """The independent check of a plan (:func:`~magman_drake.planning.verify.verify_plan`)."""
+    from magman_drake.planning.verify import verify_plan
+
+    return verify_plan(scen, res)
 
 
 def run_case(name: str, solver: str, with_sets: bool = False):

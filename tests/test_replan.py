@@ -1,0 +1,68 @@
+"""Replanning with the real planner: a new plan starts at the state the balls will be in,
+ends at the goals, and passes the same independent check as any plan."""
+
+import numpy as np
+import pytest
+
+from magman_drake.config import ReplanConfig
+from magman_drake.model.platform import Platform
+from magman_drake.planning import planner
+from magman_drake.planning.replan import Replanner, plan_and_verify, replan_scenario
+from magman_drake.planning.verify import verify_plan
+from magman_drake.scenario import load_scenario
+
+PERIOD = 0.01
+
+
+@pytest.fixture(scope="module")
+def simple():
+    scen = load_scenario("scenarios/simple.yaml")
+    platform = Platform(scen.platform_params())
+    return scen, platform, planner.plan(scen, platform, period_s=PERIOD)
+
+
+def test_a_pushed_ball_gets_a_verified_plan_from_where_it_will_be(simple):
+    scen, platform, first = simple
+    t = 0.4
+    state = first.trajectory.reference_at(t)[0].copy()
+    state[0, 2] += 0.008   # pushed 8 mm sideways ...
+    state[0, 3] += 0.05    # ... and moving away at 50 mm/s
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True, lead_s=0.05), blocking=True)
+    record = rp.request(t, state, first.trajectory, "pushed")
+    new = rp.poll(t + 0.05)
+    rp.close()
+    assert record.outcome == "used", record.outcome
+    assert new.t[0] == pytest.approx(0.45)
+    # it starts at the estimate moved on at its velocity for the lead time
+    np.testing.assert_allclose(new.x[0, 0], [state[0, 0] + state[0, 1] * 0.05, state[0, 1],
+                                             state[0, 2] + state[0, 3] * 0.05, state[0, 3]], atol=1e-9)
+    gx, gy = scen.balls[0].goal
+    np.testing.assert_allclose(new.x[-1, 0], [gx, 0.0, gy, 0.0], atol=1e-6)  # at rest at the goal
+    # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s)
+    assert new.t[-1] - new.t[0] == pytest.approx(0.6)
+    assert new.report["replan_reason"] == "pushed"
+
+
+def test_the_replan_is_the_planner_on_the_replan_scenario_and_verifies(simple):
+    scen, platform, first = simple
+    starts = np.array([[0.05, 0.1, 0.095, 0.05]])
+    sub = replan_scenario(scen, starts, np.array([scen.balls[0].goal]), 0.6)
+    res = planner.plan(sub, platform, period_s=PERIOD)
+    check = verify_plan(sub, res, platform)
+    assert check["ok"], check["worst"]
+    np.testing.assert_allclose(res.trajectory.x[0, 0], starts[0], atol=1e-9)
+    shifted = plan_and_verify(sub, platform, PERIOD, 1.23)
+    np.testing.assert_allclose(shifted.t - 1.23, res.trajectory.t, atol=1e-12)
+    np.testing.assert_allclose(shifted.x, res.trajectory.x)  # the SCP is deterministic
+
+
+def test_an_impossible_replan_keeps_the_old_plan(simple):
+    scen, platform, first = simple
+    state = first.trajectory.reference_at(0.2)[0].copy()
+    state[0, 1] = 3.0  # 3 m/s towards the wall: no admissible plan stops it in time on the plate
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True, lead_s=0.05, min_horizon_s=0.05),
+                   blocking=True)
+    rp.request(0.2, state, first.trajectory, "too fast")
+    assert rp.poll(0.25) is None
+    rp.close()
+    assert rp.records[0].outcome.startswith("failed: ")
