@@ -32,6 +32,7 @@ PROVIDERS = [
     "magman_drake.bench.vision:rows",
     "magman_drake.bench.tracking:rows",
     "magman_drake.bench.scaling:rows",
+    "magman_drake.bench.replan:rows",
 ]
 
 _KEYS = ("case", "metric", "value", "unit")
