@@ -624,7 +624,7 @@ def cmd_play(args) -> int:
 
 
 def cmd_study(args) -> int:
-    from magman_drake.study.findings import study_command
+    from magman_drake.study.command import study_command
 
     return study_command(args)
 

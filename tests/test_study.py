@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from magman_drake.study import findings as study
+from magman_drake import study
 from magman_drake.model.platform import Platform, PlatformParams
 from magman_drake.trajectory import Trajectory, minimum_jerk
 
@@ -137,7 +137,7 @@ def test_crashed_run_is_a_failed_run_not_the_end_of_the_study(tmp_path, monkeypa
             raise RuntimeError("solver blew up (test)\nsecond line")
         return real_simulate(traj, cfg, *a, **k)
 
-    monkeypatch.setattr(study, "simulate", sometimes)
+    monkeypatch.setattr(study.runs, "simulate", sometimes)
     res = study.run_study(["thesis_simple_force"], ["baseline"], 2, tmp_path, plants=("realistic",))
     (row,) = res.summary
     assert row["runs"] == 2 and len(res.runs) == 1

@@ -12,7 +12,7 @@ import pytest
 
 from magman_drake import cli
 from magman_drake.study import parallel
-from magman_drake.study import findings as study
+from magman_drake import study
 from magman_drake.trajectory import jsonable
 
 SCEN, FIXES, SEEDS, PLANTS = "thesis_simple_force", ["baseline", "kalman"], 2, ("realistic",)
@@ -124,8 +124,8 @@ def test_table_order_does_not_depend_on_completion_order(tmp_path, monkeypatch):
                  saturated_fraction=0.0, collision=False, success=True, wall_time_s=0.0)
         return {"rec": {"scenario": "s", "fix": fix, "plant": plant, "seed": seed, **m}, "log": None}
 
-    monkeypatch.setattr(study, "_plan_task", fake_plan)
-    monkeypatch.setattr(study, "_sim_task", fake_sim)
+    monkeypatch.setattr(study.runs, "_plan_task", fake_plan)
+    monkeypatch.setattr(study.runs, "_sim_task", fake_sim)
     args = (["thesis_simple_force"], ["baseline", "headroom", "kalman"], 3, tmp_path)
     ser = study.run_study(*args, workers=1)
     monkeypatch.setattr(parallel, "make_engine", lambda workers, cluster: _ReverseEngine())

@@ -26,7 +26,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from magman_drake.study import findings as study
+from magman_drake import study
 
 QUICK_SCENARIOS = ("thesis_simple_current", "thesis_min_time")
 QUICK_FIXES = ("baseline", "headroom", "headroom_0.5", "all")

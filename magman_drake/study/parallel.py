@@ -22,11 +22,12 @@ one line per completed run in a log).
 
 from __future__ import annotations
 
-from magman_drake.errors import MagmanError
 import concurrent.futures as cf
 import multiprocessing
 import os
 import sys
+
+from magman_drake.errors import MagmanError
 
 CLUSTER_HINT = "pip install -e '.[cluster]'"
 
