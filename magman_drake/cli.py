@@ -421,7 +421,7 @@ def cmd_sim(args) -> int:
     try:
         log = run_closed_loop(loop, duration, progress=_say if args.verbose else None)
     except KeyboardInterrupt:
-        log = getattr(loop, "last_log", None)
+        log = loop.last_log
         if log is not None and args.log:
             _write_log(args.log, log)
         raise
@@ -503,9 +503,8 @@ def cmd_bench(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from magman_drake.diagram import build_closed_loop
     from magman_drake.interrupts import GUARD
-    from magman_drake.hardware.realtime import run_realtime
+    from magman_drake.hardware.realtime import open_realtime_loop, run_realtime
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind == "simulation":
@@ -518,7 +517,7 @@ def cmd_run(args) -> int:
     from magman_drake.hardware.realtime import collect_before_opening
 
     collect_before_opening()
-    loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path, homing=homing)
+    loop = open_realtime_loop(config, platform, traj, homing=homing, meshcat=meshcat, config_path=system_path)
     session = loop.hardware_session
     try:  # the port is open from here: a signal or error before the run still closes it, and says so
         traj = loop.trajectory

@@ -1,12 +1,12 @@
-"""The closed loop as a Drake diagram, built from one SystemConfig (DESIGN.md block diagram).
+"""The closed loop as a Drake diagram: a station and a controller, connected.
 
-    trajectory source --x*, u*--> LQR tracker --desired_forces--> QP allocator --coil_currents-->
-        [simulation: coil force field -> ball plant -> position sensor]
-        [hardware / emulated: MagmanHardware (serial out, camera in)]
-        --ball_positions--> filtered-derivative estimator --estimated_states--> LQR tracker
+    controller (trajectory source, estimator, tracker, allocator) --coil_currents--> station
+    station (simulated physics + sensor, or the MagmanHardware block) --ball_positions--> controller
 
-The simulated platform and the hardware block expose the same ports
-(``coil_currents`` in, ``ball_positions`` out), so one factory builds either.
+``assemble_closed_loop(config, platform, trajectory, station, controller)`` adds both
+(station.make_station, controller.make_controller), connects them, and adds the
+loggers and the optional Meshcat visualiser.  :func:`build_closed_loop` builds all
+three from a config in one call.
 """
 
 import dataclasses
@@ -16,21 +16,34 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import Adder, LogVectorOutput
+from pydrake.systems.primitives import LogVectorOutput
 
-from magman_drake.control.allocator import QpAllocator
 from magman_drake.config import SystemConfig
-from magman_drake.control.estimator import FilteredDerivativeEstimator, KalmanEstimator
-from magman_drake.model.plant import BallPlant, CoilDriver, CoilForceField, coil_gains
+from magman_drake.controller import Controller, make_controller
+from magman_drake.model.contacts import Contacts
 from magman_drake.model.platform import Platform
-from magman_drake.model.sensor import PositionSensor
-from magman_drake.control.tracker import LqrTracker, MpcProblem, MpcTracker, lqr_gain
-from magman_drake.trajectory import Trajectory, TrajectorySource
+from magman_drake.model.plant import configure_simulator
+from magman_drake.station import Station, make_station
+from magman_drake.trajectory import Trajectory
 
 
 @dataclass
 class ClosedLoop:
-    """A built diagram and handles to the blocks a caller needs."""
+    """A built closed loop and handles to the blocks a caller needs.
+
+    Attributes:
+        diagram: the root Diagram (``station`` and ``controller`` subdiagrams, loggers).
+        config, platform, trajectory: what it was built from (on hardware with homing,
+            the trajectory actually tracked).
+        systems: leaf systems by name, of the station and the controller.
+        loggers: VectorLogSinks by log name (see run_closed_loop).
+        visualizer: the MeshcatPlatformVisualizer, or None.
+        hardware_session: the station's HardwareSession (hardware, emulated), else None.
+        gain: the LQR gain (2, 4) of one ball.
+        station, controller: the two halves.
+        last_log: the log of the last run_closed_loop, also a partial one when the run was
+            interrupted (None before any run).
+    """
 
     diagram: object
     config: SystemConfig
@@ -41,16 +54,76 @@ class ClosedLoop:
     visualizer: object = None
     hardware_session: object = None
     gain: np.ndarray = field(default_factory=lambda: np.zeros((2, 4)))
+    station: Station = None
+    controller: Controller = None
+    last_log: dict = None
 
     @property
     def num_balls(self) -> int:
         return self.trajectory.num_balls
 
 
+def assemble_closed_loop(config: SystemConfig, platform: Platform, trajectory: Trajectory, station: Station,
+                         controller: Controller, *, meshcat=None, monitors=()) -> ClosedLoop:
+    """Connect ``controller`` and ``station`` into the closed loop, with loggers and a visualiser.
+
+    Args:
+        config: the system config both were built from.
+        platform: the platform model (used by the logs and the visualiser).
+        trajectory: the trajectory the controller tracks.
+        station: from station.make_station.
+        controller: from controller.make_controller.
+        meshcat: a Meshcat instance to animate into, or None.
+        monitors: systems with an input ``ball_states`` (4M) that watch the station's true
+            states (simulation only), e.g. bars.XylophoneBars recording strikes.
+    """
+    ts = config.control_period_s
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("station", station.diagram)
+    ctrl = builder.AddNamedSystem("controller", controller.diagram)
+    builder.Connect(ctrl.GetOutputPort("coil_currents"), plant.GetInputPort("coil_currents"))
+    builder.Connect(plant.GetOutputPort("ball_positions"), ctrl.GetInputPort("ball_positions"))
+    watched = {}
+    for monitor in monitors:
+        if not station.has_truth:
+            raise ValueError(f"monitor {monitor.get_name()}: the {station.kind} station has no true ball_states")
+        builder.AddSystem(monitor)
+        builder.Connect(plant.GetOutputPort("ball_states"), monitor.GetInputPort("ball_states"))
+        watched[monitor.get_name()] = monitor
+
+    loggers = {
+        "x_ref": LogVectorOutput(ctrl.GetOutputPort("reference_states"), builder, ts),
+        "x_hat": LogVectorOutput(ctrl.GetOutputPort("estimated_states"), builder, ts),
+        "forces_desired": LogVectorOutput(ctrl.GetOutputPort("desired_forces"), builder, ts),
+        "currents": LogVectorOutput(ctrl.GetOutputPort("coil_currents"), builder, ts),
+        "measured": LogVectorOutput(plant.GetOutputPort("ball_positions"), builder, ts),
+    }
+    if station.has_truth:
+        loggers["x"] = LogVectorOutput(plant.GetOutputPort("ball_states"), builder, ts)
+        loggers["forces"] = LogVectorOutput(plant.GetOutputPort("forces"), builder, ts)
+
+    visualizer = None
+    if meshcat is not None:
+        from magman_drake.visualization import MeshcatPlatformVisualizer
+
+        visualizer = builder.AddNamedSystem("meshcat_visualizer", MeshcatPlatformVisualizer(
+            meshcat, platform, trajectory.num_balls, frames_per_second=config.visualization.frames_per_second))
+        shown = plant.GetOutputPort("ball_states") if station.has_truth else ctrl.GetOutputPort("estimated_states")
+        builder.Connect(shown, visualizer.GetInputPort("ball_states"))
+        builder.Connect(ctrl.GetOutputPort("coil_currents"), visualizer.GetInputPort("coil_currents"))
+
+    diagram = builder.Build()
+    diagram.set_name("magman_closed_loop")
+    return ClosedLoop(diagram=diagram, config=config, platform=platform, trajectory=trajectory,
+                      systems={**station.systems, **controller.systems, **watched}, loggers=loggers, visualizer=visualizer,
+                      hardware_session=station.hardware_session, gain=controller.gain, station=station,
+                      controller=controller)
+
+
 def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Trajectory, *,
-                      meshcat=None, config_path: str = "<system config>", extra_forces=(),
-                      homing=None, emulator_bars=None) -> ClosedLoop:
-    """Build the closed loop tracking ``trajectory`` on the platform described by ``config``.
+                      meshcat=None, config_path: str = "<system config>", contacts: Contacts | None = None,
+                      extra_forces=(), emulator_bars=None) -> ClosedLoop:
+    """The controller, the station and the closed loop of ``config`` in one call.
 
     Args:
         config: the system config (``kind`` simulation, hardware or emulated).
@@ -58,138 +131,42 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         trajectory: the reference (x*, u*) to track; x*[0] is the initial state.
         meshcat: a Meshcat instance to animate into, or None.
         config_path: used in error messages naming the config file.
-        extra_forces: simulation only: LeafSystems with an input port ``ball_states``
-            (4M) and an output port ``forces`` (2M) [N] (e.g. contact with obstacles);
-            their forces are added to the coil field's on the plant's input.
-        homing: hardware and emulated only: ``homing(measured (M, 2)) -> Trajectory``
-            gives the trajectory to track from the balls' measured positions (found
-            anywhere on the plate), e.g. a homing move followed by ``trajectory``.
+        contacts: the station's contacts; default ``Contacts.from_config(config)``.
+        extra_forces, emulator_bars: the xylophone's bars in the demo's terms, turned into
+            ``contacts``: ``extra_forces`` (simulation) bars.XylophoneBars systems, whose bars
+            become contacts and which watch the true ``ball_states`` (their ``strikes``);
+            ``emulator_bars`` (emulated) a ``(bars, restitution)`` pair.
     """
-    m = trajectory.num_balls
-    ts = config.control_period_s
-    builder = DiagramBuilder()
-    systems = {}
-    hardware_session = None
+    contacts = _compat_contacts(config, contacts, extra_forces, emulator_bars)
+    controller = make_controller(config, platform, trajectory)
+    # hardware opened last, so the first tick follows the first frame closely
+    station = make_station(config, platform, trajectory.x[0], contacts=contacts, config_path=config_path)
+    monitors = list(extra_forces) if config.kind == "simulation" else []
+    try:
+        return assemble_closed_loop(config, platform, trajectory, station, controller, meshcat=meshcat,
+                                    monitors=monitors)
+    except BaseException:
+        if station.hardware_session is not None:
+            station.hardware_session.close()
+        raise
 
-    def open_hardware():
-        from magman_drake.hardware.block import make_hardware_system
 
-        return make_hardware_system(config, platform, m, trajectory.x[0][:, [0, 2]], config_path=config_path,
-                                    search_anywhere=homing is not None, emulator_bars=emulator_bars)
-
-    if config.kind != "simulation" and homing is not None:
-        # The balls are found first; the move home is planned while the coils are off.
-        hw, hardware_session = open_hardware()
-        try:
-            trajectory = homing(hardware_session.initial_positions)
-        except BaseException:
-            hardware_session.close()
-            raise
-    x0 = trajectory.x[0]
-    p0 = x0[:, [0, 2]]
-
-    source = builder.AddNamedSystem("trajectory_source", TrajectorySource(trajectory))
-    gain = lqr_gain(platform, ts, config.tracker)
-    if config.tracker.kind == "mpc":
-        problem = MpcProblem(platform, ts, config.tracker, config.tracker.mpc_horizon_steps,
-                             neighbourhood_radius_m=config.allocator.neighbourhood_radius_m,
-                             regularization=config.allocator.regularization)
-        tracker = builder.AddNamedSystem("tracker", MpcTracker(problem, trajectory, ts))
-    else:
-        tracker = builder.AddNamedSystem("tracker", LqrTracker(gain, m))
-    allocator = builder.AddNamedSystem("qp_allocator", QpAllocator(
-        platform, m, period_s=ts, regularization=config.allocator.regularization,
-        neighbourhood_radius_m=config.allocator.neighbourhood_radius_m))
-    est = config.estimator
-    if est.kind == "kalman":
-        estimator = builder.AddNamedSystem("estimator", KalmanEstimator(
-            m, platform.m_eff, period_s=ts, measurement_std_m=est.kalman_measurement_std_m,
-            force_std_n=est.kalman_force_std_n, disturbance_std_n=est.kalman_disturbance_std_n,
-            initial_positions=p0))
-    else:
-        estimator = builder.AddNamedSystem("estimator", FilteredDerivativeEstimator(
-            m, period_s=ts, time_constant_s=est.time_constant_s, initial_positions=p0))
-    systems.update(trajectory_source=source, tracker=tracker, qp_allocator=allocator, estimator=estimator)
-
-    if config.kind == "simulation":
-        fx = config.plant
-        field_ = builder.AddNamedSystem("coil_force_field", CoilForceField(
-            platform, m, gains=coil_gains(platform.num_coils, fx) if fx.coil_gain_std else None,
-            bias=fx.force_model_bias))
-        plant = builder.AddNamedSystem("ball_plant", BallPlant(platform, m, initial_states=x0.ravel(), effects=fx))
-        sensor = builder.AddNamedSystem("position_sensor", PositionSensor(
-            m, period_s=ts, noise_std_m=config.sensor.noise_std_m, delay_steps=config.sensor.delay_steps,
-            seed=config.sensor.seed, initial_positions=p0, drop_probability=config.sensor.drop_probability))
-        currents_out = allocator.GetOutputPort("coil_currents")
-        if fx.current_lag_s > 0 or fx.current_quantum_a > 0:
-            driver = builder.AddNamedSystem("coil_driver", CoilDriver(
-                platform.num_coils, lag_s=fx.current_lag_s, quantum_a=fx.current_quantum_a))
-            builder.Connect(currents_out, driver.GetInputPort("commanded_currents"))
-            currents_out = driver.GetOutputPort("coil_currents")
-            systems["coil_driver"] = driver
-        builder.Connect(currents_out, field_.GetInputPort("coil_currents"))
-        builder.Connect(plant.GetOutputPort("ball_positions"), field_.GetInputPort("ball_positions"))
-        if extra_forces:
-            adder = builder.AddNamedSystem("force_sum", Adder(1 + len(extra_forces), 2 * m))
-            builder.Connect(field_.GetOutputPort("forces"), adder.get_input_port(0))
-            for j, extra in enumerate(extra_forces):
-                extra = builder.AddSystem(extra)
-                builder.Connect(plant.GetOutputPort("ball_states"), extra.GetInputPort("ball_states"))
-                builder.Connect(extra.GetOutputPort("forces"), adder.get_input_port(1 + j))
-                systems[extra.get_name()] = extra
-            builder.Connect(adder.get_output_port(), plant.GetInputPort("forces"))
-        else:
-            builder.Connect(field_.GetOutputPort("forces"), plant.GetInputPort("forces"))
-        builder.Connect(plant.GetOutputPort("ball_positions"), sensor.GetInputPort("true_positions"))
-        measured = sensor.GetOutputPort("ball_positions")
-        true_states = plant.GetOutputPort("ball_states")
-        forces = field_.GetOutputPort("forces")
-        systems.update(coil_force_field=field_, ball_plant=plant, position_sensor=sensor)
-    else:
-        if hardware_session is None:  # opened last, so the first tick follows the first frame closely
-            hw, hardware_session = open_hardware()
-        hw = builder.AddNamedSystem("magman_hardware", hw)
-        builder.Connect(allocator.GetOutputPort("coil_currents"), hw.GetInputPort("coil_currents"))
-        measured = hw.GetOutputPort("ball_positions")
-        true_states = None  # only the estimate is known on hardware
-        forces = None
-        systems.update(magman_hardware=hw)
-
-    builder.Connect(measured, estimator.GetInputPort("ball_positions"))
-    builder.Connect(measured, allocator.GetInputPort("ball_positions"))
-    builder.Connect(estimator.GetOutputPort("estimated_states"), tracker.GetInputPort("estimated_states"))
-    builder.Connect(source.GetOutputPort("reference_states"), tracker.GetInputPort("reference_states"))
-    builder.Connect(source.GetOutputPort("reference_forces"), tracker.GetInputPort("reference_forces"))
-    builder.Connect(tracker.GetOutputPort("desired_forces"), allocator.GetInputPort("desired_forces"))
-    if est.kind == "kalman":
-        builder.Connect(tracker.GetOutputPort("desired_forces"), estimator.GetInputPort("applied_forces"))
-
-    loggers = {
-        "x_ref": LogVectorOutput(source.GetOutputPort("reference_states"), builder, ts),
-        "x_hat": LogVectorOutput(estimator.GetOutputPort("estimated_states"), builder, ts),
-        "forces_desired": LogVectorOutput(tracker.GetOutputPort("desired_forces"), builder, ts),
-        "currents": LogVectorOutput(allocator.GetOutputPort("coil_currents"), builder, ts),
-        "measured": LogVectorOutput(measured, builder, ts),
-    }
-    if true_states is not None:
-        loggers["x"] = LogVectorOutput(true_states, builder, ts)
-        loggers["forces"] = LogVectorOutput(forces, builder, ts)
-
-    visualizer = None
-    if meshcat is not None:
-        from magman_drake.visualization import MeshcatPlatformVisualizer
-
-        visualizer = builder.AddNamedSystem("meshcat_visualizer", MeshcatPlatformVisualizer(
-            meshcat, platform, m, frames_per_second=config.visualization.frames_per_second))
-        shown = true_states if true_states is not None else estimator.GetOutputPort("estimated_states")
-        builder.Connect(shown, visualizer.GetInputPort("ball_states"))
-        builder.Connect(allocator.GetOutputPort("coil_currents"), visualizer.GetInputPort("coil_currents"))
-
-    diagram = builder.Build()
-    diagram.set_name("magman_closed_loop")
-    return ClosedLoop(diagram=diagram, config=config, platform=platform, trajectory=trajectory,
-                      systems=systems, loggers=loggers, visualizer=visualizer,
-                      hardware_session=hardware_session, gain=gain)
+def _compat_contacts(config, contacts, extra_forces, emulator_bars) -> Contacts:
+    """The Contacts of build_closed_loop's arguments (explicit ``contacts`` first)."""
+    if contacts is not None:
+        return contacts
+    walls = bool(config.plant.walls)
+    if config.kind == "simulation" and extra_forces:
+        found = [m.contacts(walls=walls) for m in extra_forces if hasattr(m, "contacts")]
+        if len(found) != len(extra_forces):
+            raise TypeError("extra_forces: each must be a bars.XylophoneBars (use contacts= for other contacts)")
+        if len(found) > 1:
+            raise TypeError("extra_forces: one XylophoneBars at most")
+        return found[0]
+    if config.kind != "simulation" and emulator_bars is not None:
+        bars, e = emulator_bars
+        return Contacts(walls=walls, bars=bars, bar_restitution=1.0 if e is None else float(e))
+    return Contacts.from_config(config)
 
 
 def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float = 0.0,
@@ -201,14 +178,13 @@ def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float
     (S, M, 4), ``forces_desired`` (S, M, 2), ``forces`` (S, M, 2) the force acting
     on each ball (on hardware: the model force at the measured position),
     ``currents`` (S, K) [A] held over the period ending at ``t``, ``coils`` (K, 2),
-    and ``wall_time_s``.  Partial logs are kept if the run is interrupted:
-    ``interrupted`` is then True and the exception is re-raised after the log
-    is stored in ``loop.last_log``.
+    and ``wall_time_s``.  The log is also stored in ``loop.last_log``; if the run is
+    interrupted, the partial log is stored there with ``interrupted`` True and the
+    exception is re-raised.
     """
     simulator = Simulator(loop.diagram)
     simulator.set_target_realtime_rate(realtime_rate)
-    integrator = simulator.get_mutable_integrator()
-    integrator.set_maximum_step_size(loop.config.control_period_s)
+    configure_simulator(simulator, loop.config)
     simulator.Initialize()
     t_start = time.perf_counter()
     interrupted = None

@@ -1,9 +1,13 @@
 # The hardware diagram against an emulated MagMan: the serial protocol runs over a
-# pseudo-terminal pair to a child process that integrates the ball physics (platform.forces,
-# fixed step) and renders camera frames (camera.SyntheticCamera, through shared memory) for
-# the vision (hardware.emulator.separate_process: false runs it as threads in this process).
+# pseudo-terminal pair to a child process that steps the simulated station's physics (coil
+# field, ball plant with the plant: effects below, walls) in wall-clock time and renders camera
+# frames (camera.SyntheticCamera, through shared memory) for the vision
+# (hardware.emulator.separate_process: false runs it as threads in this process).
+# The camera replaces the sensor: section (noise, delay and drops come from the vision).
 kind: emulated
 control_period_s: 0.01
+plant:
+  walls: true                      # the plate's rim
 estimator:
   kind: filtered_derivative
   time_constant_s: 0.02
@@ -45,12 +49,9 @@ hardware:
     gate_m: 0.02
     full_search_every: 0
   emulator:
-    physics_rate_hz: 2000.0
     frame_rate_hz: 100.0
     pixel_noise_std: 2.0
     blur_sigma_px: 0.8
-    rolling_damping_per_s: 0.0
-    restitution: 0.3
     device_timeout_s: 0.35
     seed: 0
     # own process: physics and rendering do not compete with the control loop for its GIL

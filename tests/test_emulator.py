@@ -1,4 +1,5 @@
-"""Emulated MagMan: physics against an independent ODE solver, the serial link over a pty, a closed loop."""
+"""Emulated MagMan: its physics is the simulated station's (same steps, same numbers) and agrees with an
+independent ODE solver; the serial link over a pty; a closed loop."""
 
 import os
 import signal
@@ -14,12 +15,16 @@ from scipy.integrate import solve_ivp
 
 from magman_drake.hardware.coil_protocol import open_coil_driver
 from magman_drake.config import load_system_config
-from magman_drake.hardware.emulator import Emulator, EmulatorProcess, EmulatorProcessError, step_balls
+from magman_drake.hardware.emulator import Emulator, EmulatorPhysics, EmulatorProcess, EmulatorProcessError
 from magman_drake.hardware.block import make_hardware_system
-from magman_drake.model.platform import Platform
+from magman_drake.model.contacts import Contacts
+from magman_drake.model.plant import configure_simulator
+from magman_drake.model.platform import ROLLING_MASS_FACTOR, Platform
+from magman_drake.station import make_station
 from magman_drake.hardware.vision import make_tracker
 
 CFG = "systems/emulated.yaml"
+BAR_RECT = ((0.039, 0.21), (0.061, 0.24))  # one bar beyond y_max = 0.2, face at 0.2 + r_ball
 
 
 @pytest.fixture(scope="module")
@@ -41,32 +46,127 @@ def ode(plat, currents, r0, T, t_eval=None):
     return solve_ivp(f, (0, T), [*r0, 0.0, 0.0], rtol=1e-10, atol=1e-12, t_eval=t_eval, method="DOP853")
 
 
-def test_step_balls_matches_ode(plat):
+def _station_positions(config, plat, r0, currents, times, contacts=None):
+    """Ball positions (len(times), M, 2) of the simulated station under constant ``currents``,
+    the simulator advanced to each of ``times``."""
+    sim_cfg = replace(config, kind="simulation")
+    x0 = np.zeros((len(r0), 4))
+    x0[:, [0, 2]] = r0
+    station = make_station(sim_cfg, plat, x0, contacts=contacts)
+    sim = Simulator(station.diagram)
+    configure_simulator(sim, sim_cfg)
+    station.diagram.get_input_port(0).FixValue(sim.get_mutable_context(), currents)
+    sim.Initialize()
+    out = []
+    for t in times:
+        sim.AdvanceTo(t)
+        x = station.diagram.GetOutputPort("ball_states").Eval(sim.get_context())
+        out.append(x.reshape(-1, 4)[:, [0, 2]])
+    return np.array(out)
+
+
+def _emulator_positions(config, plat, r0, currents, times, contacts=None):
+    phys = EmulatorPhysics(config, plat, r0, contacts)
+    phys.set_currents(currents)
+    out = []
+    for t in times:
+        phys.advance_to(t)
+        out.append(phys.positions())
+    return np.array(out), phys
+
+
+def _coil_currents(plat, amps=0.3):
     currents = np.zeros(plat.num_coils)
-    currents[2 * 8 + 2] = 0.3  # coil at (50, 50) mm
-    r = np.array([[0.066, 0.052]])
-    v = np.zeros((1, 2))
-    h = 1.0 / 2000.0
-    T = 0.15
-    r1, v1 = step_balls(plat, r, v, currents, h)
-    a0 = plat.forces(r, currents) / plat.m_eff
-    assert np.allclose(r1, r + 0.5 * a0 * h * h) and np.allclose(v1, a0 * h)
-    for _ in range(int(round(T / h)) - 1):
-        r1, v1 = step_balls(plat, r1, v1, currents, h)
-    sol = ode(plat, currents, r[0], T)
-    assert np.max(np.abs(r1[0] - sol.y[:2, -1])) < 2e-5  # 20 um after 150 ms
-    assert np.hypot(*(r1[0] - [0.05, 0.05])) < np.hypot(*(r[0] - [0.05, 0.05]))  # pulled toward the coil
+    currents[2 * 8 + 2] = amps  # coil at (50, 50) mm
+    return currents
 
 
-def test_walls_and_contacts(plat):
-    r = np.array([[0.1998, 0.1], [0.05, 0.05], [0.069, 0.05]])
-    v = np.array([[0.5, 0.0], [0.1, 0.0], [-0.1, 0.0]])
-    r, v = step_balls(plat, r, v, np.zeros(plat.num_coils), 1e-3, restitution=0.5)
-    assert r[0, 0] == pytest.approx(0.2) and v[0, 0] == pytest.approx(-0.25)
-    assert np.hypot(*(r[2] - r[1])) == pytest.approx(0.02)
-    # equal masses, head-on: the normal velocities are exchanged and scaled by the restitution
-    assert v[1, 0] == pytest.approx(-0.05) and v[2, 0] == pytest.approx(0.05)
-    assert v[1, 0] + v[2, 0] == pytest.approx(0.0)  # momentum
+def test_emulator_physics_is_the_simulated_stations(cfg, plat):
+    """Same start, same constant currents, stepped to the same times: the same positions."""
+    r0 = np.array([[0.066, 0.052], [0.14, 0.12]])
+    currents = _coil_currents(plat)
+    currents[5 * 8 + 6] = 0.2
+    times = 0.01 * np.arange(1, 51)  # 0.5 s in camera-frame steps
+    for config in (cfg, load_system_config("systems/emulated_realistic.yaml")):
+        sim = _station_positions(config, plat, r0, currents, times)
+        emu, _ = _emulator_positions(config, plat, r0, currents, times)
+        assert np.max(np.abs(sim[-1] - r0)) > 5e-3  # the balls really moved (mm)
+        np.testing.assert_allclose(emu, sim, rtol=0, atol=1e-6)
+
+
+def test_emulator_physics_with_bars_is_the_simulated_stations(cfg, plat):
+    bars = Contacts(walls=True, bars=[BAR_RECT], bar_restitution=0.6)
+    r0 = np.array([[0.05, 0.185]])
+    times = 0.01 * np.arange(1, 51)
+    phys = EmulatorPhysics(cfg, plat, r0, bars)
+    phys.set_velocities([[0.0, 0.1]])
+    out = []
+    for t in times:
+        phys.advance_to(t)
+        out.append(phys.positions())
+    # the simulated station: the same start velocity through its plant context
+    sim_cfg = replace(cfg, kind="simulation")
+    station = make_station(sim_cfg, plat, [[0.05, 0.0, 0.185, 0.1]], contacts=bars)
+    sim = Simulator(station.diagram)
+    configure_simulator(sim, sim_cfg)
+    station.diagram.get_input_port(0).FixValue(sim.get_mutable_context(), np.zeros(plat.num_coils))
+    sim.Initialize()
+    ref = []
+    for t in times:
+        sim.AdvanceTo(t)
+        ref.append(station.diagram.GetOutputPort("ball_states").Eval(sim.get_context())[[0, 2]])
+    np.testing.assert_allclose(np.array(out)[:, 0], np.array(ref), rtol=0, atol=1e-6)
+    # one strike, when the ball surface meets the face (15 mm at 0.1 m/s), bounced with e
+    assert len(phys.strikes) == 1
+    t, k, j, speed = phys.strikes[0]
+    assert (k, j) == (0, 0) and t == pytest.approx(0.15, abs=1e-4) and speed == pytest.approx(0.1, rel=1e-6)
+    assert phys.velocities()[0, 1] == pytest.approx(-0.6 * 0.1, rel=5e-3)
+
+
+def test_emulator_physics_matches_ode(cfg, plat):
+    """The emulated ball under constant current against an independent ODE solver (no effects)."""
+    currents = _coil_currents(plat)
+    r0 = np.array([[0.066, 0.052]])
+    times = 0.005 * np.arange(1, 31)
+    emu, _ = _emulator_positions(cfg, plat, r0, currents, times)
+    sol = ode(plat, currents, r0[0], times[-1] + 1e-9, t_eval=times)
+    assert np.max(np.abs(emu[:, 0] - sol.y[:2].T)) < 2e-6  # 2 um over 150 ms
+    assert np.hypot(*(emu[-1, 0] - [0.05, 0.05])) < np.hypot(*(r0[0] - [0.05, 0.05]))  # pulled toward the coil
+
+
+def test_realistic_emulation_shows_drag(cfg, plat):
+    """emulated_realistic.yaml: drag and rolling resistance slow a coasting ball, as in realistic.yaml."""
+    real = load_system_config("systems/emulated_realistic.yaml")
+    zero = np.zeros(plat.num_coils)
+    v0, T = 0.1, 0.5
+    end = {}
+    for name, config in (("nominal", cfg), ("realistic", real)):
+        phys = EmulatorPhysics(config, plat, [[0.05, 0.1]])
+        phys.set_currents(zero)
+        phys.set_velocities([[v0, 0.0]])
+        phys.advance_to(T)
+        end[name] = (phys.positions()[0, 0], phys.velocities()[0, 0])
+    assert end["nominal"][1] == pytest.approx(v0, rel=1e-9)  # nothing slows the nominal ball
+    fx = real.plant
+    m = plat.ball_mass * (1 + fx.mass_error)
+    m_eff = ROLLING_MASS_FACTOR * m
+    # dv/dt = -(b v + mu_r m g) / m_eff: v(T) in closed form
+    b, fr = fx.viscous_drag_n_s_per_m, fx.rolling_resistance * m * 9.81
+    v_exp = (v0 + fr / b) * np.exp(-b * T / m_eff) - fr / b
+    assert end["realistic"][1] == pytest.approx(v_exp, rel=1e-3)
+    assert end["realistic"][1] < 0.85 * v0 and end["realistic"][0] < end["nominal"][0] - 5e-3
+
+
+def test_emulator_physics_cost_per_frame_is_well_under_the_frame_period(cfg, plat):
+    """Median wall time of one 10 ms camera-frame advance, a ball pulled across the plate."""
+    phys = EmulatorPhysics(load_system_config("systems/emulated_realistic.yaml"), plat, [[0.066, 0.052]])
+    phys.set_currents(_coil_currents(plat, 0.2))
+    cost = []
+    for k in range(1, 301):
+        before = phys.advance_s
+        phys.advance_to(0.01 * k)
+        cost.append(phys.advance_s - before)
+    assert np.median(cost) < 0.005  # half the 10 ms frame period, on a loaded test machine
 
 
 def test_serial_link_clipping_and_off(cfg, plat):
@@ -179,9 +279,7 @@ def test_homing_starts_from_the_measured_positions():
     """`magman run --home`: balls found away from the start get a move to it prepended."""
     import dataclasses
 
-    from magman_drake.config import load_system_config
-    from magman_drake.diagram import build_closed_loop
-    from magman_drake.model.platform import Platform
+    from magman_drake.hardware.realtime import open_realtime_loop
     from magman_drake.trajectory import concatenate, minimum_jerk
 
     cfg = load_system_config("systems/emulated.yaml")
@@ -198,7 +296,7 @@ def test_homing_starts_from_the_measured_positions():
         rest = np.array([[measured[0, 0], 0.0, measured[0, 1], 0.0]])
         return concatenate(minimum_jerk(pf, rest, plan.x[0], 0.6), plan)
 
-    loop = build_closed_loop(cfg, pf, plan, homing=homing)
+    loop = open_realtime_loop(cfg, pf, plan, homing=homing)
     assert isinstance(loop.hardware_session.emulator, Emulator)
     try:
         np.testing.assert_allclose(seen["measured"][0], [0.08, 0.08], atol=1e-3)  # found 36 mm away
@@ -206,6 +304,7 @@ def test_homing_starts_from_the_measured_positions():
         np.testing.assert_allclose(traj.x[0, 0, [0, 2]], seen["measured"][0])
         np.testing.assert_allclose(traj.x[-1], plan.x[-1])
         assert traj.duration == pytest.approx(1.1)
+        assert loop.controller.systems["trajectory_source"] is loop.systems["trajectory_source"]
     finally:
         loop.hardware_session.close()
 
@@ -307,77 +406,51 @@ def test_emulator_process_crash_and_interrupt_leave_nothing_behind(cfg, plat):
 
 
 # ---------------------------------------------------------------------------
-# xylophone bars in the emulator
+# xylophone bars and walls in the emulator
 
-BAR = ([[0.039, 0.21]], [[0.061, 0.24]])  # one bar beyond y_max = 0.2, face at 0.2 + r_ball
-
-
-def _bars():
-    from magman_drake.hardware.emulator import bar_rectangles
-
-    return bar_rectangles((np.array(BAR[0]), np.array(BAR[1])))
-
-
-def test_ball_bounces_off_a_bar_face_with_its_restitution(plat):
-    bars = _bars()
-    zero = np.zeros(plat.num_coils)
-    r, v, h = np.array([[0.05, 0.19995]]), np.array([[0.02, 0.1]]), 1e-3
-    events = []
-    r1, v1 = step_balls(plat, r, v, zero, h, restitution=0.3, bars=bars, bar_restitution=0.6, events=events)
-    a = plat.forces(r, zero)[0] / plat.m_eff
-    assert np.allclose(a, 0.0)
-    pen = 0.19995 + 0.1 * h - 0.2  # 50 um past the strike plane (face - r_ball)
-    assert v1[0] == pytest.approx([0.02, -0.6 * 0.1])  # normal velocity times -e, tangential kept
-    assert r1[0] == pytest.approx([0.05 + 0.02 * h, 0.2 - 0.6 * pen], abs=1e-12)  # mirrored, not clipped
-    assert len(events) == 1 and events[0][:2] == (0, 0)
-    assert events[0][2] == pytest.approx(0.1) and events[0][3] == pytest.approx(pen / 0.1)
-    # beside the bar the plate bound is still a wall with the emulator's restitution
-    r2, v2 = step_balls(plat, np.array([[0.1, 0.19995]]), v, zero, h, restitution=0.3, bars=bars,
-                        bar_restitution=0.6)
-    assert r2[0, 1] == pytest.approx(0.2) and v2[0] == pytest.approx([0.02, -0.03])
-    # no bars: unchanged behaviour
-    r3, v3 = step_balls(plat, r, v, zero, h, restitution=0.3)
-    assert r3[0, 1] == pytest.approx(0.2) and v3[0, 1] == pytest.approx(-0.03)
+def test_oblique_bounce_keeps_the_tangential_velocity_and_the_wall_beside_the_bar_acts(cfg, plat):
+    # a ball hits the bar's face at 30 deg: v_n' = -e v_n (spring-damper tuned to e), v_t unchanged
+    bars = Contacts(walls=True, bars=[BAR_RECT], bar_restitution=0.5)
+    phys = EmulatorPhysics(cfg, plat, [[0.045, 0.19]], bars)
+    phys.set_velocities([[0.05, 0.0866]])
+    phys.advance_to(0.2)
+    v = phys.velocities()[0]
+    assert v[0] == pytest.approx(0.05, rel=1e-9)
+    assert v[1] == pytest.approx(-0.5 * 0.0866, rel=5e-3)
+    assert len(phys.strikes) == 1
+    # beside the bar (x = 0.1 m) the plate bound is a wall: back on the plate, slower (wall restitution)
+    phys = EmulatorPhysics(cfg, plat, [[0.1, 0.19]], bars)
+    phys.set_velocities([[0.0, 0.1]])
+    phys.advance_to(0.3)
+    assert phys.positions()[0, 1] < 0.2 and -0.1 < phys.velocities()[0, 1] < -0.03
+    assert phys.strikes == []
 
 
-def test_oblique_bounce_many_steps_keeps_the_tangential_velocity(plat):
-    # a ball hits the bar's face at 30 deg; after the bounce v_n' = -e v_n, v_t unchanged, and the
-    # ball never penetrates the face by more than one step of travel
-    bars = _bars()
-    zero = np.zeros(plat.num_coils)
-    r, v = np.array([[0.045, 0.19]]), np.array([[0.05, 0.0866]])
-    worst = 0.0
-    for _ in range(400):
-        r, v = step_balls(plat, r, v, zero, 5e-4, bars=bars, bar_restitution=0.5)
-        worst = max(worst, r[0, 1] - 0.2)
-    assert v[0] == pytest.approx([0.05, -0.5 * 0.0866])
-    assert worst <= 1e-12
-
-
-def test_start_emulator_gives_the_emulator_its_bars(cfg, plat):
+def test_start_emulator_gives_the_emulator_its_contacts(cfg, plat):
     from magman_drake.hardware.emulator import start_emulator
 
     c2 = replace(cfg, hardware=replace(cfg.hardware, emulator=replace(cfg.hardware.emulator, frame_rate_hz=0.0)))
-    emu = start_emulator(c2, plat, [[0.05, 0.19]], separate_process=False,
-                         bars=[(np.array(BAR[0][0]), np.array(BAR[1][0]))], bar_restitution=0.6)
+    contacts = Contacts(walls=True, bars=[BAR_RECT], bar_restitution=0.6)
+    emu = start_emulator(c2, plat, [[0.05, 0.19]], separate_process=False, contacts=contacts)
     try:
-        assert emu.bar_restitution == 0.6 and emu.bars[0] == pytest.approx(np.array(BAR[0]))
+        assert emu.physics.contacts is contacts
         with emu.lock:
-            emu.v[:] = [[0.0, 0.1]]
+            emu.physics.set_velocities([[0.0, 0.1]])
             t0 = emu.t_sim
         deadline = time.monotonic() + 2.0
         while not emu.bar_strikes and time.monotonic() < deadline:  # 10 mm at 0.1 m/s: ~0.1 s
             time.sleep(0.01)
+        time.sleep(0.05)  # the bounce (3 ms of contact) is over
         r, v, _ = emu.state()
         t, k, j, speed = emu.bar_strikes[0]
-        assert (k, j) == (0, 0) and speed == pytest.approx(0.1)
-        assert t - t0 == pytest.approx(0.1, abs=1e-6)  # the interpolated contact time
-        assert v[0, 1] == pytest.approx(-0.06)
+        assert (k, j) == (0, 0) and speed == pytest.approx(0.1, rel=1e-3)
+        assert t - t0 == pytest.approx(0.1, abs=2e-3)  # the contact time, on the monotonic clock
+        assert v[0, 1] == pytest.approx(-0.06, rel=1e-2)
     finally:
         emu.stop()
-    # outside the block: no bars
+    # by default the config's contacts: walls (emulated.yaml plant.walls), no bars
     emu = Emulator(c2, plat, [[0.05, 0.19]])
     try:
-        assert emu.bars is None
+        assert emu.physics.contacts == Contacts(walls=True)
     finally:
         emu.stop()

@@ -7,7 +7,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from magman_drake.config import PlantEffectsConfig, load_system_config
-from magman_drake.model.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains
+from magman_drake.model.contacts import Contacts
+from magman_drake.model.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains, make_physics
 from magman_drake.model.platform import Platform
 
 
@@ -54,9 +55,41 @@ def test_mass_error_scales_acceleration(platform):
 
 
 def test_wall_keeps_the_ball_on_the_plate(platform):
+    # the walls are a contact of the physics (model.contacts), not of the BallPlant
     x = coast(platform, PlantEffectsConfig(walls=True), [0.19, 0.0, 0.05, 0.0], force=(0.05, 0.0), t=1.0)
-    # pressed against the wall at x = 0.2 m with 0.05 N: settles at 0.2 + F / k
-    assert x[0] == pytest.approx(0.2 + 0.05 / 1000.0, abs=2e-5)
+    assert x[0] > 0.5  # the plant alone: no wall
+    b = DiagramBuilder()
+    physics = b.AddSystem(make_physics(platform, 1, [0.19, 0.0, 0.05, 0.0], contacts=Contacts(walls=True)).diagram)
+    b.ExportInput(physics.GetInputPort("coil_currents"))
+    d = b.Build()
+    sim = Simulator(d)
+    d.get_input_port(0).FixValue(sim.get_mutable_context(), np.zeros(platform.num_coils))
+    touch = physics.GetSubsystemByName("contact_forces")
+    s = np.array([0.2 + 0.05 / 1000.0, 0.0, 0.05, 0.0])
+    np.testing.assert_allclose(touch.forces(s), [[-0.05, 0.0]], rtol=1e-12)  # at rest 50 um out: -k p
+    s_in = np.array([0.2 - 1e-6, 0.3, 0.05, 0.0])
+    np.testing.assert_array_equal(touch.forces(s_in), [[0.0, 0.0]])  # inside the plate: no force
+    sim.AdvanceTo(1.0)  # from 10 mm inside at rest, no current: stays put
+    y = physics.GetOutputPort("ball_states").Eval(physics.GetMyContextFromRoot(sim.get_context()))
+    np.testing.assert_allclose(y, [0.19, 0.0, 0.05, 0.0], atol=1e-12)
+
+
+def test_wall_bounces_a_ball_back_with_the_spring_damper_restitution(platform):
+    # at 0.1 m/s into the wall x = 0.2 m: out after about half a period pi sqrt(m_eff / k), slower
+    x0 = [0.195, 0.1, 0.05, 0.0]
+    b = DiagramBuilder()
+    physics = b.AddSystem(make_physics(platform, 1, x0, contacts=Contacts(walls=True)).diagram)
+    b.ExportInput(physics.GetInputPort("coil_currents"))
+    d = b.Build()
+    sim = Simulator(d)
+    d.get_input_port(0).FixValue(sim.get_mutable_context(), np.zeros(platform.num_coils))
+    sim.get_mutable_integrator().set_target_accuracy(1e-9)
+    sim.AdvanceTo(0.2)
+    y = physics.GetOutputPort("ball_states").Eval(physics.GetMyContextFromRoot(sim.get_context()))
+    m, k, c = platform.m_eff, 1000.0, 2.0
+    zeta = c / (2 * np.sqrt(k * m))
+    e = np.exp(-zeta * np.pi / np.sqrt(1 - zeta ** 2))  # unclipped linear spring-damper, half a period
+    assert y[0] < 0.2 and y[1] == pytest.approx(-e * 0.1, rel=1e-3)
 
 
 def test_gain_errors_and_bias_in_the_field(platform):

@@ -22,14 +22,14 @@ switches them off and stops the threads on exit, Ctrl+C or error.
 
 The camera runs in its own thread: frames from a :class:`FrameSource`
 (cv2.VideoCapture of a device index, a video file or a GStreamer pipeline;
-pypylon if importable; or the emulator's frames: emulator.SharedFrameSource from
-its process's shared memory, or an in-process :class:`QueueSource`) are tracked by
+pypylon if importable; or the emulator's frames: emulator_process.SharedFrameSource from
+its process's shared memory, or an in-process frames.QueueSource) are tracked by
 vision.BallTracker and converted to metres with the calibration.
 """
 
 
 import atexit
-import queue
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass
@@ -38,7 +38,11 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from magman_drake.hardware.coil_protocol import HardwareError, open_coil_driver
+from magman_drake.hardware.frames import (FrameSource, OpenCVSource, PylonSource, QueueSource,  # noqa: F401
+                                          open_frame_source)
 from magman_drake.hardware.vision import Calibration, CalibrationError, make_tracker
+
+MEASURE_LEAD_S = 1e-3  # the measurement update runs this long before each tick (module docstring)
 
 # ---------------------------------------------------------------------------
 # real-time statistics
@@ -82,142 +86,6 @@ class RealtimeMonitor:
             "detection_failures": int(self.detection_failures),
             "frames": int(self.frames),
         }
-
-
-# ---------------------------------------------------------------------------
-# frame sources
-# ---------------------------------------------------------------------------
-class FrameSource:
-    """``read() -> (frame BGR uint8 or None, capture time [s, time.monotonic])``; ``close()``."""
-
-    def read(self):
-        raise NotImplementedError
-
-    def close(self):
-        pass
-
-
-class OpenCVSource(FrameSource):
-    """cv2.VideoCapture of a device index ("0"), a video file or a GStreamer pipeline (contains "!")."""
-
-    def __init__(self, source: str, width: int = 0, height: int = 0, fps: float = 0.0,
-                 config_path: str = "systems/hardware.yaml"):
-        import cv2
-
-        src = source.strip()
-        if src.isdigit():
-            cap = cv2.VideoCapture(int(src))
-            if width:
-                cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
-                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
-        elif "!" in src:
-            cap = cv2.VideoCapture(src, cv2.CAP_GSTREAMER)
-        else:
-            cap = cv2.VideoCapture(src)
-        if not cap.isOpened():
-            raise HardwareError(f"{config_path}: hardware.camera.source: cannot open {source!r}")
-        self.cap = cap
-        self.is_file = not src.isdigit() and "!" not in src
-        self.period = 1.0 / fps if (self.is_file and fps > 0) else 0.0
-        self._next = time.monotonic()
-
-    def read(self):
-        if self.period:
-            delay = self._next - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            self._next = max(self._next + self.period, time.monotonic() - self.period)
-        ok, frame = self.cap.read()
-        return (frame if ok else None), time.monotonic()
-
-    def close(self):
-        self.cap.release()
-
-
-class PylonSource(FrameSource):
-    """Basler camera through pypylon (only when importable); ``source`` = serial number or ""."""
-
-    def __init__(self, source: str = "", config_path: str = "systems/hardware.yaml"):
-        try:
-            from pypylon import pylon
-        except ImportError:
-            raise HardwareError(f"{config_path}: hardware.camera.backend: pypylon is not installed") from None
-        self._pylon = pylon
-        try:
-            factory = pylon.TlFactory.GetInstance()
-            if source:
-                info = pylon.DeviceInfo()
-                info.SetSerialNumber(source)
-                dev = factory.CreateDevice(info)
-            else:
-                dev = factory.CreateFirstDevice()
-            self.cam = pylon.InstantCamera(dev)
-            self.cam.Open()
-            self.cam.StartGrabbing(pylon.GrabStrategy_LatestImageOnly)
-            self.conv = pylon.ImageFormatConverter()
-            self.conv.OutputPixelFormat = pylon.PixelType_BGR8packed
-        except Exception as e:
-            raise HardwareError(f"{config_path}: hardware.camera.source: cannot open Basler camera "
-                                f"{source or '(first)'} ({str(e).splitlines()[0]})") from None
-
-    def read(self):
-        res = self.cam.RetrieveResult(1000, self._pylon.TimeoutHandling_Return)
-        t = time.monotonic()
-        if res is None or not res.GrabSucceeded():
-            return None, t
-        frame = self.conv.Convert(res).GetArray()
-        res.Release()
-        return frame, t
-
-    def close(self):
-        try:
-            self.cam.StopGrabbing()
-            self.cam.Close()
-        except Exception:
-            pass
-
-
-class QueueSource(FrameSource):
-    """In-process frames: another thread calls ``put(frame, t)``; only the newest frames are kept."""
-
-    def __init__(self, maxsize: int = 2, timeout_s: float = 0.2):
-        self.q = queue.Queue(maxsize=maxsize)
-        self.timeout = timeout_s
-        self.closed = False
-
-    def put(self, frame, t):
-        while True:
-            try:
-                self.q.put_nowait((frame, t))
-                return
-            except queue.Full:
-                try:
-                    self.q.get_nowait()
-                except queue.Empty:
-                    pass
-
-    def read(self):
-        try:
-            return self.q.get(timeout=self.timeout)
-        except queue.Empty:
-            return None, time.monotonic()
-
-    def close(self):
-        self.closed = True
-
-
-def open_frame_source(cam, config_path: str = "systems/hardware.yaml", frame_queue=None) -> FrameSource:
-    """The FrameSource of a CameraConfig ``cam`` (``frame_queue`` for the emulator backend)."""
-    if cam.backend == "opencv":
-        return OpenCVSource(cam.source, cam.width, cam.height, cam.fps, config_path)
-    if cam.backend == "pypylon":
-        return PylonSource(cam.source, config_path)
-    if cam.backend == "emulator":
-        if frame_queue is None:
-            raise HardwareError(f"{config_path}: hardware.camera.backend: 'emulator' needs kind: emulated")
-        return frame_queue
-    raise HardwareError(f"{config_path}: hardware.camera.backend: must be opencv, pypylon or emulator, "
-                        f"got {cam.backend!r}")
 
 
 # ---------------------------------------------------------------------------
@@ -303,15 +171,25 @@ class HardwareSession:
     ``stats()`` / ``report()`` give the real-time numbers (RealtimeMonitor.report
     plus vision processing time, ``fault``, ``coils_off_confirmed``, the off packets
     sent and failed, the first write errors, and the emulator's pid and shared memory).
+
+    Timing of the loop it serves: ``measure_lead_s`` (the hardware block measures this long
+    before each tick, so a log sample at t holds the measurement of t - lead) [s],
+    ``max_frame_age_s`` (an older newest frame faults) [s], ``startup_timeout_s`` [s];
+    ``initial_positions`` (M, 2) [m]: the first measurement (None until there is one).
     """
 
     def __init__(self, driver, camera: CameraThread, monitor: RealtimeMonitor, emulator=None,
-                 calibration=None):
+                 calibration=None, measure_lead_s: float = 1e-3, max_frame_age_s: float = 0.05,
+                 startup_timeout_s: float = 5.0):
         self.driver = driver
         self.camera = camera
         self.monitor = monitor
         self.emulator = emulator
         self.calibration = calibration
+        self.measure_lead_s = float(measure_lead_s)
+        self.max_frame_age_s = float(max_frame_age_s)
+        self.startup_timeout_s = float(startup_timeout_s)
+        self.initial_positions = None
         self.fault = None
         self.frame_ages = []  # (loop time [s], age [s] of the frame behind each measurement update)
         self.coils_off_confirmed = None  # set by close(): the last packet written was the off packet
@@ -326,7 +204,7 @@ class HardwareSession:
         emulator child still warming up) can leave only an old frame, and the first tick would
         fault on it although the camera is fine.
         """
-        limit = 0.5 * float(getattr(self, "max_frame_age_s", 0.05))
+        limit = 0.5 * self.max_frame_age_s
         deadline = time.monotonic() + timeout_s
         age = float("inf")
         while True:
@@ -409,7 +287,8 @@ class MagmanHardware(LeafSystem):
     """
 
     def __init__(self, session: HardwareSession, num_coils: int, initial_positions, period_s: float,
-                 command_offset_s: float = 5e-4, max_frame_age_s: float = 0.05, measure_lead_s: float = 1e-3):
+                 command_offset_s: float = 5e-4, max_frame_age_s: float = 0.05,
+                 measure_lead_s: float = MEASURE_LEAD_S):
         super().__init__()
         r0 = np.asarray(initial_positions, dtype=float).reshape(-1, 2)
         self.session = session
@@ -421,8 +300,6 @@ class MagmanHardware(LeafSystem):
         if not 0 < measure_lead_s < period_s - command_offset_s:
             raise ValueError("measure_lead_s must be in (0, control_period_s - command_offset_s)")
         self.measure_lead_s = float(measure_lead_s)
-        session.measure_lead_s = self.measure_lead_s  # a log sample at t holds the measurement of t - lead
-        session.max_frame_age_s = self.max_age
         self._last_t_capture = np.nan
         self._last_seq = -1
         self._u = self.DeclareVectorInputPort("coil_currents", int(num_coils))
@@ -486,9 +363,57 @@ class MagmanHardware(LeafSystem):
 # ---------------------------------------------------------------------------
 # factory
 # ---------------------------------------------------------------------------
+def command_offset_for(period_s: float) -> float:
+    """Delay [s] of the command after the tick: 0.5 ms, at most a quarter period."""
+    return min(5e-4, period_s / 4)
+
+
+def _open_platform(config, platform, r0, config_path: str, contacts):
+    """``(hardware config, frame source or None, calibration, emulator or None)`` of ``config``;
+    for ``emulated`` the emulator is started (balls at ``r0`` + ``initial_offset_m``) and the
+    hardware config points at its pty."""
+    hw = config.hardware
+    if config.kind == "emulated":
+        from magman_drake.hardware.emulator import EmulatorProcessError, start_emulator
+
+        offset = np.asarray(hw.emulator.initial_offset_m, dtype=float)
+        try:  # a child process (hardware.emulator.separate_process) or threads here
+            emulator = start_emulator(config, platform, r0 + offset[None, :], contacts=contacts)
+        except EmulatorProcessError as e:
+            raise HardwareError(f"{config_path}: hardware.emulator: {e}") from None
+        try:
+            return (dataclasses.replace(hw, serial_port=emulator.port_name), emulator.frame_source,
+                    emulator.calibration(), emulator)
+        except BaseException:
+            emulator.stop()
+            raise
+    if config.kind == "hardware":
+        try:
+            calibration = Calibration.load(hw.calibration_file, f"{config_path}: hardware.calibration_file")
+        except CalibrationError as e:
+            raise HardwareError(str(e)) from None
+        return hw, None, calibration, None
+    raise HardwareError(f"{config_path}: kind: make_hardware_system needs hardware or emulated, "
+                        f"got {config.kind!r}")
+
+
+def _first_measurement(camera, tracker, hw, config_path: str, gate_px: float) -> "Measurement":
+    """Wait for the camera's first frame; every ball must be found in it."""
+    if not camera.wait_first(hw.camera.startup_timeout_s) or camera.latest() is None:
+        raise HardwareError(camera.error or f"{config_path}: hardware.camera: no frame within "
+                            f"{hw.camera.startup_timeout_s:g} s")
+    m = camera.latest()
+    tracker.gate = gate_px
+    if not m.found.all():
+        missing = np.nonzero(~m.found)[0].tolist()
+        raise HardwareError(f"vision: ball(s) {missing} not found near their initial positions "
+                            f"(hardware.vision.gate_m = {hw.vision.gate_m:g} m)")
+    return m
+
+
 def make_hardware_system(config, platform, num_balls: int, initial_positions,
                          config_path: str = "systems/hardware.yaml", search_anywhere: bool = False,
-                         emulator_bars=None):
+                         contacts=None):
     """Build the hardware block for a SystemConfig of kind ``hardware`` or ``emulated``.
 
     Opens the serial port (for ``emulated`` the emulator's pty), the camera and
@@ -496,45 +421,19 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
     ``initial_positions`` (M, 2) [m] (with ``search_anywhere``, anywhere on the plate:
     the first frame's detections are assigned to the nearest initial positions, for
     homing).  ``session.initial_positions`` holds the first measurement (M, 2) [m].
-    ``emulator_bars``: for ``emulated`` only, ``(bars, restitution)`` of xylophone bars the
-    emulated balls bounce off (emulator.start_emulator).
+    ``contacts``: for ``emulated`` only, the model.contacts.Contacts of the emulated
+    physics (default from the config).
     Returns ``(MagmanHardware, HardwareSession)``;
     use the session as a context manager so the coils go off on every exit.
     Raises HardwareError / CalibrationError (one line) on set-up errors.
     """
-    hw = config.hardware
     r0 = np.asarray(initial_positions, dtype=float).reshape(-1, 2)
     if r0.shape[0] != num_balls:
         raise ValueError(f"initial_positions has {r0.shape[0]} balls, expected {num_balls}")
-    emulator = None
-    driver = None
-    camera = None
-    monitor = RealtimeMonitor(config.control_period_s, hw.overrun_margin_s)
+    emulator = driver = camera = None
+    monitor = RealtimeMonitor(config.control_period_s, config.hardware.overrun_margin_s)
     try:
-        if config.kind == "emulated":
-            from magman_drake.hardware.emulator import EmulatorProcessError, start_emulator
-
-            offset = np.asarray(config.hardware.emulator.initial_offset_m, dtype=float)
-            try:  # a child process (hardware.emulator.separate_process) or threads here
-                bars, e = emulator_bars if emulator_bars is not None else (None, None)
-                emulator = start_emulator(config, platform, r0 + offset[None, :], bars=bars, bar_restitution=e)
-            except EmulatorProcessError as e:
-                raise HardwareError(f"{config_path}: hardware.emulator: {e}") from None
-            import dataclasses
-
-            hw = dataclasses.replace(hw, serial_port=emulator.port_name)
-            source = emulator.frame_source
-            calibration = emulator.calibration()
-        elif config.kind == "hardware":
-            source = None
-            try:
-                calibration = Calibration.load(hw.calibration_file,
-                                               f"{config_path}: hardware.calibration_file")
-            except CalibrationError as e:
-                raise HardwareError(str(e)) from None
-        else:
-            raise HardwareError(f"{config_path}: kind: make_hardware_system needs hardware or emulated, "
-                                f"got {config.kind!r}")
+        hw, source, calibration, emulator = _open_platform(config, platform, r0, config_path, contacts)
         driver = open_coil_driver(hw, platform, config_path)
         if source is None:
             source = open_frame_source(hw.camera, config_path)
@@ -547,21 +446,15 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
         if search_anywhere:
             tracker.gate = float("inf")
         camera = CameraThread(source, tracker, calibration, monitor)
-        session = HardwareSession(driver, camera, monitor, emulator, calibration)
-        session.startup_timeout_s = float(hw.camera.startup_timeout_s)
+        session = HardwareSession(driver, camera, monitor, emulator, calibration, measure_lead_s=MEASURE_LEAD_S,
+                                  max_frame_age_s=hw.camera.max_frame_age_s,
+                                  startup_timeout_s=hw.camera.startup_timeout_s)
         camera.start()
-        if not camera.wait_first(hw.camera.startup_timeout_s) or camera.latest() is None:
-            raise HardwareError(camera.error or f"{config_path}: hardware.camera: no frame within "
-                                f"{hw.camera.startup_timeout_s:g} s")
-        m = camera.latest()
-        tracker.gate = gate_px
-        if not m.found.all():
-            missing = np.nonzero(~m.found)[0].tolist()
-            raise HardwareError(f"vision: ball(s) {missing} not found near their initial positions "
-                                f"(hardware.vision.gate_m = {hw.vision.gate_m:g} m)")
+        m = _first_measurement(camera, tracker, hw, config_path, gate_px)
         session.initial_positions = np.array(m.positions, dtype=float).reshape(-1, 2)
         system = MagmanHardware(session, platform.num_coils, m.positions, config.control_period_s,
-                                min(5e-4, config.control_period_s / 4), hw.camera.max_frame_age_s)
+                                command_offset_for(config.control_period_s), hw.camera.max_frame_age_s,
+                                measure_lead_s=session.measure_lead_s)
         return system, session
     except BaseException:
         if driver is not None:

@@ -161,6 +161,35 @@ def collect_before_opening() -> None:
     gc.collect()
 
 
+def open_realtime_loop(config, platform, trajectory, *, homing=None, meshcat=None, contacts=None,
+                       config_path: str = "<system config>"):
+    """The closed loop of a hardware or emulated ``config`` with its station open.
+
+    Without ``homing`` the controller is built first and the hardware opened last (the first
+    tick then follows the first frame closely).  With ``homing(measured (M, 2)) -> Trajectory``
+    (``magman run --home``) the station opens first, finds the balls anywhere on the plate,
+    and the controller tracks ``homing(station.initial_positions)``: a move from where the
+    balls are to the start of ``trajectory``, then ``trajectory`` (``loop.trajectory``).
+    The session is closed if anything after its opening fails.
+    """
+    from magman_drake.controller import make_controller
+    from magman_drake.diagram import assemble_closed_loop
+    from magman_drake.station import make_station
+
+    controller = None if homing is not None else make_controller(config, platform, trajectory)
+    station = make_station(config, platform, trajectory.x[0], contacts=contacts, config_path=config_path,
+                           search_anywhere=homing is not None)
+    try:
+        if controller is None:
+            trajectory = homing(station.initial_positions)
+            controller = make_controller(config, platform, trajectory)
+        return assemble_closed_loop(config, platform, trajectory, station, controller, meshcat=meshcat)
+    except BaseException:
+        if station.hardware_session is not None:
+            station.hardware_session.close()
+        raise
+
+
 def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
     """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring)."""
     from magman_drake.diagram import run_closed_loop
@@ -202,7 +231,7 @@ def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
             gc.unfreeze()
             sys.setswitchinterval(switch)
         if end.log is None:
-            end.log = getattr(loop, "last_log", None)
+            end.log = loop.last_log
         report = {}
         if session is not None and hasattr(session, "report"):
             try:

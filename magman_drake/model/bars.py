@@ -1,41 +1,30 @@
-"""Xylophone bars: ball-bar contact (a stiff spring-damper tuned to a restitution), strike
-detection on every integrator step, and the bars in Meshcat (lit when struck).
+"""Xylophone bars: their geometry, strike detection on every integrator step, and the bars
+in Meshcat (lit when struck).
 
-The math is plain NumPy (:func:`bar_gaps`, :func:`contact_forces`,
-:func:`damping_for_restitution`, :func:`restitution_of`); :class:`XylophoneBars`
-wraps it as a LeafSystem for ``diagram.build_closed_loop(extra_forces=[...])``.
-
-Contact model, per ball and bar (SI units): with the gap ``g`` between the
-ball's surface and the bar rectangle (centre distance to the rectangle minus
-r_ball), penetration ``delta = -g`` and the unit normal ``n`` from the bar to
-the ball centre, the bar pushes with ``F = max(0, k delta + c d(delta)/dt) n``
-while ``delta > 0``.  The force is clipped at zero (a bar never pulls), so the
-ball leaves when ``k delta + c delta' = 0``; :func:`damping_for_restitution`
-solves the damped oscillator in closed form for the ``c`` whose exit speed is
-``e`` times the impact speed.
+The ball-bar contact law (a stiff spring-damper tuned to a restitution) lives in
+:mod:`magman_drake.model.contacts` and acts through the station's contacts
+(``Contacts(bars=...)``); :class:`XylophoneBars` also outputs those forces, but its
+job in a station is the ``strikes`` it records from the ``ball_states`` it watches.
 """
 
 from __future__ import annotations
 
-from magman_drake.errors import MagmanError
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
+from magman_drake.model.contacts import (DEFAULT_BAR_STIFFNESS_N_PER_M, BarsError, Contacts, bar_forces, bar_gaps,
+                                         damping_for_restitution, restitution_of)
 from magman_drake.model.platform import Platform
 
-DEFAULT_STIFFNESS_N_PER_M = 5.0e4   # contact lasts ~ pi sqrt(m_eff / k) = 3 ms for the 32.9 g ball
+contact_forces = bar_forces  # the bar law, by the name the demos use
+DEFAULT_STIFFNESS_N_PER_M = DEFAULT_BAR_STIFFNESS_N_PER_M
 LIGHT_DURATION_S = 0.15
 BAR_HEIGHT_M = 0.012
 BAR_RGB = (0.62, 0.40, 0.20)
 LIT_RGB = (1.0, 0.92, 0.25)
 SIDES = ("x_min", "x_max", "y_min", "y_max")
-
-
-class BarsError(MagmanError):
-    """Bad bar geometry or contact parameters (one line naming the thing)."""
 
 
 @dataclass
@@ -92,98 +81,6 @@ def side_of(bar_min, bar_max, platform: Platform, tol: float = 1e-9) -> str | No
 
 
 # ---------------------------------------------------------------------------
-# Contact math
-
-def bar_gaps(positions, bar_min, bar_max, ball_radius: float):
-    """Surface gaps and contact normals of balls against rectangles.
-
-    Args:
-        positions: (M, 2) ball centres [m].
-        bar_min, bar_max: (B, 2) rectangle corners [m].
-        ball_radius: r_ball [m].
-    Returns:
-        gap (M, B) [m]: centre-to-rectangle signed distance minus r_ball (< 0 in contact);
-        normal (M, B, 2): unit vector from the rectangle towards the ball centre
-        (for a centre inside a rectangle: the normal of the nearest face).
-    """
-    p = np.atleast_2d(np.asarray(positions, float))[:, None, :]  # (M, 1, 2)
-    lo = np.asarray(bar_min, float).reshape(1, -1, 2)
-    hi = np.asarray(bar_max, float).reshape(1, -1, 2)
-    q = np.clip(p, lo, hi)
-    d = p - q
-    dist = np.linalg.norm(d, axis=-1)  # (M, B)
-    outside = dist > 0
-    normal = np.divide(d, dist[..., None], out=np.zeros_like(d), where=outside[..., None])
-    # centre inside: distance to the nearest face, its outward normal
-    depth = np.concatenate([p - lo, hi - p], axis=-1)  # (M, B, 4): to x_min, y_min, x_max, y_max faces
-    face = np.argmin(depth, axis=-1)
-    inside_d = np.take_along_axis(depth, face[..., None], axis=-1)[..., 0]
-    face_normals = np.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]])
-    normal = np.where(outside[..., None], normal, face_normals[face])
-    signed = np.where(outside, dist, -inside_d)
-    return signed - ball_radius, normal
-
-
-def contact_forces(states, bar_min, bar_max, ball_radius: float, stiffness: float, damping: float):
-    """Bar contact forces [N] (M, 2) on balls with states (M, 4) or 4M [x, xd, y, yd].
-
-    F = sum over bars in contact of max(0, k delta + c delta') n (see the module docstring).
-    """
-    s = np.asarray(states, float).reshape(-1, 4)
-    p, v = s[:, [0, 2]], s[:, [1, 3]]
-    if np.asarray(bar_min).size == 0:
-        return np.zeros_like(p)
-    gap, n = bar_gaps(p, bar_min, bar_max, ball_radius)
-    delta = -gap
-    delta_dot = -np.einsum("mba,ma->mb", n, v)
-    mag = np.where(delta > 0, np.maximum(0.0, stiffness * delta + damping * delta_dot), 0.0)
-    return np.einsum("mb,mba->ma", mag, n)
-
-
-def restitution_of(zeta: float) -> float:
-    """Exit / impact speed of the clipped linear spring-damper with damping ratio ``zeta`` in (0, 1).
-
-    With delta(t) = A exp(-zeta w t) sin(wd t) the force k delta + c delta' is zero
-    where cot(wd t) = (2 zeta^2 - 1) / (2 zeta sqrt(1 - zeta^2)); the exit speed is -delta' there.
-    """
-    z = float(zeta)
-    if z <= 0:
-        return 1.0
-    if z >= 1:
-        raise BarsError(f"damping ratio must be < 1, got {z}")
-    s = math.sqrt(1.0 - z * z)
-    # wd t* in (0, pi): cot(theta) = (2 z^2 - 1) / (2 z s)
-    theta = math.atan2(2.0 * z * s, 2.0 * z * z - 1.0)
-    # delta'(t) / v0 = exp(-z theta / s) (cos(theta) - z / s sin(theta)), with w = 1
-    dd = math.exp(-z * theta / s) * (math.cos(theta) - z / s * math.sin(theta))
-    return -dd
-
-
-def damping_for_restitution(restitution: float, stiffness: float, mass: float) -> float:
-    """Damping c [N s/m] of the clipped spring-damper giving the coefficient of restitution ``e``.
-
-    Args:
-        restitution: e in (0, 1]; stiffness: k [N/m]; mass: the ball's effective mass [kg].
-    """
-    e = float(restitution)
-    if not 0.0 < e <= 1.0:
-        raise BarsError(f"restitution must be in (0, 1], got {restitution!r}")
-    if not stiffness > 0 or not mass > 0:
-        raise BarsError("stiffness and mass must be > 0")
-    if e == 1.0:
-        return 0.0
-    lo, hi = 0.0, 1.0 - 1e-12
-    for _ in range(200):  # restitution_of decreases monotonically in zeta
-        mid = 0.5 * (lo + hi)
-        if restitution_of(mid) > e:
-            lo = mid
-        else:
-            hi = mid
-    zeta = 0.5 * (lo + hi)
-    return 2.0 * zeta * math.sqrt(stiffness * mass)
-
-
-# ---------------------------------------------------------------------------
 # The LeafSystem
 
 @dataclass
@@ -203,7 +100,8 @@ class XylophoneBars(LeafSystem):
 
     Ports:
         input ``ball_states`` (4M): per ball [x, xd, y, yd] [m, m/s];
-        output ``forces`` (2M) [N]: the bars' contact forces (see module docstring).
+        output ``forces`` (2M) [N]: the bars' contact forces (contacts.bar_forces); a
+        station applies its own ContactForces, so there this output stays unconnected.
 
     Strikes are detected on every integrator step (a per-step publish event):
     when a ball's gap to a bar goes from positive to non-positive between two
@@ -212,6 +110,7 @@ class XylophoneBars(LeafSystem):
     speed ``v_n`` (:attr:`strikes`; reset at initialisation, like a logger).
     With ``meshcat``, the struck bar is lit for ``light_s`` seconds, live and in
     the Meshcat recording (drawn by :func:`draw_bars`).
+    :meth:`contacts` gives the station's Contacts for these bars.
     """
 
     def __init__(self, platform: Platform, bars: list[Bar], num_balls: int, restitution: float,
@@ -221,6 +120,7 @@ class XylophoneBars(LeafSystem):
         if not bars:
             raise BarsError("no bars")
         self._m = int(num_balls)
+        self.bars = list(bars)
         self._r = platform.ball_radius
         self._min = np.array([b.min for b in bars], float)
         self._max = np.array([b.max for b in bars], float)
@@ -237,6 +137,11 @@ class XylophoneBars(LeafSystem):
         self.set_name("xylophone_bars")
         self._reset(None)
 
+    def contacts(self, walls: bool = False):
+        """The station contacts of these bars (same rectangles, restitution and stiffness)."""
+        return Contacts(walls=walls, bars=self.bars, bar_restitution=self.restitution,
+                        bar_stiffness_n_per_m=self._k)
+
     @property
     def damping_n_s_per_m(self) -> float:
         return self._c
@@ -251,7 +156,7 @@ class XylophoneBars(LeafSystem):
         return list(self._strikes)
 
     def _calc_forces(self, context, output):
-        f = contact_forces(self._x.Eval(context), self._min, self._max, self._r, self._k, self._c)
+        f = bar_forces(self._x.Eval(context), self._min, self._max, self._r, self._k, self._c)
         output.SetFromVector(f.ravel())
 
     # recorder state (like a logger's), not simulation state

@@ -1,4 +1,6 @@
-"""The simulated platform: coil force field (eq. 1.7-1.8) and ball dynamics (eq. 1.9-1.10).
+"""The simulated platform: coil force field (eq. 1.7-1.8), ball dynamics (eq. 1.9-1.10), and
+:func:`make_physics`, the diagram of both with the coil driver and the contacts that the
+simulated station and the emulated platform step alike.
 
 Port conventions shared by every system in this package:
 
@@ -8,16 +10,18 @@ Port conventions shared by every system in this package:
 * ``coil_currents``: K vector [A], in ``Platform.coil_positions`` order.
 """
 
+from dataclasses import dataclass
+
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import Adder
 
 from magman_drake.config import PlantEffectsConfig
-from magman_drake.model.platform import Platform
+from magman_drake.model.contacts import ContactForces, Contacts
+from magman_drake.model.platform import ROLLING_MASS_FACTOR, Platform
 
 GRAVITY_MPS2 = 9.81
 ROLLING_SMOOTHING_MPS = 1e-3  # below this speed rolling resistance fades in linearly (tanh)
-WALL_STIFFNESS_N_PER_M = 1000.0
-WALL_DAMPING_N_S_PER_M = 2.0
 
 
 def coil_gains(num_coils: int, effects: PlantEffectsConfig) -> np.ndarray:
@@ -28,15 +32,13 @@ def coil_gains(num_coils: int, effects: PlantEffectsConfig) -> np.ndarray:
     return 1.0 + rng.normal(0.0, effects.coil_gain_std, num_coils)
 
 
-def resistive_forces(states: np.ndarray, platform: Platform, effects: PlantEffectsConfig,
-                     mass_kg: float) -> np.ndarray:
-    """Forces [N] (M, 2) of rolling resistance, eddy-current drag and the plate walls.
+def resistive_forces(states: np.ndarray, effects: PlantEffectsConfig, mass_kg: float) -> np.ndarray:
+    """Forces [N] (M, 2) of rolling resistance and eddy-current drag on balls of ``mass_kg`` [kg].
 
-    Rolling resistance: -mu_r m g tanh(|v| / 1 mm/s) v / |v|; drag: -b v; walls: a
-    spring-damper pushing the centre back inside the plate bounds where it is outside.
+    Rolling resistance: -mu_r m g tanh(|v| / 1 mm/s) v / |v|; drag: -b v.
     """
     s = np.asarray(states, float).reshape(-1, 4)
-    p, v = s[:, [0, 2]], s[:, [1, 3]]
+    v = s[:, [1, 3]]
     f = np.zeros_like(v)
     if effects.rolling_resistance:
         speed = np.linalg.norm(v, axis=1, keepdims=True)
@@ -44,11 +46,6 @@ def resistive_forces(states: np.ndarray, platform: Platform, effects: PlantEffec
         f -= effects.rolling_resistance * mass_kg * GRAVITY_MPS2 * np.tanh(speed / ROLLING_SMOOTHING_MPS) * unit
     if effects.viscous_drag_n_s_per_m:
         f -= effects.viscous_drag_n_s_per_m * v
-    if effects.walls:
-        below = np.minimum(p - platform.plate_min, 0.0)
-        above = np.maximum(p - platform.plate_max, 0.0)
-        pen = below + above
-        f -= WALL_STIFFNESS_N_PER_M * pen + WALL_DAMPING_N_S_PER_M * v * (pen != 0)
     return f
 
 
@@ -68,8 +65,9 @@ class BallPlant(LeafSystem):
         output ``ball_states`` (4M), output ``ball_positions`` (2M) [m].
 
     With ``effects`` (PlantEffectsConfig), the ball's true mass differs by
-    ``mass_error`` and rolling resistance, eddy-current drag and walls act
-    (see ``resistive_forces``); the input is then the magnetic force only.
+    ``mass_error`` and rolling resistance and eddy-current drag act
+    (see ``resistive_forces``).  The walls of ``effects.walls`` are a contact
+    (contacts.ContactForces, added by :func:`make_physics`), not part of this system.
     """
 
     def __init__(self, platform: Platform, num_balls: int, initial_states=None,
@@ -77,10 +75,8 @@ class BallPlant(LeafSystem):
         super().__init__()
         self._effects = effects if effects is not None else PlantEffectsConfig()
         self._mass = platform.ball_mass * (1.0 + self._effects.mass_error)
-        self._m_eff = 1.4 * self._mass
-        self._resists = any([self._effects.rolling_resistance, self._effects.viscous_drag_n_s_per_m,
-                             self._effects.walls])
-        self._platform = platform
+        self._m_eff = ROLLING_MASS_FACTOR * self._mass
+        self._resists = bool(self._effects.rolling_resistance or self._effects.viscous_drag_n_s_per_m)
         self._num_balls = num_balls
         x0 = np.zeros(4 * num_balls) if initial_states is None else np.asarray(initial_states, float).ravel()
         if x0.shape != (4 * num_balls,):
@@ -101,16 +97,16 @@ class BallPlant(LeafSystem):
         context.SetContinuousState(np.asarray(states, dtype=float).ravel())
 
     def DoCalcTimeDerivatives(self, context, derivatives):
-        s = context.get_continuous_state_vector().CopyToVector().reshape(-1, 4)
-        f = self._forces.Eval(context).reshape(-1, 2)
+        s = context.get_continuous_state_vector().CopyToVector()
+        f = self._forces.Eval(context)
         if self._resists:
-            f = f + resistive_forces(s, self._platform, self._effects, self._mass)
+            f = f + resistive_forces(s, self._effects, self._mass).ravel()
+        # [x, xd, y, yd] per ball: positions change by the velocities (odd entries), velocities
+        # by the forces [Fx, Fy] per ball, in the same order
         d = np.empty_like(s)
-        d[:, 0] = s[:, 1]
-        d[:, 1] = f[:, 0] / self._m_eff
-        d[:, 2] = s[:, 3]
-        d[:, 3] = f[:, 1] / self._m_eff
-        derivatives.get_mutable_vector().SetFromVector(d.ravel())
+        d[0::2] = s[1::2]
+        d[1::2] = f / self._m_eff
+        derivatives.get_mutable_vector().SetFromVector(d)
 
     def _calc_positions(self, context, output):
         s = context.get_continuous_state_vector().CopyToVector()
@@ -184,3 +180,75 @@ class CoilDriver(LeafSystem):
             return
         i = context.get_continuous_state_vector().CopyToVector()
         derivatives.get_mutable_vector().SetFromVector((self.quantize(self._cmd.Eval(context)) - i) / self._lag)
+
+
+@dataclass
+class Physics:
+    """The balls' physics as one diagram and handles to its systems.
+
+    ``diagram`` ports: input ``coil_currents`` (K) [A] (the command; through the coil
+    driver when the effects have a lag or quantisation); outputs ``ball_states`` (4M),
+    ``ball_positions`` (2M) [m] and ``forces`` (2M) [N] (the coil field's force, without
+    contacts).  ``systems``: ``coil_force_field``, ``ball_plant`` and, when present,
+    ``coil_driver``, ``contact_forces``, ``force_sum``.
+    """
+
+    diagram: Diagram
+    systems: dict
+
+
+def make_physics(platform: Platform, num_balls: int, initial_states, effects: PlantEffectsConfig | None = None,
+                 contacts: Contacts | None = None) -> Physics:
+    """The coil driver, coil force field, contacts and ball plant of M balls as one diagram.
+
+    Args:
+        platform: the platform model.
+        num_balls: M.
+        initial_states: (M, 4) or 4M [x, xd, y, yd] [m, m/s].
+        effects: the ``plant:`` effects (gain errors, bias, lag, quantisation, mass error,
+            rolling resistance, drag); None: none.
+        contacts: walls and bars; None: none.
+    """
+    fx = effects if effects is not None else PlantEffectsConfig()
+    contacts = contacts if contacts is not None else Contacts()
+    m = int(num_balls)
+    builder = DiagramBuilder()
+    systems = {}
+    field_ = builder.AddNamedSystem("coil_force_field", CoilForceField(
+        platform, m, gains=coil_gains(platform.num_coils, fx) if fx.coil_gain_std else None,
+        bias=fx.force_model_bias))
+    plant = builder.AddNamedSystem("ball_plant", BallPlant(
+        platform, m, initial_states=np.asarray(initial_states, float).ravel(), effects=fx))
+    systems.update(coil_force_field=field_, ball_plant=plant)
+    if fx.current_lag_s > 0 or fx.current_quantum_a > 0:
+        driver = builder.AddNamedSystem("coil_driver", CoilDriver(
+            platform.num_coils, lag_s=fx.current_lag_s, quantum_a=fx.current_quantum_a))
+        builder.ExportInput(driver.GetInputPort("commanded_currents"), "coil_currents")
+        builder.Connect(driver.GetOutputPort("coil_currents"), field_.GetInputPort("coil_currents"))
+        systems["coil_driver"] = driver
+    else:
+        builder.ExportInput(field_.GetInputPort("coil_currents"), "coil_currents")
+    builder.Connect(plant.GetOutputPort("ball_positions"), field_.GetInputPort("ball_positions"))
+    if contacts.any:
+        touch = builder.AddNamedSystem("contact_forces", ContactForces(platform, m, contacts))
+        total = builder.AddNamedSystem("force_sum", Adder(2, 2 * m))
+        builder.Connect(plant.GetOutputPort("ball_states"), touch.GetInputPort("ball_states"))
+        builder.Connect(field_.GetOutputPort("forces"), total.get_input_port(0))
+        builder.Connect(touch.GetOutputPort("forces"), total.get_input_port(1))
+        builder.Connect(total.get_output_port(), plant.GetInputPort("forces"))
+        systems.update(contact_forces=touch, force_sum=total)
+    else:
+        builder.Connect(field_.GetOutputPort("forces"), plant.GetInputPort("forces"))
+    builder.ExportOutput(plant.GetOutputPort("ball_states"), "ball_states")
+    builder.ExportOutput(plant.GetOutputPort("ball_positions"), "ball_positions")
+    builder.ExportOutput(field_.GetOutputPort("forces"), "forces")
+    diagram = builder.Build()
+    diagram.set_name("physics")
+    return Physics(diagram=diagram, systems=systems)
+
+
+def configure_simulator(simulator, config) -> None:
+    """The integrator settings every stepping of the physics uses (the closed loop and the
+    emulator): Drake's default error-controlled integrator with steps of at most one
+    control period ``config.control_period_s`` [s]."""
+    simulator.get_mutable_integrator().set_maximum_step_size(config.control_period_s)

@@ -17,13 +17,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# m_eff = ROLLING_MASS_FACTOR m for a solid ball rolling without slipping (eq. 1.10):
+# m + I / r^2 with I = 2/5 m r^2.
+ROLLING_MASS_FACTOR = 7.0 / 5.0
 
 @dataclass
 class PlatformParams:
     """Constants of the platform; every field may be overridden in a config.
 
     Defaults are the thesis's values (1.2.1, 1.2.2, eq. 3.7) and this
-    project's ball (10 mm steel ball, DESIGN.md).
+    project's ball (10 mm steel ball).
     """
 
     coil_rows: int = 8
@@ -76,7 +79,7 @@ class Platform:
         self.d2 = float(p.force_d_m) ** 2
         self.ball_radius = float(p.ball_radius_m)
         self.ball_mass = 4.0 / 3.0 * math.pi * p.ball_radius_m ** 3 * p.ball_density_kg_m3
-        self.m_eff = 7.0 / 5.0 * self.ball_mass  # eq. 1.10, rolling ball
+        self.m_eff = ROLLING_MASS_FACTOR * self.ball_mass
         self.current_limit = float(p.current_max_a)
         # The current at which v = f(i)^2 reaches 1 (the model's saturation).
         self.current_at_full = float(self.f_inv(1.0))
