@@ -1,4 +1,4 @@
-"""Real signals to the real `magman run` against the emulated platform (issue 13, items 1-2).
+"""Real signals to the real `magman run` against the emulated platform.
 
 Each test starts the command as a user would, waits until the real-time loop runs, sends
 a signal (to the process like `kill PID`, or to its process group like a closing terminal

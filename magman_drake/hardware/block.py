@@ -170,7 +170,8 @@ class HardwareSession:
     ``coils_off_confirmed``) whether the last packet written was the off packet.
     ``stats()`` / ``report()`` give the real-time numbers (RealtimeMonitor.report
     plus vision processing time, ``fault``, ``coils_off_confirmed``, the off packets
-    sent and failed, the first write errors, and the emulator's pid and shared memory).
+    sent and failed, the first write errors, and the emulator's pid, shared memory and
+    median physics and rendering time per frame).
 
     Timing of the loop it serves: ``measure_lead_s`` (the hardware block measures this long
     before each tick, so a log sample at t holds the measurement of t - lead) [s],
@@ -260,6 +261,12 @@ class HardwareSession:
             r["emulator_pid"] = getattr(self.emulator, "pid", None)
             ring = getattr(self.emulator, "ring", None)
             r["emulator_shm"] = getattr(ring, "name", None)
+            try:  # the emulator's own cost per camera frame [s]: its physics and its rendering
+                for name in ("physics_s", "render_s"):
+                    cost = np.asarray(getattr(self.emulator, name, []), float)
+                    r[f"emulator_{name[:-2]}_median_s"] = float(np.median(cost)) if cost.size else float("nan")
+            except Exception:  # a dead child has no statistics
+                pass
             process = getattr(self.emulator, "process", None)
             code = getattr(process, "exitcode", None)
             if code not in (None, 0):  # the child died (a negative code: killed by that signal)
