@@ -51,9 +51,9 @@ def wall_forces(states, plate_min, plate_max, stiffness: float = WALL_STIFFNESS_
     ``-stiffness p - damping v`` (stiffness [N/m], damping [N s/m]); zero inside.
     """
     s = np.asarray(states, float).reshape(-1, 4)
-    p, v = s[:, [0, 2]], s[:, [1, 3]]
-    if np.all((p >= plate_min) & (p <= plate_max)):  # the common case: every ball on the plate
-        return np.zeros_like(p)
+    p, v = s[:, 0::2], s[:, 1::2]  # [x, y] and [xd, yd] per ball
+    if (p >= plate_min).all() and (p <= plate_max).all():  # the common case: every ball on the plate
+        return np.zeros(p.shape)
     pen = np.minimum(p - plate_min, 0.0) + np.maximum(p - plate_max, 0.0)
     return -(stiffness * pen + damping * v * (pen != 0))
 

@@ -52,7 +52,7 @@ def resistive_forces(states: np.ndarray, effects: PlantEffectsConfig, mass_kg: f
 def positions_of(states: np.ndarray) -> np.ndarray:
     """(M, 2) positions from a 4M state vector [x, xd, y, yd, ...]."""
     s = np.asarray(states).reshape(-1, 4)
-    return s[:, [0, 2]]
+    return s[:, 0::2]
 
 
 class BallPlant(LeafSystem):
@@ -131,6 +131,7 @@ class CoilForceField(LeafSystem):
         self._platform = platform
         self._gains = None if gains is None else np.asarray(gains, float)
         self._scale = 1.0 + float(bias)
+        self._memo = (None, None)  # (currents, activations) of the last evaluation
         self._currents = self.DeclareVectorInputPort("coil_currents", platform.num_coils)
         self._positions = self.DeclareVectorInputPort("ball_positions", 2 * num_balls)
         self._forces = self.DeclareVectorOutputPort(
@@ -139,10 +140,19 @@ class CoilForceField(LeafSystem):
 
     def _calc_forces(self, context, output):
         r = self._positions.Eval(context).reshape(-1, 2)
-        v = self._platform.current_to_activation(self._currents.Eval(context))
-        if self._gains is not None:
-            v = v * self._gains
-        output.SetFromVector(self._scale * (self._platform.G(r) @ v).ravel())
+        output.SetFromVector(self._scale * (self._platform.G(r) @ self._activations(context)).ravel())
+
+    def _activations(self, context):
+        """(1 + e_n) f(i_n)^2 (K,) of the input currents; the currents change far less often than
+        the positions (held between commands), so the last result is kept."""
+        i = self._currents.Eval(context)
+        last, v = self._memo
+        if last is None or not np.array_equal(i, last):
+            v = self._platform.current_to_activation(i)
+            if self._gains is not None:
+                v = v * self._gains
+            self._memo = (i.copy(), v)
+        return v
 
 
 class CoilDriver(LeafSystem):
