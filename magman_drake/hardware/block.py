@@ -262,7 +262,7 @@ class HardwareSession:
             ring = getattr(self.emulator, "ring", None)
             r["emulator_shm"] = getattr(ring, "name", None)
             try:  # the emulator's own cost per camera frame [s]: its physics and its rendering
-                for name in ("physics_s", "render_s"):
+                for name in ("physics_s", "physics_cpu_s", "render_s"):
                     cost = np.asarray(getattr(self.emulator, name, []), float)
                     r[f"emulator_{name[:-2]}_median_s"] = float(np.median(cost)) if cost.size else float("nan")
             except Exception:  # a dead child has no statistics

@@ -60,8 +60,8 @@ class Emulator:
     ``max_abs_current`` largest current ever received [A], ``packets``, ``off_commands``,
     ``crc_errors``, ``t_first_set`` (the time, on the time.monotonic clock, from which the
     first set packet acted), ``history`` of (t, r) per frame, ``render_s`` wall time of each
-    frame's rendering [s], ``physics_s`` wall time of the physics per frame period [s] (all
-    advances since the previous frame), ``max_advance_s`` the longest stretch of time one
+    frame's rendering [s], ``physics_s`` and ``physics_cpu_s`` wall and CPU time of the physics
+    per frame period [s] (all advances since the previous frame), ``max_advance_s`` the longest stretch of time one
     advance integrated (about 5 ms, the serial poll, when the device keeps up), and
     ``bar_strikes``: ball-bar contact onsets ``(t [s, time.monotonic], ball, bar, approach
     speed [m/s])`` (the emulator's truth, for cross-checks).
@@ -90,7 +90,8 @@ class Emulator:
         self.history = collections.deque(maxlen=2000)  # (t, r (M, 2)) of every rendered frame
         self.render_s = collections.deque(maxlen=2000)
         self.physics_s = collections.deque(maxlen=2000)
-        self._physics_mark = 0.0
+        self.physics_cpu_s = collections.deque(maxlen=2000)
+        self._physics_mark = (0.0, 0.0)
         self.max_advance_s = 0.0
         self.codec = make_codec(config.hardware, platform)
         self.decoder = self.codec.stream_decoder()
@@ -212,8 +213,10 @@ class Emulator:
                 with self.lock:
                     self._advance(time.monotonic())
                     r_frame, t_frame = self.r, self.t_sim
-                    self.physics_s.append(self.physics.advance_s - self._physics_mark)
-                    self._physics_mark = self.physics.advance_s
+                    wall, cpu = self.physics.advance_s, self.physics.advance_cpu_s
+                    self.physics_s.append(wall - self._physics_mark[0])
+                    self.physics_cpu_s.append(cpu - self._physics_mark[1])
+                    self._physics_mark = (wall, cpu)
                 t0 = time.perf_counter()
                 frame = self.camera.render(r_frame, self.colors)
                 self.render_s.append(time.perf_counter() - t0)

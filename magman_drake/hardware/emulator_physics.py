@@ -32,6 +32,8 @@ class EmulatorPhysics:
     Attributes:
         strikes: ball-bar contact onsets ``(t [s, physics time], ball, bar, approach speed [m/s])``.
         advance_s: wall time [s] spent in :meth:`advance_to` so far.
+        advance_cpu_s: CPU time [s] of the calling threads in :meth:`advance_to` so far (the
+            physics' own cost, without the time a loaded machine or the GIL keeps it waiting).
     """
 
     def __init__(self, config, platform, initial_positions, contacts: Contacts | None = None):
@@ -66,6 +68,7 @@ class EmulatorPhysics:
         self._input.FixValue(self._context, self.currents)
         self.simulator.Initialize()
         self.advance_s = 0.0
+        self.advance_cpu_s = 0.0
 
     @property
     def t(self) -> float:
@@ -80,9 +83,10 @@ class EmulatorPhysics:
     def advance_to(self, t: float) -> None:
         """Integrate with the held currents up to time ``t`` [s] (no-op for ``t`` not after the present)."""
         if t > self.t:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             self.simulator.AdvanceTo(float(t))
             self.advance_s += time.perf_counter() - t0
+            self.advance_cpu_s += time.thread_time() - c0
 
     def _plant_context(self):
         return self._plant.GetMyMutableContextFromRoot(self._context)

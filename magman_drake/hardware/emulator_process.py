@@ -179,6 +179,7 @@ def _emulator_stats(emu, history: bool) -> dict:
                  max_abs_current=emu.max_abs_current, packets=emu.packets, off_commands=emu.off_commands,
                  crc_errors=emu.crc_errors, frames=emu.frames, t_first_set=emu.t_first_set, error=emu.error,
                  max_advance_s=emu.max_advance_s, render_s=np.array(emu.render_s), physics_s=np.array(emu.physics_s),
+                 physics_cpu_s=np.array(emu.physics_cpu_s),
                  bar_strikes=list(emu.bar_strikes))
     if history:
         d["history"] = list(emu.history)
@@ -285,7 +286,7 @@ class EmulatorProcess:
     currents)`` (copies, (M, 2) [m], (M, 2) [m/s], (K,) [A]), ``r``,
     statistics ``packets``, ``off_commands``, ``crc_errors``, ``frames``,
     ``max_abs_current`` [A], ``t_first_set`` [s], ``history`` (list of (t, r)
-    per frame), ``render_s``, ``physics_s``, ``max_advance_s``, ``bar_strikes``, ``error``; ``stop()``.
+    per frame), ``render_s``, ``physics_s``, ``physics_cpu_s``, ``max_advance_s``, ``bar_strikes``, ``error``; ``stop()``.
     ``contacts``: as for :class:`Emulator` (plain data, pickled to the child).  Starting waits up to
     ``startup_timeout_s`` for the child (it imports numpy, OpenCV and Drake).
 
@@ -383,6 +384,8 @@ class EmulatorProcess:
                              doc="The longest stretch of time one physics advance integrated [s].")
     physics_s = property(lambda self: self._stats()["physics_s"].copy(),
                          doc="Wall time of the physics per frame period [s].")
+    physics_cpu_s = property(lambda self: self._stats()["physics_cpu_s"].copy(),
+                             doc="CPU time of the physics per frame period [s].")
     render_s = property(lambda self: self._stats()["render_s"].copy(), doc="Render time of each frame [s].")
     bar_strikes = property(lambda self: list(self._stats()["bar_strikes"]),
                            doc="Ball-bar bounces (t [s, time.monotonic], ball, bar, approach speed [m/s]).")
@@ -428,5 +431,5 @@ class EmulatorProcess:
         if self._final is None:
             self._final = dict(r=np.zeros((0, 2)), v=np.zeros((0, 2)), currents=np.zeros(0), max_abs_current=0.0,
                                packets=0, off_commands=0, crc_errors=0, frames=0, t_first_set=None,
-                               max_advance_s=0.0, render_s=np.zeros(0), physics_s=np.zeros(0), bar_strikes=[],
+                               max_advance_s=0.0, render_s=np.zeros(0), physics_s=np.zeros(0), physics_cpu_s=np.zeros(0), bar_strikes=[],
                                error="emulator process ended without its final state", history=[])
