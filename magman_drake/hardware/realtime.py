@@ -231,7 +231,7 @@ def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
             gc.unfreeze()
             sys.setswitchinterval(switch)
         if end.log is None:
-            end.log = getattr(loop, "last_log", None)  # a partial log of an interrupted run
+            end.log = getattr(loop, "last_log", None)
         report = {}
         if session is not None and hasattr(session, "report"):
             try:
