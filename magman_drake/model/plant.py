@@ -37,12 +37,11 @@ def resistive_forces(states: np.ndarray, effects: PlantEffectsConfig, mass_kg: f
 
     Rolling resistance: -mu_r m g tanh(|v| / 1 mm/s) v / |v|; drag: -b v.
     """
-    s = np.asarray(states, float).reshape(-1, 4)
-    v = s[:, [1, 3]]
-    f = np.zeros_like(v)
+    v = np.asarray(states, float).reshape(-1, 4)[:, 1::2]  # [xd, yd] per ball
+    f = np.zeros(v.shape)
     if effects.rolling_resistance:
-        speed = np.linalg.norm(v, axis=1, keepdims=True)
-        unit = np.divide(v, speed, out=np.zeros_like(v), where=speed > 0)
+        speed = np.sqrt((v * v).sum(axis=1, keepdims=True))
+        unit = np.divide(v, speed, out=np.zeros(v.shape), where=speed > 0)
         f -= effects.rolling_resistance * mass_kg * GRAVITY_MPS2 * np.tanh(speed / ROLLING_SMOOTHING_MPS) * unit
     if effects.viscous_drag_n_s_per_m:
         f -= effects.viscous_drag_n_s_per_m * v
