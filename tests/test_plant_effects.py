@@ -114,12 +114,66 @@ def test_current_lag_is_first_order_and_quantised():
     src = b.AddSystem(ConstantVectorSource(cmd))
     drv = b.AddSystem(CoilDriver(4, lag_s=tau, quantum_a=q))
     b.Connect(src.get_output_port(), drv.GetInputPort("commanded_currents"))
-    sim = Simulator(b.Build())
-    sim.get_mutable_integrator().set_target_accuracy(1e-9)
-    sim.AdvanceTo(0.01)
-    i = sim.get_context().get_continuous_state_vector().CopyToVector()
-    np.testing.assert_allclose(i, 0.200 * (1 - np.exp(-0.01 / tau)), rtol=1e-6)
+    d = b.Build()
+    sim = Simulator(d)
+    out = drv.GetOutputPort("coil_currents")
+    for t in (0.002, 0.01):
+        sim.AdvanceTo(t)
+        i = out.Eval(drv.GetMyContextFromRoot(sim.get_context()))
+        np.testing.assert_allclose(i, 0.200 * (1 - np.exp(-t / tau)), rtol=1e-12)  # the exact lag
     assert CoilDriver(2, quantum_a=0.01).quantize([0.123, 0.127]).tolist() == pytest.approx([0.12, 0.13])
+
+
+def test_current_lag_follows_command_changes_between_advances_and_at_discrete_updates():
+    # a command step at t1: from i(t1) towards the new command with the same time constant
+    tau = 0.005
+    drv = CoilDriver(1, lag_s=tau)
+    b = DiagramBuilder()
+    b.AddSystem(drv)
+    b.ExportInput(drv.GetInputPort("commanded_currents"))
+    d = b.Build()
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    d.get_input_port(0).FixValue(ctx, [0.3])
+    sim.AdvanceTo(0.004)
+    i1 = 0.3 * (1 - np.exp(-0.004 / tau))
+    drv.hold(drv.GetMyMutableContextFromRoot(ctx))  # the emulator does this before a new packet acts
+    d.get_input_port(0).FixValue(ctx, [0.1])
+    sim.AdvanceTo(0.011)
+    i = drv.GetOutputPort("coil_currents").Eval(drv.GetMyContextFromRoot(sim.get_context()))
+    np.testing.assert_allclose(i, [0.1 + (i1 - 0.1) * np.exp(-0.007 / tau)], rtol=1e-12)
+    # in a diagram the command changes at a discrete update (a zero-order hold of a ramp):
+    # the same exact lag as integrating the ODE finely
+    from pydrake.systems.primitives import Integrator, ZeroOrderHold
+
+    b = DiagramBuilder()
+    src = b.AddSystem(ConstantVectorSource([10.0]))
+    ramp = b.AddSystem(Integrator(1))  # 10 A/s
+    zoh = b.AddSystem(ZeroOrderHold(0.01, 1))
+    drv = b.AddSystem(CoilDriver(1, lag_s=tau))
+    ode = b.AddSystem(Integrator(1))  # di/dt = (cmd - i) / tau integrated by the simulator
+    from pydrake.systems.primitives import Adder, Gain
+
+    err = b.AddSystem(Adder(2, 1))
+    neg = b.AddSystem(Gain(-1.0, 1))
+    scale = b.AddSystem(Gain(1.0 / tau, 1))
+    b.Connect(src.get_output_port(), ramp.get_input_port())
+    b.Connect(ramp.get_output_port(), zoh.get_input_port())
+    b.Connect(zoh.get_output_port(), drv.GetInputPort("commanded_currents"))
+    b.Connect(zoh.get_output_port(), err.get_input_port(0))
+    b.Connect(ode.get_output_port(), neg.get_input_port())
+    b.Connect(neg.get_output_port(), err.get_input_port(1))
+    b.Connect(err.get_output_port(), scale.get_input_port())
+    b.Connect(scale.get_output_port(), ode.get_input_port())
+    d = b.Build()
+    sim = Simulator(d)
+    sim.get_mutable_integrator().set_target_accuracy(1e-10)
+    sim.AdvanceTo(0.055)
+    c = sim.get_context()
+    exact = drv.GetOutputPort("coil_currents").Eval(drv.GetMyContextFromRoot(c))
+    fine = ode.get_output_port().Eval(ode.GetMyContextFromRoot(c))
+    assert 0.3 < exact[0] < 0.5
+    np.testing.assert_allclose(exact, fine, rtol=1e-6)
 
 
 def test_realistic_config_loads_with_every_effect_on():

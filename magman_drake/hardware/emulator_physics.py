@@ -60,6 +60,7 @@ class EmulatorPhysics:
         self.diagram = builder.Build()
         self._body = body
         self._plant = physics.systems["ball_plant"]
+        self._driver = physics.systems.get("coil_driver")
         self.simulator = Simulator(self.diagram)
         configure_simulator(self.simulator, config)
         self._context = self.simulator.get_mutable_context()
@@ -76,7 +77,10 @@ class EmulatorPhysics:
         return float(self._context.get_time())
 
     def set_currents(self, currents) -> None:
-        """Hold the coil currents ``currents`` (K,) [A] (the command) from the present time on."""
+        """Command the coil currents ``currents`` (K,) [A] from the present time on (held until
+        the next call)."""
+        if self._driver is not None:
+            self._driver.hold(self._driver.GetMyMutableContextFromRoot(self._context))
         self.currents = np.array(currents, dtype=float)
         self._input.FixValue(self._context, self.currents)
 

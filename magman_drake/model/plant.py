@@ -157,8 +157,18 @@ class CoilForceField(LeafSystem):
 class CoilDriver(LeafSystem):
     """The coils' current loop: quantisation to ``quantum_a`` and a first-order lag ``lag_s``.
 
-    di/dt = (q(i_cmd) - i) / lag_s with q the rounding to the driver's
-    resolution; with lag_s = 0 the (quantised) command passes straight through.
+    di/dt = (q(i_cmd) - i) / lag_s with q the rounding to the driver's resolution; with
+    lag_s = 0 the (quantised) command passes straight through.
+
+    The command is piecewise constant (the allocator's discrete output, or the emulator's
+    packets between simulator advances), so the lag is solved exactly instead of
+    integrated: the discrete state holds an anchor ``[t0, i(t0)]`` and the output is
+    ``i(t) = c + (i(t0) - c) exp(-(t - t0) / lag_s)`` with ``c = q(i_cmd)`` the present
+    command.  At the start of every simulator step the anchor moves to the step's start
+    (a per-step discrete update: it sees the command of the step before, since discrete
+    updates at one instant all read the state from before any of them ran); a caller that
+    changes the input between advances calls :meth:`hold` first.  The integrator then sees a
+    smooth force within each step, instead of a 5 ms state transient after every command.
 
     Ports:
         input ``commanded_currents`` (K) [A]; output ``coil_currents`` (K) [A].
@@ -172,8 +182,12 @@ class CoilDriver(LeafSystem):
         self._q = float(quantum_a)
         self._cmd = self.DeclareVectorInputPort("commanded_currents", num_coils)
         if self._lag > 0:
-            idx = self.DeclareContinuousState(num_coils)
-            self._out = self.DeclareStateOutputPort("coil_currents", idx)
+            self._anchor = self.DeclareDiscreteState(num_coils + 1)  # [t0 [s], i(t0) (K) [A]]
+            self.DeclarePerStepDiscreteUpdateEvent(self._move_anchor)
+            self._out = self.DeclareVectorOutputPort(
+                "coil_currents", num_coils, lambda c, o: o.SetFromVector(self._lagged(c)),
+                prerequisites_of_calc={self.time_ticket(), self._cmd.ticket(),
+                                       self.discrete_state_ticket(self._anchor)})
         else:
             self._out = self.DeclareVectorOutputPort(
                 "coil_currents", num_coils, lambda c, o: o.SetFromVector(self.quantize(self._cmd.Eval(c))),
@@ -184,11 +198,22 @@ class CoilDriver(LeafSystem):
         i = np.asarray(i, float)
         return i if self._q == 0 else np.round(i / self._q) * self._q
 
-    def DoCalcTimeDerivatives(self, context, derivatives):
-        if self._lag == 0:  # no continuous state: quantisation only
-            return
-        i = context.get_continuous_state_vector().CopyToVector()
-        derivatives.get_mutable_vector().SetFromVector((self.quantize(self._cmd.Eval(context)) - i) / self._lag)
+    def _lagged(self, context) -> np.ndarray:
+        """i(t) [A] (K,) at the context's time from the anchor and the present command."""
+        x = context.get_discrete_state(self._anchor).get_value()
+        c = self.quantize(self._cmd.Eval(context))
+        return c + (x[1:] - c) * np.exp(-(context.get_time() - x[0]) / self._lag)
+
+    def _move_anchor(self, context, discrete_state):
+        discrete_state.get_mutable_vector(self._anchor).SetFromVector(
+            np.concatenate([[context.get_time()], self._lagged(context)]))
+
+    def hold(self, context) -> None:
+        """Anchor the lag at the context's time with the present command: call before changing
+        the input between simulator advances (the change then acts from this time on)."""
+        if self._lag > 0:
+            context.get_mutable_discrete_state(self._anchor).SetFromVector(
+                np.concatenate([[context.get_time()], self._lagged(context)]))
 
 
 @dataclass
