@@ -6,10 +6,9 @@
 # The camera replaces the sensor: section (noise, delay and drops come from the vision).
 # This is emulated.yaml with the unmodelled effects of realistic.yaml switched on in the
 # emulated physics (the controller still uses the nominal model).
-# Cost: the coil current lag is a continuous state with a 5 ms time constant; after every
-# command the integrator takes ~7 steps per 10 ms instead of 1, and the physics needs ~6-8 ms
-# of CPU per 10 ms frame: with the rendering on the same core the emulator falls behind real
-# time on a small machine (fewer frames, older measurements). current_lag_s: 0 removes that cost.
+# The emulator's physics costs about twice the nominal's CPU time per frame here (about
+# 2 ms per 10 ms frame against 1 ms): on a loaded two-core machine the emulator renders
+# fewer frames than with emulated.yaml.
 kind: emulated
 control_period_s: 0.01
 plant:
