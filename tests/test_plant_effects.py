@@ -7,7 +7,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from magman_drake.config import PlantEffectsConfig, load_system_config
-from magman_drake.model.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains
+from magman_drake.model.contacts import Contacts
+from magman_drake.model.plant import GRAVITY_MPS2, BallPlant, CoilDriver, CoilForceField, coil_gains, make_physics
 from magman_drake.model.platform import Platform
 
 
@@ -54,9 +55,41 @@ def test_mass_error_scales_acceleration(platform):
 
 
 def test_wall_keeps_the_ball_on_the_plate(platform):
+    # the walls are a contact of the physics (model.contacts), not of the BallPlant
     x = coast(platform, PlantEffectsConfig(walls=True), [0.19, 0.0, 0.05, 0.0], force=(0.05, 0.0), t=1.0)
-    # pressed against the wall at x = 0.2 m with 0.05 N: settles at 0.2 + F / k
-    assert x[0] == pytest.approx(0.2 + 0.05 / 1000.0, abs=2e-5)
+    assert x[0] > 0.5  # the plant alone: no wall
+    b = DiagramBuilder()
+    physics = b.AddSystem(make_physics(platform, 1, [0.19, 0.0, 0.05, 0.0], contacts=Contacts(walls=True)).diagram)
+    b.ExportInput(physics.GetInputPort("coil_currents"))
+    d = b.Build()
+    sim = Simulator(d)
+    d.get_input_port(0).FixValue(sim.get_mutable_context(), np.zeros(platform.num_coils))
+    touch = physics.GetSubsystemByName("contact_forces")
+    s = np.array([0.2 + 0.05 / 1000.0, 0.0, 0.05, 0.0])
+    np.testing.assert_allclose(touch.forces(s), [[-0.05, 0.0]], rtol=1e-12)  # at rest 50 um out: -k p
+    s_in = np.array([0.2 - 1e-6, 0.3, 0.05, 0.0])
+    np.testing.assert_array_equal(touch.forces(s_in), [[0.0, 0.0]])  # inside the plate: no force
+    sim.AdvanceTo(1.0)  # from 10 mm inside at rest, no current: stays put
+    y = physics.GetOutputPort("ball_states").Eval(physics.GetMyContextFromRoot(sim.get_context()))
+    np.testing.assert_allclose(y, [0.19, 0.0, 0.05, 0.0], atol=1e-12)
+
+
+def test_wall_bounces_a_ball_back_with_the_spring_damper_restitution(platform):
+    # at 0.1 m/s into the wall x = 0.2 m: out after about half a period pi sqrt(m_eff / k), slower
+    x0 = [0.195, 0.1, 0.05, 0.0]
+    b = DiagramBuilder()
+    physics = b.AddSystem(make_physics(platform, 1, x0, contacts=Contacts(walls=True)).diagram)
+    b.ExportInput(physics.GetInputPort("coil_currents"))
+    d = b.Build()
+    sim = Simulator(d)
+    d.get_input_port(0).FixValue(sim.get_mutable_context(), np.zeros(platform.num_coils))
+    sim.get_mutable_integrator().set_target_accuracy(1e-9)
+    sim.AdvanceTo(0.2)
+    y = physics.GetOutputPort("ball_states").Eval(physics.GetMyContextFromRoot(sim.get_context()))
+    m, k, c = platform.m_eff, 1000.0, 2.0
+    zeta = c / (2 * np.sqrt(k * m))
+    e = np.exp(-zeta * np.pi / np.sqrt(1 - zeta ** 2))  # unclipped linear spring-damper, half a period
+    assert y[0] < 0.2 and y[1] == pytest.approx(-e * 0.1, rel=1e-3)
 
 
 def test_gain_errors_and_bias_in_the_field(platform):
@@ -81,12 +114,66 @@ def test_current_lag_is_first_order_and_quantised():
     src = b.AddSystem(ConstantVectorSource(cmd))
     drv = b.AddSystem(CoilDriver(4, lag_s=tau, quantum_a=q))
     b.Connect(src.get_output_port(), drv.GetInputPort("commanded_currents"))
-    sim = Simulator(b.Build())
-    sim.get_mutable_integrator().set_target_accuracy(1e-9)
-    sim.AdvanceTo(0.01)
-    i = sim.get_context().get_continuous_state_vector().CopyToVector()
-    np.testing.assert_allclose(i, 0.200 * (1 - np.exp(-0.01 / tau)), rtol=1e-6)
+    d = b.Build()
+    sim = Simulator(d)
+    out = drv.GetOutputPort("coil_currents")
+    for t in (0.002, 0.01):
+        sim.AdvanceTo(t)
+        i = out.Eval(drv.GetMyContextFromRoot(sim.get_context()))
+        np.testing.assert_allclose(i, 0.200 * (1 - np.exp(-t / tau)), rtol=1e-12)  # the exact lag
     assert CoilDriver(2, quantum_a=0.01).quantize([0.123, 0.127]).tolist() == pytest.approx([0.12, 0.13])
+
+
+def test_current_lag_follows_command_changes_between_advances_and_at_discrete_updates():
+    # a command step at t1: from i(t1) towards the new command with the same time constant
+    tau = 0.005
+    drv = CoilDriver(1, lag_s=tau)
+    b = DiagramBuilder()
+    b.AddSystem(drv)
+    b.ExportInput(drv.GetInputPort("commanded_currents"))
+    d = b.Build()
+    sim = Simulator(d)
+    ctx = sim.get_mutable_context()
+    d.get_input_port(0).FixValue(ctx, [0.3])
+    sim.AdvanceTo(0.004)
+    i1 = 0.3 * (1 - np.exp(-0.004 / tau))
+    drv.hold(drv.GetMyMutableContextFromRoot(ctx))  # the emulator does this before a new packet acts
+    d.get_input_port(0).FixValue(ctx, [0.1])
+    sim.AdvanceTo(0.011)
+    i = drv.GetOutputPort("coil_currents").Eval(drv.GetMyContextFromRoot(sim.get_context()))
+    np.testing.assert_allclose(i, [0.1 + (i1 - 0.1) * np.exp(-0.007 / tau)], rtol=1e-12)
+    # in a diagram the command changes at a discrete update (a zero-order hold of a ramp):
+    # the same exact lag as integrating the ODE finely
+    from pydrake.systems.primitives import Integrator, ZeroOrderHold
+
+    b = DiagramBuilder()
+    src = b.AddSystem(ConstantVectorSource([10.0]))
+    ramp = b.AddSystem(Integrator(1))  # 10 A/s
+    zoh = b.AddSystem(ZeroOrderHold(0.01, 1))
+    drv = b.AddSystem(CoilDriver(1, lag_s=tau))
+    ode = b.AddSystem(Integrator(1))  # di/dt = (cmd - i) / tau integrated by the simulator
+    from pydrake.systems.primitives import Adder, Gain
+
+    err = b.AddSystem(Adder(2, 1))
+    neg = b.AddSystem(Gain(-1.0, 1))
+    scale = b.AddSystem(Gain(1.0 / tau, 1))
+    b.Connect(src.get_output_port(), ramp.get_input_port())
+    b.Connect(ramp.get_output_port(), zoh.get_input_port())
+    b.Connect(zoh.get_output_port(), drv.GetInputPort("commanded_currents"))
+    b.Connect(zoh.get_output_port(), err.get_input_port(0))
+    b.Connect(ode.get_output_port(), neg.get_input_port())
+    b.Connect(neg.get_output_port(), err.get_input_port(1))
+    b.Connect(err.get_output_port(), scale.get_input_port())
+    b.Connect(scale.get_output_port(), ode.get_input_port())
+    d = b.Build()
+    sim = Simulator(d)
+    sim.get_mutable_integrator().set_target_accuracy(1e-10)
+    sim.AdvanceTo(0.055)
+    c = sim.get_context()
+    exact = drv.GetOutputPort("coil_currents").Eval(drv.GetMyContextFromRoot(c))
+    fine = ode.get_output_port().Eval(ode.GetMyContextFromRoot(c))
+    assert 0.3 < exact[0] < 0.5
+    np.testing.assert_allclose(exact, fine, rtol=1e-6)
 
 
 def test_realistic_config_loads_with_every_effect_on():
