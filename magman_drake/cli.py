@@ -417,7 +417,9 @@ def _homing(args, scenario, platform, period_s, trajectory):
 
 
 def cmd_sim(args) -> int:
-    from magman_drake.diagram import build_closed_loop, run_closed_loop
+    from magman_drake.controller import make_controller
+    from magman_drake.diagram import assemble_closed_loop, run_closed_loop
+    from magman_drake.station import make_station
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind != "simulation":
@@ -429,7 +431,14 @@ def cmd_sim(args) -> int:
         from magman_drake.visualization import draw_scene
 
         draw_scene(meshcat, platform, scenario.obstacles, traj)
-    loop = build_closed_loop(config, platform, traj, meshcat=meshcat, config_path=system_path)
+    replanner = None
+    if config.replan.enabled:
+        from magman_drake.planning.replan import Replanner
+
+        replanner = Replanner(scenario, platform, config.control_period_s, config.replan, blocking=True)
+    controller = make_controller(config, platform, traj, replanner=replanner)
+    station = make_station(config, platform, traj.x[0], config_path=system_path, disturbances=scenario.disturbances)
+    loop = assemble_closed_loop(config, platform, traj, station, controller, meshcat=meshcat)
     duration = args.duration or scenario.duration or (traj.duration + 0.5)
     _say(f"simulating {duration:.2f} s of {scenario.name} with {system_path}")
     try:
@@ -441,6 +450,11 @@ def cmd_sim(args) -> int:
         raise
     _say(f"simulated {duration:.2f} s in {float(log['wall_time_s']):.2f} s wall "
          f"({duration / max(float(log['wall_time_s']), 1e-9):.1f}x real time)")
+    if replanner is not None:
+        replanner.close()
+        for r in replanner.records:
+            _say(f"replan at {r.requested_s:.2f} s ({r.reason}): {r.outcome}, "
+                 f"{1e3 * r.wall_time_s:.0f} ms to a verified plan")
     metrics = _finish_outputs(args, loop, log, scenario, plan_result)
     if args.metrics:
         from magman_drake.atomic import write_json

@@ -251,7 +251,7 @@ register(ReplanConfig, {
 def load_system_config(path: str) -> SystemConfig:
     """Load ``systems/*.yaml`` into a validated SystemConfig.  Raises ConfigError (one line)."""
     path = str(path)
-    raw = typed_config.read_yaml(path, ConfigError)
+    raw = typed_config.read_with_bases(path, ConfigError)
     try:
         return typed_config.load_typed(SystemConfig, {} if raw is None else raw, path, ConfigError)
     except RecursionError:

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
-from magman_drake.config import SystemConfig
+from magman_drake.config import ConfigError, SystemConfig
 from magman_drake.control.allocator import QpAllocator
+from magman_drake.control.replanning_source import ReplanningTrajectorySource
 from magman_drake.control.estimator import FilteredDerivativeEstimator, KalmanEstimator
 from magman_drake.control.tracker import LqrTracker, MpcProblem, MpcTracker, lqr_gain
 from magman_drake.model.platform import Platform
@@ -62,7 +63,7 @@ def _estimator(config: SystemConfig, platform: Platform, m: int, p0: np.ndarray)
 
 
 def make_controller(config: SystemConfig, platform: Platform, trajectory: Trajectory,
-                    initial_positions=None) -> Controller:
+                    initial_positions=None, replanner=None) -> Controller:
     """Build the controller tracking ``trajectory`` (module docstring).
 
     Args:
@@ -70,12 +71,19 @@ def make_controller(config: SystemConfig, platform: Platform, trajectory: Trajec
         platform: the platform model the controller uses.
         trajectory: the reference (x*, u*); x*[0] is the initial state.
         initial_positions: (M, 2) [m], the estimator's initial positions; default x*[0]'s.
+        replanner: a :class:`~magman_drake.planning.replan.Replanner` (or any object with its
+            ``poll``/``consider``): the trajectory source then switches to the plans it makes
+            from the estimated states (LQR tracker only).
     """
+    if replanner is not None and config.tracker.kind != "lqr":
+        raise ConfigError(f"replan: the {config.tracker.kind} tracker follows one plan; replanning needs "
+                          "tracker.kind lqr")
     m = trajectory.num_balls
     ts = config.control_period_s
     p0 = trajectory.x[0][:, [0, 2]] if initial_positions is None else np.asarray(initial_positions, float)
     builder = DiagramBuilder()
-    source = builder.AddNamedSystem("trajectory_source", TrajectorySource(trajectory))
+    source = builder.AddNamedSystem("trajectory_source", TrajectorySource(trajectory) if replanner is None
+                                    else ReplanningTrajectorySource(trajectory, replanner, ts))
     gain = lqr_gain(platform, ts, config.tracker)
     tracker = builder.AddNamedSystem("tracker", _tracker(config, platform, trajectory, gain))
     allocator = builder.AddNamedSystem("qp_allocator", QpAllocator(
@@ -89,6 +97,8 @@ def make_controller(config: SystemConfig, platform: Platform, trajectory: Trajec
     builder.Connect(source.GetOutputPort("reference_states"), tracker.GetInputPort("reference_states"))
     builder.Connect(source.GetOutputPort("reference_forces"), tracker.GetInputPort("reference_forces"))
     builder.Connect(tracker.GetOutputPort("desired_forces"), allocator.GetInputPort("desired_forces"))
+    if replanner is not None:
+        builder.Connect(estimator.GetOutputPort("estimated_states"), source.GetInputPort("estimated_states"))
     if config.estimator.kind == "kalman":
         builder.Connect(tracker.GetOutputPort("desired_forces"), estimator.GetInputPort("applied_forces"))
 

@@ -21,7 +21,7 @@ from magman_drake.config import SystemConfig, apply_platform_overrides
 from magman_drake.controller import Controller, make_controller
 from magman_drake.model.contacts import Contacts
 from magman_drake.model.platform import Platform
-from magman_drake.model.plant import configure_simulator
+from magman_drake.model.plant import configure_simulator, physics_stepper
 from magman_drake.station import Station, make_station
 from magman_drake.trajectory import Trajectory
 
@@ -185,13 +185,14 @@ def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float
     simulator.set_target_realtime_rate(realtime_rate)
     configure_simulator(simulator, loop.config)
     simulator.Initialize()
+    advance = physics_stepper(loop.systems, loop.platform, loop.config.plant)
     t_start = time.perf_counter()
     interrupted = None
     try:
         t = 0.0
         while t < duration_s - 1e-12:
             t = min(duration_s, t + progress_every_s)
-            simulator.AdvanceTo(t)
+            advance(simulator, t)
             if progress is not None:
                 progress(f"t = {t:5.2f} / {duration_s:.2f} s simulated, "
                          f"{time.perf_counter() - t_start:6.2f} s wall")

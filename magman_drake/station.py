@@ -63,7 +63,8 @@ class Station:
 
 
 def make_station(config: SystemConfig, platform: Platform, initial_states, *, contacts: Contacts | None = None,
-                 config_path: str = "<system config>", search_anywhere: bool = False) -> Station:
+                 config_path: str = "<system config>", search_anywhere: bool = False,
+                 disturbances=()) -> Station:
     """Build the station of ``config`` (module docstring).
 
     Args:
@@ -76,18 +77,22 @@ def make_station(config: SystemConfig, platform: Platform, initial_states, *, co
         config_path: used in error messages naming the config file.
         search_anywhere: hardware and emulated: identify the balls anywhere on the plate
             (``hardware_session.initial_positions`` then says where, e.g. for homing).
+        disturbances: pushes and holds (model.disturbances) the simulated physics applies; a
+            simulation with any must be advanced by ``model.plant.physics_stepper``
+            (``diagram.run_closed_loop`` does).  Not applied by the hardware or the emulator.
     """
     x0 = np.asarray(initial_states, float).reshape(-1, 4)
     contacts = contacts if contacts is not None else Contacts.from_config(config)
     if config.kind == "simulation":
-        return _simulated_station(config, platform, x0, contacts)
+        return _simulated_station(config, platform, x0, contacts, tuple(disturbances))
     return _hardware_station(config, platform, x0, contacts, config_path, search_anywhere)
 
 
-def _simulated_station(config: SystemConfig, platform: Platform, x0: np.ndarray, contacts: Contacts) -> Station:
+def _simulated_station(config: SystemConfig, platform: Platform, x0: np.ndarray, contacts: Contacts,
+                       disturbances: tuple) -> Station:
     m = x0.shape[0]
     builder = DiagramBuilder()
-    physics = make_physics(platform, m, x0, config.plant, contacts)
+    physics = make_physics(platform, m, x0, config.plant, contacts, disturbances)
     body = builder.AddNamedSystem("physics", physics.diagram)
     s = config.sensor
     sensor = builder.AddNamedSystem("position_sensor", PositionSensor(

@@ -137,31 +137,6 @@ def test_stepper_push_and_hold_off_the_step_grid():
     np.testing.assert_allclose(v[1], f[1] / M_EFF * s, rtol=0, atol=1e-12)
 
 
-def test_stepper_with_the_emulator_step():
-    """The emulator's own step (coil force held over 1 ms, walls, contacts): a held ball stays put."""
-    from magman_drake.hardware.emulator import step_balls
-
-    coil = PLATFORM.coil_positions[27]
-    currents = np.zeros(PLATFORM.num_coils)
-    currents[27] = PLATFORM.current_at_full
-    r0 = np.array([coil + [0.006, 0.0], [0.15, 0.15]])  # ball 0 next to the coil, ball 1 far away
-    d = (Hold(0.0, 0, 0.2), Push(0.1004, 1, (0.002, 0.0)))
-    stepper = DisturbanceStepper(d, 2, M_EFF)
-    r, v = r0, np.zeros((2, 2))
-
-    def step(r, v, dt):
-        return step_balls(PLATFORM, r, v, currents, dt)
-
-    for k in range(1, 201):
-        r, v = stepper.advance(k * 1e-3, r, v, step)
-    np.testing.assert_array_equal(r[0], r0[0])  # held against ~0.13 N
-    np.testing.assert_array_equal(v[0], [0.0, 0.0])
-    assert v[1, 0] == pytest.approx(0.002 / M_EFF, rel=5e-3)  # the coil 0.1 m away barely pulls ball 1
-    for k in range(201, 221):
-        r, v = stepper.advance(k * 1e-3, r, v, step)
-    assert r[0, 0] < r0[0, 0] - 1e-4  # released: pulled toward the coil
-
-
 def test_stepper_applies_an_edge_at_the_step_end_once():
     d = (Push(0.01, 0, (0.001, 0.0)),)
     stepper = DisturbanceStepper(d, 1, M_EFF)

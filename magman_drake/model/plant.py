@@ -18,6 +18,7 @@ from pydrake.systems.primitives import Adder
 
 from magman_drake.config import PlantEffectsConfig
 from magman_drake.model.contacts import ContactForces, Contacts
+from magman_drake.model.disturbances import DisturbanceDriver, add_disturbance_gate
 from magman_drake.model.platform import ROLLING_MASS_FACTOR, Platform
 
 GRAVITY_MPS2 = 9.81
@@ -232,7 +233,7 @@ class Physics:
 
 
 def make_physics(platform: Platform, num_balls: int, initial_states, effects: PlantEffectsConfig | None = None,
-                 contacts: Contacts | None = None) -> Physics:
+                 contacts: Contacts | None = None, disturbances=()) -> Physics:
     """The coil driver, coil force field, contacts and ball plant of M balls as one diagram.
 
     Args:
@@ -242,6 +243,9 @@ def make_physics(platform: Platform, num_balls: int, initial_states, effects: Pl
         effects: the ``plant:`` effects (gain errors, bias, lag, quantisation, mass error,
             rolling resistance, drag); None: none.
         contacts: walls and bars; None: none.
+        disturbances: pushes and holds (model.disturbances) applied to the balls; with any, the
+            physics has a ``disturbance_gate`` and must be advanced by
+            :func:`physics_stepper` (their velocity jumps are applied between steps).
     """
     fx = effects if effects is not None else PlantEffectsConfig()
     contacts = contacts if contacts is not None else Contacts()
@@ -269,10 +273,14 @@ def make_physics(platform: Platform, num_balls: int, initial_states, effects: Pl
         builder.Connect(plant.GetOutputPort("ball_states"), touch.GetInputPort("ball_states"))
         builder.Connect(field_.GetOutputPort("forces"), total.get_input_port(0))
         builder.Connect(touch.GetOutputPort("forces"), total.get_input_port(1))
-        builder.Connect(total.get_output_port(), plant.GetInputPort("forces"))
+        applied = total.get_output_port()
         systems.update(contact_forces=touch, force_sum=total)
     else:
-        builder.Connect(field_.GetOutputPort("forces"), plant.GetInputPort("forces"))
+        applied = field_.GetOutputPort("forces")
+    if disturbances:
+        systems["disturbance_gate"] = add_disturbance_gate(builder, applied, plant, disturbances, m)
+    else:
+        builder.Connect(applied, plant.GetInputPort("forces"))
     builder.ExportOutput(plant.GetOutputPort("ball_states"), "ball_states")
     builder.ExportOutput(plant.GetOutputPort("ball_positions"), "ball_positions")
     builder.ExportOutput(field_.GetOutputPort("forces"), "forces")
@@ -286,3 +294,13 @@ def configure_simulator(simulator, config) -> None:
     emulator): Drake's default error-controlled integrator with steps of at most one
     control period ``config.control_period_s`` [s]."""
     simulator.get_mutable_integrator().set_maximum_step_size(config.control_period_s)
+
+
+def physics_stepper(systems: dict, platform: Platform, effects: PlantEffectsConfig):
+    """``step(simulator, t)``: advance a simulator of a diagram that holds these physics
+    ``systems`` to time ``t`` [s], applying their disturbances (if any) at their times."""
+    gate = systems.get("disturbance_gate")
+    if gate is None:
+        return lambda simulator, t: simulator.AdvanceTo(t)
+    driver = DisturbanceDriver(systems["ball_plant"], gate, platform.m_eff * (1.0 + effects.mass_error))
+    return driver.advance_to

@@ -1,0 +1,9 @@
+# Three balls crossing side by side; at 0.6 s the middle ball is pushed towards the lower one.
+# Without replanning the tracker pulls it back along a path through its neighbour's lane;
+# with systems/simulation_replan.yaml the loop plans again from where the push left it.
+base: three_balls.yaml
+name: push_three_balls
+description: "Three balls in parallel lanes; the middle one is pushed towards its neighbour at 0.6 s."
+duration: 2.5
+disturbances:
+  - {time_s: 0.6, ball: 1, impulse_n_s: [0.0, -0.013]}
