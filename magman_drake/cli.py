@@ -532,7 +532,7 @@ def cmd_bench(args) -> int:
 
 def cmd_run(args) -> int:
     from magman_drake.interrupts import GUARD
-    from magman_drake.hardware.realtime import open_realtime_loop, run_realtime
+    from magman_drake.realtime import open_realtime_loop, run_realtime
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind == "simulation":
@@ -542,7 +542,7 @@ def cmd_run(args) -> int:
     _check_reach(traj, config)
     meshcat = _meshcat_for(args, False)
     homing = _homing(args, scenario, platform, config.control_period_s, traj) if args.home else None
-    from magman_drake.hardware.realtime import collect_before_opening
+    from magman_drake.realtime import collect_before_opening
 
     collect_before_opening()
     loop = open_realtime_loop(config, platform, traj, homing=homing, meshcat=meshcat, config_path=system_path)
@@ -559,7 +559,7 @@ def cmd_run(args) -> int:
         _say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time "
              "rate 1.0" + (f" (emulator pid {pid})" if pid else ""))
     except BaseException:
-        from magman_drake.hardware.realtime import close_session
+        from magman_drake.realtime import close_session
 
         with GUARD.deferred():
             close_session(session, _say)

@@ -15,10 +15,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "magman_drake"
 
 # The README's architecture section, lowest layer first.
 LAYERS = [
-    {"errors", "atomic", "interrupts"},
+    {"errors", "atomic", "interrupts", "typed_config"},
     {"model"},
-    {"trajectory", "scenario", "config"},
-    {"control", "planning"},
+    {"config", "hardware_config", "trajectory"},
+    {"scenario", "control", "planning"},
     {"hardware", "station", "controller", "visualization"},
     {"diagram"},
     {"realtime", "analysis", "study", "demos", "bench", "cli", "(package)"},

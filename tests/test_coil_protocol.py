@@ -9,7 +9,7 @@ import pytest
 from magman_drake.hardware.coil_protocol import (
     BROADCAST_ADDRESS, CMD_OFF, PACKET_SIZE, START_BYTE, ChecksumError, CoilDriver, FramingError,
     HardwareError, MagmanCodec, ModuleMap, ProtocolError, crc16_ccitt, open_coil_driver, open_serial)
-from magman_drake.hardware.config import HardwareConfig
+from magman_drake.hardware_config import HardwareConfig
 from magman_drake.model.platform import Platform
 
 LIMIT = 0.44

@@ -279,7 +279,7 @@ def test_homing_starts_from_the_measured_positions():
     """`magman run --home`: balls found away from the start get a move to it prepended."""
     import dataclasses
 
-    from magman_drake.hardware.realtime import open_realtime_loop
+    from magman_drake.realtime import open_realtime_loop
     from magman_drake.trajectory import concatenate, minimum_jerk
 
     cfg = load_system_config("systems/emulated.yaml")

@@ -18,7 +18,7 @@ from magman_drake.hardware.coil_protocol import (BROADCAST_ADDRESS, CMD_OFF, PAC
 from magman_drake.config import SystemConfig
 from magman_drake.hardware.block import (HardwareSession, MagmanHardware, Measurement, RealtimeMonitor,
                                    make_hardware_system)
-from magman_drake.hardware.config import CameraConfig, HardwareConfig
+from magman_drake.hardware_config import CameraConfig, HardwareConfig
 from magman_drake.model.platform import Platform
 from magman_drake.hardware.vision import calibrate
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import magman_drake.diagram as D
-import magman_drake.hardware.realtime as R
+import magman_drake.realtime as R
 from magman_drake.hardware.coil_protocol import CoilDriver, HardwareError, MagmanCodec, ModuleMap
 from magman_drake.interrupts import Interrupted
 

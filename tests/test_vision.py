@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from magman_drake.hardware.camera import COLORS, SyntheticCamera
-from magman_drake.hardware.config import VisionConfig
+from magman_drake.hardware_config import VisionConfig
 from magman_drake.hardware.vision import (BallDetector, BallTracker, Calibration, CalibrationError, calibrate,
                                  calibrate_command, fit_circle, make_tracker, ransac_circle)
 

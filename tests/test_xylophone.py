@@ -385,7 +385,7 @@ def test_realtime_run_closes_the_session_on_every_path(monkeypatch):
     import sys
 
     import magman_drake.diagram as D
-    from magman_drake.hardware.realtime import realtime_process, run_realtime
+    from magman_drake.realtime import realtime_process, run_realtime
 
     class Session:
         closed = 0

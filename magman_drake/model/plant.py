@@ -16,7 +16,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder
 
-from magman_drake.config import PlantEffectsConfig
+from magman_drake.model.effects import PlantEffectsConfig
 from magman_drake.model.contacts import ContactForces, Contacts
 from magman_drake.model.disturbances import DisturbanceDriver, add_disturbance_gate
 from magman_drake.model.platform import ROLLING_MASS_FACTOR, Platform

@@ -43,7 +43,7 @@ class DetectedStrikes:
 @dataclass
 class LoopRun:
     """What :func:`run_loop` produced: the closed loop, its log, the simulated contact (XylophoneBars,
-    simulation only) and how a real-time run ended (hardware.realtime.RealtimeEnd, real time only)."""
+    simulation only) and how a real-time run ended (realtime.RealtimeEnd, real time only)."""
 
     loop: object
     log: dict | None
@@ -56,9 +56,9 @@ def run_loop(config, system_path: str, platform, plan, inst, num_balls: int, dur
     """Build the closed loop tracking ``plan`` on the system ``config`` and run it for ``duration_s`` [s]:
     simulated with the bars' contact forces, or in real time (the emulated balls bounce off the bars).
     Signals are deferred on ``after_run`` as soon as a real-time run has ended (its report must be
-    written).  Every call of the xylophone into diagram and hardware.realtime is here."""
+    written).  Every call of the xylophone into diagram and realtime is here."""
     from magman_drake.diagram import build_closed_loop, run_closed_loop
-    from magman_drake.hardware.realtime import collect_before_opening, run_realtime
+    from magman_drake.realtime import collect_before_opening, run_realtime
     from magman_drake.interrupts import GUARD
     from magman_drake.model.bars import XylophoneBars
 
