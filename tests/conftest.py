@@ -1,4 +1,4 @@
-"""Test-session setup: single-threaded BLAS, as the magman command uses (see cli.py)."""
+"""Test-session setup: single-threaded BLAS, as the magman command uses (see magman_drake/cli)."""
 
 import os
 

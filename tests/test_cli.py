@@ -72,13 +72,13 @@ def test_system_config_accepts_exponents_without_decimal_point(tmp_path):
 
 
 def test_plots_get_the_planners_obstacle_cover():
-    """cli._cover reads the PlanResult's circles (it read a missing attribute, so the
+    """cli.cover reads the PlanResult's circles (it read a missing attribute, so the
     rectangle cover was never drawn)."""
     from types import SimpleNamespace
 
     import numpy as np
 
-    from magman_drake.cli import _cover
+    from magman_drake.cli import cover as _cover
     from magman_drake.planning.geometry import obstacle_circles
     from magman_drake.scenario import Rectangle
     circles = obstacle_circles([Rectangle(np.array([0.05, 0.0]), np.array([0.06, 0.05]))])

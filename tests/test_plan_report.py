@@ -63,7 +63,7 @@ def test_plan_options_split_planner_switches_and_nlp_options():
 
 
 def test_cli_shows_planning_progress_only_while_planning(capsys):
-    from magman_drake.cli import _planning_progress
+    from magman_drake.cli.planning_process import _planning_progress
     log = logging.getLogger("magman_drake.planning.planner")
     with _planning_progress():
         log.info("coarse phase: 3 knots")

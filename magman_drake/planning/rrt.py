@@ -53,8 +53,7 @@ class RrtError(MagmanError):
     """No usable path: ``str()`` is one line naming the ball, constraint or budget."""
 
 
-# ---------------------------------------------------------------------------
-# Validity.
+# --- Validity -------------------------------------------------------------
 
 @dataclass
 class Clearance:
@@ -214,8 +213,7 @@ def make_clearance(platform, circles, safety_margin: float, ball_radius: float |
     return Clearance(centers, radii, rb, float(safety_margin), platform.plate_min, platform.plate_max, labels)
 
 
-# ---------------------------------------------------------------------------
-# RRT*.
+# --- RRT* -----------------------------------------------------------------
 
 @dataclass
 class RrtResult:
@@ -494,8 +492,7 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
     return result
 
 
-# ---------------------------------------------------------------------------
-# NLP seed.
+# --- NLP seed -------------------------------------------------------------
 
 def _smoothstep(tau):
     """Minimum-jerk time law sigma(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 and d sigma / d tau."""

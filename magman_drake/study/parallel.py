@@ -58,7 +58,7 @@ class SerialEngine:
 
 
 def _worker_init():
-    # the magman command's setting (cli.py), for workers started from the API too; spawn
+    # the magman command's setting (magman_drake.cli), for workers started from the API too; spawn
     # imports numpy after this runs only for modules the task itself imports
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 

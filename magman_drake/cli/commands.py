@@ -1,0 +1,344 @@
+"""The magman subcommands: sim, plan, run, maps, bench, identify, play, study, calibrate."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np  # noqa: E402
+
+from magman_drake.cli.common import UserError, say
+from magman_drake.cli.outputs import cover, finish_outputs, meshcat_for, write_log
+from magman_drake.cli.planning_process import plan_scenario
+
+
+def _load(scenario_path: str, system_path: str):
+    from magman_drake.config import load_system_config, resolve_system_path
+    from magman_drake.diagram import scenario_platform
+    from magman_drake.model.platform import check_grid_within_plate
+    from magman_drake.scenario import check_scenario_period, load_scenario
+
+    system_path = resolve_system_path(system_path)
+    config = load_system_config(system_path)  # the system config first: its errors before any work
+    scenario = load_scenario(scenario_path)
+    check_scenario_period(scenario, config.control_period_s, system_path)
+    try:
+        platform = scenario_platform(config, scenario.platform_overrides)
+        check_grid_within_plate(platform)
+    except (ValueError, ArithmeticError) as e:
+        raise UserError(f"{scenario.path}: platform: {e} (with {system_path}'s platform)") from None
+    return scenario, config, system_path, platform
+
+
+DURATION_RANGE_S = (0.01, 600.0)
+
+
+def check_duration(args) -> None:
+    """--duration in DURATION_RANGE_S (simulated or real-time seconds)."""
+    import math
+
+    d = getattr(args, "duration", None)
+    if d is None:
+        return
+    lo, hi = DURATION_RANGE_S
+    if not math.isfinite(d) or not lo <= d <= hi:
+        raise UserError(f"--duration: must be in [{lo:g}, {hi:g}] s, got {d!r}")
+
+
+def _reference(args, scenario, platform, period_s):
+    """The trajectory to track: --trajectory file, the planner, or the straight minimum-jerk line."""
+    from magman_drake.trajectory import Trajectory, minimum_jerk
+
+    if getattr(args, "trajectory", None):
+        try:
+            traj = Trajectory.load(args.trajectory)
+        except (OSError, ValueError, KeyError) as e:
+            raise UserError(f"{args.trajectory}: cannot read trajectory ({e})") from None
+        if traj.num_balls != scenario.num_balls:
+            raise UserError(f"{args.trajectory}: has {traj.num_balls} balls, "
+                            f"{scenario.path} has {scenario.num_balls}")
+        return traj, None
+    if getattr(args, "reference", "plan") == "straight":
+        horizon = scenario.plan.horizon or 1.0
+        return minimum_jerk(platform, scenario.start_states(), scenario.goal_states(), horizon, period_s), None
+    result = plan_scenario(scenario, platform, period_s)
+    return result.trajectory, result
+
+
+def _check_reach(traj, config) -> None:
+    """Warn when the plan pulls with coils the allocator will not use."""
+    reach = traj.coil_reach()
+    radius = config.allocator.neighbourhood_radius_m
+    if reach == reach and reach > radius + 1e-9:
+        say(f"warning: the plan uses coils up to {reach * 1e3:.0f} mm from a ball, beyond the allocator's "
+             f"neighbourhood ({radius * 1e3:.0f} mm): tracking will fall short; raise "
+             "allocator.neighbourhood_radius_m or lower plan.coil_radius_m")
+
+
+HOMING_SPEED_MPS = 0.05  # average speed of a homing move
+
+
+HOMING_MIN_S = 0.5
+
+
+def _homing(args, scenario, platform, period_s, trajectory):
+    """homing(measured (M, 2)) -> a move from the measured positions to the plan's start, then the plan."""
+    import dataclasses
+
+    from magman_drake.scenario import Ball
+    from magman_drake.trajectory import concatenate, knot_count, minimum_jerk
+
+    def homing(measured):
+        start = trajectory.x[0]
+        dist = float(np.max(np.linalg.norm(measured - start[:, [0, 2]], axis=1)))
+        say(f"homing: balls found {dist * 1e3:.1f} mm (max) from the plan's start")
+        if dist < 1e-3:
+            return trajectory
+        horizon = (knot_count(max(HOMING_MIN_S, dist / HOMING_SPEED_MPS), period_s) - 1) * period_s
+        rest = np.zeros((len(measured), 4))
+        rest[:, 0], rest[:, 2] = measured[:, 0], measured[:, 1]
+        if args.reference == "straight":
+            move = minimum_jerk(platform, rest, start, horizon, period_s)
+        else:
+            balls = [Ball(start=np.array(measured[i]), goal=start[i, [0, 2]].copy(),
+                          goal_velocity=start[i, [1, 3]].copy()) for i in range(len(measured))]
+            plan = dataclasses.replace(scenario.plan, horizon=horizon,
+                                       init="rrt_star" if scenario.obstacles else "straight")
+            home = dataclasses.replace(scenario, name=f"{scenario.name} (homing)", balls=balls, plan=plan)
+            move = plan_scenario(home, platform, period_s, interruptible=False).trajectory
+        say(f"homing: {horizon:.2f} s move, then the plan")
+        return concatenate(move, trajectory)
+
+    return homing
+
+
+def cmd_sim(args) -> int:
+    from magman_drake.controller import make_controller
+    from magman_drake.diagram import assemble_closed_loop, run_closed_loop
+    from magman_drake.station import make_station
+
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    if config.kind != "simulation":
+        raise UserError(f"{system_path}: kind is {config.kind!r}; use `magman run` for hardware and emulated systems")
+    traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
+    _check_reach(traj, config)
+    meshcat = meshcat_for(args, args.wait)
+    if meshcat is not None:
+        from magman_drake.visualization import draw_scene
+
+        draw_scene(meshcat, platform, scenario.obstacles, traj)
+    replanner = None
+    if config.replan.enabled:
+        from magman_drake.planning.replan import Replanner
+
+        replanner = Replanner(scenario, platform, config.control_period_s, config.replan, blocking=True)
+    controller = make_controller(config, platform, traj, replanner=replanner)
+    station = make_station(config, platform, traj.x[0], config_path=system_path, disturbances=scenario.disturbances)
+    loop = assemble_closed_loop(config, platform, traj, station, controller, meshcat=meshcat)
+    duration = args.duration or scenario.duration or (traj.duration + 0.5)
+    say(f"simulating {duration:.2f} s of {scenario.name} with {system_path}")
+    try:
+        log = run_closed_loop(loop, duration, progress=say if args.verbose else None)
+    except KeyboardInterrupt:
+        log = loop.last_log
+        if log is not None and args.log:
+            write_log(args.log, log)
+        raise
+    say(f"simulated {duration:.2f} s in {float(log['wall_time_s']):.2f} s wall "
+         f"({duration / max(float(log['wall_time_s']), 1e-9):.1f}x real time)")
+    if replanner is not None:
+        replanner.close()
+        for r in replanner.records:
+            say(f"replan at {r.requested_s:.2f} s ({r.reason}): {r.outcome}, "
+                 f"{1e3 * r.wall_time_s:.0f} ms to a verified plan")
+    metrics = finish_outputs(args, loop, log, scenario, plan_result)
+    if args.metrics:
+        from magman_drake.atomic import write_json
+
+        write_json(args.metrics, metrics)
+    if args.wait and meshcat is not None:
+        say(f"Meshcat at {meshcat.web_url()}; press Ctrl+C to quit")
+        import time
+
+        while True:
+            time.sleep(1.0)
+    return 0
+
+
+def cmd_plan(args) -> int:
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    result = plan_scenario(scenario, platform, config.control_period_s)
+    result.trajectory.save(args.out)
+    say(f"wrote {args.out}")
+    if args.plots:
+        from magman_drake.analysis import plots
+
+        os.makedirs(args.plots, exist_ok=True)
+        files = plots.plot_plan(result.trajectory, platform, scenario.obstacles, args.plots,
+                                rrt_path=result.rrt_path, cover=cover(result))
+        say(f"wrote {len(files)} plots to {args.plots}/")
+    if args.html:
+        from magman_drake.visualization import draw_scene, make_meshcat, write_html
+
+        meshcat = make_meshcat()
+        draw_scene(meshcat, platform, scenario.obstacles, result.trajectory)
+        write_html(meshcat, args.html)
+        say(f"wrote {args.html}")
+    return 0
+
+
+def cmd_maps(args) -> int:
+    from magman_drake.analysis.maps import plot_force_maps
+    from magman_drake.config import load_system_config, resolve_system_path
+    from magman_drake.model.platform import Platform
+
+    config = load_system_config(resolve_system_path(args.system))
+    files = plot_force_maps(Platform(config.platform), args.out, resolution_m=args.resolution)
+    for f in files:
+        say(f"wrote {f}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    import contextlib
+
+    from magman_drake.atomic import atomic_path
+    from magman_drake.bench import runner as bench
+    from magman_drake.study.parallel import EngineError, check_request
+
+    try:  # the tracking provider reads these (bench_tracking.engine_options)
+        os.environ.update(check_request(args.workers, args.cluster))
+    except EngineError as e:
+        raise UserError(str(e)) from None
+    failed = None
+    # bench.run writes --json itself: to a temporary name here, renamed when it is complete
+    with (atomic_path(args.json) if args.json else contextlib.nullcontext(None)) as tmp:
+        try:
+            bench.run(json_path=tmp, quick=args.quick, only=args.only)
+        except bench.BenchError as e:
+            raise UserError(str(e)) from None
+        except bench.BenchFailed as e:  # the rows of the providers that ran are written
+            failed = e
+    if failed is not None:
+        say(f"magman: bench: {len(failed.failed)} provider(s) failed: {', '.join(failed.failed)}")
+        return 1
+    return 0
+
+
+def cmd_run(args) -> int:
+    from magman_drake.interrupts import GUARD
+    from magman_drake.realtime import open_realtime_loop, run_realtime
+
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    if config.kind == "simulation":
+        raise UserError(f"{system_path}: kind is simulation; `magman run` drives hardware or emulated systems "
+                        "(use `magman sim` for simulation)")
+    traj, plan_result = _reference(args, scenario, platform, config.control_period_s)
+    _check_reach(traj, config)
+    meshcat = meshcat_for(args, False)
+    homing = _homing(args, scenario, platform, config.control_period_s, traj) if args.home else None
+    from magman_drake.realtime import collect_before_opening
+
+    collect_before_opening()
+    loop = open_realtime_loop(config, platform, traj, homing=homing, meshcat=meshcat, config_path=system_path)
+    session = loop.hardware_session
+    try:  # the port is open from here: a signal or error before the run still closes it, and says so
+        traj = loop.trajectory
+        if meshcat is not None:
+            from magman_drake.visualization import draw_scene
+
+            draw_scene(meshcat, platform, scenario.obstacles, traj)
+        duration = args.duration or (traj.duration + 0.5 if args.home else None) or scenario.duration \
+            or (traj.duration + 0.5)
+        pid = getattr(getattr(session, "emulator", None), "pid", None)
+        say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time "
+             "rate 1.0" + (f" (emulator pid {pid})" if pid else ""))
+    except BaseException:
+        from magman_drake.realtime import close_session
+
+        with GUARD.deferred():
+            close_session(session, say)
+        raise
+    end = run_realtime(loop, duration, say=say)  # coils off and said before it returns
+    with GUARD.deferred():  # a signal now must not cut the log or the report short
+        log = end.log
+        metrics = None
+        if log is not None and len(np.asarray(log.get("t", []))) > 1:
+            try:
+                metrics = finish_outputs(args, loop, log, scenario, plan_result)
+            except Exception as e:  # a partial log may be too short for some metric
+                say(f"warning: outputs of the partial log incomplete ({type(e).__name__}: {e})")
+        elif log is not None and args.log:
+            write_log(args.log, log)
+        report = dict(end.report)
+        nan = float("nan")
+        report.update(tracking_rms_m=metrics["rms_error_m"] if metrics else nan,
+                      final_error_m=metrics["final_error_m"] if metrics else nan,
+                      duration_s=float(duration),
+                      logged_s=float(np.asarray(log["t"])[-1]) if log is not None and len(log["t"]) else 0.0)
+        for k, v in report.items():
+            say(f"  {k}: {v}")
+        if args.report:
+            from magman_drake.atomic import write_text
+            from magman_drake.trajectory import jsonable
+
+            # strict JSON: a run cut short has NaN statistics, written as null
+            write_text(args.report, json.dumps(jsonable(report), indent=2, default=float))
+            say(f"wrote {args.report}")
+    if end.unexpected:
+        raise end.error
+    status = end.exit_status
+    if end.error is not None and status < 128:
+        say(f"magman: error: run ended by a fault: {end.fault}")
+    elif status >= 128:
+        say(f"magman: interrupted by {end.fault.removeprefix('signal ')}")
+    pending = GUARD.pending()
+    if pending is not None and status == 0:
+        say(f"magman: interrupted by {pending.name} after the run")
+        status = pending.exit_status
+    return status
+
+
+def cmd_identify(args) -> int:
+    import numpy as np
+
+    from magman_drake.analysis.identify import identify, write_identified
+    from magman_drake.config import load_system_config, resolve_system_path
+    from magman_drake.model.platform import Platform
+
+    try:
+        with np.load(args.log) as data:
+            log = {k: data[k] for k in data.files}
+    except (OSError, ValueError) as e:
+        raise UserError(f"{args.log}: cannot read log ({e})") from None
+    platform = Platform(load_system_config(resolve_system_path(args.system)).platform)
+    try:
+        result = identify(log, platform)
+    except ValueError as e:
+        raise UserError(f"{args.log}: {e}") from None
+    say(f"identified from {result.samples} samples: force-model gain {result.force_gain:.4f}, "
+         f"drag {result.viscous_drag_n_s_per_m:.4g} N s/m, rolling resistance {result.rolling_resistance:.4g}, "
+         f"current lag {result.current_lag_s * 1e3:.1f} ms, "
+         f"residual RMS {result.residual_rms_n * 1e3:.3f} mN")
+    write_identified(result, platform, args.out, args.log)
+    say(f"wrote {args.out}")
+    return 0
+
+
+def cmd_play(args) -> int:
+    from magman_drake.demos.xylophone import play_command
+
+    return play_command(args)
+
+
+def cmd_study(args) -> int:
+    from magman_drake.study.command import study_command
+
+    return study_command(args)
+
+
+def cmd_calibrate(args) -> int:
+    from magman_drake.hardware.vision import calibrate_command
+
+    say(calibrate_command(args.image, args.out))
+    return 0
