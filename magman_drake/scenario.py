@@ -37,6 +37,7 @@ from magman_drake import typed_config
 from magman_drake.config import apply_platform_overrides
 from magman_drake.errors import MagmanError
 from magman_drake.model.disturbances import DisturbanceError, parse_disturbances
+from magman_drake.model.obstacles import Circle, Rectangle
 from magman_drake.model.platform import Platform, PlatformParams
 from magman_drake.typed_config import Check, UniqueKeyLoader, register  # noqa: F401 - UniqueKeyLoader re-exported
 
@@ -65,37 +66,6 @@ class Ball:
     def goal_state(self) -> np.ndarray:
         """[x, xd, y, yd] at the end of the horizon."""
         return np.array([self.goal[0], self.goal_velocity[0], self.goal[1], self.goal_velocity[1]])
-
-
-@dataclass
-class Circle:
-    """Circular obstacle: centre [m] and radius [m]."""
-
-    center: np.ndarray = field(default_factory=_zeros2)
-    radius: float = 0.0
-
-    def distance(self, p) -> np.ndarray:
-        """Signed distance [m] from points p (..., 2) to the circle's boundary (eq. 4.15)."""
-        p = np.asarray(p, dtype=float)
-        return np.linalg.norm(p - self.center, axis=-1) - self.radius
-
-
-@dataclass
-class Rectangle:
-    """Axis-aligned rectangular obstacle [m]; the planner covers it with circles (fig. 4.2)."""
-
-    min: np.ndarray = field(default_factory=_zeros2)
-    max: np.ndarray = field(default_factory=_zeros2)
-
-    def distance(self, p) -> np.ndarray:
-        """Signed distance [m] from points p (..., 2) to the rectangle's boundary."""
-        p = np.asarray(p, dtype=float)
-        c = 0.5 * (self.min + self.max)
-        h = 0.5 * (self.max - self.min)
-        q = np.abs(p - c) - h
-        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-        inside = np.minimum(np.max(q, axis=-1), 0.0)
-        return outside + inside
 
 
 @dataclass

@@ -26,7 +26,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from magman_drake.model.platform import Platform
-from magman_drake.scenario import Circle, Rectangle
+from magman_drake.model.obstacles import Circle, Rectangle
 
 logger = logging.getLogger(__name__)
 

@@ -198,8 +198,8 @@ def test_device_timeout_switches_coils_off(cfg, plat):
     emu = Emulator(c2, plat, [[0.1, 0.1]]).start()
     try:
         drv = open_coil_driver(replace(c2.hardware, serial_port=emu.port_name), plat)
+        t_sent = time.monotonic()  # before the send: the device may receive it before send() returns
         drv.send(np.full(plat.num_coils, 0.2))
-        t_sent = time.monotonic()
         while emu.state()[2].max() == 0.0 and time.monotonic() - t_sent < 2.0:
             time.sleep(0.002)
         assert emu.state()[2].max() == pytest.approx(0.2)

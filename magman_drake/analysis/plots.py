@@ -27,7 +27,7 @@ from matplotlib.patches import Circle as CirclePatch, Rectangle as RectanglePatc
 
 from magman_drake.analysis.maps import draw_coils, draw_map, force_maps  # noqa: E402
 from magman_drake.model.platform import Platform  # noqa: E402
-from magman_drake.scenario import Circle, Rectangle  # noqa: E402
+from magman_drake.model.obstacles import Circle, Rectangle  # noqa: E402
 
 LOG_KEYS = ("t", "x", "x_ref", "currents")
 

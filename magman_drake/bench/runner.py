@@ -19,11 +19,12 @@ runs.
 
 from __future__ import annotations
 
-from magman_drake.errors import MagmanError
 import importlib
-import json
 import sys
 import time
+
+from magman_drake.atomic import write_json
+from magman_drake.errors import MagmanError
 
 PROVIDERS = [
     "magman_drake.bench.allocator:rows",
@@ -146,14 +147,14 @@ def run(json_path: str | None = None, quick: bool = False, only: list[str] | Non
     sections: list[tuple[str, list[dict], str | None]] = []
     rows_all: list[dict] = []
     failed: list[str] = []
-    for spec, name in zip(specs, names):
+    for k, (spec, name) in enumerate(zip(specs, names), start=1):
         t0 = time.perf_counter()
         try:
             fn = _load(spec)
             if fn is None:
                 sections.append((name, [], f"skipped {name}: not available"))
                 continue
-            print(f"bench: running {name} ...", file=sys.stderr, flush=True)
+            print(f"bench: running {name} ({k}/{len(specs)}) ...", file=sys.stderr, flush=True)
             rows = _check_rows(fn(quick))
         except Exception as e:  # noqa: BLE001 - a failing provider must not stop the run
             msg = str(e).splitlines()[0] if str(e) else ""
@@ -164,9 +165,7 @@ def run(json_path: str | None = None, quick: bool = False, only: list[str] | Non
         rows_all.extend({"provider": name, **r} for r in rows)
     print(format_table(sections), flush=True)
     if json_path is not None:
-        with open(json_path, "w") as fh:
-            json.dump(rows_all, fh, indent=1)
-            fh.write("\n")
+        write_json(json_path, rows_all)
     if failed:
         raise BenchFailed(failed, rows_all)
     return rows_all

@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from magman_drake.model.platform import PlatformParams
-from magman_drake.scenario import Circle, Rectangle
+from magman_drake.model.obstacles import Circle, Rectangle
 
 _DEFAULT_PLATE_MIN = tuple(PlatformParams().plate_min_m)
 _DEFAULT_PLATE_MAX = tuple(PlatformParams().plate_max_m)

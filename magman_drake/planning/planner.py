@@ -192,7 +192,10 @@ def _initial_path_step(task: _Task, rrt_path_out: str | None):
                                      task.goals4[:, [0, 2]], task.cfg, task.report)
         path, clearance = res.path, res.clearance
         if rrt_path_out is not None and path is not None:
-            np.save(rrt_path_out, path)
+            from magman_drake.atomic import atomic_path
+
+            with atomic_path(rrt_path_out) as tmp, open(tmp, "wb") as fh:
+                np.save(fh, path)
     task.report.rrt = rrt_info
     return path, clearance
 

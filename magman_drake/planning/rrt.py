@@ -169,7 +169,7 @@ class Clearance:
         return rep
 
     def circles(self):
-        from magman_drake.scenario import Circle
+        from magman_drake.model.obstacles import Circle
         return [Circle(c.copy(), float(r)) for c, r in zip(self.centers, self.radii)]
 
     def describe_violation(self, q: np.ndarray, what: str) -> str | None:
