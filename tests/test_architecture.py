@@ -131,3 +131,40 @@ def test_functions_fit_a_reader():
                 if n > MAX_FUNCTION_LINES:
                     long[str(p.relative_to(PACKAGE))].append(f"{node.name} ({n})")
     assert dict(long) == {}
+
+
+# Errors that are the program's own business (a solver's internal failure or deadline, a garbled
+# serial frame, the emulator's child dying, a benchmark provider that raised - its rows are
+# written, the exit status is 1): everything else a user can cause is a MagmanError.
+INTERNAL_ERRORS = {"ScpError", "_TimeLimit", "ProtocolError", "ChecksumError", "FramingError",
+                   "EmulatorProcessError", "BenchFailed"}
+
+
+def test_every_user_facing_error_is_a_magman_error():
+    import importlib
+
+    from magman_drake.errors import MagmanError
+
+    outside = set()
+    for name in _modules():
+        if name.endswith(".__main__"):  # runs the command when imported
+            continue
+        module = importlib.import_module(name)
+        for attr, obj in vars(module).items():
+            if (isinstance(obj, type) and issubclass(obj, Exception) and obj.__module__ == name
+                    and not issubclass(obj, MagmanError)):
+                outside.add(attr)
+    assert outside - {"PlanningInterrupted"} == INTERNAL_ERRORS  # PlanningInterrupted is a KeyboardInterrupt
+
+
+def test_the_repository_is_self_contained():
+    """Code, tests and docs cite the thesis, not notes or issue numbers outside the repository."""
+    import re
+
+    pattern = re.compile(r"DESIGN\.md|\b[Ii]ssue\s*#?\d+")
+    root = PACKAGE.parent
+    files = [*PACKAGE.rglob("*.py"), *(root / "tests").glob("*.py"), root / "README.md",
+             *(root / "systems").glob("*.yaml"), *(root / "scenarios").glob("*.yaml")]
+    hits = [f"{p.relative_to(root)}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
+            if pattern.search(line) and p.name != "test_architecture.py"]
+    assert hits == []

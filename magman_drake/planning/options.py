@@ -13,6 +13,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Mapping
 
+from magman_drake.errors import MagmanError
+
 
 @dataclass(frozen=True)
 class ScpOptions:
@@ -111,7 +113,7 @@ DEFAULT_OPTIONS = {f.name: (f.default_factory() if f.default_factory is not data
 FINE_SOLVE_MODES = ("auto", "full", "window")
 
 
-class FineSolveError(ValueError):
+class FineSolveError(MagmanError):
     """An unknown ``plan.solver_options.fine_solve`` mode."""
 
 
