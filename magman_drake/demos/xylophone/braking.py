@@ -10,15 +10,25 @@ slow.  With a planned braking force the tracker can brake less or more, both way
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 if TYPE_CHECKING:
-    from magman_drake.demos.xylophone.instrument import Instrument
     from magman_drake.model.platform import Platform
 
 BRAKE_SHARE = 0.6  # the braking force uses at most this share of what the coils can brake
+
+
+class BrakeSettings(Protocol):
+    """What :func:`brake_force` reads of an instrument (instrument.Instrument has these)."""
+
+    brake_depth_m: float  # the approach brakes over its last this many metres
+    brake_force_n: float  # with at most this force [N]
+
+    @property
+    def normal(self) -> np.ndarray:
+        """(2,) unit vector from the plate into the bars."""
 
 
 def brake_time(speed: float, depth_m: float, force_n: float, m_eff: float) -> float:
@@ -83,7 +93,7 @@ def max_pure_force(platform: Platform, position, direction) -> float:
     return max(0.0, float(-res.fun)) if res.status == 0 else 0.0
 
 
-def brake_force(inst: Instrument, platform: Platform, strike_point) -> float:
+def brake_force(inst: BrakeSettings, platform: Platform, strike_point) -> float:
     """The approach's braking force [N] for a strike at ``strike_point`` (2,) [m]: ``inst.brake_force_n``,
     but at most BRAKE_SHARE of the smallest pure braking force available on the braking path
     (so the tracker can brake both less and more)."""
