@@ -1,6 +1,7 @@
 """Xylophone: pitches, MIDI, sections, assignment, planned via points, a simulated song, WAV."""
 
 import json
+import re
 import struct
 import types
 import wave
@@ -12,6 +13,8 @@ import yaml
 from magman_drake.demos import xylophone as X
 from magman_drake.model.platform import Platform
 from magman_drake.scenario import parse_scenario
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 
 BARS = {"edge": "y_max", "bar_width_m": 0.022, "bar_depth_m": 0.03, "restitution": 0.6,
         "speed_range_mps": [0.06, 0.18], "rest_depth_m": 0.04,
@@ -158,6 +161,94 @@ def test_sections_errors():
     inst = X.parse_xylophone(BARS, P, "t.yaml")
     assert inst.bars[2].strike_point(P) == pytest.approx([0.05, 0.2])
     assert inst.speed(0.5) == pytest.approx(0.12)
+
+
+MARY = "scenarios/xylophone_mary.yaml"
+
+
+def _mary_with(tmp_path, xylophone_text="", song_text="", plan_text=""):
+    """scenarios/xylophone_mary.yaml with ``  key: value`` lines set in its xylophone: and song:
+    sections (replacing the line of that key, if any) and ``plan_text`` appended, written as
+    YAML text so that PyYAML reads the numbers."""
+    text = (ROOT / MARY).read_text()
+    for lines, after in ((xylophone_text, "  rest_depth_m: 0.04\n"), (song_text, "  name: Mary had a little lamb\n")):
+        for line in lines.splitlines(keepends=True):
+            key = line.split(":")[0] + ":"
+            old = re.search(f"^{re.escape(key)}.*\n", text, re.M)
+            text = text.replace(old.group(0), line, 1) if old else text.replace(after, after + line, 1)
+    path = tmp_path / "mary.yaml"
+    path.write_text(text + plan_text)
+    return path
+
+
+@pytest.mark.parametrize("written", ["5e4", "5.0e+4", "50000", "5.0e4", "50000.0"])
+def test_numbers_read_alike_in_xylophone_and_scenario_fields(tmp_path, written):
+    # PyYAML (YAML 1.1) reads 5e4 and 5e-3 as strings; the typed loader reads them as numbers
+    # in a xylophone field as in a scenario field
+    path = _mary_with(tmp_path, f"  stiffness_n_per_m: {written}\n  brake_force_n: 7e-3\n",
+                      plan_text="plan: {safety_margin: 5e-3}\n")
+    sc, inst, song = X.load_song_scenario(str(path))
+    assert inst.stiffness_n_per_m == 50000.0 and isinstance(inst.stiffness_n_per_m, float)
+    assert inst.brake_force_n == 0.007 and sc.plan.safety_margin == 0.005
+
+
+@pytest.mark.parametrize("xylophone, song, field, text", [
+    ("  stiffness_n_per_m: -5e4\n", "", "xylophone.stiffness_n_per_m", "must be > 0, got -50000.0"),
+    ("  restitution: 1.5\n", "", "xylophone.restitution", "must be in (0, 1]"),
+    ("  brake_depth_m: 0.05\n", "", "xylophone.brake_depth_m", "must be less than rest_depth_m"),
+    ("  speed_range_mps: [0.2, 0.1]\n", "", "xylophone.speed_range_mps", "below the slowest"),
+    ("  speed_range_mps: [0.2]\n", "", "xylophone.speed_range_mps", "expected [slowest, fastest] in m/s"),
+    ("  edge: top\n", "", "xylophone.edge", "must be one of x_min, x_max, y_min, y_max"),
+    ("  time_estimate: {return_s: -1}\n", "", "xylophone.time_estimate.return_s", "must be >= 0"),
+    ("  time_estimate: {returns: 1}\n", "", "xylophone.time_estimate.returns", "unknown key"),
+    ("  restitutoin: 0.5\n", "", "xylophone.restitutoin", "unknown key"),
+    ("  lead_in_s: soon\n", "", "xylophone.lead_in_s", "expected a finite number"),
+    ("", "  tempo_scale: 0\n", "song.tempo_scale", "must be > 0"),
+    ("", "  transpose: 200\n", "song.transpose", "must be in -127..127"),
+    ("", "  transpose: 70\n", "song.notes[0]", "transposed pitch 146 is outside 0-127"),
+    ("", "  midi: x.mid\n", "song", "give exactly one of notes or midi"),
+    ("", "  loudness: 2\n", "song.loudness", "must be in [0, 1]"),
+    ("", "  midi_track: -1\n", "song.midi_track", "must be >= 0"),
+])
+def test_section_errors_are_one_line_naming_the_field(tmp_path, xylophone, song, field, text):
+    path = _mary_with(tmp_path, xylophone, song)
+    with pytest.raises(X.XylophoneError) as e:
+        X.load_song_scenario(str(path))
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"{path}: {field}: ") and text in msg, msg
+
+
+def test_bar_and_note_entries():
+    P = Platform()
+    bars = [{"pitch": 72, "at": 0.0}, {"pitch": "74", "min": [0.0145, 0.21], "max": [0.0365, 0.24]}]
+    inst = X.parse_xylophone({"bars": bars}, P, "t.yaml")  # a MIDI number, also as digits
+    assert [b.name for b in inst.bars] == ["C5", "D5"] and inst.bars[1].max == pytest.approx([0.0365, 0.24])
+    for bar, field, text in [({"pitch": "C5"}, "xylophone.bars[0]", "give at (position along the edge)"),
+                             ({"pitch": "C5", "at": 0.0, "min": [0, 0.21]}, "xylophone.bars[0]", "not both"),
+                             ({"at": 0.0}, "xylophone.bars[0].pitch", "missing"),
+                             ({"pitch": True, "at": 0.0}, "xylophone.bars[0].pitch", "expected a string"),
+                             ({"pitch": 200, "at": 0.0}, "xylophone.bars[0].pitch", "outside the MIDI range"),
+                             ({"pitch": "C5", "min": [0.0, 0.21], "max": [0.0, 0.24]}, "xylophone.bars[0]",
+                              "must exceed min")]:
+        with pytest.raises(X.XylophoneError) as e:
+            X.parse_xylophone({"bars": [bar]}, P, "t.yaml")
+        assert str(e.value).startswith(f"t.yaml: {field}: ") and text in str(e.value), str(e.value)
+    with pytest.raises(X.XylophoneError, match=r"^t.yaml: xylophone.bars: missing$"):
+        X.parse_xylophone({}, P, "t.yaml")
+    with pytest.raises(X.XylophoneError, match=r"^t.yaml: xylophone.bars\[1\]: pitch C5 already used by bars\[0\]"):
+        X.parse_xylophone({"bars": [{"pitch": "C5", "at": 0.0}, {"pitch": 72, "at": 0.1}]}, P, "t.yaml")
+    song = X.parse_song({"notes": [{"pitch": 74, "onset_s": 1}, ["C5", 0]]}, "t.yaml")
+    assert [(n.name, n.onset_s, n.loudness) for n in song.notes] == [("C5", 0.0, 0.7), ("D5", 1.0, 0.7)]
+    assert song.name == "t" and song.source == "notes"
+    for notes, field, text in [([["C5"]], "song.notes[0]", "expected [pitch, onset_s, loudness]"),
+                               (["C5"], "song.notes[0]", "expected [pitch, onset_s, loudness]"),
+                               ([{"pitch": "C5"}], "song.notes[0].onset_s", "missing"),
+                               ([["C5", -1]], "song.notes[0].onset_s", "must be >= 0"),
+                               ([["X5", 0]], "song.notes[0].pitch", "expected a note name"),
+                               ([], "song.notes", "expected a non-empty list")]:
+        with pytest.raises(X.XylophoneError) as e:
+            X.parse_song({"notes": notes}, "t.yaml")
+        assert str(e.value).startswith(f"t.yaml: {field}: ") and text in str(e.value), str(e.value)
 
 
 def test_assignment_respects_travel_time():

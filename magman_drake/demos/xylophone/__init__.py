@@ -50,17 +50,19 @@ from magman_drake.demos.xylophone.braking import BRAKE_SHARE, brake_force, brake
 from magman_drake.demos.xylophone.checks import arc_samples, check_plan
 from magman_drake.demos.xylophone.detection import detect_strikes, strikes_from_log
 from magman_drake.demos.xylophone.errors import MidiError, XylophoneError
-from magman_drake.demos.xylophone.instrument import SECTIONS, Instrument, TimeEstimate, load_song_scenario, \
-    parse_xylophone
+from magman_drake.demos.xylophone.instrument import SECTIONS, BarSpec, Instrument, TimeEstimate, XylophoneSection, \
+    load_song_scenario, parse_xylophone
 from magman_drake.demos.xylophone.midi import MidiNote, read_midi, write_midi
 from magman_drake.demos.xylophone.plots import plot_timing
 from magman_drake.demos.xylophone.report import MATCH_WINDOW_S, ONSET_TOLERANCE_S, format_table, match_strikes, \
     song_report
 from magman_drake.demos.xylophone.runner import DetectedStrikes, play, play_command, sample_ages
-from magman_drake.demos.xylophone.song import Note, Song, parse_song, pitch_frequency, pitch_name, pitch_number
+from magman_drake.demos.xylophone.song import Note, NoteSpec, Song, SongSection, parse_song, pitch_frequency, \
+    pitch_name, pitch_number
 from magman_drake.demos.xylophone.strikes import PlannedNote, SongPlan, plan_song
 
 __all__ = ["XylophoneError", "MidiError", "Note", "Song", "Instrument", "TimeEstimate", "PlannedNote", "SongPlan",
+           "XylophoneSection", "BarSpec", "SongSection", "NoteSpec",
            "Lane", "Assignment", "MidiNote", "SECTIONS", "BRAKE_SHARE", "MATCH_WINDOW_S", "ONSET_TOLERANCE_S",
            "SAMPLE_RATE_HZ", "pitch_number", "pitch_name", "pitch_frequency", "parse_xylophone", "parse_song",
            "load_song_scenario", "read_midi", "write_midi", "assign_notes", "plan_song", "check_plan",

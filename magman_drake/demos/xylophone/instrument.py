@@ -1,22 +1,27 @@
 """The instrument: bars beyond one plate edge, restitution, impact speeds and planning settings
-(the ``xylophone:`` section), and the loading of a xylophone scenario."""
+(the ``xylophone:`` section), and the loading of a xylophone scenario.
+
+The section is loaded through :mod:`magman_drake.typed_config` into :class:`XylophoneSection`
+(field types, the ranges registered below, then the cross-field rules against the platform);
+every problem is one ``XylophoneError`` line ``FILE: xylophone.FIELD: message``.  This module
+has no ``from __future__ import annotations``: yaml_load_typed reads the field types.
+"""
 
 import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from magman_drake import typed_config
 from magman_drake.demos.xylophone.braking import brake_time
 from magman_drake.demos.xylophone.errors import XylophoneError
-from magman_drake.demos.xylophone.song import parse_song, pitch_frequency, pitch_name, pitch_number
-from magman_drake.demos.xylophone.validation import check_keys, check_number, check_vec2
+from magman_drake.demos.xylophone.song import parse_pitch, pitch_as_text, parse_song, pitch_frequency, pitch_name
 from magman_drake.model.bars import DEFAULT_STIFFNESS_N_PER_M, SIDES, Bar, side_of
 from magman_drake.model.platform import Platform
+from magman_drake.typed_config import Check, register
 
 SECTIONS = {"xylophone", "song"}
-XYLOPHONE_KEYS = {"edge", "bar_width_m", "bar_depth_m", "bars", "restitution", "speed_range_mps", "rest_depth_m",
-                  "lane_margin_m", "lead_in_s", "tail_s", "stiffness_n_per_m", "brake_depth_m", "brake_force_n",
-                  "time_estimate"}
+FACE_TOLERANCE_M = 1e-4  # a bar face this close to the plate bound + r_ball is on it
 
 
 @dataclass
@@ -40,14 +45,36 @@ class TimeEstimate:
 
 
 @dataclass
-class Instrument:
-    """The bars (sorted along the edge), restitution, impact-speed range [m/s] and planning settings
-    (lengths [m], times [s], forces [N]; the ``xylophone:`` keys of the same names)."""
+class BarSpec:
+    """One ``bars:`` entry as written: ``{pitch, at}`` (the centre along the edge [m], the
+    section's ``bar_width_m`` x ``bar_depth_m``) or ``{pitch, min, max}`` (a rectangle [m])."""
 
-    bars: list[Bar]
-    edge: str
+    pitch: str = ""
+    at: float | None = None
+    min: np.ndarray | None = None
+    max: np.ndarray | None = None
+
+
+@dataclass
+class XylophoneSection:
+    """The ``xylophone:`` section as written (lengths [m], speeds [m/s], times [s], forces [N]).
+
+    edge: the plate bound the bars stand beyond; bars: at least one; restitution: of a
+    ball-bar impact; speed_range_mps: [slowest, fastest] impact speed (loudness 0 and 1);
+    rest_depth_m: the rest point's distance from the strike point, inside the plate;
+    lane_margin_m: gap between two balls' lanes beyond 2 r_ball; lead_in_s: song time 0 is
+    this far into the run (None: enough for the first note); tail_s: simulated after the plan;
+    stiffness_n_per_m: the bar contact spring [N/m]; brake_depth_m, brake_force_n: the
+    approach brakes over its last brake_depth_m with at most brake_force_n; time_estimate:
+    the planner's segment times.
+    """
+
+    edge: str = "y_max"
+    bar_width_m: float = 0.022
+    bar_depth_m: float = 0.03
+    bars: list[BarSpec] = field(default_factory=list)
     restitution: float = 0.6
-    speed_range_mps: tuple = (0.06, 0.18)
+    speed_range_mps: list[float] = field(default_factory=lambda: [0.06, 0.18])
     rest_depth_m: float = 0.04
     lane_margin_m: float = 0.002
     lead_in_s: float | None = None
@@ -55,7 +82,34 @@ class Instrument:
     stiffness_n_per_m: float = DEFAULT_STIFFNESS_N_PER_M
     brake_depth_m: float = 0.03
     brake_force_n: float = 0.007
-    estimate: TimeEstimate = field(default_factory=TimeEstimate)
+    time_estimate: TimeEstimate = field(default_factory=TimeEstimate)
+
+
+@dataclass
+class _XylophoneKey:
+    """The scenario key this module reads, so that errors name ``xylophone.FIELD``."""
+
+    xylophone: XylophoneSection = field(default_factory=XylophoneSection)
+
+
+@dataclass
+class Instrument:
+    """The bars (sorted along the edge), restitution, impact-speed range [m/s] and planning settings
+    (lengths [m], times [s], forces [N]): the :class:`XylophoneSection` fields of the same names,
+    ``estimate`` its ``time_estimate``."""
+
+    bars: list[Bar]
+    edge: str
+    restitution: float
+    speed_range_mps: tuple
+    rest_depth_m: float
+    lane_margin_m: float
+    lead_in_s: float | None
+    tail_s: float
+    stiffness_n_per_m: float
+    brake_depth_m: float
+    brake_force_n: float
+    estimate: TimeEstimate
 
     @property
     def normal(self) -> np.ndarray:
@@ -86,116 +140,131 @@ class Instrument:
 
 
 def parse_xylophone(raw, platform: Platform, path: str = "<scenario>") -> Instrument:
-    """Validate the ``xylophone:`` section against the platform.  Raises XylophoneError."""
-    w = f"{path}: xylophone"
-    raw = check_keys(w, raw, XYLOPHONE_KEYS, ("bars",))
-    edge = raw.get("edge", "y_max")
-    if edge not in SIDES:
-        raise XylophoneError(f"{w}.edge: must be one of {', '.join(SIDES)}, got {edge!r}")
-    width = check_number(f"{w}.bar_width_m", raw.get("bar_width_m", 0.022), positive=True)
-    depth = check_number(f"{w}.bar_depth_m", raw.get("bar_depth_m", 0.03), positive=True)
-    bars_raw = raw["bars"]
-    if not isinstance(bars_raw, list) or not bars_raw:
-        raise XylophoneError(f"{w}.bars: expected a non-empty list of {{pitch, at}} or {{pitch, min, max}}")
-    bars = [_parse_bar(f"{w}.bars[{j}]", b, edge, width, depth, platform) for j, b in enumerate(bars_raw)]
-    inst = Instrument(bars=_sorted_bars(w, bars, 1 if edge.startswith("x") else 0), edge=edge)
-    _parse_settings(w, raw, inst, platform)
-    return inst
+    """The ``xylophone:`` section, checked against ``platform``, as an Instrument.  Raises XylophoneError."""
+    x = typed_config.load_typed(_XylophoneKey, {"xylophone": _spelled(raw)}, path, XylophoneError,
+                                {"platform": platform}).xylophone
+    bars = _bars(x, platform, "xylophone", typed_config.failer(XylophoneError, path))
+    settings = {f.name: getattr(x, f.name) for f in dataclasses.fields(Instrument)
+                if f.name not in ("bars", "speed_range_mps", "estimate")}
+    return Instrument(bars=bars, speed_range_mps=tuple(x.speed_range_mps), estimate=x.time_estimate, **settings)
 
 
-def _parse_bar(bw: str, b, edge: str, width: float, depth: float, platform: Platform) -> Bar:
-    """One ``bars:`` entry ``{pitch, at}`` (centre along the edge [m], ``width`` x ``depth`` [m]) or
-    ``{pitch, min, max}`` (a rectangle [m]); its face must be at the plate bound + r_ball."""
-    b = check_keys(bw, b, {"pitch", "at", "min", "max"}, ("pitch",))
-    rb = platform.ball_radius
-    axis_n = 0 if edge.startswith("x") else 1
-    axis_t = 1 - axis_n
-    upper = edge.endswith("max")
-    bound = platform.plate_max[axis_n] if upper else platform.plate_min[axis_n]
-    pitch = pitch_number(b["pitch"], f"{bw}.pitch")
-    if "at" in b:
-        if "min" in b or "max" in b:
-            raise XylophoneError(f"{bw}: give either at or min/max, not both")
-        at = check_number(f"{bw}.at", b["at"])
-        lo, hi = np.zeros(2), np.zeros(2)
-        lo[axis_t], hi[axis_t] = at - width / 2, at + width / 2
-        if upper:
-            lo[axis_n], hi[axis_n] = bound + rb, bound + rb + depth
-        else:
-            lo[axis_n], hi[axis_n] = bound - rb - depth, bound - rb
-    else:
-        if "min" not in b or "max" not in b:
-            raise XylophoneError(f"{bw}: give at (position along the edge) or both min and max")
-        lo, hi = check_vec2(f"{bw}.min", b["min"]), check_vec2(f"{bw}.max", b["max"])
-        if np.any(hi <= lo):
-            raise XylophoneError(f"{bw}: max {hi.tolist()} must exceed min {lo.tolist()}")
-    side = side_of(lo, hi, platform)
-    if side is None:
-        raise XylophoneError(f"{bw}: {lo.tolist()}-{hi.tolist()} overlaps the plate; bars must stand beyond "
-                             f"a plate bound with their face at the bound + r_ball (bars on the plate are "
-                             f"not supported)")
-    if side != edge:
-        raise XylophoneError(f"{bw}: lies beyond {side}, but the xylophone's edge is {edge}")
-    face = lo[axis_n] if upper else hi[axis_n]
-    want = bound + rb if upper else bound - rb
-    if abs(face - want) > 1e-4:
-        raise XylophoneError(f"{bw}: face at {face:.4f} m; it must be at the plate bound + r_ball = {want:.4f} m "
-                             f"so that the ball's strike point is on the bound")
-    t = 0.5 * (lo[axis_t] + hi[axis_t])
-    if not platform.plate_min[axis_t] <= t <= platform.plate_max[axis_t]:
-        raise XylophoneError(f"{bw}: its centre {t:.4f} m along the edge is beyond the plate "
-                             f"[{platform.plate_min[axis_t]}, {platform.plate_max[axis_t]}] m")
-    return Bar(pitch_name(pitch), pitch, pitch_frequency(pitch), lo, hi, side)
+def _spelled(raw):
+    """The section with each ``bars:`` entry's integer pitch (a MIDI number) as its digits
+    (``pitch`` is a string field)."""
+    if not isinstance(raw, dict) or not isinstance(raw.get("bars"), list):
+        return raw
+    return {**raw, "bars": [{**b, "pitch": pitch_as_text(b["pitch"])} if isinstance(b, dict) and "pitch" in b
+                            else b for b in raw["bars"]]}
 
 
-def _sorted_bars(w: str, bars: list[Bar], axis_t: int) -> list[Bar]:
-    """The bars sorted along the edge (coordinate ``axis_t``); each pitch once, no two overlapping."""
+def _bar_cross(b: BarSpec, where: str, fail, context) -> None:
+    """A readable pitch, and either ``at`` or both ``min`` and ``max`` (max > min)."""
+    try:
+        parse_pitch(b.pitch)
+    except ValueError as e:
+        raise fail(f"{where}.pitch", str(e)) from None
+    if b.at is not None:
+        if b.min is not None or b.max is not None:
+            raise fail(where, "give either at or min/max, not both")
+    elif b.min is None or b.max is None:
+        raise fail(where, "give at (position along the edge) or both min and max")
+    elif np.any(b.max <= b.min):
+        raise fail(where, f"max {b.max.tolist()} must exceed min {b.min.tolist()}")
+
+
+def _xylophone_cross(x: XylophoneSection, where: str, fail, context) -> None:
+    """The speed range in order, every bar beyond the edge and none overlapping (:func:`_bars`),
+    the rest point on the plate and the braking between it and the strike."""
+    platform = context["platform"]
+    lo_s, hi_s = x.speed_range_mps
+    if hi_s < lo_s:
+        raise fail(f"{where}.speed_range_mps", f"the fastest {hi_s:g} m/s is below the slowest {lo_s:g} m/s")
+    _bars(x, platform, where, fail)
+    axis_n = 0 if x.edge.startswith("x") else 1
+    span = platform.plate_max[axis_n] - platform.plate_min[axis_n]
+    if x.rest_depth_m >= span:
+        raise fail(f"{where}.rest_depth_m", f"{x.rest_depth_m} m is deeper than the plate ({span:.3f} m)")
+    if x.brake_depth_m >= x.rest_depth_m:
+        raise fail(f"{where}.brake_depth_m", f"{x.brake_depth_m} m must be less than rest_depth_m "
+                                             f"({x.rest_depth_m} m): the ball brakes between its rest point "
+                                             f"and the strike")
+
+
+def _bars(x: XylophoneSection, platform: Platform, where: str, fail) -> list[Bar]:
+    """The section's bars, each beyond ``x.edge`` with its face at the plate bound + r_ball, sorted
+    along the edge; each pitch once, no two overlapping."""
+    axis_t = 1 if x.edge.startswith("x") else 0
+    bars = [_bar(x, b, platform, f"{where}.bars[{j}]", fail) for j, b in enumerate(x.bars)]
     seen = {}
     for j, b in enumerate(bars):
         if b.pitch in seen:
-            raise XylophoneError(f"{w}.bars[{j}]: pitch {b.name} already used by bars[{seen[b.pitch]}]")
+            raise fail(f"{where}.bars[{j}]", f"pitch {b.name} already used by bars[{seen[b.pitch]}]")
         seen[b.pitch] = j
     bars = sorted(bars, key=lambda b: b.center[axis_t])
     for a, b in zip(bars, bars[1:]):
         if a.max[axis_t] > b.min[axis_t]:
-            raise XylophoneError(f"{w}.bars: {a.name} and {b.name} overlap")
+            raise fail(f"{where}.bars", f"{a.name} and {b.name} overlap")
     return bars
 
 
-def _parse_settings(w: str, raw: dict, inst: Instrument, platform: Platform) -> None:
-    """The section's scalar settings into ``inst`` (restitution, speeds, depths, times, forces)."""
-    inst.restitution = check_number(f"{w}.restitution", raw.get("restitution", inst.restitution), positive=True)
-    if inst.restitution > 1:
-        raise XylophoneError(f"{w}.restitution: must be in (0, 1], got {inst.restitution}")
-    if "speed_range_mps" in raw:
-        sr = raw["speed_range_mps"]
-        if not isinstance(sr, (list, tuple)) or len(sr) != 2:
-            raise XylophoneError(f"{w}.speed_range_mps: expected [slowest, fastest] in m/s, got {sr!r}")
-        lo_s = check_number(f"{w}.speed_range_mps[0]", sr[0], positive=True)
-        hi_s = check_number(f"{w}.speed_range_mps[1]", sr[1], positive=True)
-        if hi_s < lo_s:
-            raise XylophoneError(f"{w}.speed_range_mps: {hi_s} < {lo_s}")
-        inst.speed_range_mps = (lo_s, hi_s)
-    for key in ("rest_depth_m", "stiffness_n_per_m"):
-        if key in raw:
-            setattr(inst, key, check_number(f"{w}.{key}", raw[key], positive=True))
-    for key in ("lane_margin_m", "tail_s", "brake_depth_m", "brake_force_n"):
-        if key in raw:
-            setattr(inst, key, check_number(f"{w}.{key}", raw[key], nonneg=True))
-    if raw.get("lead_in_s") is not None:
-        inst.lead_in_s = check_number(f"{w}.lead_in_s", raw["lead_in_s"], nonneg=True)
-    if "time_estimate" in raw:
-        te = check_keys(f"{w}.time_estimate", raw["time_estimate"],
-                        {f.name for f in dataclasses.fields(TimeEstimate)})
-        inst.estimate = TimeEstimate(**{k: check_number(f"{w}.time_estimate.{k}", v, nonneg=True)
-                                        for k, v in te.items()})
-    axis_n = 1 - inst.tangent_axis
-    span = platform.plate_max[axis_n] - platform.plate_min[axis_n]
-    if inst.rest_depth_m >= span:
-        raise XylophoneError(f"{w}.rest_depth_m: {inst.rest_depth_m} m is deeper than the plate ({span:.3f} m)")
-    if inst.brake_depth_m >= inst.rest_depth_m:
-        raise XylophoneError(f"{w}.brake_depth_m: {inst.brake_depth_m} m must be less than rest_depth_m "
-                             f"({inst.rest_depth_m} m): the ball brakes between its rest point and the strike")
+def _bar(x: XylophoneSection, b: BarSpec, platform: Platform, bw: str, fail) -> Bar:
+    """One bar's rectangle [m]; its face must be at the plate bound + r_ball (so the ball's strike
+    point is on the bound) and its centre along the edge within the plate."""
+    rb = platform.ball_radius
+    axis_n = 0 if x.edge.startswith("x") else 1
+    axis_t = 1 - axis_n
+    upper = x.edge.endswith("max")
+    bound = platform.plate_max[axis_n] if upper else platform.plate_min[axis_n]
+    if b.at is not None:
+        lo, hi = np.zeros(2), np.zeros(2)
+        lo[axis_t], hi[axis_t] = b.at - x.bar_width_m / 2, b.at + x.bar_width_m / 2
+        if upper:
+            lo[axis_n], hi[axis_n] = bound + rb, bound + rb + x.bar_depth_m
+        else:
+            lo[axis_n], hi[axis_n] = bound - rb - x.bar_depth_m, bound - rb
+    else:
+        lo, hi = np.array(b.min, float), np.array(b.max, float)
+    side = side_of(lo, hi, platform)
+    if side is None:
+        raise fail(bw, f"{lo.tolist()}-{hi.tolist()} overlaps the plate; bars must stand beyond a plate bound "
+                       f"with their face at the bound + r_ball (bars on the plate are not supported)")
+    if side != x.edge:
+        raise fail(bw, f"lies beyond {side}, but the xylophone's edge is {x.edge}")
+    face = lo[axis_n] if upper else hi[axis_n]
+    want = bound + rb if upper else bound - rb
+    if abs(face - want) > FACE_TOLERANCE_M:
+        raise fail(bw, f"face at {face:.4f} m; it must be at the plate bound + r_ball = {want:.4f} m "
+                       f"so that the ball's strike point is on the bound")
+    t = 0.5 * (lo[axis_t] + hi[axis_t])
+    if not platform.plate_min[axis_t] <= t <= platform.plate_max[axis_t]:
+        raise fail(bw, f"its centre {t:.4f} m along the edge is beyond the plate "
+                       f"[{platform.plate_min[axis_t]}, {platform.plate_max[axis_t]}] m")
+    pitch = parse_pitch(b.pitch)
+    return Bar(pitch_name(pitch), pitch, pitch_frequency(pitch), lo, hi, side)
+
+
+_POSITIVE = Check(lo=0.0, open_lo=True, bounds_style=True)
+_NONNEG = Check(lo=0.0)
+register(BarSpec, {"pitch": Check(required=True), "min": Check(length=2, shape="[x, y] in metres"),
+                   "max": Check(length=2, shape="[x, y] in metres")}, _bar_cross)
+register(TimeEstimate, {f.name: _NONNEG for f in dataclasses.fields(TimeEstimate)})
+register(XylophoneSection, {
+    "edge": Check(choices=SIDES),
+    "bar_width_m": _POSITIVE,
+    "bar_depth_m": _POSITIVE,
+    "bars": Check(required=True, min_length=1, shape="a non-empty list of {pitch, at} or {pitch, min, max}"),
+    "restitution": Check(lo=0.0, hi=1.0, open_lo=True, why="a coefficient of restitution"),
+    "speed_range_mps": Check(lo=0.0, open_lo=True, bounds_style=True, length=2,
+                             shape="[slowest, fastest] in m/s"),
+    "rest_depth_m": _POSITIVE,
+    "stiffness_n_per_m": _POSITIVE,
+    "lane_margin_m": _NONNEG,
+    "lead_in_s": _NONNEG,
+    "tail_s": _NONNEG,
+    "brake_depth_m": _NONNEG,
+    "brake_force_n": _NONNEG,
+}, _xylophone_cross)
 
 
 def load_song_scenario(path: str, platform: Platform | None = None):

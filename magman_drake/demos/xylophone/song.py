@@ -1,12 +1,19 @@
-"""Pitches (note names, MIDI numbers, frequencies) and the ``song:`` section: a list of notes or a MIDI file."""
+"""Pitches (note names, MIDI numbers, frequencies) and the ``song:`` section: a list of notes or a MIDI file.
+
+The section is loaded through :mod:`magman_drake.typed_config` into :class:`SongSection`
+(field types, the ranges registered below, then :func:`_song_cross`); every problem is one
+``XylophoneError`` line ``FILE: song.FIELD: message``.  This module has no
+``from __future__ import annotations``: yaml_load_typed reads the field types.
+"""
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from magman_drake import typed_config
 from magman_drake.demos.xylophone.errors import XylophoneError
 from magman_drake.demos.xylophone.midi import read_midi
-from magman_drake.demos.xylophone.validation import check_keys, check_number
+from magman_drake.typed_config import Check, register
 
 NOTE_NAMES = ("C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B")
 _NAME_TO_SEMITONE = {"C": 0, "D": 2, "E": 4, "F": 5, "G": 7, "A": 9, "B": 11}
@@ -16,9 +23,20 @@ DEFAULT_LOUDNESS = 0.7
 
 
 def pitch_number(value, where: str = "pitch") -> int:
-    """MIDI note number from ``"C5"``, ``"F#4"``, ``"Bb3"`` or an integer 0-127 (C4 = 60)."""
+    """MIDI note number from ``"C5"``, ``"F#4"``, ``"Bb3"`` or an integer 0-127 (C4 = 60; also
+    written as a string of digits).  Raises ``XylophoneError("WHERE: ...")``."""
+    try:
+        return parse_pitch(value)
+    except ValueError as e:
+        raise XylophoneError(f"{where}: {e}") from None
+
+
+def parse_pitch(value) -> int:
+    """:func:`pitch_number` without the field name: raises ValueError(the message)."""
+    if isinstance(value, str) and value.strip().lstrip("-").isdigit():
+        value = int(value.strip())
     if isinstance(value, bool):
-        raise XylophoneError(f"{where}: expected a note name like C5 or a MIDI number, got {value!r}")
+        raise ValueError(f"expected a note name like C5 or a MIDI number, got {value!r}")
     if isinstance(value, int):
         n = value
     elif isinstance(value, str) and len(value) >= 2 and value[0].upper() in _NAME_TO_SEMITONE:
@@ -31,12 +49,12 @@ def pitch_number(value, where: str = "pitch") -> int:
         try:
             octave = int(rest)
         except ValueError:
-            raise XylophoneError(f"{where}: cannot read note name {value!r} (e.g. C5, F#4, Bb3)") from None
+            raise ValueError(f"cannot read note name {value!r} (e.g. C5, F#4, Bb3)") from None
         n = 12 * (octave + 1) + semitone
     else:
-        raise XylophoneError(f"{where}: expected a note name like C5 or a MIDI number, got {value!r}")
+        raise ValueError(f"expected a note name like C5 or a MIDI number, got {value!r}")
     if not 0 <= n <= 127:
-        raise XylophoneError(f"{where}: {value!r} is outside the MIDI range 0-127")
+        raise ValueError(f"{value!r} is outside the MIDI range 0-127")
     return n
 
 
@@ -72,87 +90,140 @@ class Song:
     source: str = ""
 
 
+@dataclass
+class NoteSpec:
+    """One ``notes:`` entry as written: ``{pitch, onset_s, loudness}`` or ``[pitch, onset_s, loudness]``.
+
+    pitch: a note name (``C5``) or a MIDI number; onset_s: song time [s] before ``tempo_scale``;
+    loudness: in [0, 1] (sets the impact speed).
+    """
+
+    pitch: str = ""
+    onset_s: float = 0.0
+    loudness: float = DEFAULT_LOUDNESS
+
+
+@dataclass
+class SongSection:
+    """The ``song:`` section as written: exactly one of ``notes`` or ``midi``.
+
+    name: default the scenario file's stem.  midi: a MIDI file, relative to the scenario;
+    midi_track, midi_channel: only that track / channel (default: all).  transpose: semitones
+    added to every pitch.  tempo_scale: onsets [s] are multiplied by it (> 1: slower).
+    loudness: in [0, 1], replaces every note's (a MIDI note's is its velocity / 127).
+    """
+
+    name: str | None = None
+    notes: list[NoteSpec] = field(default_factory=list)
+    midi: str | None = None
+    midi_track: int | None = None
+    midi_channel: int | None = None
+    transpose: int = 0
+    tempo_scale: float = 1.0
+    loudness: float | None = None
+
+
+@dataclass
+class _SongKey:
+    """The scenario key this module reads, so that errors name ``song.FIELD``."""
+
+    song: SongSection = field(default_factory=SongSection)
+
+
+def _note_cross(note: NoteSpec, where: str, fail, context) -> None:
+    """A readable pitch (its range after ``transpose`` is the section's rule)."""
+    try:
+        parse_pitch(note.pitch)
+    except ValueError as e:
+        raise fail(f"{where}.pitch", str(e)) from None
+
+
+def _song_cross(song: SongSection, where: str, fail, context) -> None:
+    """Exactly one of notes or midi; the listed notes in range after transpose and tempo_scale."""
+    if bool(song.notes) == (song.midi is not None):
+        raise fail(where, "give exactly one of notes or midi")
+    if song.notes:
+        _check_notes(_listed_notes(song), f"{where}.notes", fail, indexed=True)
+
+
+_UNIT = Check(lo=0.0, hi=1.0)
+register(NoteSpec, {"pitch": Check(required=True), "onset_s": Check(lo=0.0, why="seconds", required=True),
+                    "loudness": _UNIT}, _note_cross)
+register(SongSection, {
+    "notes": Check(min_length=1, max_length=SONG_MAX_NOTES, shape="a non-empty list of [pitch, onset_s, loudness]"),
+    "midi_track": Check(lo=0, why="a track of the MIDI file"),
+    "midi_channel": Check(lo=0, hi=15, why="MIDI channels are numbered 0-15"),
+    "transpose": Check(lo=-127, hi=127, why="semitones"),
+    "tempo_scale": Check(lo=0.0, hi=100.0, open_lo=True, bounds_style=True),
+    "loudness": _UNIT,
+}, _song_cross)
+
+
 def parse_song(raw, path: str = "<scenario>") -> Song:
-    """Validate the ``song:`` section (notes, or a MIDI file relative to ``path``).  Raises XylophoneError."""
-    w = f"{path}: song"
-    raw = check_keys(w, raw, {"name", "notes", "midi", "midi_track", "midi_channel", "transpose", "tempo_scale",
-                              "loudness"})
-    name = raw.get("name", Path(path).stem)
-    if not isinstance(name, str):
-        raise XylophoneError(f"{w}.name: expected a string")
-    if ("notes" in raw) == ("midi" in raw):
-        raise XylophoneError(f"{w}: give exactly one of notes or midi")
-    transpose = raw.get("transpose", 0)
-    if isinstance(transpose, bool) or not isinstance(transpose, int):
-        raise XylophoneError(f"{w}.transpose: expected an integer number of semitones, got {transpose!r}")
-    if not -127 <= transpose <= 127:
-        raise XylophoneError(f"{w}.transpose: must be in -127..127 semitones, got {transpose}")
-    scale = check_number(f"{w}.tempo_scale", raw.get("tempo_scale", 1.0), positive=True)
-    if scale > 100:
-        raise XylophoneError(f"{w}.tempo_scale: must be <= 100, got {scale!r}")
-    if "notes" in raw:
-        notes, source = _listed_notes(w, raw["notes"], transpose, scale), "notes"
+    """The ``song:`` section (notes, or a MIDI file relative to ``path``) as a Song sorted by onset.
+    Raises XylophoneError (or MidiError for the MIDI file)."""
+    fail = typed_config.failer(XylophoneError, path)
+    spec = typed_config.load_typed(_SongKey, {"song": _spelled(raw, fail)}, path, XylophoneError).song
+    if spec.notes:
+        notes, source = _listed_notes(spec), "notes"
     else:
-        notes, source = _midi_notes(w, raw, path, transpose, scale)
-    if "loudness" in raw:
-        loud = check_number(f"{w}.loudness", raw["loudness"], unit=True)
+        notes, source = _midi_notes(spec, path, fail)
+    if spec.loudness is not None:
         for n in notes:
-            n.loudness = loud
-    _check_notes(w, notes)
+            n.loudness = spec.loudness
     notes.sort(key=lambda n: (n.onset_s, n.pitch))
-    return Song(name=name, notes=notes, source=source)
+    return Song(name=spec.name if spec.name is not None else Path(path).stem, notes=notes, source=source)
 
 
-def _listed_notes(w: str, listed, transpose: int, scale: float) -> list[Note]:
-    """``notes:`` entries ``[pitch, onset_s, loudness]`` or ``{pitch, onset_s, loudness}``, transposed by
-    ``transpose`` semitones, onsets [s] times ``scale``."""
-    if not isinstance(listed, list) or not listed:
-        raise XylophoneError(f"{w}.notes: expected a non-empty list of [pitch, onset_s, loudness]")
+def _spelled(raw, fail):
+    """The section with its shorthands in the typed form: a ``[pitch, onset_s, loudness]`` note
+    as a mapping, an integer pitch as its digits (``pitch`` is a string field)."""
+    if not isinstance(raw, dict) or not isinstance(raw.get("notes"), list):
+        return raw
     notes = []
-    for i, n in enumerate(listed):
-        nw = f"{w}.notes[{i}]"
+    for i, n in enumerate(raw["notes"]):
         if isinstance(n, (list, tuple)):
             if len(n) not in (2, 3):
-                raise XylophoneError(f"{nw}: expected [pitch, onset_s, loudness], got {n!r}")
-            p, t, loud = n[0], n[1], (n[2] if len(n) == 3 else DEFAULT_LOUDNESS)
-        elif isinstance(n, dict):
-            check_keys(nw, n, {"pitch", "onset_s", "loudness"}, ("pitch", "onset_s"))
-            p, t, loud = n["pitch"], n["onset_s"], n.get("loudness", DEFAULT_LOUDNESS)
-        else:
-            raise XylophoneError(f"{nw}: expected [pitch, onset_s, loudness], got {n!r}")
-        notes.append(Note(pitch_number(p, f"{nw}.pitch") + transpose,
-                          check_number(f"{nw}.onset_s", t, nonneg=True) * scale,
-                          check_number(f"{nw}.loudness", loud, unit=True)))
-    return notes
+                raise fail(f"song.notes[{i}]", f"expected [pitch, onset_s, loudness], got {n!r}")
+            n = dict(zip(("pitch", "onset_s", "loudness"), n))
+        elif not isinstance(n, dict):
+            raise fail(f"song.notes[{i}]", f"expected [pitch, onset_s, loudness], got {n!r}")
+        notes.append({**n, "pitch": pitch_as_text(n["pitch"])} if "pitch" in n else n)
+    return {**raw, "notes": notes}
 
 
-def _midi_notes(w: str, raw: dict, path: str, transpose: int, scale: float) -> tuple[list[Note], str]:
+def pitch_as_text(value):
+    """An integer pitch (a MIDI number) as a string; anything else as it is."""
+    return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+def _listed_notes(song: SongSection) -> list[Note]:
+    """The ``notes:`` entries transposed by ``transpose`` semitones, onsets [s] times ``tempo_scale``."""
+    return [Note(parse_pitch(n.pitch) + song.transpose, n.onset_s * song.tempo_scale, n.loudness) for n in song.notes]
+
+
+def _midi_notes(song: SongSection, path: str, fail) -> tuple[list[Note], str]:
     """The notes of ``midi:`` (relative to the scenario ``path``) on ``midi_track`` / ``midi_channel``
-    (default: all), loudness from the velocity; returns (notes, the file's path)."""
-    midi = raw["midi"]
-    if not isinstance(midi, str):
-        raise XylophoneError(f"{w}.midi: expected a file name")
-    mpath = Path(path).parent / midi if not os.path.isabs(midi) else Path(midi)
-    track = raw.get("midi_track")
-    channel = raw.get("midi_channel")
-    for key, v in (("midi_track", track), ("midi_channel", channel)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
-            raise XylophoneError(f"{w}.{key}: expected an integer >= 0, got {v!r}")
-    notes = [Note(n.pitch + transpose, n.onset_s * scale, n.loudness)
-             for n in read_midi(str(mpath), track=track, channel=channel)]
+    (default: all), loudness from the velocity, checked like listed notes; returns (notes, the file's path)."""
+    mpath = Path(path).parent / song.midi if not os.path.isabs(song.midi) else Path(song.midi)
+    notes = [Note(n.pitch + song.transpose, n.onset_s * song.tempo_scale, n.loudness)
+             for n in read_midi(str(mpath), track=song.midi_track, channel=song.midi_channel)]
     if not notes:
-        raise XylophoneError(f"{w}.midi: {mpath} has no notes"
-                             + (" on that track/channel" if track is not None or channel is not None else ""))
+        chosen = song.midi_track is not None or song.midi_channel is not None
+        raise fail("song.midi", f"{mpath} has no notes" + (" on that track/channel" if chosen else ""))
+    _check_notes(notes, "song.midi", fail)
     return notes, str(mpath)
 
 
-def _check_notes(w: str, notes: list[Note]) -> None:
-    """Pitches in 0-127 after transposing, onsets at most SONG_MAX_S, at most SONG_MAX_NOTES notes."""
+def _check_notes(notes: list[Note], where: str, fail, indexed: bool = False) -> None:
+    """Pitches in 0-127 after transposing, onsets [s] at most SONG_MAX_S, at most SONG_MAX_NOTES notes.
+    ``indexed``: the notes are ``where[i]`` (listed in the file), else ``note i`` of ``where`` (a MIDI file)."""
     for i, n in enumerate(notes):
+        name, note = (f"{where}[{i}]", "") if indexed else (where, f"note {i}: ")
         if not 0 <= n.pitch <= 127:
-            raise XylophoneError(f"{w}: note {i}: transposed pitch {n.pitch} is outside 0-127")
+            raise fail(name, f"{note}transposed pitch {n.pitch} is outside 0-127")
         if n.onset_s > SONG_MAX_S:
-            raise XylophoneError(f"{w}: note {i}: onset {n.onset_s:g} s (after tempo_scale) is past "
-                                 f"{SONG_MAX_S:g} s, the longest song played")
+            raise fail(name, f"{note}onset {n.onset_s:g} s (after tempo_scale) is past "
+                             f"{SONG_MAX_S:g} s, the longest song played")
     if len(notes) > SONG_MAX_NOTES:
-        raise XylophoneError(f"{w}: {len(notes)} notes, at most {SONG_MAX_NOTES}")
+        raise fail(where, f"{len(notes)} notes, at most {SONG_MAX_NOTES}")
