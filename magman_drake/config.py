@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from magman_drake import typed_config
 from magman_drake.errors import MagmanError
-from magman_drake.hardware_config import HardwareConfig
+from magman_drake.hardware_config import HardwareConfig, check_removed_fields
 from magman_drake.model.effects import PlantEffectsConfig  # noqa: F401 - part of SystemConfig
 from magman_drake.model.platform import Platform, PlatformParams
 from magman_drake.typed_config import Check, register
@@ -227,6 +227,7 @@ def load_system_config(path: str) -> SystemConfig:
     """Load ``systems/*.yaml`` into a validated SystemConfig.  Raises ConfigError (one line)."""
     path = str(path)
     raw = typed_config.read_with_bases(path, ConfigError)
+    check_removed_fields(raw, typed_config.failer(ConfigError, path))
     try:
         return typed_config.load_typed(SystemConfig, {} if raw is None else raw, path, ConfigError)
     except RecursionError:

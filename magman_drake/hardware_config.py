@@ -59,7 +59,10 @@ class VisionConfig:
 
 @dataclass
 class EmulatorConfig:
-    """The emulated platform (emulator.py): physics rate [Hz], camera rate [Hz], rendering.
+    """The emulated platform (hardware/emulator.py): camera frame rate [Hz], rendering noise
+    [grey levels] and blur [pixels], the device's packet timeout [s].  Its physics is the
+    simulated station's (the system config's ``plant:`` effects and walls), see
+    :data:`REMOVED_EMULATOR_FIELDS`.
 
     ``separate_process``: run the emulator (physics and rendering) in a child
     process with frames in shared memory (emulator.EmulatorProcess), so it does
@@ -67,12 +70,9 @@ class EmulatorConfig:
     this process (emulator.Emulator).
     """
 
-    physics_rate_hz: float = 2000.0
     frame_rate_hz: float = 100.0
     pixel_noise_std: float = 2.0
     blur_sigma_px: float = 0.8
-    rolling_damping_per_s: float = 0.0
-    restitution: float = 0.3
     device_timeout_s: float = 0.25
     seed: int = 0
     separate_process: bool = True
@@ -109,6 +109,32 @@ class HardwareConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
     emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+
+
+# Emulator fields that nothing reads: the emulator steps the simulated station's physics
+# (hardware/emulator_physics.py, model.plant and model.contacts).  A system file that sets one
+# fails with the message here (field -> message), which says what acts instead.
+REMOVED_EMULATOR_FIELDS = {
+    "physics_rate_hz": "removed; the emulator advances the simulated station's physics to each camera frame "
+                       "and packet with Drake's error-controlled integrator, in steps of at most control_period_s",
+    "rolling_damping_per_s": "removed; the emulated balls are slowed by the plant: effects, "
+                             "plant.viscous_drag_n_s_per_m (force -b v; b = this damping times the ball's "
+                             "effective mass) and plant.rolling_resistance",
+    "restitution": "removed; the plate walls are the spring-damper of model.contacts (set plant.walls), a "
+                   "xylophone bar's restitution is the scenario's xylophone.restitution, and balls do not "
+                   "collide with each other",
+}
+
+
+def check_removed_fields(raw, fail) -> None:
+    """Raise ``fail("hardware.emulator.FIELD", ...)`` if the parsed system config ``raw`` sets a
+    field of :data:`REMOVED_EMULATOR_FIELDS`."""
+    hardware = raw.get("hardware") if isinstance(raw, dict) else None
+    emulator = hardware.get("emulator") if isinstance(hardware, dict) else None
+    if isinstance(emulator, dict):
+        for name, message in REMOVED_EMULATOR_FIELDS.items():
+            if name in emulator:
+                raise fail(f"hardware.emulator.{name}", message)
 
 
 CAMERA_BACKENDS = ("opencv", "pypylon", "emulator")
@@ -155,12 +181,9 @@ register(VisionConfig, {
     "full_search_every": _bounds(0, 100_000, "frames"),
 })
 register(EmulatorConfig, {
-    "physics_rate_hz": _bounds(1000.0, 100_000.0, "Hz"),
     "frame_rate_hz": _positive(1000.0, "Hz"),
     "pixel_noise_std": _bounds(0.0, 255.0, "grey levels"),
     "blur_sigma_px": _bounds(0.0, 50.0, "pixels"),
-    "rolling_damping_per_s": _bounds(0.0, 100.0, "1/s"),
-    "restitution": Check(lo=0.0, hi=1.0, why="a coefficient of restitution"),
     "device_timeout_s": _positive(10.0, "seconds"),
     "seed": Check(lo=0, hi=SEED_MAX, why="a 32-bit seed"),
     "initial_offset_m": Check(lo=-0.5, hi=0.5, why="metres", length=2, shape="[x, y] (two numbers in metres)"),

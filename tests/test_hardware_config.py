@@ -48,8 +48,6 @@ BAD = [
     ("hardware.vision.max_missed_frames", -1, "must be >= 0"),
     ("hardware.vision.downscale", 0, "must be >= 1"),
     ("hardware.emulator.device_timeout_s", -1.0, "must be > 0"),
-    ("hardware.emulator.physics_rate_hz", 100.0, "must be >= 1000"),
-    ("hardware.emulator.restitution", 1.5, "must be in [0, 1]"),
     ("hardware.emulator.frame_rate_hz", float("nan"), "must be a finite number"),
     ("hardware.emulator.initial_offset_m", [0.0, float("nan")], "initial_offset_m[1]"),
     ("control_period_s", float("nan"), "must be a finite number"),
@@ -67,8 +65,31 @@ def test_bad_hardware_value_is_rejected_at_load(tmp_path, field, value, msg):
     assert "\n" not in text
 
 
+@pytest.mark.parametrize("field, value, instead", [
+    ("physics_rate_hz", 2000.0, "error-controlled integrator, in steps of at most control_period_s"),
+    ("rolling_damping_per_s", 0.5, "plant.viscous_drag_n_s_per_m"),
+    ("restitution", 0.3, "set plant.walls"),
+])
+def test_removed_emulator_field_is_one_line_saying_what_replaces_it(tmp_path, field, value, instead):
+    # nothing reads these any more (the emulator steps the simulated station's physics): a file
+    # that still sets one fails, naming the field, rather than being silently ignored
+    path = _bad_config(tmp_path, f"hardware.emulator.{field}", value)
+    with pytest.raises(ConfigError) as e:
+        load_system_config(str(path))
+    text = str(e.value)
+    assert text.startswith(f"{path}: hardware.emulator.{field}: removed; ") and instead in text, text
+    assert "\n" not in text
+    # also when the field comes from a base file
+    child = tmp_path / "child.yaml"
+    child.write_text(f"base: {path.name}\nkind: emulated\n")
+    with pytest.raises(ConfigError, match=f"hardware.emulator.{field}: removed; "):
+        load_system_config(str(child))
+    from magman_drake.hardware_config import EmulatorConfig
+    assert not hasattr(EmulatorConfig(), field)
+
+
 def test_bundled_configs_pass():
-    for name in ("simulation", "realistic", "hardware", "emulated"):
+    for name in ("simulation", "realistic", "hardware", "emulated", "emulated_realistic", "simulation_replan"):
         cfg = load_system_config(str(ROOT / "systems" / f"{name}.yaml"))
         assert cfg.hardware.watchdog_timeout_s > 0
 
