@@ -110,6 +110,16 @@ def test_bundled_files_pass():
         load_system_config(str(f))
 
 
+def test_bundled_xylophone_scenarios_load_their_sections():
+    from magman_drake.demos.xylophone import load_song_scenario
+
+    files = sorted((ROOT / "scenarios").glob("xylophone_*.yaml"))
+    assert files
+    for f in files:
+        _, inst, song = load_song_scenario(str(f))
+        assert inst.bars and song.notes
+
+
 @pytest.mark.parametrize("text, field", [
     ("control_period_s: .nan\n", "control_period_s: must be a finite number"),
     ("control_period_s: .inf\n", "control_period_s: must be a finite number"),
