@@ -27,6 +27,11 @@ positions and whose goals are where they end; SI units)::
         - [C5, 0.0, 0.7]
       # or, instead of notes: midi: file.mid (relative to the scenario), midi_track, midi_channel,
       # transpose (semitones), tempo_scale (>1 slower), default loudness from the MIDI velocity
+      # loudness: 0.5              # optional: every note at this loudness
+
+A pitch is a note name (``C5``, ``F#4``, ``Bb3``) or a MIDI number (60 = C4).  Both sections
+are loaded like the rest of the scenario (:mod:`magman_drake.typed_config`: ``5e4`` is a
+number, every error is one line ``FILE: xylophone.FIELD: message``).
 
 Bars lie just outside the plate: a bar face is at the plate bound + r_ball, so the
 ball centre's strike point is on the bound, and the plate bounds of the planner keep
@@ -35,7 +40,8 @@ balls off every bar except at their strikes.
 Modules, in the order of a performance:
 
 - :mod:`.song` pitches and the ``song:`` section; :mod:`.midi` MIDI files (mido);
-- :mod:`.instrument` the ``xylophone:`` section and the loading of a xylophone scenario;
+- :mod:`.instrument` the ``xylophone:`` section (XylophoneSection -> Instrument) and the loading
+  of a xylophone scenario;
 - :mod:`.assignment` lanes: which ball plays which bars;
 - :mod:`.strikes` the timed-strike plan, from single-ball :mod:`.segments` with the approach's
   :mod:`.braking` part, verified by :mod:`.checks`;

@@ -15,7 +15,7 @@ import numpy as np
 from magman_drake import typed_config
 from magman_drake.demos.xylophone.braking import brake_time
 from magman_drake.demos.xylophone.errors import XylophoneError
-from magman_drake.demos.xylophone.song import parse_pitch, pitch_as_text, parse_song, pitch_frequency, pitch_name
+from magman_drake.demos.xylophone.song import parse_pitch, parse_song, pitch_as_text, pitch_frequency, pitch_name
 from magman_drake.model.bars import DEFAULT_STIFFNESS_N_PER_M, SIDES, Bar, side_of
 from magman_drake.model.platform import Platform
 from magman_drake.typed_config import Check, register
