@@ -121,7 +121,7 @@ def assemble_closed_loop(config: SystemConfig, platform: Platform, trajectory: T
 
 def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Trajectory, *,
                       meshcat=None, config_path: str = "<system config>", contacts: Contacts | None = None,
-                      extra_forces=(), emulator_bars=None) -> ClosedLoop:
+                      disturbances=(), replanner=None) -> ClosedLoop:
     """The controller, the station and the closed loop of ``config`` in one call.
 
     Args:
@@ -131,41 +131,19 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         meshcat: a Meshcat instance to animate into, or None.
         config_path: used in error messages naming the config file.
         contacts: the station's contacts; default ``Contacts.from_config(config)``.
-        extra_forces, emulator_bars: the xylophone's bars in the demo's terms, turned into
-            ``contacts``: ``extra_forces`` (simulation) bars.XylophoneBars systems, whose bars
-            become contacts and which watch the true ``ball_states`` (their ``strikes``);
-            ``emulator_bars`` (emulated) a ``(bars, restitution)`` pair.
+        disturbances: pushes and holds the simulated station applies (model.disturbances).
+        replanner: a planning.replan.Replanner for the controller, or None.
     """
-    contacts = _compat_contacts(config, contacts, extra_forces, emulator_bars)
-    controller = make_controller(config, platform, trajectory)
+    controller = make_controller(config, platform, trajectory, replanner=replanner)
     # hardware opened last, so the first tick follows the first frame closely
-    station = make_station(config, platform, trajectory.x[0], contacts=contacts, config_path=config_path)
-    monitors = list(extra_forces) if config.kind == "simulation" else []
+    station = make_station(config, platform, trajectory.x[0], contacts=contacts, config_path=config_path,
+                           disturbances=disturbances)
     try:
-        return assemble_closed_loop(config, platform, trajectory, station, controller, meshcat=meshcat,
-                                    monitors=monitors)
+        return assemble_closed_loop(config, platform, trajectory, station, controller, meshcat=meshcat)
     except BaseException:
         if station.hardware_session is not None:
             station.hardware_session.close()
         raise
-
-
-def _compat_contacts(config, contacts, extra_forces, emulator_bars) -> Contacts:
-    """The Contacts of build_closed_loop's arguments (explicit ``contacts`` first)."""
-    if contacts is not None:
-        return contacts
-    walls = bool(config.plant.walls)
-    if config.kind == "simulation" and extra_forces:
-        found = [m.contacts(walls=walls) for m in extra_forces if hasattr(m, "contacts")]
-        if len(found) != len(extra_forces):
-            raise TypeError("extra_forces: each must be a bars.XylophoneBars (use contacts= for other contacts)")
-        if len(found) > 1:
-            raise TypeError("extra_forces: one XylophoneBars at most")
-        return found[0]
-    if config.kind != "simulation" and emulator_bars is not None:
-        bars, e = emulator_bars
-        return Contacts(walls=walls, bars=bars, bar_restitution=1.0 if e is None else float(e))
-    return Contacts.from_config(config)
 
 
 def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float = 0.0,

@@ -3,7 +3,6 @@
 Plain data (scenario files load them; the planner, plots and Meshcat read them), SI units.
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 

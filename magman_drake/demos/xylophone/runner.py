@@ -57,22 +57,30 @@ def run_loop(config, system_path: str, platform, plan, inst, num_balls: int, dur
     simulated with the bars' contact forces, or in real time (the emulated balls bounce off the bars).
     Signals are deferred on ``after_run`` as soon as a real-time run has ended (its report must be
     written).  Every call of the xylophone into diagram and realtime is here."""
-    from magman_drake.diagram import build_closed_loop, run_closed_loop
-    from magman_drake.realtime import collect_before_opening, run_realtime
+    from magman_drake.controller import make_controller
+    from magman_drake.diagram import assemble_closed_loop, run_closed_loop
     from magman_drake.interrupts import GUARD
     from magman_drake.model.bars import XylophoneBars
+    from magman_drake.model.contacts import Contacts
+    from magman_drake.realtime import collect_before_opening, open_realtime_loop, run_realtime
+    from magman_drake.station import make_station
 
     if config.kind == "simulation":
         bars = XylophoneBars(platform, inst.bars, num_balls, inst.restitution,
                              stiffness_n_per_m=inst.stiffness_n_per_m, meshcat=meshcat)
-        loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
-                                 extra_forces=[bars])
+        contacts = bars.contacts(walls=bool(config.plant.walls))
+        controller = make_controller(config, platform, plan.trajectory)
+        station = make_station(config, platform, plan.trajectory.x[0], contacts=contacts, config_path=system_path)
+        loop = assemble_closed_loop(config, platform, plan.trajectory, station, controller, meshcat=meshcat,
+                                    monitors=[bars])
         say(f"simulating {duration_s:.2f} s")
         return LoopRun(loop, run_closed_loop(loop, duration_s), bars=bars)
     say(f"opening {system_path} ({config.kind})")
     collect_before_opening()
-    loop = build_closed_loop(config, platform, plan.trajectory, meshcat=meshcat, config_path=system_path,
-                             emulator_bars=(inst.bars, inst.restitution))
+    contacts = Contacts(walls=bool(config.plant.walls), bars=inst.bars,
+                        bar_restitution=1.0 if inst.restitution is None else float(inst.restitution))
+    loop = open_realtime_loop(config, platform, plan.trajectory, meshcat=meshcat, contacts=contacts,
+                              config_path=system_path)
     say(f"playing {duration_s:.2f} s in real time on {system_path}")
     end = run_realtime(loop, duration_s, say=say)  # coils off (and said) on every ending
     after_run.enter_context(GUARD.deferred())
