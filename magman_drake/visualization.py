@@ -84,6 +84,13 @@ def _positions_xyz(xy, z: float) -> np.ndarray:
     return np.asfortranarray(np.vstack([xy[:, 0], xy[:, 1], np.full(len(xy), z)]))
 
 
+def draw_reference(meshcat: Meshcat, trajectory) -> None:
+    """Each ball's planned path of ``trajectory`` as a line in its colour (replacing the last)."""
+    pos = trajectory.positions()  # (N, M, 2)
+    for k in range(pos.shape[1]):
+        meshcat.SetLine(f"{ROOT}/reference/{k}", _positions_xyz(pos[:, k], 0.0005), 2.0, ball_rgba(k))
+
+
 def draw_scene(meshcat: Meshcat, platform: Platform, obstacles=(), trajectory=None,
                num_balls: int | None = None, set_camera: bool = True) -> None:
     """Draw the static scene (plate, coils, obstacles, reference paths, balls at their start).
@@ -124,10 +131,8 @@ def draw_scene(meshcat: Meshcat, platform: Platform, obstacles=(), trajectory=No
         meshcat.SetTransform(path, RigidTransform([c[0], c[1], 0.5 * OBSTACLE_HEIGHT_M]))
     starts = None
     if trajectory is not None:
-        pos = trajectory.positions()  # (N, M, 2)
-        starts = pos[0]
-        for k in range(pos.shape[1]):
-            meshcat.SetLine(f"{ROOT}/reference/{k}", _positions_xyz(pos[:, k], 0.0005), 2.0, ball_rgba(k))
+        starts = trajectory.positions()[0]
+        draw_reference(meshcat, trajectory)
     m = starts.shape[0] if starts is not None else int(num_balls or 0)
     for k in range(m):
         meshcat.SetObject(ball_path(k), Sphere(rb), ball_rgba(k))

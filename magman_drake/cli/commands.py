@@ -165,6 +165,26 @@ def cmd_sim(args) -> int:
     return 0
 
 
+def cmd_live(args) -> int:
+    from magman_drake.live import LiveSession, wait_for_page
+    from magman_drake.visualization import make_meshcat
+
+    scenario, config, system_path, platform = _load(args.scenario, args.system)
+    if config.kind != "simulation":
+        raise UserError(f"{system_path}: kind is {config.kind!r}; `magman live` runs simulated systems")
+    traj, _ = _reference(args, scenario, platform, config.control_period_s)
+    meshcat = make_meshcat()
+    session = LiveSession(scenario, config, platform, traj, meshcat=meshcat)
+    say(f"Meshcat at {meshcat.web_url()}: choose a ball and its goal with the sliders, press "
+        "'Move goal'; 'Stop' (or Ctrl+C) ends the session")
+    if not args.no_wait:
+        wait_for_page(meshcat, say)
+    session.run(args.duration or 600.0, say=say)
+    errors = session.final_errors_m()
+    say("final distance to the goals: " + ", ".join(f"ball {k} {1e3 * e:.2f} mm" for k, e in enumerate(errors)))
+    return 0
+
+
 def cmd_plan(args) -> int:
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     result = plan_scenario(scenario, platform, config.control_period_s)

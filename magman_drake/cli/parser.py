@@ -8,6 +8,7 @@ from magman_drake.cli.commands import (
     cmd_bench,
     cmd_calibrate,
     cmd_identify,
+    cmd_live,
     cmd_maps,
     cmd_plan,
     cmd_play,
@@ -34,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-v", "--verbose", action="store_true", help="progress while simulating")
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_sim, _add_plan, _add_run, _add_play, _add_study, _add_maps, _add_bench, _add_identify, _add_calibrate):
+    for add in (_add_sim, _add_live, _add_plan, _add_run, _add_play, _add_study, _add_maps, _add_bench,
+                _add_identify, _add_calibrate):
         add(sub)
     return p
 
@@ -53,6 +55,18 @@ def _add_sim(sub) -> None:
     s.add_argument("--duration", type=float, help="simulated seconds (default: scenario duration or plan + 0.5 s)")
     s.add_argument("--wait", action="store_true", help="keep the live Meshcat server open at the end")
     s.set_defaults(func=cmd_sim)
+
+
+def _add_live(sub) -> None:
+    s = sub.add_parser("live", help="the simulated closed loop in real time; move goals live in the Meshcat page")
+    s.add_argument("scenario")
+    s.add_argument("--system", default="systems/simulation_replan.yaml",
+                   help="a simulated system config (default %(default)s)")
+    s.add_argument("--trajectory")
+    s.add_argument("--reference", choices=("plan", "straight"), default="plan")
+    s.add_argument("--duration", type=float, help="real-time seconds at most (default 600)")
+    s.add_argument("--no-wait", action="store_true", help="start without waiting for a browser on the page")
+    s.set_defaults(func=cmd_live)
 
 
 def _add_plan(sub) -> None:
