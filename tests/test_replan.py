@@ -7,7 +7,8 @@ import pytest
 from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
-from magman_drake.planning.replan import Replanner, plan_and_verify, replan_scenario
+from magman_drake.planning.replan import (Replanner, braking_force, braking_horizon, plan_and_verify,
+                                          predicted_start, replan_scenario)
 from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
 
@@ -38,8 +39,12 @@ def test_a_pushed_ball_gets_a_verified_plan_from_where_it_will_be(simple):
                                              state[0, 2] + state[0, 3] * 0.05, state[0, 3]], atol=1e-9)
     gx, gy = scen.balls[0].goal
     np.testing.assert_allclose(new.x[-1, 0], [gx, 0.0, gy, 0.0], atol=1e-6)  # at rest at the goal
-    # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s)
-    assert new.t[-1] - new.t[0] == pytest.approx(0.6)
+    # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s) and
+    # what braking at the platform's force needs, on the period grid
+    start = predicted_start(state, 0.05)
+    brake = braking_horizon(platform, start, np.array([scen.balls[0].goal]), braking_force(platform))
+    want = np.ceil(max(0.6, brake) / PERIOD - 1e-9) * PERIOD
+    assert new.t[-1] - new.t[0] == pytest.approx(want) == pytest.approx(record.horizon_s)
     assert new.report["replan_reason"] == "pushed"
 
 

@@ -7,7 +7,6 @@ planned start, a failed plan keeps the old one, and each trigger fires when its 
 
 import dataclasses
 import threading
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,7 +15,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from magman_drake.control.replanning_source import ActivePlan, ReplanningTrajectorySource
-from magman_drake.config import ReplanConfig
+from magman_drake.config import PlatformParams, ReplanConfig
+from magman_drake.model.platform import Platform
 from magman_drake.planning.replan import Replanner, predicted_start, shifted_min_separation, tracking_error
 from magman_drake.trajectory import Trajectory
 
@@ -47,6 +47,7 @@ class _Plan:
     horizon: float = 1.0
     init: str = "rrt_star"
     safety_margin: float = 0.002
+    activation_limit: float = 1.0
 
 
 @dataclasses.dataclass
@@ -62,7 +63,7 @@ def _scenario(m=1):
     return _Scenario([_Ball(goal=np.array([0.1, 0.05 * b])) for b in range(m)], [], _Plan())
 
 
-PLATFORM = SimpleNamespace(ball_radius=0.005)
+PLATFORM = Platform(PlatformParams(ball_radius_m=0.005))
 
 
 def _same(a, b) -> bool:

@@ -5,8 +5,10 @@ ball is displaced (a push: 6 mm sideways, 40 mm/s) and the replanner plans from 
 pushed state to the goals (:func:`~magman_drake.planning.replan.plan_and_verify`: the
 planner, then the independent check).  The wall time of each request, from the trigger
 to the verified plan, is reported as median and 95th percentile with the share of
-requests that gave a verified plan.  Targets: 1 ball under 50 ms and 8 balls under
-500 ms at p95.
+requests that gave a verified plan, and the median SCP iterations of the verified ones;
+each case twice, planned cold (the scenario's ``plan.init``) and warm-started from the
+rest of the plan (:func:`~magman_drake.planning.replan.warm_start`).  Targets: 1 ball
+under 50 ms and 8 balls under 500 ms at p95.
 
 Cases: ``simple`` (1 ball, no obstacle), ``four_balls_current`` (4 balls, current cost, a
 central obstacle), ``thesis_eight_balls`` (8 balls, the thesis's swap).
@@ -48,24 +50,33 @@ def _requests(trajectory, n: int, rng):
 
 
 def case_rows(label: str, file: str, repeats: int) -> list[dict]:
+    """The rows of one case: cold and warm-started replans of the same requests."""
     scen = load_scenario(SCENARIOS / file)
     platform = Platform(scen.platform_params())
     first = planner.plan(scen, platform, period_s=PERIOD_S).trajectory
-    rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True), blocking=True)
-    times, ok = [], 0
-    for t, state, b in _requests(first, repeats, np.random.default_rng(7)):
-        rec = rp.request(t, state, first, f"ball {b} pushed")
-        t0 = time.perf_counter()
-        new = rp.poll(rec.start_s)
-        times.append(time.perf_counter() - t0 if np.isnan(rec.wall_time_s) else rec.wall_time_s)
-        ok += new is not None
-    rp.close()
-    ms = np.array(times) * 1e3
-    case = f"replan/{label} ({scen.name})"
-    return [{"case": case, "metric": "trigger_to_verified_p50", "value": float(np.median(ms)), "unit": "ms"},
-            {"case": case, "metric": "trigger_to_verified_p95", "value": float(np.percentile(ms, 95)), "unit": "ms"},
-            {"case": case, "metric": "verified", "value": ok / len(times), "unit": "share"},
-            {"case": case, "metric": "requests", "value": len(times), "unit": ""}]
+    out = []
+    for mode in ("cold", "warm"):
+        rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True), blocking=True, warm=mode == "warm")
+        times, iters, ok = [], [], 0
+        for t, state, b in _requests(first, repeats, np.random.default_rng(7)):
+            rec = rp.request(t, state, first, f"ball {b} pushed")
+            t0 = time.perf_counter()
+            new = rp.poll(rec.start_s)
+            times.append(time.perf_counter() - t0 if np.isnan(rec.wall_time_s) else rec.wall_time_s)
+            if new is not None:
+                ok += 1
+                iters.append(new.report.get("iterations", np.nan))
+        rp.close()
+        ms = np.array(times) * 1e3
+        case = f"replan/{label} {mode} ({scen.name})"
+        out += [{"case": case, "metric": "trigger_to_verified_p50", "value": float(np.median(ms)), "unit": "ms"},
+                {"case": case, "metric": "trigger_to_verified_p95", "value": float(np.percentile(ms, 95)),
+                 "unit": "ms"},
+                {"case": case, "metric": "verified", "value": ok / len(times), "unit": "share"},
+                {"case": case, "metric": "scp_iterations_p50", "value": float(np.median(iters)) if iters else np.nan,
+                 "unit": ""},
+                {"case": case, "metric": "requests", "value": len(times), "unit": ""}]
+    return out
 
 
 def rows(quick: bool = False) -> list[dict]:

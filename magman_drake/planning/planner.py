@@ -422,8 +422,31 @@ def _result(task: _Task, sol: NlpSolution, cont: dict, N: int, T: float, path, t
                       knot_coils=knot_mask[:, used])
 
 
+def _initial_guess(task: _Task, initial: Trajectory, period_s: float):
+    """The fine grid's start from a given trajectory (a warm start, e.g. the rest of the
+    plan being followed): its states, forces and activations, the activations mapped from
+    its coils (``report["coil_indices"]``) onto the problem's.  Needs a fixed horizon and
+    ``initial`` on its N knots.  Returns (T [s], N, guess)."""
+    T = task.cfg.horizon
+    if T is None:
+        fail(f"{task.name}: an initial trajectory needs a fixed horizon", task.report)
+    N = knot_count(T, period_s)
+    if initial.x.shape != (N, task.starts4.shape[0], 4):
+        fail(f"{task.name}: the initial trajectory has states {initial.x.shape}, the problem "
+             f"{(N, task.starts4.shape[0], 4)}", task.report)
+    v = None
+    report = initial.report if isinstance(initial.report, dict) else {}
+    if initial.v is not None and "coil_indices" in report:
+        v = np.zeros((N - 1, task.common["coils"].size))
+        col = {int(c): k for k, c in enumerate(task.common["coils"])}
+        for j, c in enumerate(report["coil_indices"]):
+            if int(c) in col:
+                v[:, col[int(c)]] = initial.v[:, j]
+    return T, N, Guess(x=np.array(initial.x, float), u=np.array(initial.u, float), v=v, T=T)
+
+
 def plan(scenario: Scenario, platform: Platform | None = None, period_s: float = 0.01,
-         rrt_path_out: str | None = None) -> PlanResult:
+         rrt_path_out: str | None = None, initial: Trajectory | None = None) -> PlanResult:
     """Plan the scenario's trajectory (thesis Algorithm 1, or Algorithm 2 for ``horizon: min``).
 
     Args:
@@ -431,6 +454,9 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         platform: the platform (default: ``Platform(scenario.platform_params())``).
         period_s: control period Ts [s]; the result has knots every <= Ts (eq. 4.16).
         rrt_path_out: if given, the initial joint path (P, M, 2) [m] is saved there (.npy).
+        initial: a warm start on the plan's knots (fixed horizon only): its x, u and v are
+            the fine solve's initial guess, no initial path and no coarse phase (None: the
+            initial path of ``plan.init``).
     Returns:
         :class:`PlanResult`.
     Raises:
@@ -439,10 +465,14 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     """
     t_start = time.perf_counter()
     task = _start(scenario, platform, period_s)
-    path, clearance = _initial_path_step(task, rrt_path_out)
+    path, clearance = (None, None) if initial is not None else _initial_path_step(task, rrt_path_out)
     _set_coils_and_options(task, t_start)
     task.report.phases = task.phases
-    if task.cfg.horizon is None:
+    if initial is not None:
+        task.report.init = "initial trajectory"
+        T, N, guess = _initial_guess(task, initial, period_s)
+        from_coarse = False
+    elif task.cfg.horizon is None:
         T, N, guess = _minimum_time_phase1(task, path, clearance, period_s)
         from_coarse = False
     else:

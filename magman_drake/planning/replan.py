@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import inspect
 import logging
 import math
 import time
@@ -48,6 +49,8 @@ class ReplanRecord:
     reason: str
     wall_time_s: float = math.nan
     outcome: str = "pending"  # "used", "failed: ...", "rejected: ...", "pending"
+    horizon_s: float = math.nan
+    safety_margin_m: float = math.nan  # the margin the new plan was planned and verified with [m]
 
 
 @dataclass
@@ -90,30 +93,158 @@ def shifted_min_separation(states: np.ndarray, trajectory: Trajectory, t: float)
     return float(pair[k]), (int(iu[0][k]), int(iu[1][k]))
 
 
-def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float):
+MARGIN_SLACK_M = 5e-4        # a replan's margin is this much below what its start allows [m]
+MIN_REPLAN_MARGIN_M = 0.0    # a start closer than this margin (balls touching) is not planned from [m]
+BRAKING_FORCE_SHARE = 1.0    # share of the typical coil force counted on for braking
+HORIZON_FACTOR = 1.2         # the braking horizon rule's factor over stop-and-go bang-bang times
+_HORIZON_MAX_S = 3.0         # the longest horizon the braking rule asks for [s]
+
+
+class ReplanInfeasible(ValueError):
+    """No replan can be asked for from this state (the reason is the message)."""
+
+
+def start_margin(scenario, platform, starts: np.ndarray, force_n: float = math.inf) -> float:
+    """The largest safety margin [m] the start states (M, 4) allow: the smallest surface gap
+    between two balls (less the closing distance m c^2 / (4 F) of a pair approaching at c
+    [m/s] that both brake with ``force_n`` [N]), and between a ball and an obstacle circle
+    (less m c^2 / (2 F) of a ball approaching it); inf when nothing constrains."""
+    from magman_drake.planning import geometry
+    s = np.asarray(starts, float).reshape(-1, 4)
+    r, vel = s[:, [0, 2]], s[:, [1, 3]]
+    rb, m = platform.ball_radius, platform.m_eff
+    gaps = [math.inf]
+    for i in range(len(r)):
+        for j in range(i):
+            d = r[i] - r[j]
+            dist = float(np.linalg.norm(d))
+            closing = max(0.0, -float(np.dot(d, vel[i] - vel[j])) / max(dist, 1e-9))
+            gaps.append(dist - 2 * rb - m * closing ** 2 / (4 * force_n))
+    for c in geometry.obstacle_circles(scenario.obstacles):
+        d = r - np.asarray(c.center, float)
+        dist = np.linalg.norm(d, axis=1)
+        closing = np.clip(-np.sum(d * vel, axis=1) / np.maximum(dist, 1e-9), 0.0, None)
+        gaps += list(dist - c.radius - rb - m * closing ** 2 / (2 * force_n))
+    return float(min(gaps))
+
+
+def replan_margin(scenario, platform, starts: np.ndarray, force_n: float = math.inf) -> float:
+    """The safety margin [m] a replan from ``starts`` (M, 4) is planned and verified with
+    (held over the whole new plan): the scenario's, or, where the start (and the balls'
+    approach at the braking force ``force_n`` [N], :func:`start_margin`) is already inside
+    it, what the start allows less :data:`MARGIN_SLACK_M`, at least 0 (no contact).
+    Raises :class:`ReplanInfeasible` when the balls (or a ball and an obstacle) already
+    touch."""
+    touching = start_margin(scenario, platform, starts)
+    if touching - MARGIN_SLACK_M < MIN_REPLAN_MARGIN_M:
+        raise ReplanInfeasible(f"the start allows a margin of {touching * 1e3:.1f} mm only "
+                               f"(balls or obstacles touching): no replan from it")
+    allowed = start_margin(scenario, platform, starts, force_n) - MARGIN_SLACK_M
+    return max(MIN_REPLAN_MARGIN_M, min(float(scenario.plan.safety_margin), allowed))
+
+
+def braking_force(platform, v_max: float = 1.0, samples: int = 15) -> float:
+    """A force [N] the coils can give a ball in any direction over most of the coil grid: per
+    sampled point the smallest over 8 directions of the sum of each coil's positive
+    component times ``v_max``; the median over the points (the grid's edges pull
+    outwards weakly), times :data:`BRAKING_FORCE_SHARE`."""
+    lo, hi = platform.coil_positions.min(axis=0), platform.coil_positions.max(axis=0)
+    g = np.linspace(0.0, 1.0, samples)
+    pts = lo + (hi - lo) * np.array(np.meshgrid(g, g)).reshape(2, -1).T
+    G = platform.G(pts)  # (S, 2, K)
+    ang = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
+    e = np.stack([np.cos(ang), np.sin(ang)], 1)  # (8, 2)
+    comp = np.einsum("da,sak->sdk", e, G)
+    per_point = np.clip(comp, 0.0, None).sum(axis=2).min(axis=1)
+    return BRAKING_FORCE_SHARE * v_max * float(np.median(per_point))
+
+
+def braking_horizon(platform, starts: np.ndarray, goals: np.ndarray, force_n: float) -> float:
+    """The horizon [s] the coils need to stop each ball from ``starts`` (M, 4) and bring it to
+    rest at ``goals`` (M, 2) with the force ``force_n`` [N]: stop (m v / F), then bang-bang
+    over the distance from the stopping point to the goal (2 sqrt(D m / F)), times
+    :data:`HORIZON_FACTOR`, the largest over the balls (at most 3 s)."""
+    s = np.asarray(starts, float)
+    m = platform.m_eff
+    vel = s[:, [1, 3]]
+    speed = np.linalg.norm(vel, axis=1)
+    stop = s[:, [0, 2]] + vel * (m * speed / (2 * force_n))[:, None]
+    dist = np.linalg.norm(np.asarray(goals, float) - stop, axis=1)
+    need = HORIZON_FACTOR * (m * speed / force_n + 2.0 * np.sqrt(dist * m / force_n))
+    return float(min(need.max(), _HORIZON_MAX_S))
+
+
+WARM_DECAY_S = 0.15          # time constant [s] of the warm start's offset decay
+
+
+def warm_start(old: Trajectory, start_s: float, starts: np.ndarray, num_knots: int, period_s: float) -> Trajectory:
+    """The rest of the plan ``old`` from ``start_s`` [s] on ``num_knots`` knots (period
+    ``period_s`` [s], knot times from 0), moved to the start states ``starts`` (M, 4): each
+    ball's offset (position p0, velocity v0) from the plan at ``start_s`` decays as a
+    critically damped response, e(t) = (p0 + (v0 + p0/tau) t) exp(-t/tau) with tau =
+    :data:`WARM_DECAY_S`; forces and activations are the old plan's at the same times (the
+    goal at rest with zero forces past its end).  An initial guess for the planner (not
+    dynamically consistent: the planner projects it)."""
+    t = start_s + period_s * np.arange(num_knots)
+    n_old = len(old.t)
+    idx = np.array([old.index_at(tk) for tk in t])
+    past = t > float(old.t[-1]) + 1e-9
+    x = np.array(old.x[idx], float)
+    x[past] = old.x[-1]
+    x[past, :, 1] = 0.0
+    x[past, :, 3] = 0.0
+    s0 = np.asarray(starts, float).reshape(-1, 4)
+    off = s0 - x[0]
+    tau = WARM_DECAY_S
+    tt = (t - start_s)[:, None, None]
+    p0, v0 = off[None, :, [0, 2]], off[None, :, [1, 3]]
+    b = v0 + p0 / tau
+    decay = np.exp(-tt / tau)
+    x[:, :, [0, 2]] += (p0 + b * tt) * decay
+    x[:, :, [1, 3]] += (v0 - b * tt / tau) * decay
+    x[0] = s0
+    ku = idx[:-1]
+    live = (ku < n_old - 1) & ~past[:-1]
+    u = np.where(live[:, None, None], old.u[np.minimum(ku, n_old - 2)], 0.0)
+    v = None
+    if old.v is not None:
+        v = np.where(live[:, None], old.v[np.minimum(ku, n_old - 2)], 0.0)
+    report = {"coil_indices": list(old.report.get("coil_indices", []))} if isinstance(old.report, dict) else {}
+    return Trajectory(t=t - start_s, x=x, u=u, v=v, report=report)
+
+
+def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float,
+                    margin_m: float | None = None):
     """The scenario of a replan: the same task (obstacles, costs, solver) from the states
-    ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s]."""
+    ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
+    with the safety margin ``margin_m`` [m] (None: the scenario's)."""
     balls = [dataclasses.replace(b, start=np.array([s[0], s[2]]), start_velocity=np.array([s[1], s[3]]),
                                  goal=np.asarray(g, float), goal_velocity=np.zeros(2))
              for b, s, g in zip(scenario.balls, starts, goals)]
     init = "straight" if not scenario.obstacles and len(balls) == 1 else scenario.plan.init
-    plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init)
+    margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
+    plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin)
     return dataclasses.replace(scenario, balls=balls, plan=plan)
 
 
-def plan_and_verify(scenario, platform, period_s: float, start_s: float) -> Trajectory:
-    """Plan ``scenario``, check it independently, and shift its knot times to start at
-    ``start_s`` [s].  Raises PlanningError (planning failed) or ValueError (not verified).
-    Module-level, so that a process pool can run it."""
+def plan_and_verify(scenario, platform, period_s: float, start_s: float,
+                    initial: Trajectory | None = None) -> Trajectory:
+    """Plan ``scenario``, check it independently against the same (possibly relaxed) margin
+    it was planned with, and shift its knot times to start at ``start_s`` [s]; ``initial``:
+    a warm start on the plan's knots (:func:`warm_start`) or None (the scenario's
+    ``plan.init``).  Raises
+    PlanningError (planning failed) or ValueError (not verified).  Module-level, so that a
+    process pool can run it."""
     from magman_drake.planning import planner
     from magman_drake.planning.verify import verify_plan
 
-    result = planner.plan(scenario, platform, period_s=period_s)
+    result = planner.plan(scenario, platform, period_s=period_s, initial=initial)
     check = verify_plan(scenario, result, platform)
     if not check["ok"]:
         raise ValueError(f"the new plan fails the independent check: {check['worst']}")
     tr = result.trajectory
-    return dataclasses.replace(tr, t=tr.t + start_s, report=dict(tr.report))
+    report = dict(tr.report, verified_safety_margin_m=float(scenario.plan.safety_margin))
+    return dataclasses.replace(tr, t=tr.t + start_s, report=report)
 
 
 class Replanner:
@@ -126,12 +257,15 @@ class Replanner:
         settings: the system config's ``replan:`` section (:class:`~magman_drake.config.ReplanConfig`).
         blocking: await each plan at its start time (simulation) or never wait (real time).
         executor: a ``concurrent.futures`` executor for the planning (default: one thread).
-        plan_fn: ``plan_fn(scenario, platform, period_s, start_s) -> Trajectory``
+        plan_fn: ``plan_fn(scenario, platform, period_s, start_s[, initial]) -> Trajectory``
             (default :func:`plan_and_verify`).
+        warm: warm-start each replan from the rest of the active plan (:func:`warm_start`,
+            passed to ``plan_fn`` as ``initial=`` if it takes that argument); False: plan from
+            ``plan.init``.
     """
 
     def __init__(self, scenario, platform, period_s: float, settings: ReplanConfig | None = None,
-                 blocking: bool = True, executor=None, plan_fn=plan_and_verify):
+                 blocking: bool = True, executor=None, plan_fn=plan_and_verify, warm: bool = True):
         self.scenario, self.platform, self.period_s = scenario, platform, period_s
         self.settings = settings if settings is not None else ReplanConfig(enabled=True)
         self.blocking = blocking
@@ -140,10 +274,12 @@ class Replanner:
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         self._own_executor = executor is None
         self._plan_fn = plan_fn
+        self.warm = warm and "initial" in inspect.signature(plan_fn).parameters
         self._pending: _Pending | None = None
         self._goal_changed: str | None = None
         self._last_request_s = -math.inf
         self._separation_m = 2 * platform.ball_radius + scenario.plan.safety_margin
+        self._brake_n = braking_force(platform, scenario.plan.activation_limit)
 
     def set_goal(self, ball: int, goal_m) -> None:
         """Move ball ``ball``'s goal to ``goal_m`` (2,) [m]; the next tick replans."""
@@ -162,7 +298,10 @@ class Replanner:
             return f"ball {i} is {err[i] * 1e3:.1f} mm off its plan"
         if self.settings.check_separation:
             d, pair = shifted_min_separation(states, trajectory, t)
-            if pair is not None and d < self._separation_m - 1e-4:
+            margin = trajectory.report.get("verified_safety_margin_m") if isinstance(trajectory.report, dict) else None
+            need = self._separation_m if margin is None else min(self._separation_m, 2 * self.platform.ball_radius
+                                                                 + float(margin))
+            if pair is not None and d < need - 1e-4:
                 return f"balls {pair[0]} and {pair[1]} would come {d * 1e3:.1f} mm apart"
         return None
 
@@ -175,21 +314,34 @@ class Replanner:
             self.request(t, states, active.trajectory, reason)
 
     def request(self, t: float, states: np.ndarray, trajectory: Trajectory, reason: str) -> ReplanRecord:
-        """Start planning from ``states`` (M, 4) measured at ``t`` [s]; returns its record."""
+        """Start planning from ``states`` (M, 4) measured at ``t`` [s]; returns its record (its
+        outcome "failed: ..." at once when no replan can be asked for from that state)."""
         steps = max(1, math.ceil(self.settings.lead_s / self.period_s - 1e-9))
         start_s = round((t + steps * self.period_s) / self.period_s) * self.period_s
         starts = predicted_start(states, start_s - t)
-        remaining = float(trajectory.t[-1]) - start_s
-        horizon = max(self.settings.min_horizon_s, remaining)
-        horizon = math.ceil(horizon / self.period_s - 1e-9) * self.period_s
-        scen = replan_scenario(self.scenario, starts, self.goals, horizon)
         record = ReplanRecord(t, start_s, reason)
         self.records.append(record)
         self._goal_changed = None
         self._last_request_s = t
-        log.info("replan at %.3f s (%s): new plan from %.3f s, horizon %.2f s", t, reason, start_s, horizon)
+        try:
+            record.safety_margin_m = replan_margin(self.scenario, self.platform, starts, self._brake_n)
+        except ReplanInfeasible as e:
+            record.outcome, record.wall_time_s = f"failed: {e}", 0.0
+            log.warning("replan at %.3f s not asked for: %s", t, e)
+            return record
+        remaining = float(trajectory.t[-1]) - start_s
+        brake = braking_horizon(self.platform, starts, self.goals, self._brake_n)
+        horizon = max(self.settings.min_horizon_s, remaining, brake)
+        horizon = record.horizon_s = math.ceil(horizon / self.period_s - 1e-9) * self.period_s
+        scen = replan_scenario(self.scenario, starts, self.goals, horizon, record.safety_margin_m)
+        log.info("replan at %.3f s (%s): new plan from %.3f s, horizon %.2f s, margin %.1f mm", t, reason,
+                 start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
-        future = self._executor.submit(self._plan_fn, scen, self.platform, self.period_s, start_s)
+        extra = {}
+        if self.warm:
+            n = int(round(horizon / self.period_s)) + 1
+            extra["initial"] = warm_start(trajectory, start_s, starts, n, self.period_s)
+        future = self._executor.submit(self._plan_fn, scen, self.platform, self.period_s, start_s, **extra)
         future.add_done_callback(lambda f: setattr(record, "wall_time_s", time.perf_counter() - t0))
         self._pending = _Pending(future, record)
         return record
