@@ -42,7 +42,7 @@ def test_a_pushed_ball_gets_a_verified_plan_from_where_it_will_be(simple):
     # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s) and
     # what braking at the platform's force needs, on the period grid
     start = predicted_start(state, 0.05)
-    brake = braking_horizon(platform, start, np.array([scen.balls[0].goal]), braking_force(platform))
+    brake = braking_horizon(platform, start, first.trajectory.reference_at(0.45)[0], braking_force(platform))
     want = np.ceil(max(0.6, brake) / PERIOD - 1e-9) * PERIOD
     assert new.t[-1] - new.t[0] == pytest.approx(want) == pytest.approx(record.horizon_s)
     assert new.report["replan_reason"] == "pushed"

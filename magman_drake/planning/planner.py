@@ -250,16 +250,20 @@ def _minimum_time_phase1(task: _Task, path, clearance, period_s: float):
     return T, N, resample(s1, N, T, cfg.activation_limit)
 
 
-def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float):
-    """The fine grid's start for a fixed horizon: the seed, or the refined solution of the
-    coarse grid (multi-resolution).  Returns (T [s], N, guess, from_coarse)."""
+def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: Trajectory | None = None):
+    """The fine grid's start for a fixed horizon: the ``initial`` trajectory if given, else
+    the seed or the refined solution of the coarse grid (multi-resolution).
+    Returns (T [s], N, guess, from_coarse)."""
     cfg = task.cfg
-    T = cfg.horizon
-    N = knot_count(T, period_s)
-    guess = Guess(x=seed_states(path, task.starts4, task.goals4, task.platform, N, T, clearance), T=T)
-    if path is None:
-        guess.u = minimum_jerk(task.platform, task.starts4, task.goals4, T, T / (N - 1)).u
-    m = coarse_factor(N) if task.options.multires else None
+    if initial is not None:
+        T, N, guess = _initial_guess(task, initial, period_s)
+    else:
+        T = cfg.horizon
+        N = knot_count(T, period_s)
+        guess = Guess(x=seed_states(path, task.starts4, task.goals4, task.platform, N, T, clearance), T=T)
+        if path is None:
+            guess.u = minimum_jerk(task.platform, task.starts4, task.goals4, T, T / (N - 1)).u
+    m = coarse_factor(N) if task.options.multires and initial is None else None
     if m is None:
         return T, N, guess, False
     refined, from_coarse = _coarse_phase(task, path, clearance, T, N, m)
@@ -455,7 +459,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         period_s: control period Ts [s]; the result has knots every <= Ts (eq. 4.16).
         rrt_path_out: if given, the initial joint path (P, M, 2) [m] is saved there (.npy).
         initial: a warm start on the plan's knots (fixed horizon only): its x, u and v are
-            the fine solve's initial guess, no initial path and no coarse phase (None: the
+            the fine solve's initial guess: no initial path and no coarse phase (None: the
             initial path of ``plan.init``).
     Returns:
         :class:`PlanResult`.
@@ -470,13 +474,11 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     task.report.phases = task.phases
     if initial is not None:
         task.report.init = "initial trajectory"
-        T, N, guess = _initial_guess(task, initial, period_s)
-        from_coarse = False
-    elif task.cfg.horizon is None:
+    if task.cfg.horizon is None and initial is None:
         T, N, guess = _minimum_time_phase1(task, path, clearance, period_s)
         from_coarse = False
     else:
-        T, N, guess, from_coarse = _fixed_horizon_seed(task, path, clearance, period_s)
+        T, N, guess, from_coarse = _fixed_horizon_seed(task, path, clearance, period_s, initial)
     problem, sol, cont = _margin_rounds(task, N, T, guess, from_coarse)
     sol, task.report.optimality = optimality(problem, sol)
     return _result(task, sol, cont, N, T, path, t_start)

@@ -159,22 +159,23 @@ def braking_force(platform, v_max: float = 1.0, samples: int = 15) -> float:
     return BRAKING_FORCE_SHARE * v_max * float(np.median(per_point))
 
 
-def braking_horizon(platform, starts: np.ndarray, goals: np.ndarray, force_n: float) -> float:
-    """The horizon [s] the coils need to stop each ball from ``starts`` (M, 4) and bring it to
-    rest at ``goals`` (M, 2) with the force ``force_n`` [N]: stop (m v / F), then bang-bang
-    over the distance from the stopping point to the goal (2 sqrt(D m / F)), times
-    :data:`HORIZON_FACTOR`, the largest over the balls (at most 3 s)."""
-    s = np.asarray(starts, float)
+def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: float) -> float:
+    """The time [s] the coils need to take out each ball's deviation from its plan: from
+    ``starts`` (M, 4) against the planned states ``planned`` (M, 4) at the same time, stop
+    the velocity error (m |dv| / F) and bang-bang back over the position error left after
+    stopping (2 sqrt(|dp| m / F)), with the force ``force_n`` [N], times
+    :data:`HORIZON_FACTOR`; the largest over the balls (at most 3 s)."""
+    err = np.asarray(starts, float).reshape(-1, 4) - np.asarray(planned, float).reshape(-1, 4)
     m = platform.m_eff
-    vel = s[:, [1, 3]]
-    speed = np.linalg.norm(vel, axis=1)
-    stop = s[:, [0, 2]] + vel * (m * speed / (2 * force_n))[:, None]
-    dist = np.linalg.norm(np.asarray(goals, float) - stop, axis=1)
+    dv = err[:, [1, 3]]
+    speed = np.linalg.norm(dv, axis=1)
+    left = err[:, [0, 2]] + dv * (m * speed / (2 * force_n))[:, None]
+    dist = np.linalg.norm(left, axis=1)
     need = HORIZON_FACTOR * (m * speed / force_n + 2.0 * np.sqrt(dist * m / force_n))
     return float(min(need.max(), _HORIZON_MAX_S))
 
 
-WARM_DECAY_S = 0.15          # time constant [s] of the warm start's offset decay
+WARM_DECAY_S = 0.3           # time constant [s] of the warm start's offset decay
 
 
 def warm_start(old: Trajectory, start_s: float, starts: np.ndarray, num_knots: int, period_s: float) -> Trajectory:
@@ -330,7 +331,7 @@ class Replanner:
             log.warning("replan at %.3f s not asked for: %s", t, e)
             return record
         remaining = float(trajectory.t[-1]) - start_s
-        brake = braking_horizon(self.platform, starts, self.goals, self._brake_n)
+        brake = braking_horizon(self.platform, starts, trajectory.reference_at(start_s)[0], self._brake_n)
         horizon = max(self.settings.min_horizon_s, remaining, brake)
         horizon = record.horizon_s = math.ceil(horizon / self.period_s - 1e-9) * self.period_s
         scen = replan_scenario(self.scenario, starts, self.goals, horizon, record.safety_margin_m)
