@@ -1,6 +1,8 @@
 # Three balls crossing side by side; at 0.6 s the middle ball is pushed towards the lower one.
 # Without replanning the tracker pulls it back along a path through its neighbour's lane;
 # with systems/simulation_replan.yaml the loop plans again from where the push left it.
+# The push (0.28 m/s) is beyond recovery: the coils' typical 14 mN need ~0.9 s and ~130 mm
+# to stop the ball, and the replans from 0.1 s after it are infeasible for the force model.
 base: three_balls.yaml
 name: push_three_balls
 description: "Three balls in parallel lanes; the middle one is pushed towards its neighbour at 0.6 s."

@@ -10,11 +10,18 @@ for a new plan when
 
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
 then (the estimate moved on at its velocity), and ends at the goals; its horizon is
-what is left of the old plan, at least ``min_horizon_s``.  It is planned by the same
-planner as any plan, in a worker, and used only after the same independent check as
-any plan (:func:`magman_drake.planning.verify.verify_plan`: dynamics, force model,
-bounds, separation and clearance in continuous time).  A plan that fails to plan or to
-verify is dropped and the old one kept.
+what is left of the old plan, at least ``min_horizon_s`` and at least what the coils
+need to take out the deviation from the plan (:func:`braking_horizon`).  A start
+already inside the scenario's safety margin (a ball pushed towards another) is planned
+with the margin the start allows (:func:`replan_margin`, held over the whole new plan);
+balls that already touch are not planned from (the request fails at once).  The plan is
+warm-started from the rest of the old plan moved to the start (:func:`warm_start`),
+planned by the same planner as any plan, in a worker, and used only after the same
+independent check as any plan (:func:`magman_drake.planning.verify.verify_plan`:
+dynamics, force model, bounds, separation and clearance in continuous time) at the
+margin it was planned with (``ReplanRecord.safety_margin_m``, the plan's
+``report["verified_safety_margin_m"]``).  A plan that fails to plan or to verify is
+dropped and the old one kept.
 
 ``blocking=True`` (simulation): the worker's plan is awaited at its start time, so a
 simulation is deterministic and the replanning latency is the modelled ``lead_s``.

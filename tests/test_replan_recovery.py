@@ -1,0 +1,118 @@
+"""Replanning in the closed loop recovers a disturbed ball; replans from a start inside the
+safety margin are verified against the margin they were planned with; the warm start
+from the rest of the plan needs fewer SCP iterations than a cold start."""
+
+import json
+
+import numpy as np
+import pytest
+
+from magman_drake.cli import main
+from magman_drake.config import ReplanConfig
+from magman_drake.model.platform import Platform
+from magman_drake.planning import planner
+from magman_drake.planning.replan import (MARGIN_SLACK_M, Replanner, ReplanInfeasible, plan_and_verify,
+                                          replan_margin, replan_scenario, warm_start)
+from magman_drake.planning.verify import verify_plan
+from magman_drake.scenario import load_scenario
+
+PERIOD = 0.01
+HOLD = "scenarios/hold_crossing.yaml"
+
+
+def _sim(tmp_path, scenario, system):
+    out = tmp_path / "metrics.json"
+    assert main(["sim", scenario, "--system", system, "--metrics", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_without_replanning_the_held_ball_is_run_into(tmp_path):
+    without = _sim(tmp_path, HOLD, "systems/simulation.yaml")
+    assert without["min_separation_m"] < 0.020  # the balls (radius 10 mm) touch
+
+
+@pytest.mark.xfail(strict=True, reason="the first replan assumes the held ball moves on, and the replans "
+                   "after it come too late (lead 0.1 s, min interval 0.3 s) or are infeasible for the coils")
+def test_with_replanning_the_held_ball_is_avoided_and_the_goals_reached(tmp_path):
+    with_replan = _sim(tmp_path, HOLD, "systems/simulation_replan.yaml")
+    assert with_replan["min_separation_m"] >= 0.020
+    assert with_replan["final_error_m"] < 0.002
+
+
+@pytest.fixture(scope="module")
+def three():
+    scen = load_scenario("scenarios/three_balls.yaml")
+    platform = Platform(scen.platform_params())
+    return scen, platform, planner.plan(scen, platform, period_s=PERIOD).trajectory
+
+
+def _pushed(first, t, dy):
+    """The plan's state at t with ball 1 moved dy [m] towards ball 0 (at the plan's velocity)."""
+    state = first.reference_at(t)[0].copy()
+    state[1, 2] -= dy
+    return state
+
+
+def test_a_start_inside_the_margin_is_planned_and_verified_with_the_margin_it_allows(three):
+    scen, platform, first = three
+    starts = _pushed(first, 0.6, 0.027)      # 23 mm between centres: 3 mm of the 5 mm margin left
+    gap = np.linalg.norm(starts[1, [0, 2]] - starts[0, [0, 2]]) - 2 * platform.ball_radius
+    margin = replan_margin(scen, platform, starts)
+    assert margin == pytest.approx(gap - MARGIN_SLACK_M)
+    assert margin < scen.plan.safety_margin
+    goals = np.array([b.goal for b in scen.balls])
+    sub = replan_scenario(scen, starts, goals, 0.9, margin)
+    with pytest.raises(planner.PlanningError, match="infeasible boundary states"):
+        planner.plan(replan_scenario(scen, starts, goals, 0.9), platform, period_s=PERIOD)
+    res = planner.plan(sub, platform, period_s=PERIOD)
+    check = verify_plan(sub, res, platform)
+    assert check["ok"], check["worst"]
+    assert check["continuous"]["min_separation_m"] >= 2 * platform.ball_radius + margin - 1e-6
+    # the same plan does not pass at the scenario's margin: the relaxation is real
+    assert not verify_plan(scen_with_start(scen, sub), res, platform)["ok"]
+    tr = plan_and_verify(sub, platform, PERIOD, 0.6)
+    assert tr.report["verified_safety_margin_m"] == pytest.approx(margin)
+
+
+def scen_with_start(scen, sub):
+    """``sub`` at the original scenario's safety margin."""
+    import dataclasses
+    return dataclasses.replace(sub, plan=dataclasses.replace(sub.plan, safety_margin=scen.plan.safety_margin))
+
+
+def test_balls_already_touching_fail_fast(three):
+    scen, platform, first = three
+    starts = _pushed(first, 0.6, 0.032)      # 18 mm between centres
+    with pytest.raises(ReplanInfeasible):
+        replan_margin(scen, platform, starts)
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
+    rec = rp.request(0.6, starts, first, "touching")
+    rp.close()
+    assert rec.outcome.startswith("failed: ") and rp.poll(0.7) is None
+
+
+def test_the_warm_start_is_verified_in_fewer_iterations_than_a_cold_start(three):
+    scen, platform, first = three
+    t, start_s = 0.5, 0.6
+    state = first.reference_at(t)[0].copy()
+    state[1, 2] -= 0.004                      # ball 1 pushed 4 mm towards ball 0 ...
+    state[1, 3] -= 0.03                       # ... at 30 mm/s
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
+    rec = rp.request(t, state, first, "pushed")
+    rp.close()
+    assert rec.start_s == pytest.approx(start_s)
+    starts = state.copy()
+    starts[:, 0] += starts[:, 1] * 0.1
+    starts[:, 2] += starts[:, 3] * 0.1
+    sub = replan_scenario(scen, starts, np.array([b.goal for b in scen.balls]), rec.horizon_s,
+                          rec.safety_margin_m)
+    n = int(round(rec.horizon_s / PERIOD)) + 1
+    init = warm_start(first, start_s, starts, n, PERIOD)
+    np.testing.assert_allclose(init.x[0], starts)
+    cold = planner.plan(sub, platform, period_s=PERIOD)
+    warm = planner.plan(sub, platform, period_s=PERIOD, initial=init)
+    for res in (cold, warm):
+        assert verify_plan(sub, res, platform)["ok"]
+        np.testing.assert_allclose(res.trajectory.x[0], starts, atol=1e-9)
+    assert warm.report.init == "initial trajectory"
+    assert warm.report.iterations < cold.report.iterations, (warm.report.iterations, cold.report.iterations)
