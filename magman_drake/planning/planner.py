@@ -253,16 +253,20 @@ def _minimum_time_phase1(task: _Task, path, clearance, period_s: float):
     return T, N, resample(s1, N, T, cfg.activation_limit)
 
 
-def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float):
-    """The fine grid's start for a fixed horizon: the seed, or the refined solution of the
-    coarse grid (multi-resolution).  Returns (T [s], N, guess, from_coarse)."""
+def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: Trajectory | None = None):
+    """The fine grid's start for a fixed horizon: the ``initial`` trajectory if given, else
+    the seed or the refined solution of the coarse grid (multi-resolution).
+    Returns (T [s], N, guess, from_coarse)."""
     cfg = task.cfg
-    T = cfg.horizon
-    N = knot_count(T, period_s)
-    guess = Guess(x=seed_states(path, task.starts4, task.goals4, task.platform, N, T, clearance), T=T)
-    if path is None:
-        guess.u = minimum_jerk(task.platform, task.starts4, task.goals4, T, T / (N - 1)).u
-    m = coarse_factor(N) if task.options.multires else None
+    if initial is not None:
+        T, N, guess = _initial_guess(task, initial, period_s)
+    else:
+        T = cfg.horizon
+        N = knot_count(T, period_s)
+        guess = Guess(x=seed_states(path, task.starts4, task.goals4, task.platform, N, T, clearance), T=T)
+        if path is None:
+            guess.u = minimum_jerk(task.platform, task.starts4, task.goals4, T, T / (N - 1)).u
+    m = coarse_factor(N) if task.options.multires and initial is None else None
     if m is None:
         return T, N, guess, False
     refined, from_coarse = _coarse_phase(task, path, clearance, T, N, m)
@@ -425,8 +429,31 @@ def _result(task: _Task, sol: NlpSolution, cont: dict, N: int, T: float, path, t
                       knot_coils=knot_mask[:, used])
 
 
+def _initial_guess(task: _Task, initial: Trajectory, period_s: float):
+    """The fine grid's start from a given trajectory (a warm start, e.g. the rest of the
+    plan being followed): its states, forces and activations, the activations mapped from
+    its coils (``report["coil_indices"]``) onto the problem's.  Needs a fixed horizon and
+    ``initial`` on its N knots.  Returns (T [s], N, guess)."""
+    T = task.cfg.horizon
+    if T is None:
+        fail(f"{task.name}: an initial trajectory needs a fixed horizon", task.report)
+    N = knot_count(T, period_s)
+    if initial.x.shape != (N, task.starts4.shape[0], 4):
+        fail(f"{task.name}: the initial trajectory has states {initial.x.shape}, the problem "
+             f"{(N, task.starts4.shape[0], 4)}", task.report)
+    v = None
+    report = initial.report if isinstance(initial.report, dict) else {}
+    if initial.v is not None and "coil_indices" in report:
+        v = np.zeros((N - 1, task.common["coils"].size))
+        col = {int(c): k for k, c in enumerate(task.common["coils"])}
+        for j, c in enumerate(report["coil_indices"]):
+            if int(c) in col:
+                v[:, col[int(c)]] = initial.v[:, j]
+    return T, N, Guess(x=np.array(initial.x, float), u=np.array(initial.u, float), v=v, T=T)
+
+
 def plan(scenario: Scenario, platform: Platform | None = None, period_s: float = 0.01,
-         rrt_path_out: str | None = None) -> PlanResult:
+         rrt_path_out: str | None = None, initial: Trajectory | None = None) -> PlanResult:
     """Plan the scenario's trajectory (thesis Algorithm 1, or Algorithm 2 for ``horizon: min``).
 
     Args:
@@ -434,6 +461,9 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         platform: the platform (default: ``Platform(scenario.platform_params())``).
         period_s: control period Ts [s]; the result has knots every <= Ts (eq. 4.16).
         rrt_path_out: if given, the initial joint path (P, M, 2) [m] is saved there (.npy).
+        initial: a warm start on the plan's knots (fixed horizon only): its x, u and v are
+            the fine solve's initial guess: no initial path and no coarse phase (None: the
+            initial path of ``plan.init``).
     Returns:
         :class:`PlanResult`.
     Raises:
@@ -442,14 +472,16 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
     """
     t_start = time.perf_counter()
     task = _start(scenario, platform, period_s)
-    path, clearance = _initial_path_step(task, rrt_path_out)
+    path, clearance = (None, None) if initial is not None else _initial_path_step(task, rrt_path_out)
     _set_coils_and_options(task, t_start)
     task.report.phases = task.phases
-    if task.cfg.horizon is None:
+    if initial is not None:
+        task.report.init = "initial trajectory"
+    if task.cfg.horizon is None and initial is None:
         T, N, guess = _minimum_time_phase1(task, path, clearance, period_s)
         from_coarse = False
     else:
-        T, N, guess, from_coarse = _fixed_horizon_seed(task, path, clearance, period_s)
+        T, N, guess, from_coarse = _fixed_horizon_seed(task, path, clearance, period_s, initial)
     problem, sol, cont = _margin_rounds(task, N, T, guess, from_coarse)
     sol, task.report.optimality = optimality(problem, sol)
     return _result(task, sol, cont, N, T, path, t_start)
