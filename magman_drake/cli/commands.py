@@ -149,8 +149,8 @@ def cmd_sim(args) -> int:
     if replanner is not None:
         replanner.close()
         for r in replanner.records:
-            say(f"replan at {r.requested_s:.2f} s ({r.reason}): {r.outcome}, "
-                 f"{1e3 * r.wall_time_s:.0f} ms to a verified plan")
+            say(f"replan at {r.requested_s:.2f} s ({r.reason}): {r.outcome}, {1e3 * r.wall_time_s:.0f} ms, "
+                f"horizon {r.horizon_s:.2f} s, margin {r.safety_margin_m * 1e3:.1f} mm")
     metrics = finish_outputs(args, loop, log, scenario, plan_result)
     if args.metrics:
         from magman_drake.atomic import write_json
