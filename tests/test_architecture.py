@@ -21,7 +21,7 @@ LAYERS = [
     {"scenario", "control", "planning"},
     {"hardware", "station", "controller", "visualization"},
     {"diagram"},
-    {"realtime", "analysis", "study", "demos", "bench", "cli", "(package)"},
+    {"realtime", "live", "analysis", "study", "demos", "bench", "cli", "(package)"},
 ]
 RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
 MAX_MODULE_LINES = 600
@@ -137,7 +137,7 @@ def test_functions_fit_a_reader():
 # serial frame, the emulator's child dying, a benchmark provider that raised - its rows are
 # written, the exit status is 1): everything else a user can cause is a MagmanError.
 INTERNAL_ERRORS = {"ScpError", "_TimeLimit", "ProtocolError", "ChecksumError", "FramingError",
-                   "EmulatorProcessError", "BenchFailed"}
+                   "EmulatorProcessError", "BenchFailed", "ReplanInfeasible"}
 
 
 def test_every_user_facing_error_is_a_magman_error():

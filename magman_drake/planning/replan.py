@@ -346,7 +346,9 @@ class Replanner:
                  start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
         extra = {}
-        if self.warm:
+        ends = trajectory.x[-1][:, [0, 2]]
+        same_goals = np.allclose(ends, self.goals, rtol=0.0, atol=1e-3)  # a moved goal: the old plan is no guess
+        if self.warm and same_goals:
             n = int(round(horizon / self.period_s)) + 1
             extra["initial"] = warm_start(trajectory, start_s, starts, n, self.period_s)
         future = self._executor.submit(self._plan_fn, scen, self.platform, self.period_s, start_s, **extra)
