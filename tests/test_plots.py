@@ -132,14 +132,14 @@ def test_a_ball_on_a_line_is_drawn_flat_not_as_float_noise(tmp_path, platform, m
     log["x"][:, 0, 2] += 1e-14 * np.sin(np.arange(len(log["t"])))
     log["x_hat"] = log["x"].copy()
     spans = []
-    real_save = plots._save
+    real_save = plots.save_plot
 
     def spy(fig, path):
         if "tracking_ball0" in path:
             spans.extend(ax.get_ylim() for ax in fig.axes)
         return real_save(fig, path)
 
-    monkeypatch.setattr(plots, "_save", spy)
+    monkeypatch.setattr(plots, "save_plot", spy)
     plots.plot_tracking(log, str(tmp_path / "flat"))
     (x_lo, x_hi), (y_lo, y_hi), (e_lo, e_hi) = spans
     assert y_hi - y_lo >= 1.0 - 1e-9 and y_lo < 87.5 < y_hi

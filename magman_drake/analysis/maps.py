@@ -484,7 +484,7 @@ def plot_force_maps(platform: Platform, out_dir: str, resolution_m: float = 0.00
     draw_map(ax, maps, "max_force", 1e3, "max |F| [mN]")
     overlay(ax)
     ax.set_title("Maximal force magnitude, 0 <= v <= 1")
-    written.append(_save(fig, os.path.join(out_dir, "max_force.png")))
+    written.append(save_plot(fig, os.path.join(out_dir, "max_force.png")))
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2))
     lim = 1e3 * max(np.abs(maps["fx_max"]).max(), np.abs(maps["fx_min"]).max())
@@ -494,17 +494,18 @@ def plot_force_maps(platform: Platform, out_dir: str, resolution_m: float = 0.00
     draw_map(axes[1], maps, "fx_min", 1e3, "min F_x [mN]", cmap="RdBu_r", vmin=-lim, vmax=lim)
     axes[1].set_title("Minimal force in x")
     overlay(axes[1])
-    written.append(_save(fig, os.path.join(out_dir, "force_x_range.png")))
+    written.append(save_plot(fig, os.path.join(out_dir, "force_x_range.png")))
 
     fig, ax = plt.subplots(figsize=(6.4, 5.4))
     draw_map(ax, maps, "max_force_derivative", 1.0, "max ||dF/dr||_F [N/m]", cmap="magma")
     overlay(ax)
     ax.set_title("Maximal force-position derivative")
-    written.append(_save(fig, os.path.join(out_dir, "max_force_derivative.png")))
+    written.append(save_plot(fig, os.path.join(out_dir, "max_force_derivative.png")))
     return written
 
 
-def _save(fig, path: str) -> str:
+def save_plot(fig, path: str) -> str:
+    """Lay out ``fig``, write it to ``path`` (PNG at 110 dpi, atomically) and close it."""
     import matplotlib.pyplot as plt
     from magman_drake.atomic import save_figure
 

@@ -25,7 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch, Rectangle as RectanglePatch  # noqa: E402
 
-from magman_drake.analysis.maps import draw_coils, draw_map, force_maps  # noqa: E402
+from magman_drake.analysis.maps import draw_coils, draw_map, force_maps, save_plot  # noqa: E402
 from magman_drake.model.platform import Platform  # noqa: E402
 from magman_drake.model.obstacles import Circle, Rectangle  # noqa: E402
 
@@ -118,17 +118,6 @@ def force_magnitudes(forces) -> np.ndarray:
     return np.linalg.norm(np.asarray(forces, dtype=float), axis=-1)
 
 
-def _save(fig, path: str) -> str:
-    from magman_drake.atomic import save_figure
-
-    fig.tight_layout()
-    try:
-        save_figure(fig, path, dpi=110)
-    finally:
-        plt.close(fig)
-    return path
-
-
 def _colour(k: int):
     return plt.get_cmap("tab10")(k % 10)
 
@@ -179,7 +168,7 @@ def plot_tracking(log, out_dir: str) -> list[str]:
         axes[2].grid(alpha=0.3)
         axes[0].set_title(f"Ball {k}: tracking (max error {err[:, k].max():.2f} mm, "
                           f"final {err[-1, k]:.2f} mm)")
-        written.append(_save(fig, os.path.join(out_dir, f"tracking_ball{k}.png")))
+        written.append(save_plot(fig, os.path.join(out_dir, f"tracking_ball{k}.png")))
 
     fig, ax = plt.subplots(figsize=(6.4, 6.0))
     if d["coils"] is not None:
@@ -196,7 +185,7 @@ def plot_tracking(log, out_dir: str) -> list[str]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     ax.set_title("Reference (dashed) vs actual paths; o start, * goal")
-    written.append(_save(fig, os.path.join(out_dir, "tracking_paths.png")))
+    written.append(save_plot(fig, os.path.join(out_dir, "tracking_paths.png")))
     return written
 
 
@@ -235,7 +224,7 @@ def plot_currents(log, out_dir: str, threshold_a: float = 1e-3) -> str:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")
-    return _save(fig, os.path.join(out_dir, "currents.png"))
+    return save_plot(fig, os.path.join(out_dir, "currents.png"))
 
 
 # ---------------------------------------------------------------------------
@@ -340,7 +329,7 @@ def plot_plan(trajectory, platform: Platform, obstacles, out_dir: str, rrt_path=
     ax.set_ylim(lo[1], hi[1])
     ax.legend(fontsize=7, loc="upper right", framealpha=0.8)
     ax.set_title("Planned paths over the maximal-force map; o start, * goal")
-    written.append(_save(fig, os.path.join(out_dir, "plan_paths.png")))
+    written.append(save_plot(fig, os.path.join(out_dir, "plan_paths.png")))
 
     v = plan_activations(trajectory, platform)
     t = trajectory.t
@@ -369,7 +358,7 @@ def plot_plan(trajectory, platform: Platform, obstacles, out_dir: str, rrt_path=
         if len(act):
             ax.legend(fontsize=6, ncol=max(1, min(4, (len(act) + 7) // 8)), loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")
-    written.append(_save(fig, os.path.join(out_dir, "plan_forces.png")))
+    written.append(save_plot(fig, os.path.join(out_dir, "plan_forces.png")))
     return written
 
 
