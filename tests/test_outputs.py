@@ -153,7 +153,7 @@ def test_failed_plot_and_wav_writes_leave_nothing(tmp_path, monkeypatch):
     matplotlib.use("Agg")
     import matplotlib.figure
 
-    from magman_drake.analysis.plots import _save
+    from magman_drake.analysis.plots import save_plot
     from magman_drake.demos.xylophone import write_wav
 
     real = matplotlib.figure.Figure.savefig
@@ -166,7 +166,7 @@ def test_failed_plot_and_wav_writes_leave_nothing(tmp_path, monkeypatch):
     import matplotlib.pyplot as plt
 
     with pytest.raises(OSError):
-        _save(plt.figure(), str(tmp_path / "p.png"))
+        save_plot(plt.figure(), str(tmp_path / "p.png"))
     monkeypatch.undo()
     import wave
 
