@@ -335,7 +335,7 @@ class Replanner:
             record.safety_margin_m = replan_margin(self.scenario, self.platform, starts, self._brake_n)
         except ReplanInfeasible as e:
             record.outcome, record.wall_time_s = f"failed: {e}", 0.0
-            log.warning("replan at %.3f s not asked for: %s", t, e)
+            log.info("replan at %.3f s not asked for: %s", t, e)
             return record
         remaining = float(trajectory.t[-1]) - start_s
         brake = braking_horizon(self.platform, starts, trajectory.reference_at(start_s)[0], self._brake_n)
@@ -371,7 +371,7 @@ class Replanner:
             traj = p.future.result()
         except Exception as e:  # the old plan stays; the record says why
             p.record.outcome = f"failed: {' '.join(str(e).split())[:200]}"
-            log.warning("replan at %.3f s dropped: %s", p.record.requested_s, p.record.outcome)
+            log.info("replan at %.3f s dropped: %s", p.record.requested_s, p.record.outcome)
             return None
         p.record.outcome = "used"
         traj.report["replan_reason"] = p.record.reason
