@@ -103,6 +103,11 @@ class PlanConfig:
         the coarse solution, ``full``: always re-solved whole, ``window``: always repaired).
     activation_limit: upper bound on every coil activation v in the plan (<= 1);
         below 1 it leaves the tracker force headroom.
+    headroom: true (default): plans that would use all the coils' force keep some for the
+        tracker (minimum time with activations <= 0.5; a fixed horizon that is tight for its
+        task planned again on a longer one, see :mod:`magman_drake.planning.headroom`);
+        false (``off``): the task as written (the thesis's raw times).  Acts only with
+        activation_limit 1 (a lower limit is the user's own reserve).
     model_drag_n_s_per_m: eddy-current drag b the planner's dynamics include
         (m_eff xdd = u - b xd), e.g. from `magman identify` (0 = the thesis model).
     rrt_iterations: if set, RRT* runs exactly this many iterations instead of
@@ -124,6 +129,7 @@ class PlanConfig:
     coil_radius_m: float | None = 0.04
     solver_options: dict = field(default_factory=dict)
     activation_limit: float = 1.0
+    headroom: bool = True
     model_drag_n_s_per_m: float = 0.0
     rrt_iterations: int | None = None
     time_limit_s: float = 600.0

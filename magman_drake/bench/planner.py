@@ -15,7 +15,8 @@ initial path alone (``phase1_*`` rows; the multi-start's best T is ``horizon``) 
 CasADi's phase 1 (N' knots, T free, the union of the coils) from that path.
 Every run is verified independently of the solver (:func:`verify`: dynamics, force
 model, bounds and, in continuous time, separation and clearance, recomputed from the
-returned trajectory), row ``verified``.
+returned trajectory), row ``verified``.  The tasks are planned as written
+(``plan.headroom: off``): the thesis's problems, the same NLP as CasADi's.
 Quick mode: the simple tasks, environment 3 and minimum time, once each (~1-2 min).
 """
 
@@ -56,6 +57,13 @@ def _cases(quick: bool):
     return cases
 
 
+def load_as_written(name: str):
+    """The bundled scenario ``name`` with ``plan.headroom`` off (the thesis's task as written)."""
+    scen = load_scenario(SCENARIOS / f"{name}.yaml")
+    scen.plan.headroom = False
+    return scen
+
+
 def verify(scen, res) -> dict:
     """The independent check of a plan (:func:`~magman_drake.planning.verify.verify_plan`)."""
     from magman_drake.planning.verify import verify_plan
@@ -66,7 +74,7 @@ def verify(scen, res) -> dict:
 def run_case(name: str, solver: str, with_sets: bool = False):
     """One planning run: (wall time [s], report dict or None, error message or None), and with
     ``with_sets`` also the plan's per-knot coil sets ((N-1, K') bool over report["coil_indices"])."""
-    scen = load_scenario(SCENARIOS / f"{name}.yaml")
+    scen = load_as_written(name)
     scen.plan.solver = solver
     if solver != "scp":
         scen.plan.solver_options = {}
@@ -114,7 +122,7 @@ def run_casadi(name: str, coil_indices, knot_coils=None):
     Minimum time: phase 1 from the planner's initial path (:func:`initial_guess`)."""
     from magman_drake.planning.casadi_reference import solve_casadi
     from magman_drake.model.platform import Platform
-    scen = load_scenario(SCENARIOS / f"{name}.yaml")
+    scen = load_as_written(name)
     platform = Platform(scen.platform_params())
     x, N, T = initial_guess(scen, platform)
     opts = {"T_guess": 1.0} if T is None else {}

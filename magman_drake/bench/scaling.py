@@ -305,6 +305,7 @@ def run_case(balls: int, coils: int, obstacles: bool, seed: int, *, timeout_s: f
     from magman_drake.scenario import parse_scenario
     from magman_drake.planning.scenario_family import scenario_dict
     raw = scenario_dict(balls, seed, obstacles, coils, coils)
+    raw.setdefault("plan", {})["headroom"] = False  # the task as generated, the same NLP as CasADi's
     scen = parse_scenario(raw, path=f"<{raw['name']}>")
     with tempfile.TemporaryDirectory(prefix="magman_scaling_") as tmp:
         log = os.path.join(tmp, "progress.txt")

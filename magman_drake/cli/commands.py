@@ -135,7 +135,7 @@ def cmd_sim(args) -> int:
     controller = make_controller(config, platform, traj, replanner=replanner)
     station = make_station(config, platform, traj.x[0], config_path=system_path, disturbances=scenario.disturbances)
     loop = assemble_closed_loop(config, platform, traj, station, controller, meshcat=meshcat)
-    duration = args.duration or scenario.duration or (traj.duration + 0.5)
+    duration = args.duration or max(scenario.duration or 0.0, traj.duration + 0.5)
     say(f"simulating {duration:.2f} s of {scenario.name} with {system_path}")
     try:
         log = run_closed_loop(loop, duration, progress=say if args.verbose else None)
@@ -268,8 +268,8 @@ def cmd_run(args) -> int:
             from magman_drake.visualization import draw_scene
 
             draw_scene(meshcat, platform, scenario.obstacles, traj)
-        duration = args.duration or (traj.duration + 0.5 if args.home else None) or scenario.duration \
-            or (traj.duration + 0.5)
+        duration = args.duration or (traj.duration + 0.5 if args.home else None) \
+            or max(scenario.duration or 0.0, traj.duration + 0.5)
         pid = getattr(getattr(session, "emulator", None), "pid", None)
         say(f"running {scenario.name} on {system_path} ({config.kind}) for {duration:.2f} s at real-time "
              "rate 1.0" + (f" (emulator pid {pid})" if pid else ""))

@@ -52,7 +52,8 @@ def _add_sim(sub) -> None:
     s.add_argument("--plots", help="write PNG plots into this directory")
     s.add_argument("--log", help="write the 10 ms log (.npz) here")
     s.add_argument("--metrics", help="write tracking metrics (.json) here")
-    s.add_argument("--duration", type=float, help="simulated seconds (default: scenario duration or plan + 0.5 s)")
+    s.add_argument("--duration", type=float,
+                   help="simulated seconds (default: the longer of the scenario duration and plan + 0.5 s)")
     s.add_argument("--wait", action="store_true", help="keep the live Meshcat server open at the end")
     s.set_defaults(func=cmd_sim)
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from magman_drake.model.platform import Platform
-from magman_drake.planning import geometry
+from magman_drake.planning import geometry, headroom
 from magman_drake.planning.initial_path import DetourPath, detour_paths, initial_path, seed_states
 from magman_drake.planning.min_time import min_time_multistart, resample
 from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems,
@@ -471,6 +471,53 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             meet every constraint family (``.report`` has the details).
     """
     t_start = time.perf_counter()
+    if initial is not None or not headroom.applies(scenario.plan):
+        res = _plan_once(scenario, platform, period_s, rrt_path_out, initial, t_start)
+        mode = ("off" if not scenario.plan.headroom else "warm start, as given" if initial is not None
+                else "user limit")
+        res.report.headroom = headroom.summary(mode)
+        return _with_report(res)
+    if scenario.plan.horizon is None:
+        res = _plan_once(headroom.for_minimum_time(scenario), platform, period_s, rrt_path_out, None, t_start)
+        res.report.headroom = headroom.summary("minimum time", limit=headroom.LIMIT)
+        return _with_report(res)
+    return _with_report(_plan_fixed_with_headroom(scenario, platform, period_s, rrt_path_out, t_start))
+
+
+def _with_report(res: PlanResult) -> PlanResult:
+    res.trajectory.report = jsonable(res.report.to_dict())
+    return res
+
+
+def _plan_fixed_with_headroom(scenario, platform, period_s, rrt_path_out, t_start) -> PlanResult:
+    """A fixed horizon with ``plan.headroom`` on: as asked, or, if that plan is tight, again on the
+    stretched horizon (the first plan is kept, with a warning, if the second fails)."""
+    res = _plan_once(scenario, platform, period_s, rrt_path_out, None, t_start)
+    pf = platform if platform is not None else Platform(scenario.platform_params())
+    util = headroom.force_utilisation(pf, res.trajectory)
+    T = float(res.trajectory.duration)
+    if not headroom.is_tight(util):
+        res.report.headroom = headroom.summary("as asked", util, T, T)
+        return res
+    T2 = headroom.stretched_horizon(T, util, period_s)
+    tight = headroom.TIGHT_UTILISATION
+    log.warning("plan: the %.2f s horizon needs more than %.0f %% of the coils' force on %.0f %% of the plan, "
+                "leaving the tracker too little; planning %.2f s instead (plan.headroom: off keeps %.2f s)",
+                T, 100 * tight, 100 * float(np.mean(util > tight)), T2, T)
+    try:
+        res2 = _plan_once(headroom.stretched_scenario(scenario, T2), platform, period_s, rrt_path_out,
+                          None, t_start)
+    except PlanningError as e:
+        log.warning("plan: the stretched %.2f s plan failed (%s); keeping the %.2f s plan at full force", T2, e, T)
+        res.report.headroom = headroom.summary("tight, kept", util, T, T, note=f"stretched plan failed: {e}")
+        return res
+    res2.report.headroom = headroom.summary("stretched", util, T, T2, headroom.LIMIT)
+    return res2
+
+
+def _plan_once(scenario: Scenario, platform: Platform | None, period_s: float, rrt_path_out: str | None,
+               initial: Trajectory | None, t_start: float) -> PlanResult:
+    """One run of the planner on the scenario as given (no headroom decisions)."""
     task = _start(scenario, platform, period_s)
     path, clearance = (None, None) if initial is not None else _initial_path_step(task, rrt_path_out)
     _set_coils_and_options(task, t_start)

@@ -126,7 +126,8 @@ class PlanReport(_Record):
     straight), ``solver`` (the configured solver, then the final solution's, e.g.
     ``scp/clarabel``), ``num_circles`` in the obstacle cover, ``required_separation_m`` and
     ``required_clearance_m`` [m]; ``rrt`` the initial path (None for a straight start);
-    ``coil_radius_m`` [m] (None: every coil at every knot), ``activation_limit``,
+    ``coil_radius_m`` [m] (None: every coil at every knot), ``activation_limit`` (the one
+    planned with), ``headroom`` (what ``plan.headroom`` did, :func:`~magman_drake.planning.headroom.summary`),
     ``model_drag_n_s_per_m`` [N s/m].
 
     Steps: ``min_time_starts`` the multi-start rows of minimum-time phase 1, ``phases`` one
@@ -160,6 +161,7 @@ class PlanReport(_Record):
     rrt: RrtReport | None = NOT_SET
     coil_radius_m: float | None = NOT_SET
     activation_limit: float = NOT_SET
+    headroom: dict = NOT_SET
     model_drag_n_s_per_m: float = NOT_SET
     min_time_starts: list = NOT_SET
     phases: list = NOT_SET

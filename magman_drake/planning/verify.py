@@ -38,7 +38,7 @@ def verify_plan(scen, res, platform: Platform | None = None) -> dict:
     sets = None if res.knot_coils is None else np.repeat(res.knot_coils[:, None, :], M, axis=1)
     pb = NlpProblem(platform, scen.start_states(), scen.goal_states(), N, float(tr.t[-1]), cost=cfg.cost,
                     circles=_circle_array(circles), separation_m=2 * rb + cfg.safety_margin,
-                    clearance_m=rb + cfg.safety_margin, coils=coils, v_max=cfg.activation_limit,
+                    clearance_m=rb + cfg.safety_margin, coils=coils, v_max=_planned_limit(res, cfg),
                     drag=cfg.model_drag_n_s_per_m, ball_coils=sets)
     viol = evaluate(pb, tr.x, tr.u, tr.v, float(tr.t[-1]))
     cont = geometry.continuous_min_distances(tr, circles, rb, m_eff=platform.m_eff, plate_min=platform.plate_min,
@@ -49,3 +49,9 @@ def verify_plan(scen, res, platform: Platform | None = None) -> dict:
     if worst is None and circles and cont["min_clearance_m"] < rb + cfg.safety_margin - CONTINUOUS_TOL_M:
         worst = "clearance (continuous time)"
     return {"ok": worst is None, "worst": worst, "violations": viol, "continuous": cont}
+
+
+def _planned_limit(res, cfg) -> float:
+    """The activation limit the plan was made with (``plan.headroom`` may have lowered the scenario's)."""
+    limit = getattr(res.report, "activation_limit", None)
+    return cfg.activation_limit if not isinstance(limit, (int, float)) else float(limit)

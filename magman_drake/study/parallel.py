@@ -61,6 +61,19 @@ def _worker_init():
     # the magman command's setting (magman_drake.cli), for workers started from the API too; spawn
     # imports numpy after this runs only for modules the task itself imports
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    quiet_drake()
+
+
+def quiet_drake():
+    """Drake's INFO lines (each SCP QP that Clarabel gives up on, handled by the SCP) kept out of
+    the output: pydrake sets the "drake" logger's level when it is imported, so set it after."""
+    import logging
+
+    try:
+        import pydrake.common  # noqa: F401
+    except ImportError:  # pragma: no cover
+        return
+    logging.getLogger("drake").setLevel(logging.WARNING)
 
 
 class PoolEngine:

@@ -39,7 +39,8 @@ def plan_segment(lane_p: Platform, x0, x1, horizon: float, period: float, name: 
            "balls": [{"start": [float(x0[0]), float(x0[2])], "goal": [float(x1[0]), float(x1[2])],
                       "start_velocity": [float(x0[1]), float(x0[3])],
                       "goal_velocity": [float(x1[1]), float(x1[3])]}],
-           "plan": {"horizon": float(horizon), "init": "straight", "cost": "force", "solver": "scp"}}
+           "plan": {"horizon": float(horizon), "init": "straight", "cost": "force", "solver": "scp",
+                    "headroom": False}}  # the note's time is the segment's horizon
     if use_planner:
         sc = parse_scenario(raw, name, limits=False)  # segments may be shorter than a file's horizon
         res = planner.plan(sc, lane_p, period_s=period)

@@ -1,0 +1,117 @@
+"""Force headroom for the tracker: plans that the realistic plant can follow.
+
+A plan that asks the coils for all the force they have leaves the tracker nothing to
+correct with, and on a plant with unmodelled drag, friction and a 10 % force-model
+error the ball falls behind and stays behind (the study: the thesis's minimum-time
+plan tracks with 19-21 mm RMS on ``systems/realistic.yaml``; the 1.5 s obstacle
+tasks with 6-46 mm, and two balls of env2 hit the obstacle).  ``plan.headroom: true``
+(the default) keeps force in reserve where a plan would use it all:
+
+* minimum time (``horizon: min``): every activation at most :data:`LIMIT` (0.5; the
+  study: 1.28-1.38 mm RMS at 0.5, 1.94-2.18 mm at 0.7; T 0.98 s instead of 0.69 s);
+* a fixed horizon that is tight for its task: if more than :data:`TIGHT_SHARE` of the
+  plan's forces use more than :data:`TIGHT_UTILISATION` of what the coils can give in
+  that direction (:func:`force_utilisation`; the 1.5 s obstacle tasks: 80-96 %), the task
+  is planned again on the horizon stretched so the same path needs at most :data:`LIMIT`
+  of it (:func:`stretched_horizon`), with activations at most :data:`LIMIT` (at 0.7
+  environment 2 still tracked with up to 23 mm RMS).  Fixed horizons with room (every
+  other bundled task: at most 42 % of samples above 0.7) are planned exactly as asked.
+
+``plan.headroom: off`` (false), or an ``activation_limit`` below 1 (the user's own reserve),
+plans the task as written: the thesis's raw times.  The plan's report says what was
+done (``headroom``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+LIMIT = 0.5             # activation limit (share of the coils' force) of the plans that keep headroom
+TIGHT_UTILISATION = 0.7  # a fixed horizon is tight when more than TIGHT_SHARE of its forces
+TIGHT_SHARE = 0.5        # use more than TIGHT_UTILISATION of what the coils can give
+ALLOCATOR_RADIUS_M = 0.06   # coils within this distance [m] of the ball (the allocator's neighbourhood)
+SAMPLE_EVERY = 2        # utilisation measured at every SAMPLE_EVERY-th knot
+
+
+def applies(cfg) -> bool:
+    """Whether ``plan.headroom`` acts on this ``plan:`` section (on, and no reserve of the user's own)."""
+    return bool(cfg.headroom) and cfg.activation_limit >= 1.0
+
+
+def for_minimum_time(scenario):
+    """The scenario to plan for ``horizon: min``: its activation limit lowered to
+    :data:`LIMIT` when ``plan.headroom`` is on, else unchanged."""
+    cfg = scenario.plan
+    if cfg.horizon is not None or not applies(cfg):
+        return scenario
+    return dataclasses.replace(scenario, plan=dataclasses.replace(cfg, activation_limit=LIMIT))
+
+
+def force_utilisation(platform, trajectory, radius_m: float = ALLOCATOR_RADIUS_M) -> np.ndarray:
+    """Per sampled knot and ball, |u| over the largest force [N] the coils within ``radius_m``
+    can give at that position in u's direction with 0 <= v <= 1 (a linear programme:
+    max s s.t. G v = s u/|u|).  1 means the plan asks for everything in that direction.
+    Returns a flat array (forces below 1 uN are left out)."""
+    from scipy.optimize import linprog
+
+    x, u = trajectory.x, trajectory.u
+    out = []
+    for k in range(0, u.shape[0], SAMPLE_EVERY):
+        for b in range(u.shape[1]):
+            norm = float(np.linalg.norm(u[k, b]))
+            if norm < 1e-6:
+                continue
+            r = x[k, b, [0, 2]][None, :]
+            G = platform.G(r, platform.coils_near(r, radius_m)).reshape(2, -1)
+            n = G.shape[1]
+            c = np.zeros(n + 1)
+            c[-1] = -1.0
+            a_eq = np.hstack([G, -(u[k, b] / norm)[:, None]])
+            res = linprog(c, A_eq=a_eq, b_eq=np.zeros(2), bounds=[(0.0, 1.0)] * n + [(0.0, None)],
+                          method="highs")
+            out.append(norm / res.x[-1] if res.status == 0 and res.x[-1] > 0 else math.inf)
+    return np.asarray(out, dtype=float)
+
+
+def is_tight(utilisation: np.ndarray) -> bool:
+    """More than :data:`TIGHT_SHARE` of the samples above :data:`TIGHT_UTILISATION`."""
+    return utilisation.size > 0 and float(np.mean(utilisation > TIGHT_UTILISATION)) > TIGHT_SHARE
+
+
+def stretched_horizon(horizon_s: float, utilisation: np.ndarray, period_s: float) -> float:
+    """The horizon [s] on which the same path needs at most :data:`LIMIT` of the force:
+    forces along a path scale with 1/T^2, so T' = T sqrt(peak / LIMIT), rounded up to
+    the control period."""
+    peak = float(np.max(utilisation[np.isfinite(utilisation)], initial=1.0))
+    t = horizon_s * math.sqrt(max(peak, LIMIT) / LIMIT)
+    return math.ceil(t / period_s - 1e-9) * period_s
+
+
+def stretched_scenario(scenario, horizon_s: float):
+    """The scenario re-planned on ``horizon_s`` [s] with activations at most :data:`LIMIT`."""
+    cfg = dataclasses.replace(scenario.plan, horizon=horizon_s, activation_limit=LIMIT)
+    return dataclasses.replace(scenario, plan=cfg)
+
+
+def summary(mode: str, utilisation: np.ndarray | None = None, requested_s: float | None = None,
+            planned_s: float | None = None, limit: float | None = None, note: str | None = None) -> dict:
+    """The report's ``headroom`` entry: what was done and the figures it was decided on."""
+    out = {"mode": mode}
+    if utilisation is not None and utilisation.size:
+        out["share_above_tight"] = float(np.mean(utilisation > TIGHT_UTILISATION))
+        out["peak_utilisation"] = float(np.max(utilisation))
+    if requested_s is not None:
+        out["requested_horizon_s"] = float(requested_s)
+    if planned_s is not None:
+        out["planned_horizon_s"] = float(planned_s)
+    if limit is not None:
+        out["activation_limit"] = float(limit)
+    if note:
+        out["note"] = note
+    return out
