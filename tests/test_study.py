@@ -193,3 +193,16 @@ def test_mpc_replay_matches_the_closed_loop_force(tmp_path):
     f, _, _ = prob.solve(0, log["x_hat"][k, 0], np.array([r[0][0] for r in refs]),
                          np.array([r[1][0] for r in refs[:5]]))
     np.testing.assert_allclose(f, log["forces_desired"][k, 0], atol=1e-6)
+
+
+def test_the_thesis_fix_plans_as_written_and_a_task_with_room_is_not_changed_by_the_defaults(tmp_path):
+    res = study.run_study(["thesis_simple_force"], ["thesis", "baseline"], 1, tmp_path, plants=("realistic",))
+    thesis, baseline = res.summary
+    assert (thesis["fix"], baseline["fix"]) == ("thesis", "baseline")
+    plans = sorted((tmp_path / "plans").glob("*.npz"))
+    assert len(plans) == 2  # two cache keys (plan.headroom differs) ...
+    from magman_drake.trajectory import Trajectory
+    a, b = (Trajectory.load(str(p)) for p in plans)
+    assert {a.report["headroom"]["mode"], b.report["headroom"]["mode"]} == {"off", "as asked"}
+    np.testing.assert_array_equal(a.u, b.u)  # ... and the same plan: the 1 s horizon has room
+    assert thesis["rms_mean_m"] == baseline["rms_mean_m"]

@@ -5,7 +5,10 @@ Each study scenario is planned once per plan setting (cached as .npz in
 plant (``systems/simulation.yaml``, one run: it is deterministic) and on the
 realistic plant (``systems/realistic.yaml``) over N seeds (the seed of the
 coil-gain errors, ``plant.seed``, and of the camera noise and dropped frames,
-``sensor.seed``).  Every fix is a switch (:data:`FIXES`):
+``sensor.seed``).  Every fix is a switch (:data:`FIXES`); ``baseline`` is the
+project's defaults (``plan.headroom`` on: minimum time and tight horizons keep force
+in reserve) and ``thesis`` the plans exactly as the files state them
+(``plan.headroom: off``, the thesis's raw times):
 
 * ``headroom``: plan with ``plan.activation_limit = 0.7`` so the tracker keeps
   30 % of the coils' force authority (minimum time then plans with that margin).

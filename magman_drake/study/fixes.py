@@ -45,6 +45,7 @@ class Fix:
     """One combination of switches (see the module docstring)."""
 
     name: str
+    as_written: bool = False      # plan.headroom off: the task exactly as the file states it
     headroom: bool = False
     headroom_limit: float = HEADROOM_LIMIT   # plan.activation_limit of the headroom fixes
     min_time_only: bool = False   # only for ``horizon: min`` scenarios (T adapts to the limit)
@@ -54,6 +55,7 @@ class Fix:
 
 
 FIXES = {f.name: f for f in (
+    Fix("thesis", as_written=True),
     Fix("baseline"),
     Fix("headroom", headroom=True),
     Fix("headroom_0.5", headroom=True, headroom_limit=0.5, min_time_only=True),
@@ -83,11 +85,11 @@ QUICK_SCENARIOS = ("thesis_simple_current", "thesis_simple_force", "thesis_min_t
 FULL_FIXES = tuple(FIXES)
 
 
-QUICK_FIXES = ("baseline", "headroom", "identified", "kalman", "mpc", "all")
+QUICK_FIXES = ("thesis", "baseline", "headroom", "identified", "kalman", "mpc", "all")
 
 
 # the eight-ball swap: the fixes that reuse the baseline plan, and headroom (each plan ~20 s)
-FIXES_BY_SCENARIO = {"thesis_eight_balls": ("baseline", "kalman", "mpc", "headroom", "headroom+mpc")}
+FIXES_BY_SCENARIO = {"thesis_eight_balls": ("thesis", "baseline", "kalman", "mpc", "headroom", "headroom+mpc")}
 
 
 def goal_overshoot(positions, plan_positions, approach_m: float = APPROACH_M) -> float:

@@ -41,7 +41,7 @@ def plan_key(scenario, settings: dict, platform_params, period_s: float) -> str:
 
 
 def cached_plan(scenario, settings: dict, base_params, period_s: float, cache_dir, progress=None):
-    """Plan ``scenario`` with ``settings`` (activation_limit, force_scale, force_gain, model_drag) or
+    """Plan ``scenario`` with ``settings`` (activation_limit, force_scale, force_gain, model_drag, headroom) or
     load the cached result.
 
     Returns (Trajectory or None, info dict); info has ``error`` (one line) when planning failed
@@ -66,7 +66,8 @@ def cached_plan(scenario, settings: dict, base_params, period_s: float, cache_di
         info["cached"] = True
         return None, info
     cfg = dataclasses.replace(scenario.plan, activation_limit=settings.get("activation_limit", 1.0),
-                              model_drag_n_s_per_m=settings.get("model_drag_n_s_per_m", 0.0))
+                              model_drag_n_s_per_m=settings.get("model_drag_n_s_per_m", 0.0),
+                              headroom=settings.get("headroom", scenario.plan.headroom))
     scen = dataclasses.replace(scenario, plan=cfg)
     if progress:
         progress(f"planning {scenario.name} {settings or ''}")

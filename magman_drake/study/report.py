@@ -117,16 +117,16 @@ def findings(result: StudyResult) -> list[str]:
         return "plan failed" if r is None or r["plan_error"] else f"{_mm(r['rms_mean_m'])} mm RMS"
 
     for mt in ("thesis_min_time", "study_min_time_force"):
-        b = _get(s, mt, "baseline")
+        b = _get(s, mt, "thesis") or _get(s, mt, "baseline")
         if b is None:
             continue
         if b["plan_error"]:
             out.append(f"Minimum time ({mt}): the planner failed: {b['plan_error']}")
             continue
-        n = _get(s, mt, "baseline", "nominal")
+        n = _get(s, mt, b["fix"], "nominal")
         good = [r for r in s if r["scenario"] == mt and r["plant"] == "realistic" and not r["plan_error"]
                 and r["rms_max_m"] is not None and r["rms_max_m"] < TARGET_RMS_M]
-        out.append(f"Minimum time ({mt}, T = {b['horizon_s']:.2f} s): realistic plant {rms(b)} "
+        out.append(f"Minimum time ({mt}, {b['fix']}, T = {b['horizon_s']:.2f} s): realistic plant {rms(b)} "
                    f"(success {b['success_rate'] * 100:.0f} %), nominal {rms(n)}: "
                    + ("tracked" if b["rms_max_m"] < TARGET_RMS_M else "not tracked (thesis 6.3 reproduced)")
                    + "; fixes under the 2 mm target on every seed: "

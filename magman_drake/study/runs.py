@@ -131,6 +131,8 @@ def _plan_for_fix(scenario, fix: Fix, nominal_params, period_s, cache_dir, ident
         rolling = max(ident["rolling_resistance"], 0.0)
         settings.update(force_gain=gain, model_drag_n_s_per_m=drag)
     info = {"headroom_method": None, "drag_in": None}
+    if fix.as_written:
+        settings["headroom"] = False
     if fix.headroom:
         limit = fix.headroom_limit
         traj, pinfo = cached_plan(scenario, {**settings, "activation_limit": limit}, nominal_params,
@@ -186,7 +188,7 @@ def _configs_for_task(nominal, realistic):
 def _plan_signature(fix: Fix) -> tuple:
     """What a fix's plan depends on: fixes with the same signature share one plan (the estimator
     and the tracker do not change the plan)."""
-    return (fix.headroom, fix.headroom_limit if fix.headroom else None, fix.identified)
+    return (fix.as_written, fix.headroom, fix.headroom_limit if fix.headroom else None, fix.identified)
 
 
 def _plan_task(scen_path, fix_name, params, period_s, cache_dir, ident, progress=None):
