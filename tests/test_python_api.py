@@ -32,3 +32,15 @@ def test_the_top_level_names_resolve():
     for name in mm.__all__:
         assert getattr(mm, name) is not None
     assert mm.make_station.__module__ == "magman_drake.station"
+
+
+def test_the_readme_names_modules_and_files_that_exist():
+    import importlib.util
+
+    text = (ROOT / "README.md").read_text()
+    modules = set(re.findall(r"python -m ([A-Za-z_][\w.]*)", text))
+    assert "magman_drake.planning.scenario_family" in modules
+    assert [m for m in sorted(modules) if importlib.util.find_spec(m) is None] == []
+    paths = set(re.findall(r"`((?:magman_drake|scenarios|systems|tests)/[\w/.-]+\.(?:py|yaml))`", text))
+    assert len(paths) > 10
+    assert [p for p in sorted(paths) if not (ROOT / p).exists()] == []
