@@ -81,7 +81,7 @@ def tight():
 def test_a_tight_horizon_is_stretched_and_verified(tight):
     res = plan(tight, P, period_s=PERIOD)
     rep = res.report.headroom
-    assert rep["mode"] == "stretched" and rep["share_above_tight"] > headroom.TIGHT_SHARE
+    assert rep["mode"].startswith("stretched") and rep["share_above_tight"] > headroom.TIGHT_SHARE
     T = res.trajectory.duration
     assert T == pytest.approx(rep["planned_horizon_s"]) and T > 0.76 * 1.1
     assert res.trajectory.v.max() <= headroom.LIMIT + 1e-9
@@ -126,3 +126,37 @@ def test_a_lower_activation_limit_is_the_users_own_reserve(tight):
     scen = _scenario(horizon="min", cost="current", phase1_knots=12, activation_limit=0.8)
     assert not headroom.applies(scen.plan)
     assert headroom.for_minimum_time(scen) is scen
+
+
+def test_a_failed_stretched_plan_is_solved_again_from_the_first_plan_re_timed(tight, monkeypatch):
+    from magman_drake.planning import planner
+    from magman_drake.planning.report import PlanningError
+
+    real = planner._plan_once
+    calls = []
+
+    def once(scenario, platform, period_s, rrt_path_out, initial, t_start):
+        calls.append((scenario.plan.horizon, initial is not None))
+        if scenario.plan.horizon != tight.plan.horizon and initial is None:
+            raise PlanningError("stretched: no feasible trajectory (test)", {"success": False})
+        return real(scenario, platform, period_s, rrt_path_out, initial, t_start)
+
+    monkeypatch.setattr(planner, "_plan_once", once)
+    res = plan(tight, P, period_s=PERIOD)
+    assert [c[1] for c in calls] == [False, False, True]
+    assert res.report.headroom["mode"] == "stretched, from the first plan re-timed"
+    assert res.trajectory.v.max() <= headroom.LIMIT + 1e-9
+    assert verify_plan(tight, res, P)["ok"]
+
+
+def test_the_re_timed_guess_keeps_the_path_and_scales_the_forces(tight):
+    first = plan(dataclasses.replace(tight, plan=dataclasses.replace(tight.plan, headroom=False)), P,
+                 period_s=PERIOD).trajectory
+    T2 = 1.0
+    g = headroom.stretched_guess(first, T2, PERIOD)
+    assert g.t[-1] == pytest.approx(T2) and g.x.shape[0] == round(T2 / PERIOD) + 1
+    np.testing.assert_allclose(g.x[0], first.x[0], atol=1e-12)
+    np.testing.assert_allclose(g.x[-1], first.x[-1], atol=1e-12)
+    c = first.duration / T2
+    np.testing.assert_allclose(np.abs(g.u).max(), c * c * np.abs(first.u).max(), rtol=0.05)
+    assert g.v.max() <= headroom.LIMIT

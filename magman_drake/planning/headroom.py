@@ -99,6 +99,22 @@ def stretched_scenario(scenario, horizon_s: float):
     return dataclasses.replace(scenario, plan=cfg)
 
 
+def stretched_guess(trajectory, horizon_s: float, period_s: float):
+    """The plan ``trajectory`` re-timed to ``horizon_s`` [s] on its control-period knots: the same
+    path, velocities scaled by T/T', forces and activations by (T/T')^2 (exact for the double
+    integrator), activations clipped to :data:`LIMIT`.  A warm start for the stretched plan."""
+    from types import SimpleNamespace
+
+    from magman_drake.planning.min_time import resample
+    from magman_drake.trajectory import Trajectory, knot_count
+
+    n = knot_count(horizon_s, period_s)
+    sol = SimpleNamespace(x=trajectory.x, u=trajectory.u, v=trajectory.v, T=trajectory.duration)
+    g = resample(sol, n, horizon_s, LIMIT)
+    return Trajectory(t=np.linspace(0.0, horizon_s, n), x=g.x, u=g.u, v=g.v, coils=trajectory.coils,
+                      report={"coil_indices": list(trajectory.report.get("coil_indices", []))})
+
+
 def summary(mode: str, utilisation: np.ndarray | None = None, requested_s: float | None = None,
             planned_s: float | None = None, limit: float | None = None, note: str | None = None) -> dict:
     """The report's ``headroom`` entry: what was done and the figures it was decided on."""

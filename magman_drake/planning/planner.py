@@ -504,14 +504,27 @@ def _plan_fixed_with_headroom(scenario, platform, period_s, rrt_path_out, t_star
     log.warning("plan: the %.2f s horizon needs more than %.0f %% of the coils' force on %.0f %% of the plan, "
                 "leaving the tracker too little; planning %.2f s instead (plan.headroom: off keeps %.2f s)",
                 T, 100 * tight, 100 * float(np.mean(util > tight)), T2, T)
+    stretched = headroom.stretched_scenario(scenario, T2)
     try:
-        res2 = _plan_once(headroom.stretched_scenario(scenario, T2), platform, period_s, rrt_path_out,
-                          None, t_start)
-    except PlanningError as e:
-        log.warning("plan: the stretched %.2f s plan failed (%s); keeping the %.2f s plan at full force", T2, e, T)
-        res.report.headroom = headroom.summary("tight, kept", util, T, T, note=f"stretched plan failed: {e}")
-        return res
-    res2.report.headroom = headroom.summary("stretched", util, T, T2, headroom.LIMIT)
+        res2 = _plan_once(stretched, platform, period_s, rrt_path_out, None, t_start)
+        how = "stretched"
+    except PlanningError as first:
+        if first.report.get("time_limit_reached"):
+            raise
+        log.info("plan: the stretched plan from the initial path failed (%s); again from the first plan re-timed",
+                 first)
+        try:
+            res2 = _plan_once(stretched, platform, period_s, None,
+                              headroom.stretched_guess(res.trajectory, T2, period_s), t_start)
+            how = "stretched, from the first plan re-timed"
+        except PlanningError as e:
+            if e.report.get("time_limit_reached"):
+                raise
+            log.warning("plan: the stretched %.2f s plan failed (%s); keeping the %.2f s plan at full force",
+                        T2, e, T)
+            res.report.headroom = headroom.summary("tight, kept", util, T, T, note=f"stretched plan failed: {e}")
+            return res
+    res2.report.headroom = headroom.summary(how, util, T, T2, headroom.LIMIT)
     return res2
 
 
