@@ -106,6 +106,11 @@ class ReplanConfig:
     lead_s: a new plan starts this long after it is asked for [s]: its planning budget.
     min_interval_s: no new request sooner than this after the last one [s].
     min_horizon_s: the shortest horizon of a new plan [s].
+    held_speed_mps: a ball measured slower than this [m/s] while its plan moves it at more
+        than twice this, and more than ``error_threshold_m`` off its plan, is taken as held
+        (it does not respond to the coils): it is planned at rest where it is, the others
+        around it, at once (no ``min_interval_s``; a plan being made is dropped); 0: off.
+    held_retry_s: a ball taken as held is planned to its goal again this long [s] after.
     """
 
     enabled: bool = False
@@ -114,6 +119,8 @@ class ReplanConfig:
     lead_s: float = 0.1
     min_interval_s: float = 0.3
     min_horizon_s: float = 0.6
+    held_speed_mps: float = 0.02
+    held_retry_s: float = 0.3
 
 
 @dataclass
@@ -220,6 +227,8 @@ register(ReplanConfig, {
     "lead_s": _interval(0.0, 5.0, "seconds", open_lo=True),
     "min_interval_s": _interval(0.0, 60.0, "seconds"),
     "min_horizon_s": _interval(0.05, 60.0, "seconds"),
+    "held_speed_mps": _interval(0.0, 1.0, "metres per second; 0: a held ball is not looked for"),
+    "held_retry_s": _interval(0.0, 60.0, "seconds", open_lo=True),
 })
 
 

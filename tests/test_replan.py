@@ -8,7 +8,7 @@ from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
 from magman_drake.planning.replan import (Replanner, braking_force, braking_horizon, plan_and_verify,
-                                          predicted_start, replan_scenario)
+                                          planned_start, replan_scenario)
 from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
 
@@ -34,15 +34,17 @@ def test_a_pushed_ball_gets_a_verified_plan_from_where_it_will_be(simple):
     rp.close()
     assert record.outcome == "used", record.outcome
     assert new.t[0] == pytest.approx(0.45)
-    # it starts at the estimate moved on at its velocity for the lead time
-    np.testing.assert_allclose(new.x[0, 0], [state[0, 0] + state[0, 1] * 0.05, state[0, 1],
-                                             state[0, 2] + state[0, 3] * 0.05, state[0, 3]], atol=1e-9)
+    # it starts where the plan will be after the lead time, plus the error moved on at the
+    # velocity error (8 mm + 50 mm/s * 0.05 s = 10.5 mm sideways, at 50 mm/s)
+    planned = first.trajectory.reference_at(0.45)[0][0]
+    np.testing.assert_allclose(new.x[0, 0], planned + [0.0, 0.0, 0.0105, 0.05], atol=1e-9)
+    np.testing.assert_allclose(new.x[0, 0], planned_start(state, first.trajectory, t, 0.45)[0], atol=1e-12)
     gx, gy = scen.balls[0].goal
     np.testing.assert_allclose(new.x[-1, 0], [gx, 0.0, gy, 0.0], atol=1e-6)  # at rest at the goal
     # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s) and
     # what braking at the platform's force needs, on the period grid
-    start = predicted_start(state, 0.05)
-    brake = braking_horizon(platform, start, first.trajectory.reference_at(0.45)[0], braking_force(platform))
+    brake = braking_horizon(platform, new.x[0], first.trajectory.reference_at(0.45)[0], braking_force(platform))
+    assert brake > 0.6
     want = np.ceil(max(0.6, brake) / PERIOD - 1e-9) * PERIOD
     assert new.t[-1] - new.t[0] == pytest.approx(want) == pytest.approx(record.horizon_s)
     assert new.report["replan_reason"] == "pushed"

@@ -31,8 +31,6 @@ def test_without_replanning_the_held_ball_is_run_into(tmp_path):
     assert without["min_separation_m"] < 0.020  # the balls (radius 10 mm) touch
 
 
-@pytest.mark.xfail(strict=True, reason="the first replan assumes the held ball moves on, and the replans "
-                   "after it come too late (lead 0.1 s, min interval 0.3 s) or are infeasible for the coils")
 def test_with_replanning_the_held_ball_is_avoided_and_the_goals_reached(tmp_path):
     with_replan = _sim(tmp_path, HOLD, "systems/simulation_replan.yaml")
     assert with_replan["min_separation_m"] >= 0.020

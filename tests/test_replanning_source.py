@@ -64,6 +64,9 @@ def _scenario(m=1):
 
 
 PLATFORM = Platform(PlatformParams(ball_radius_m=0.005))
+# The loops below hold the estimate still, off a moving plan: a ball that would be taken as
+# held; what they check is the error trigger and the switching, so held balls are not looked for.
+NO_HOLD = {"held_speed_mps": 0.0}
 
 
 def _same(a, b) -> bool:
@@ -96,7 +99,8 @@ def test_the_tick_never_waits_for_the_planner():
         assert release.wait(60)
         return new
 
-    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=False, settings=ReplanConfig(lead_s=0.1), plan_fn=slow_plan)
+    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=False, settings=ReplanConfig(lead_s=0.1, **NO_HOLD),
+                   plan_fn=slow_plan)
     first = _line([0.0], [0.1])
     d, src, sim = _loop(first, rp, [0.02, 0.0, 0.0, 0.0])  # 20 mm off the plan at t = 0
     sim.AdvanceTo(0.5)  # would never return if a tick waited for the stalled planner
@@ -119,7 +123,7 @@ def test_the_tick_never_waits_for_the_planner():
 
 def test_a_blocking_replanner_switches_at_the_planned_start():
     new = _line([0.03], [0.1], t0=0.1)
-    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.1),
+    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.1, **NO_HOLD),
                    plan_fn=lambda s, p, per, start_s: new)
     d, src, sim = _loop(_line([0.0], [0.1]), rp, [0.02, 0.0, 0.0, 0.0])
     sim.AdvanceTo(0.3)
@@ -134,8 +138,8 @@ def test_a_failed_plan_keeps_the_old_one():
     def fail(*_):
         raise ValueError("the new plan fails the independent check: separation")
 
-    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.05, min_interval_s=10),
-                   plan_fn=fail)
+    rp = Replanner(_scenario(), PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.05, min_interval_s=10,
+                                                                                **NO_HOLD), plan_fn=fail)
     first = _line([0.0], [0.1])
     d, src, sim = _loop(first, rp, [0.02, 0.0, 0.0, 0.0])
     sim.AdvanceTo(0.3)
@@ -202,3 +206,63 @@ def test_helpers_closed_forms():
     st[0, 2] += 0.004
     np.testing.assert_allclose(tracking_error(st, tr, 0.5), [0.005])
     assert ActivePlan(tr).switches == []
+
+
+def test_a_ball_that_does_not_follow_is_planned_at_rest_as_an_obstacle_then_tried_again():
+    seen = {}  # start time -> the scenario planned
+
+    def capture(scen, platform, period, start_s):
+        seen[round(start_s, 6)] = scen
+        tr = _line([0.0] * len(scen.balls), [0.1] * len(scen.balls), t0=start_s, m=len(scen.balls))
+        tr.x[:, :, 2] = [b.start[1] for b in scen.balls]  # each in its own lane
+        return tr
+
+    rp = Replanner(_scenario(2), PLATFORM, PERIOD, blocking=True, plan_fn=capture,
+                   settings=ReplanConfig(lead_s=0.1, min_interval_s=10.0, held_speed_mps=0.02, held_retry_s=0.3))
+    tr = _line([0.0, 0.0], [0.1, 0.1], m=2)            # both planned along x at 0.1 m/s
+    est = tr.reference_at(0.2)[0].copy()
+    est[0, 0] -= 0.005                                   # ball 0 5 mm behind its plan ...
+    est[0, 1] = 0.015                                    # ... at 15 mm/s (< 20 mm/s): held
+    assert rp.trigger(0.2, est, tr) == "ball 0 is 5.0 mm off its plan"
+    moving = est.copy()
+    moving[0, 1] = 0.05                                  # 5 mm behind at 50 mm/s: pushed, not held
+    assert rp.held_event(0.2, moving, tr) is None and rp.held == {}
+    rp.request(0.2, moving, tr, "ball 0 is 5.0 mm off its plan")   # a plan for the old picture ...
+    rp.consider(0.21, est, ActivePlan(tr))               # ... is dropped at once (min_interval 10 s),
+    # ball 0 still measured where it was: 6 mm behind the plan by then
+    first, held = rp.records
+    assert first.outcome == "superseded: ball 0 does not follow its plan (6.0 mm off, 15 mm/s): held"
+    assert held.held == (0,) and rp.held == {0: pytest.approx(0.21)}
+    new = rp.poll(held.start_s)
+    scen = seen[round(held.start_s, 6)]
+    assert len(scen.balls) == 1 and np.allclose(scen.balls[0].goal, [0.1, 0.05])   # ball 1 only ...
+    (obstacle,) = scen.obstacles                          # ... around ball 0 where it was measured
+    np.testing.assert_allclose(obstacle.center, [est[0, 0], est[0, 2]])
+    assert obstacle.radius == pytest.approx(PLATFORM.ball_radius)
+    assert new.num_balls == 2 and np.allclose(new.u[:, 0], 0.0)
+    np.testing.assert_allclose(new.x[:, 0], np.broadcast_to([est[0, 0], 0.0, est[0, 2], 0.0], (len(new.t), 4)))
+    at_rest = new.reference_at(0.4)[0].copy()
+    assert rp.held_event(0.4, at_rest, new) is None      # not due yet: 0.19 s held
+    reason = rp.held_event(0.51, at_rest, new)           # 0.3 s after: planned to its goal again
+    assert reason == "ball 0 held for a while: planned to its goal again" and rp.held == {}
+    retry = rp.request(0.51, at_rest, new, reason)
+    assert retry.held == () and retry.resumed == (0,)
+    assert rp.poll(retry.start_s).num_balls == 2
+    assert len(seen[round(retry.start_s, 6)].balls) == 2 and not seen[round(retry.start_s, 6)].obstacles
+    rp.close()
+
+
+def test_a_failed_retry_keeps_the_ball_held():
+    def fail(*_):
+        raise ValueError("the new plan fails the independent check: separation")
+
+    rp = Replanner(_scenario(1), PLATFORM, PERIOD, blocking=True, plan_fn=fail,
+                   settings=ReplanConfig(lead_s=0.1, held_retry_s=0.3))
+    rp.held = {0: 0.0}
+    rest = np.array([[0.02, 0.0, 0.0, 0.0]])
+    plan = _line([0.02], [0.02])                          # at rest
+    assert rp.held_event(0.3, rest, plan) == "ball 0 held for a while: planned to its goal again"
+    rec = rp.request(0.3, rest, plan, "retry")
+    assert rp.poll(rec.start_s) is None and rec.outcome.startswith("failed: ")
+    assert rp.held == {0: pytest.approx(0.4)}            # tried again 0.3 s after the failure
+    rp.close()

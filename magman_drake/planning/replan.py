@@ -6,12 +6,20 @@ for a new plan when
 * a ball is further than ``error_threshold_m`` from its plan,
 * the rest of the plan, moved to where the balls are measured, brings two balls closer
   than the planned separation (a collision the old plan no longer avoids), or
-* a goal changed (:meth:`Replanner.set_goal`).
+* a goal changed (:meth:`Replanner.set_goal`), or
+* a ball does not follow its plan (:func:`unresponsive`: off it and nearly at rest while
+  the plan moves it, as when a finger holds it): it is taken as held, at once (no
+  ``min_interval_s``; a plan being made is dropped).  Until ``held_retry_s`` later (or
+  until it is seen moving) every new plan keeps it at rest where it was measured, a
+  stationary obstacle for the others (:func:`replan_scenario`, :func:`with_held`); then
+  it is planned to its goal again, and taken as held again if it still does not follow.
 
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
-then (the estimate moved on at its velocity), and ends at the goals; its horizon is
-what is left of the old plan, at least ``min_horizon_s`` and at least what the coils
-need to take out the deviation from the plan (:func:`braking_horizon`).  A start
+then (the active plan's state then plus the measured error, moved on at the velocity
+error: :func:`planned_start`), and ends at the goals; its horizon is what is left of
+the old plan, at least ``min_horizon_s`` and at least what the coils need to take out
+the deviation from the plan (:func:`braking_horizon`; for a ball let go after a hold:
+to take it from where it is to its goal).  A start
 already inside the scenario's safety margin (a ball pushed towards another) is planned
 with the margin the start allows (:func:`replan_margin`, held over the whole new plan);
 balls that already touch are not planned from (the request fails at once).  The plan is
@@ -58,12 +66,15 @@ class ReplanRecord:
     outcome: str = "pending"  # "used", "failed: ...", "rejected: ...", "pending"
     horizon_s: float = math.nan
     safety_margin_m: float = math.nan  # the margin the new plan was planned and verified with [m]
+    held: tuple = ()     # the balls planned at rest where they are (taken as held)
+    resumed: tuple = ()  # the held balls planned to their goals again
 
 
 @dataclass
 class _Pending:
     future: concurrent.futures.Future
     record: ReplanRecord
+    starts: np.ndarray | None = None  # the start states (M, 4) the plan was asked from
 
 
 def predicted_start(states: np.ndarray, lead_s: float) -> np.ndarray:
@@ -74,11 +85,37 @@ def predicted_start(states: np.ndarray, lead_s: float) -> np.ndarray:
     return s
 
 
+def planned_start(states: np.ndarray, trajectory: Trajectory, t: float, start_s: float) -> np.ndarray:
+    """Ball states (M, 4) at ``start_s`` [s] of balls measured in ``states`` at ``t`` [s] that
+    follow ``trajectory`` until then: its state at ``start_s`` plus the error at ``t``, the
+    position error moved on at the velocity error (:func:`predicted_start` relative to the
+    plan: a ball the plan accelerates is predicted accelerated)."""
+    s = np.asarray(states, float).reshape(-1, 4)
+    err = s - trajectory.reference_at(t)[0]
+    err = predicted_start(err, start_s - t)
+    return np.array(trajectory.reference_at(start_s)[0], float) + err
+
+
 def tracking_error(states: np.ndarray, trajectory: Trajectory, t: float) -> np.ndarray:
     """Per-ball position error [m] (M,) of the estimate against the plan at time ``t``."""
     ref = trajectory.reference_at(t)[0]
     s = np.asarray(states, float).reshape(-1, 4)
     return np.hypot(s[:, 0] - ref[:, 0], s[:, 2] - ref[:, 2])
+
+
+def unresponsive(states: np.ndarray, trajectory: Trajectory, t: float, error_m: float,
+                 speed_mps: float) -> list[int]:
+    """The balls (indices) that do not follow their plan at time ``t``: more than ``error_m``
+    [m] off it and measured slower than ``speed_mps`` [m/s] while the plan moves them at more
+    than twice that (a ball held, stuck or blocked); none when ``speed_mps`` is 0."""
+    if speed_mps <= 0:
+        return []
+    s = np.asarray(states, float).reshape(-1, 4)
+    ref = trajectory.reference_at(t)[0]
+    speed = np.hypot(s[:, 1], s[:, 3])
+    planned = np.hypot(ref[:, 1], ref[:, 3])
+    err = tracking_error(s, trajectory, t)
+    return [int(i) for i in np.flatnonzero((err > error_m) & (speed < speed_mps) & (planned > 2 * speed_mps))]
 
 
 def shifted_min_separation(states: np.ndarray, trajectory: Trajectory, t: float):
@@ -222,17 +259,40 @@ def warm_start(old: Trajectory, start_s: float, starts: np.ndarray, num_knots: i
 
 
 def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float,
-                    margin_m: float | None = None):
+                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0):
     """The scenario of a replan: the same task (obstacles, costs, solver) from the states
     ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
-    with the safety margin ``margin_m`` [m] (None: the scenario's)."""
+    with the safety margin ``margin_m`` [m] (None: the scenario's).  The balls ``held``
+    (indices) are left out of it and are obstacles instead: circles of radius
+    ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
+    :func:`with_held`)."""
+    from magman_drake.model.obstacles import Circle
     balls = [dataclasses.replace(b, start=np.array([s[0], s[2]]), start_velocity=np.array([s[1], s[3]]),
                                  goal=np.asarray(g, float), goal_velocity=np.zeros(2))
-             for b, s, g in zip(scenario.balls, starts, goals)]
-    init = "straight" if not scenario.obstacles and len(balls) == 1 else scenario.plan.init
+             for i, (b, s, g) in enumerate(zip(scenario.balls, starts, goals)) if i not in held]
+    obstacles = list(scenario.obstacles) + [Circle(np.array([starts[i][0], starts[i][2]], float), ball_radius_m)
+                                            for i in sorted(held)]
+    init = "straight" if not obstacles and len(balls) == 1 else scenario.plan.init
     margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
     plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin)
-    return dataclasses.replace(scenario, balls=balls, plan=plan)
+    return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
+
+
+def with_held(trajectory: Trajectory, starts: np.ndarray, held) -> Trajectory:
+    """The plan ``trajectory`` of the balls not ``held`` with the held balls (indices) put back
+    at rest at their start states ``starts`` (M, 4) with zero forces."""
+    x, u = np.asarray(trajectory.x, float), np.asarray(trajectory.u, float)
+    for i in sorted(held):
+        at = np.array([starts[i][0], 0.0, starts[i][2], 0.0])
+        x = np.insert(x, i, np.broadcast_to(at, (x.shape[0], 4)), axis=1)
+        u = np.insert(u, i, 0.0, axis=1)
+    return dataclasses.replace(trajectory, x=x, u=u)
+
+
+def without_held(trajectory: Trajectory, held) -> Trajectory:
+    """``trajectory`` without the balls ``held`` (indices)."""
+    keep = [i for i in range(trajectory.num_balls) if i not in held]
+    return dataclasses.replace(trajectory, x=trajectory.x[:, keep], u=trajectory.u[:, keep])
 
 
 def plan_and_verify(scenario, platform, period_s: float, start_s: float,
@@ -258,6 +318,14 @@ def plan_and_verify(scenario, platform, period_s: float, start_s: float,
 class Replanner:
     """Decides when to replan, runs the planner in a worker, hands verified plans over.
 
+    A ball that does not follow its plan (:func:`unresponsive`: far off it and nearly at rest
+    while the plan moves it, as when it is held) is taken as held: at once (no
+    ``min_interval_s``; a plan being made for the old picture is dropped) a plan is asked
+    for with it at rest where it is measured, the others planned around it; every later
+    plan keeps it there until ``held_retry_s`` after it was taken as held (or it is seen
+    moving), when it is planned to its goal again; if it still does not follow, it is taken
+    as held again.
+
     Args:
         scenario: the task being run (its goals, obstacles and plan settings).
         platform: the platform model the plans use.
@@ -279,6 +347,8 @@ class Replanner:
         self.blocking = blocking
         self.goals = np.array([b.goal for b in scenario.balls], dtype=float)
         self.records: list[ReplanRecord] = []
+        self.held: dict[int, float] = {}  # ball -> loop time [s] it was taken as held
+        self._resumed: tuple = ()  # the balls let go for the next request
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         self._own_executor = executor is None
         self._plan_fn = plan_fn
@@ -313,21 +383,93 @@ class Replanner:
                 return f"balls {pair[0]} and {pair[1]} would come {d * 1e3:.1f} mm apart"
         return None
 
+    def held_event(self, t: float, states: np.ndarray, trajectory: Trajectory) -> str | None:
+        """Why to replan at once because a ball is taken as held or let go again, or None;
+        updates :attr:`held`."""
+        s = np.asarray(states, float).reshape(-1, 4)
+        new = [i for i in unresponsive(s, trajectory, t, self.settings.error_threshold_m,
+                                       self.settings.held_speed_mps) if i not in self.held]
+        if new:
+            self.held.update({i: t for i in new})
+            err = tracking_error(s, trajectory, t)
+            return "; ".join(f"ball {i} does not follow its plan ({err[i] * 1e3:.1f} mm off, "
+                             f"{np.hypot(s[i, 1], s[i, 3]) * 1e3:.0f} mm/s): held" for i in new)
+        if self._pending is not None:
+            return None
+        moving = [i for i in self.held if np.hypot(s[i, 1], s[i, 3]) > 2 * self.settings.held_speed_mps]
+        due = [i for i, since in self.held.items() if t - since >= self.settings.held_retry_s - 1e-9]
+        free = sorted(set(moving) | set(due))
+        if not free:
+            return None
+        for i in free:
+            del self.held[i]
+        self._resumed = tuple(free)
+        return "; ".join(f"ball {i} " + ("moves again" if i in moving else "held for a while: planned to its goal again")
+                         for i in free)
+
     def consider(self, t: float, states: np.ndarray, active) -> None:
-        """Called every tick: start a replan if one is due and none is running."""
+        """Called every tick: start a replan if one is due (a ball taken as held or let go:
+        at once, dropping a plan being made) and none is running."""
+        event = self.held_event(t, states, active.trajectory)
+        if event is not None:
+            if self._pending is not None:
+                self._drop_pending(f"superseded: {event}")
+            self.request(t, states, active.trajectory, event)
+            return
         if self._pending is not None or t - self._last_request_s < self.settings.min_interval_s:
             return
         reason = self.trigger(t, states, active.trajectory)
         if reason is not None:
             self.request(t, states, active.trajectory, reason)
 
+    def _drop_pending(self, outcome: str) -> None:
+        """Drop the plan being made; a worker of our own still running it is left to finish
+        in the background and a new one plans from now on (the next plan does not queue)."""
+        p, self._pending = self._pending, None
+        if not p.future.cancel() and self._own_executor:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
+        p.record.outcome = outcome
+        log.info("replan at %.3f s dropped: %s", p.record.requested_s, outcome)
+
+    def _starts_and_goals(self, t: float, start_s: float, states: np.ndarray, trajectory: Trajectory):
+        """The new plan's start states (M, 4) and goals (M, 2): the estimate moved on to
+        ``start_s`` along the active plan (:func:`planned_start`), and the held balls at rest
+        where they are, their goals there."""
+        starts = planned_start(states, trajectory, t, start_s)
+        goals = self.goals.copy()
+        s = np.asarray(states, float).reshape(-1, 4)
+        for i in self.held:
+            starts[i] = [s[i, 0], 0.0, s[i, 2], 0.0]
+            goals[i] = s[i, [0, 2]]
+        return starts, goals
+
+    def _horizon(self, trajectory: Trajectory, start_s: float, starts: np.ndarray, goals: np.ndarray,
+                 resumed=()) -> float:
+        """What is left of the old plan, at least ``min_horizon_s``, what the coils need to take
+        out each ball's deviation from the old plan (a held ball: none) and to take each ball
+        let go again (``resumed``; its old plan kept it at rest) to its goal
+        (:func:`braking_horizon`), on the period grid [s]."""
+        planned = np.array(trajectory.reference_at(start_s)[0], float)
+        for i in self.held:
+            planned[i] = starts[i]
+        horizon = max(self.settings.min_horizon_s, float(trajectory.t[-1]) - start_s,
+                      braking_horizon(self.platform, starts, planned, self._brake_n))
+        if resumed:
+            r = list(resumed)
+            at_goal = np.zeros((len(r), 4))
+            at_goal[:, 0], at_goal[:, 2] = goals[r, 0], goals[r, 1]
+            horizon = max(horizon, braking_horizon(self.platform, starts[r], at_goal, self._brake_n))
+        return math.ceil(horizon / self.period_s - 1e-9) * self.period_s
+
     def request(self, t: float, states: np.ndarray, trajectory: Trajectory, reason: str) -> ReplanRecord:
         """Start planning from ``states`` (M, 4) measured at ``t`` [s]; returns its record (its
         outcome "failed: ..." at once when no replan can be asked for from that state)."""
         steps = max(1, math.ceil(self.settings.lead_s / self.period_s - 1e-9))
         start_s = round((t + steps * self.period_s) / self.period_s) * self.period_s
-        starts = predicted_start(states, start_s - t)
-        record = ReplanRecord(t, start_s, reason)
+        starts, goals = self._starts_and_goals(t, start_s, states, trajectory)
+        record = ReplanRecord(t, start_s, reason, held=tuple(sorted(self.held)), resumed=self._resumed)
+        self._resumed = ()
         self.records.append(record)
         self._goal_changed = None
         self._last_request_s = t
@@ -336,25 +478,35 @@ class Replanner:
         except ReplanInfeasible as e:
             record.outcome, record.wall_time_s = f"failed: {e}", 0.0
             log.info("replan at %.3f s not asked for: %s", t, e)
+            self._hold_again(record, t)
             return record
-        remaining = float(trajectory.t[-1]) - start_s
-        brake = braking_horizon(self.platform, starts, trajectory.reference_at(start_s)[0], self._brake_n)
-        horizon = max(self.settings.min_horizon_s, remaining, brake)
-        horizon = record.horizon_s = math.ceil(horizon / self.period_s - 1e-9) * self.period_s
-        scen = replan_scenario(self.scenario, starts, self.goals, horizon, record.safety_margin_m)
+        horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals, record.resumed)
+        held = record.held
+        scen = replan_scenario(self.scenario, starts, goals, horizon, record.safety_margin_m, held,
+                               self.platform.ball_radius)
         log.info("replan at %.3f s (%s): new plan from %.3f s, horizon %.2f s, margin %.1f mm", t, reason,
                  start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
         extra = {}
-        ends = trajectory.x[-1][:, [0, 2]]
-        same_goals = np.allclose(ends, self.goals, rtol=0.0, atol=1e-3)  # a moved goal: the old plan is no guess
+        same_goals = np.allclose(trajectory.x[-1][:, [0, 2]], goals, rtol=0.0, atol=1e-3)  # else no guess
         if self.warm and same_goals:
             n = int(round(horizon / self.period_s)) + 1
-            extra["initial"] = warm_start(trajectory, start_s, starts, n, self.period_s)
-        future = self._executor.submit(self._plan_fn, scen, self.platform, self.period_s, start_s, **extra)
+            extra["initial"] = without_held(warm_start(trajectory, start_s, starts, n, self.period_s), held)
+        if len(held) == len(goals):  # nothing to plan: all at rest
+            future = concurrent.futures.Future()
+            future.set_result(Trajectory(t=start_s + np.array([0.0, horizon]), x=np.zeros((2, 0, 4)),
+                                         u=np.zeros((1, 0, 2)), report={"verified_safety_margin_m": 0.0}))
+        else:
+            future = self._executor.submit(self._plan_fn, scen, self.platform, self.period_s, start_s, **extra)
         future.add_done_callback(lambda f: setattr(record, "wall_time_s", time.perf_counter() - t0))
-        self._pending = _Pending(future, record)
+        self._pending = _Pending(future, record, starts)
         return record
+
+    def _hold_again(self, record: ReplanRecord, t: float) -> None:
+        """A plan that would have taken held balls to their goals failed: they stay held
+        (planned at rest) and are tried again ``held_retry_s`` after ``t``."""
+        for i in record.resumed:
+            self.held.setdefault(i, t)
 
     def poll(self, t: float) -> Trajectory | None:
         """A verified new plan once its start time is due: the plan if it is ready (blocking: awaited),
@@ -372,8 +524,11 @@ class Replanner:
         except Exception as e:  # the old plan stays; the record says why
             p.record.outcome = f"failed: {' '.join(str(e).split())[:200]}"
             log.info("replan at %.3f s dropped: %s", p.record.requested_s, p.record.outcome)
+            self._hold_again(p.record, t)
             return None
         p.record.outcome = "used"
+        if p.record.held:
+            traj = with_held(traj, p.starts, p.record.held)
         traj.report["replan_reason"] = p.record.reason
         return traj
 
