@@ -7,8 +7,8 @@ import pytest
 from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
-from magman_drake.planning.replan import (Replanner, braking_force, braking_horizon, plan_and_verify,
-                                          planned_start, replan_scenario)
+from magman_drake.planning.replan import (Replanner, braking_force, braking_horizon, directed_force,
+                                          plan_and_verify, planned_start, replan_scenario)
 from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
 
@@ -35,16 +35,20 @@ def test_a_pushed_ball_gets_a_verified_plan_from_where_it_will_be(simple):
     assert record.outcome == "used", record.outcome
     assert new.t[0] == pytest.approx(0.45)
     # it starts where the plan will be after the lead time, plus the error moved on at the
-    # velocity error (8 mm + 50 mm/s * 0.05 s = 10.5 mm sideways, at 50 mm/s)
+    # velocity error, braked over the lead by the largest force the coils give the ball there
+    # against it: 8 mm + 50 mm/s * 0.05 s - a 0.05^2 / 2 sideways, at 50 mm/s - a 0.05
     planned = first.trajectory.reference_at(0.45)[0][0]
-    np.testing.assert_allclose(new.x[0, 0], planned + [0.0, 0.0, 0.0105, 0.05], atol=1e-9)
-    np.testing.assert_allclose(new.x[0, 0], planned_start(state, first.trajectory, t, 0.45)[0], atol=1e-12)
+    acc = directed_force(platform, state[:, [0, 2]], np.array([[0.0, -1.0]]))[0] / platform.m_eff
+    assert 0.05 * acc < 0.05                    # not braked to a stop within the lead
+    want = planned + [0.0, 0.0, 0.008 + 0.05 * 0.05 - acc * 0.05 ** 2 / 2, 0.05 - acc * 0.05]
+    np.testing.assert_allclose(new.x[0, 0], want, atol=1e-9)
+    assert new.x[0, 0, 2] < planned_start(state, first.trajectory, t, 0.45)[0, 2]  # less than unbraked
     gx, gy = scen.balls[0].goal
     np.testing.assert_allclose(new.x[-1, 0], [gx, 0.0, gy, 0.0], atol=1e-6)  # at rest at the goal
     # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s) and
     # what braking at the platform's force needs, on the period grid
     brake = braking_horizon(platform, new.x[0], first.trajectory.reference_at(0.45)[0], braking_force(platform))
-    assert brake > 0.6
+    assert brake > 0.0
     want = np.ceil(max(0.6, brake) / PERIOD - 1e-9) * PERIOD
     assert new.t[-1] - new.t[0] == pytest.approx(want) == pytest.approx(record.horizon_s)
     assert new.report["replan_reason"] == "pushed"

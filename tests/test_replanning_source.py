@@ -17,7 +17,8 @@ from pydrake.systems.primitives import ConstantVectorSource
 from magman_drake.control.replanning_source import ActivePlan, ReplanningTrajectorySource
 from magman_drake.config import PlatformParams, ReplanConfig
 from magman_drake.model.platform import Platform
-from magman_drake.planning.replan import Replanner, predicted_start, shifted_min_separation, tracking_error
+from magman_drake.planning.replan import (Replanner, directed_force, predicted_start, shifted_min_separation,
+                                          tracking_error)
 from magman_drake.trajectory import Trajectory
 
 PERIOD = 0.01
@@ -163,8 +164,13 @@ def test_the_request_starts_from_the_predicted_state_on_the_period_grid():
     assert seen["start_s"] == pytest.approx(0.38)  # 0.33 + 5 periods (>= 45 ms)
     b = seen["scen"].balls[0]
     dt = 0.38 - 0.33
-    np.testing.assert_allclose(b.start, [0.02 + 0.1 * dt, 0.01 - 0.2 * dt])
-    np.testing.assert_allclose(b.start_velocity, [0.1, -0.2])
+    # on the plan's velocity along x; the 0.2 m/s off it along -y braked over the lead by the
+    # largest force the coils give the (small) ball there along +y: stopped within the lead,
+    # after 0.2^2 / (2 a) (the plan's line is at y = 0)
+    acc = directed_force(PLATFORM, np.array([[0.02, 0.01]]), np.array([[0.0, 1.0]]))[0] / PLATFORM.m_eff
+    assert acc * dt > 0.2
+    np.testing.assert_allclose(b.start, [0.02 + 0.1 * dt, 0.01 - 0.2 ** 2 / (2 * acc)])
+    np.testing.assert_allclose(b.start_velocity, [0.1, 0.0], atol=1e-12)
     np.testing.assert_allclose(b.goal, [0.1, 0.0])
     assert seen["scen"].plan.horizon == pytest.approx(max(0.6, 1.0 - 0.38))
     assert seen["scen"].plan.init == "straight"  # one ball and no obstacle

@@ -85,14 +85,38 @@ def predicted_start(states: np.ndarray, lead_s: float) -> np.ndarray:
     return s
 
 
-def planned_start(states: np.ndarray, trajectory: Trajectory, t: float, start_s: float) -> np.ndarray:
+def directed_force(platform, positions: np.ndarray, directions: np.ndarray, v_max: float = 1.0) -> np.ndarray:
+    """The largest force [N] (M,) the coils can give each ball at ``positions`` (M, 2) [m]
+    along ``directions`` (M, 2) (unit vectors): the sum of each coil's positive component
+    along it, times ``v_max`` (the ball alone on the plate)."""
+    G = platform.G(np.asarray(positions, float).reshape(-1, 2))  # (M, 2, K)
+    comp = np.einsum("ma,mak->mk", np.asarray(directions, float).reshape(-1, 2), G)
+    return v_max * np.clip(comp, 0.0, None).sum(axis=1)
+
+
+def planned_start(states: np.ndarray, trajectory: Trajectory, t: float, start_s: float,
+                  platform=None, v_max: float = 1.0) -> np.ndarray:
     """Ball states (M, 4) at ``start_s`` [s] of balls measured in ``states`` at ``t`` [s] that
     follow ``trajectory`` until then: its state at ``start_s`` plus the error at ``t``, the
     position error moved on at the velocity error (:func:`predicted_start` relative to the
-    plan: a ball the plan accelerates is predicted accelerated)."""
+    plan: a ball the plan accelerates is predicted accelerated).  With ``platform``, the
+    tracker is counted on to brake each velocity error over that time with the largest force
+    the coils can give the ball there against it (:func:`directed_force`, activations up to
+    ``v_max``), down to zero error at most."""
     s = np.asarray(states, float).reshape(-1, 4)
     err = s - trajectory.reference_at(t)[0]
-    err = predicted_start(err, start_s - t)
+    lead = start_s - t
+    if platform is None:
+        err = predicted_start(err, lead)
+    else:
+        dv = err[:, [1, 3]]
+        speed = np.linalg.norm(dv, axis=1)
+        unit = dv / np.maximum(speed, 1e-12)[:, None]
+        acc = directed_force(platform, s[:, [0, 2]], -unit, v_max) / platform.m_eff
+        tau = np.minimum(lead, speed / np.maximum(acc, 1e-12))
+        moved = speed * tau - 0.5 * acc * tau ** 2
+        err[:, [0, 2]] += unit * moved[:, None]
+        err[:, [1, 3]] = unit * (speed - acc * tau)[:, None]
     return np.array(trajectory.reference_at(start_s)[0], float) + err
 
 
@@ -436,7 +460,7 @@ class Replanner:
         """The new plan's start states (M, 4) and goals (M, 2): the estimate moved on to
         ``start_s`` along the active plan (:func:`planned_start`), and the held balls at rest
         where they are, their goals there."""
-        starts = planned_start(states, trajectory, t, start_s)
+        starts = planned_start(states, trajectory, t, start_s, self.platform, self.scenario.plan.activation_limit)
         goals = self.goals.copy()
         s = np.asarray(states, float).reshape(-1, 4)
         for i in self.held:
