@@ -49,6 +49,7 @@ class _Plan:
     init: str = "rrt_star"
     safety_margin: float = 0.002
     activation_limit: float = 1.0
+    headroom: bool = True
 
 
 @dataclasses.dataclass

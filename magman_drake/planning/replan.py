@@ -298,7 +298,9 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
                                             for i in sorted(held)]
     init = "straight" if not obstacles and len(balls) == 1 else scenario.plan.init
     margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
-    plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin)
+    # the horizon is the replanner's choice (braking_horizon): plan.headroom does not stretch it
+    plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin,
+                               headroom=False)
     return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
 
 
