@@ -103,21 +103,42 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
     H = A.T @ A
     H.flat[::n + 1] += mu
     g = A.T @ b
-    # Optimality test on the Newton-scaled projected gradient
-    # x - clip(x - grad / diag(H), 0, 1): exactly zero at the KKT point.
-    dinv = 1.0 / H.diagonal()
-    tol = 1e-10
+    x, it = solve_box_qp(H, g, initial_partition(x0, g), max_iter, murty_after)
+    if x is None:
+        return _solve_bvls(A, b, mu)[0], it
+    return x, it
+
+
+def initial_partition(x0: np.ndarray | None, g: np.ndarray) -> np.ndarray:
+    """The first active-set guess (n,) int8 of :func:`solve_box_qp`.
+
+    From a warm start ``x0`` (n,): at 0 where x0 <= 0, at 1 where x0 >= 1, else
+    inside; entries of x0 that are NaN (no guess) and, without x0, every entry
+    start inside where the gradient ``g`` (the linear term of the QP) pulls the
+    variable up (g > 0), else at 0.
+    """
+    cold = (g > 0.0).astype(np.int8)  # _FREE where pulling helps, else _LOWER
     if x0 is None:
-        state = (g > 0.0).astype(np.int8)  # _FREE where pulling helps, else _LOWER
-    else:
-        state = np.where(x0 <= 0.0, _LOWER, np.where(x0 >= 1.0, _UPPER, _FREE)).astype(np.int8)
-    best = n + 1
-    backups = 3
-    if murty_after is None:
-        murty_after = 4 * n + 20
-    if max_iter is None:
-        max_iter = murty_after + 10 * n
-    for it in range(1, max_iter + 1):
+        return cold
+    state = np.where(x0 <= 0.0, _LOWER, np.where(x0 >= 1.0, _UPPER, _FREE)).astype(np.int8)
+    unknown = np.isnan(x0)
+    state[unknown] = cold[unknown]
+    return state
+
+
+def solve_box_qp(H: np.ndarray, g: np.ndarray, state: np.ndarray, max_iter: int | None = None,
+                 murty_after: int | None = None):
+    """The pivoting of :func:`solve_box_lsq` on ``min 1/2 x'H x - g'x``, ``0 <= x <= 1``.
+
+    Args:
+        H: (n, n) positive definite Hessian; g: (n,) linear term.
+        state: (n,) int8 first partition (:func:`initial_partition`), consumed.
+        max_iter, murty_after: as for :func:`solve_box_lsq`.
+    Returns:
+        (x (n,), iterations), or (None, max_iter + 1) when the pivoting did not
+        finish in ``max_iter`` rounds (the caller then solves it another way).
+    """
+    def solve(state):
         x = (state == _UPPER).astype(float)
         free = (state == _FREE).nonzero()[0]
         if free.size:
@@ -126,7 +147,68 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
             if info != 0:
                 xf = np.linalg.solve(Hr[:, free], g[free] - Hr @ x)
             x[free] = xf
-        grad = H @ x - g
+        return x, H @ x - g
+
+    return _pivot(g.size, lambda: 1.0 / H.diagonal(), state, solve, max_iter, murty_after)
+
+
+def solve_box_lsq_wide(M: np.ndarray, c: np.ndarray, mu: float, state: np.ndarray,
+                       max_iter: int | None = None, murty_after: int | None = None):
+    """:func:`solve_box_lsq`'s pivoting on ``min 1/2 |M x - c|^2 + mu/2 |x|^2``, ``0 <= x <= 1``,
+    for a wide M (m < n rows), without the n x n Hessian.
+
+    Each round solves the inside variables F in the dual form
+    ``x_F = M_F' (M_F M_F' + mu I)^-1 (c - M_U 1)`` (U: the variables at 1), an
+    m x m Cholesky solve instead of |F| x |F|; the same iterates as
+    :func:`solve_box_qp` on ``H = M'M + mu I``, ``g = M'c``.
+
+    Args:
+        M: (m, n) matrix, c: (m,) vector, mu: > 0.
+        state: (n,) int8 first partition (:func:`initial_partition`), consumed.
+        max_iter, murty_after: as for :func:`solve_box_lsq`.
+    Returns:
+        As :func:`solve_box_qp`.
+    """
+    m = M.shape[0]
+
+    def solve(state):
+        x = (state == _UPPER).astype(float)
+        free = (state == _FREE).nonzero()[0]
+        if free.size:
+            MF = M[:, free]
+            S = MF @ MF.T
+            S.flat[::m + 1] += mu
+            d = c - M @ x
+            _, w, info = _dposv(S, d)
+            if info != 0:
+                w = np.linalg.solve(S, d)
+            x[free] = MF.T @ w
+        return x, M.T @ (M @ x - c) + mu * x
+
+    return _pivot(M.shape[1], lambda: 1.0 / (np.einsum("ij,ij->j", M, M) + mu), state, solve,
+                  max_iter, murty_after)
+
+
+def _pivot(n, inverse_diagonal, state, solve, max_iter, murty_after):
+    """Block principal pivoting from the partition ``state`` (see :func:`solve_box_lsq`).
+
+    ``solve(state)`` returns the equality-constrained minimiser x (n,) of the
+    partition and the gradient there; ``inverse_diagonal()`` 1 / diag(Hessian) (n,).
+    """
+    if n == 0:
+        return np.zeros(0), 0
+    # Optimality test on the Newton-scaled projected gradient
+    # x - clip(x - grad / diag(H), 0, 1): exactly zero at the KKT point.
+    dinv = inverse_diagonal()
+    tol = 1e-10
+    best = n + 1
+    backups = 3
+    if murty_after is None:
+        murty_after = 4 * n + 20
+    if max_iter is None:
+        max_iter = murty_after + 10 * n
+    for it in range(1, max_iter + 1):
+        x, grad = solve(state)
         res = x - np.minimum(np.maximum(x - grad * dinv, 0.0), 1.0)
         idx = (np.abs(res) > tol).nonzero()[0]
         nbad = idx.size
@@ -146,7 +228,7 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
                 state[i] = _LOWER if x[i] < 0.0 else _UPPER
             else:
                 state[i] = _FREE
-    return _solve_bvls(A, b, mu)[0], max_iter + 1
+    return None, max_iter + 1
 
 
 def _solve_bvls(A, b, mu):

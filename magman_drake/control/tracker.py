@@ -85,9 +85,12 @@ class MpcProblem:
     with the force model evaluated at the measured position for j = 0 and at the
     reference positions after (the linearised force model along the plan).  The
     states are condensed out, leaving a box-constrained least-squares problem in
-    the activations of the coils near the ball, solved by the allocator's
-    active-set box QP (allocator.solve_box_lsq), warm-started from the previous
-    period.  The same Q, R and units as the LQR tracker.
+    the activations of the coils near the ball (``condensed``).  ``solve`` forms
+    the same problem with 2H instead of 6H rows (``reduced``) from the per-step G
+    and the horizon's constant prediction blocks (precomputed once) and solves
+    it with the allocator's active-set box QP (allocator.solve_box_lsq_wide),
+    warm-started from the previous period's activations shifted by one step
+    (coils matched by index).  The same Q, R and units as the LQR tracker.
     """
 
     def __init__(self, platform: Platform, period_s: float, cfg: TrackerConfig, horizon_steps: int = 10,
@@ -103,7 +106,61 @@ class MpcProblem:
         self.Lp = np.linalg.cholesky(_dare_cost(platform, period_s, cfg)).T  # P = Lp' Lp
         self.mu = regularization * self.su ** 2
         self.powers = [np.linalg.matrix_power(self.Ad, j) for j in range(self.H + 1)]
+        self._precompute()
         self._warm = {}
+
+    def _precompute(self):
+        """The horizon's constant prediction blocks, weights folded in.
+
+        ``_W`` (H, 4, 4): the state-error weight after step j (sqrt Q scaled; the last
+        one the terminal factor Lp scaled); ``_Phi`` (H, H, 4, 2): block (j, i) is
+        ``W_j Ad^(j-i) Bd``, the weighted effect of step i's force [N] on the state after
+        step j (zero for i > j); ``_Pw`` (H, 4, 4): ``Ad^(j+1)``; ``_rw`` (2,): force weight;
+        ``_U3`` (H, 2H, 2): the column blocks of the upper Cholesky factor U of the
+        2H x 2H Hessian in forces C (block (i, l) ``sum_j Phi_ji' Phi_jl``, plus ``rw^2``
+        on the diagonal blocks), so that ``condensed``'s A'A is ``M'M`` with
+        ``M = U blockdiag(G_i)`` (2H rows instead of A's 6H); ``_Kb`` (2H, 4H) and
+        ``_Ku`` (2H, 2H): ``U'^-1 Phi'`` and ``U'^-1 rw^2``, so that A'b is ``M'c`` with
+        ``c = Kb b_state + Ku u*``; ``_cx``, ``_cy`` (K,): coil coordinates [m].
+        """
+        from scipy.linalg import solve_triangular
+
+        H = self.H
+        W = np.empty((H, 4, 4))
+        W[:] = (self.sqQ * self.sx)[:, None] * np.eye(4)
+        W[-1] = self.Lp * self.sx[None, :]
+        self._W = W
+        self._Phi = np.zeros((H, H, 4, 2))
+        for j in range(H):
+            for i in range(j + 1):
+                self._Phi[j, i] = W[j] @ (self.powers[j - i] @ self.Bd)
+        self._Pw = np.array(self.powers[1:])
+        self._rw = self.sqR * self.su
+        C = np.einsum("jiab,jlac->iblc", self._Phi, self._Phi).reshape(2 * H, 2 * H)
+        C += np.diag(np.tile(self._rw ** 2, H))
+        L = np.linalg.cholesky(C)  # C = L L', U = L'
+        self._U3 = np.ascontiguousarray(L.T.reshape(2 * H, H, 2).transpose(1, 0, 2))
+        self._Kb = solve_triangular(L, self._Phi.transpose(1, 3, 0, 2).reshape(2 * H, 4 * H), lower=True)
+        self._Ku = solve_triangular(L, np.diag(np.tile(self._rw ** 2, H)), lower=True)
+        self._cx, self._cy = (np.ascontiguousarray(c) for c in self.platform.coil_positions.T)
+
+    def _coils(self, x0, xref):
+        """Force model positions r (H, 2) [m] and the coils near them or the reference
+        (Platform.coils_near over x0 and all H+1 reference positions)."""
+        H = self.H
+        r = np.empty((H, 2))
+        r[0] = x0[0], x0[2]
+        r[1:] = xref[1:H, [0, 2]]
+        px = np.concatenate([r[:1, 0], xref[:, 0]])
+        py = np.concatenate([r[:1, 1], xref[:, 2]])
+        dx = px[:, None] - self._cx[None, :]
+        dy = py[:, None] - self._cy[None, :]
+        return r, np.flatnonzero((dx * dx + dy * dy <= self.radius * self.radius).any(axis=0))
+
+    def _state_residual(self, x0, xref):
+        """The weighted free-response state errors -W_j (Ad^(j+1) x0 - x*_j+1), (H, 4)."""
+        e0 = self._Pw @ x0 - xref[1:self.H + 1]
+        return -np.matmul(self._W, e0[:, :, None])[:, :, 0]
 
     def condensed(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
         """The box least-squares form min |A v - b|^2 + mu |v|^2, 0 <= v <= 1, of one ball's MPC.
@@ -114,44 +171,57 @@ class MpcProblem:
         Returns:
             (A, b, G (H, 2, K'), coils (K',)); v stacks the H steps' activations of ``coils``.
         """
-        H, pf = self.H, self.platform
-        r = np.vstack([[x0[0], x0[2]], xref[1:H, [0, 2]]])  # force model positions per step
-        coils = pf.coils_near(np.vstack([r, xref[:, [0, 2]]]), self.radius)
+        H = self.H
+        r, coils = self._coils(x0, xref)
         k = coils.size
-        G = pf.G(r, coils)  # (H, 2, k)
-        BG = np.einsum("ab,hbk->hak", self.Bd, G)  # effect of step i's activations on the next state
-        rows_a, rows_b = [], []
-        for j in range(1, H + 1):  # state error after step j-1
-            a = np.zeros((4, H * k))
-            for i in range(j):
-                a[:, i * k:(i + 1) * k] = self.powers[j - 1 - i] @ BG[i]
-            e0 = self.powers[j] @ x0 - xref[j]
-            w = self.Lp * self.sx[None, :] if j == H else (self.sqQ * self.sx)[:, None] * np.eye(4)
-            rows_a.append(w @ a)
-            rows_b.append(-(w @ e0))
-        for j in range(H):  # force deviation
-            a = np.zeros((2, H * k))
-            a[:, j * k:(j + 1) * k] = G[j]
-            rows_a.append((self.sqR * self.su)[:, None] * a)
-            rows_b.append(self.sqR * self.su * uref[j])
-        return np.vstack(rows_a), np.concatenate(rows_b), G, coils
+        G = self.platform.G(r, coils)  # (H, 2, k)
+        A = np.zeros((6 * H, H * k))
+        # state rows: block (j, i) = W_j Ad^(j-i) Bd G_i, block lower triangular
+        A[:4 * H] = np.matmul(self._Phi, G[None]).transpose(0, 2, 1, 3).reshape(4 * H, H * k)
+        # force rows: block diagonal sqrt(R) G_j
+        A[4 * H:].reshape(H, 2, H, k)[np.arange(H), :, np.arange(H), :] = self._rw[:, None] * G
+        b = np.empty(6 * H)
+        b[:4 * H] = self._state_residual(x0, xref).ravel()
+        b[4 * H:] = (self._rw * uref[:H]).ravel()
+        return A, b, G, coils
+
+    def reduced(self, G: np.ndarray, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
+        """``condensed``'s problem with 2H rows: (M (2H, n), c (2H,)) with ``M'M = A'A`` and
+        ``M'c = A'b`` (the same minimiser), formed from the per-step G (H, 2, K') without A."""
+        H, k = G.shape[0], G.shape[2]
+        M = np.matmul(self._U3, G).transpose(1, 0, 2).reshape(2 * H, H * k)
+        c = self._Kb @ self._state_residual(x0, xref).ravel() + self._Ku @ uref[:H].ravel()
+        return M, c
+
+    def _warm_guess(self, ball, coils):
+        """Last period's activations (H, K') of ``ball`` shifted by one step (the last step
+        repeated) on ``coils``; NaN for coils it did not have (or no last period)."""
+        H, k = self.H, coils.size
+        guess = np.full((H, k), np.nan)
+        warm = self._warm.get(ball)
+        if warm is not None and warm[0].size:
+            prev_coils, prev_v = warm
+            shifted = np.vstack([prev_v[1:], prev_v[-1:]])
+            pos = np.minimum(np.searchsorted(prev_coils, coils), prev_coils.size - 1)
+            hit = prev_coils[pos] == coils
+            guess[:, hit] = shifted[:, pos[hit]]
+        return guess.ravel()
 
     def solve(self, ball: int, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
         """Desired force (2,) [N] for one ball now, and the activations (H, K') with their coils.
 
         Arguments as for ``condensed``; ``ball`` keys the warm start.
         """
-        from magman_drake.control.allocator import solve_box_lsq
+        from magman_drake.control.allocator import _solve_bvls, initial_partition, solve_box_lsq_wide
 
-        A, b, G, coils = self.condensed(x0, xref, uref)
-        k = coils.size
-        warm = self._warm.get(ball)
-        x_init = None
-        if warm is not None and np.array_equal(warm[0], coils):
-            x_init = np.concatenate([warm[1][k:], warm[1][-k:]])  # shift by one step
-        v, _ = solve_box_lsq(A, b, self.mu, x0=x_init)
-        self._warm[ball] = (coils, v)
-        vv = v.reshape(self.H, k)
+        r, coils = self._coils(x0, xref)
+        G = self.platform.G(r, coils)
+        M, c = self.reduced(G, x0, xref, uref)
+        v, _ = solve_box_lsq_wide(M, c, self.mu, initial_partition(self._warm_guess(ball, coils), M.T @ c))
+        if v is None:  # pivoting did not finish: the exact (slower) bounded least squares
+            v, _ = _solve_bvls(M, c, self.mu)
+        vv = v.reshape(self.H, coils.size)
+        self._warm[ball] = (coils, vv)
         return G[0] @ vv[0], vv, coils
 
 
