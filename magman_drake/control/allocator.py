@@ -103,42 +103,21 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
     H = A.T @ A
     H.flat[::n + 1] += mu
     g = A.T @ b
-    x, it = solve_box_qp(H, g, initial_partition(x0, g), max_iter, murty_after)
-    if x is None:
-        return _solve_bvls(A, b, mu)[0], it
-    return x, it
-
-
-def initial_partition(x0: np.ndarray | None, g: np.ndarray) -> np.ndarray:
-    """The first active-set guess (n,) int8 of :func:`solve_box_qp`.
-
-    From a warm start ``x0`` (n,): at 0 where x0 <= 0, at 1 where x0 >= 1, else
-    inside; entries of x0 that are NaN (no guess) and, without x0, every entry
-    start inside where the gradient ``g`` (the linear term of the QP) pulls the
-    variable up (g > 0), else at 0.
-    """
-    cold = (g > 0.0).astype(np.int8)  # _FREE where pulling helps, else _LOWER
+    # Optimality test on the Newton-scaled projected gradient
+    # x - clip(x - grad / diag(H), 0, 1): exactly zero at the KKT point.
+    dinv = 1.0 / H.diagonal()
+    tol = 1e-10
     if x0 is None:
-        return cold
-    state = np.where(x0 <= 0.0, _LOWER, np.where(x0 >= 1.0, _UPPER, _FREE)).astype(np.int8)
-    unknown = np.isnan(x0)
-    state[unknown] = cold[unknown]
-    return state
-
-
-def solve_box_qp(H: np.ndarray, g: np.ndarray, state: np.ndarray, max_iter: int | None = None,
-                 murty_after: int | None = None):
-    """The pivoting of :func:`solve_box_lsq` on ``min 1/2 x'H x - g'x``, ``0 <= x <= 1``.
-
-    Args:
-        H: (n, n) positive definite Hessian; g: (n,) linear term.
-        state: (n,) int8 first partition (:func:`initial_partition`), consumed.
-        max_iter, murty_after: as for :func:`solve_box_lsq`.
-    Returns:
-        (x (n,), iterations), or (None, max_iter + 1) when the pivoting did not
-        finish in ``max_iter`` rounds (the caller then solves it another way).
-    """
-    def solve(state):
+        state = (g > 0.0).astype(np.int8)  # _FREE where pulling helps, else _LOWER
+    else:
+        state = np.where(x0 <= 0.0, _LOWER, np.where(x0 >= 1.0, _UPPER, _FREE)).astype(np.int8)
+    best = n + 1
+    backups = 3
+    if murty_after is None:
+        murty_after = 4 * n + 20
+    if max_iter is None:
+        max_iter = murty_after + 10 * n
+    for it in range(1, max_iter + 1):
         x = (state == _UPPER).astype(float)
         free = (state == _FREE).nonzero()[0]
         if free.size:
@@ -147,68 +126,7 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, state: np.ndarray, max_iter: int 
             if info != 0:
                 xf = np.linalg.solve(Hr[:, free], g[free] - Hr @ x)
             x[free] = xf
-        return x, H @ x - g
-
-    return _pivot(g.size, lambda: 1.0 / H.diagonal(), state, solve, max_iter, murty_after)
-
-
-def solve_box_lsq_wide(M: np.ndarray, c: np.ndarray, mu: float, state: np.ndarray,
-                       max_iter: int | None = None, murty_after: int | None = None):
-    """:func:`solve_box_lsq`'s pivoting on ``min 1/2 |M x - c|^2 + mu/2 |x|^2``, ``0 <= x <= 1``,
-    for a wide M (m < n rows), without the n x n Hessian.
-
-    Each round solves the inside variables F in the dual form
-    ``x_F = M_F' (M_F M_F' + mu I)^-1 (c - M_U 1)`` (U: the variables at 1), an
-    m x m Cholesky solve instead of |F| x |F|; the same iterates as
-    :func:`solve_box_qp` on ``H = M'M + mu I``, ``g = M'c``.
-
-    Args:
-        M: (m, n) matrix, c: (m,) vector, mu: > 0.
-        state: (n,) int8 first partition (:func:`initial_partition`), consumed.
-        max_iter, murty_after: as for :func:`solve_box_lsq`.
-    Returns:
-        As :func:`solve_box_qp`.
-    """
-    m = M.shape[0]
-
-    def solve(state):
-        x = (state == _UPPER).astype(float)
-        free = (state == _FREE).nonzero()[0]
-        if free.size:
-            MF = M[:, free]
-            S = MF @ MF.T
-            S.flat[::m + 1] += mu
-            d = c - M @ x
-            _, w, info = _dposv(S, d)
-            if info != 0:
-                w = np.linalg.solve(S, d)
-            x[free] = MF.T @ w
-        return x, M.T @ (M @ x - c) + mu * x
-
-    return _pivot(M.shape[1], lambda: 1.0 / (np.einsum("ij,ij->j", M, M) + mu), state, solve,
-                  max_iter, murty_after)
-
-
-def _pivot(n, inverse_diagonal, state, solve, max_iter, murty_after):
-    """Block principal pivoting from the partition ``state`` (see :func:`solve_box_lsq`).
-
-    ``solve(state)`` returns the equality-constrained minimiser x (n,) of the
-    partition and the gradient there; ``inverse_diagonal()`` 1 / diag(Hessian) (n,).
-    """
-    if n == 0:
-        return np.zeros(0), 0
-    # Optimality test on the Newton-scaled projected gradient
-    # x - clip(x - grad / diag(H), 0, 1): exactly zero at the KKT point.
-    dinv = inverse_diagonal()
-    tol = 1e-10
-    best = n + 1
-    backups = 3
-    if murty_after is None:
-        murty_after = 4 * n + 20
-    if max_iter is None:
-        max_iter = murty_after + 10 * n
-    for it in range(1, max_iter + 1):
-        x, grad = solve(state)
+        grad = H @ x - g
         res = x - np.minimum(np.maximum(x - grad * dinv, 0.0), 1.0)
         idx = (np.abs(res) > tol).nonzero()[0]
         nbad = idx.size
@@ -228,7 +146,109 @@ def _pivot(n, inverse_diagonal, state, solve, max_iter, murty_after):
                 state[i] = _LOWER if x[i] < 0.0 else _UPPER
             else:
                 state[i] = _FREE
-    return None, max_iter + 1
+    return _solve_bvls(A, b, mu)[0], max_iter + 1
+
+
+def initial_partition(x0: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """A first active-set guess (same shape as x0, int8) for :func:`solve_box_lsq_batch`.
+
+    As :func:`solve_box_lsq` reads a warm start ``x0``: at 0 where x0 <= 0, at 1
+    where x0 >= 1, else inside; where x0 is NaN (no guess) as without one:
+    inside where the linear term ``g`` (A'b) pulls the variable up (g > 0), else at 0.
+    """
+    state = np.where(x0 <= 0.0, _LOWER, np.where(x0 >= 1.0, _UPPER, _FREE)).astype(np.int8)
+    unknown = np.isnan(x0)
+    state[unknown] = (g[unknown] > 0.0).astype(np.int8)
+    return state
+
+
+class DenseBatch:
+    """B dense (m, n) matrices M (B, m, n) as :func:`solve_box_lsq_batch` uses them."""
+
+    def __init__(self, M: np.ndarray):
+        self.M = np.asarray(M, dtype=float)
+        self.shape = self.M.shape
+
+    def matvec(self, x):
+        """M x (B, m) for x (B, n)."""
+        return (self.M @ x[:, :, None])[:, :, 0]
+
+    def rmatvec(self, w):
+        """M' w (B, n) for w (B, m)."""
+        return (self.M.transpose(0, 2, 1) @ w[:, :, None])[:, :, 0]
+
+    def gram(self, cols):
+        """M_F M_F' (B, m, m) over the columns F where ``cols`` (B, n) is True."""
+        MF = self.M * cols[:, None, :]
+        return MF @ MF.transpose(0, 2, 1)
+
+    def column_norms_sq(self):
+        """diag(M'M) (B, n)."""
+        return np.einsum("bij,bij->bj", self.M, self.M)
+
+
+def solve_box_lsq_batch(M, c: np.ndarray, mu: float, state: np.ndarray,
+                        max_iter: int | None = None, murty_after: int | None = None):
+    """:func:`solve_box_lsq`'s pivoting on B independent problems at once (lockstep rounds):
+    ``min 1/2 |M_b x - c_b|^2 + mu/2 |x|^2`` s.t. ``0 <= x <= 1`` for every b.
+
+    Made for wide M (m < n rows, as the MPC's 2H rows): each round solves the inside
+    variables F of every problem in the dual form ``x_F = M_F' (M_F M_F' + mu I)^-1
+    (c - M_U 1)`` (U: the variables at 1), one m x m solve per problem and no n x n
+    Hessian; the gradient ``mu (x - M'w)`` (w the m-vector solved for) is zero on F.
+    The pivoting rules, per problem, are those of :func:`solve_box_lsq`.  A zero
+    column (padding) started at 0 stays there.
+
+    Args:
+        M: (B, m, n) array, or an operator with ``shape`` and the methods of
+            :class:`DenseBatch` (a structured M); c: (B, m); mu: > 0.
+        state: (B, n) int8 first partition (:func:`initial_partition`), consumed.
+        max_iter, murty_after: as for :func:`solve_box_lsq` (n the padded width).
+    Returns:
+        (x (B, n), iterations (B,)); a problem not finished in ``max_iter`` rounds
+        has iterations ``max_iter + 1`` and a NaN row (the caller solves it another way).
+    """
+    op = DenseBatch(M) if isinstance(M, np.ndarray) else M
+    B, m, n = op.shape
+    if n == 0:
+        return np.zeros((B, 0)), np.zeros(B, dtype=int)
+    murty_after = 4 * n + 20 if murty_after is None else murty_after
+    max_iter = murty_after + 10 * n if max_iter is None else max_iter
+    x_out, its = np.full((B, n), np.nan), np.full(B, max_iter + 1)
+    dinv = 1.0 / (op.column_norms_sq() + mu)  # 1 / diag(M'M + mu I)
+    mu_eye = mu * np.eye(m)
+    best, backups = np.full(B, n + 1), np.full(B, 3)
+    active = np.ones(B, dtype=bool)
+    for it in range(1, max_iter + 1):
+        upper = (state == _UPPER).astype(float)
+        free = state == _FREE
+        w = np.linalg.solve(op.gram(free) + mu_eye, (c - op.matvec(upper))[:, :, None])[:, :, 0]
+        Mtw = op.rmatvec(w)
+        x = np.where(free, Mtw, upper)
+        res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
+        bad = (np.abs(res) > 1e-10) & active[:, None]
+        nbad = bad.sum(axis=1)
+        done = active & (nbad == 0)
+        if done.any():
+            x_out[done] = np.minimum(np.maximum(x[done], 0.0), 1.0)
+            its[done] = it
+            active &= ~done
+            if not active.any():
+                break
+        improved = nbad < best
+        every = improved | (backups > 0)  # exchange every violation, else a single one
+        best = np.where(improved, nbad, best)
+        backups = np.where(improved, 3, np.where(every, backups - 1, backups))
+        single = active & ~every
+        if single.any():
+            pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if it < murty_after
+                    else n - 1 - bad[:, ::-1].argmax(axis=1))  # worst violation, or Murty's rule
+            one = np.zeros_like(bad)
+            one[np.arange(B), pick] = True
+            bad = np.where(single[:, None], bad & one, bad)
+        flipped = np.where(state == _FREE, np.where(x < 0.0, _LOWER, _UPPER), _FREE)
+        state = np.where(bad, flipped, state).astype(np.int8)
+    return x_out, its
 
 
 def _solve_bvls(A, b, mu):

@@ -74,6 +74,58 @@ def _dare_cost(platform: Platform, period_s: float, cfg: TrackerConfig) -> np.nd
     return solve_discrete_are(As, Bs, np.diag(cfg.q), np.diag(cfg.r))
 
 
+class StepBlocks:
+    """B matrices ``M_b = U blockdiag(G_b,0, ..., G_b,H-1)`` (the MPC's reduced problem) as
+    allocator.solve_box_lsq_batch uses them, without forming M.
+
+    Args:
+        U: (m, H p) shared factor; G: (B, H, p, k) per problem and step;
+        products: ``StepBlocks.products(U, H)``, passed to reuse it.
+    """
+
+    def __init__(self, U: np.ndarray, G: np.ndarray, products=None):
+        B, H, p, k = G.shape
+        self.U, self.G = U, G
+        self._GT = G.transpose(0, 1, 3, 2)
+        self._P, self._Cjj = products if products is not None else self.products(U, H)
+        self.shape = (B, U.shape[0], H * k)
+
+    @staticmethod
+    def products(U: np.ndarray, H: int):
+        """(P (H p p, m m): row (j, a, b) the outer product ``u_ja u_jb'`` of U's columns
+        (j p + a, j p + b); Cjj (H, p, p): the diagonal blocks of U'U)."""
+        m = U.shape[0]
+        Uc = U.reshape(m, H, -1).transpose(1, 2, 0)  # (H, p, m): column a of block j
+        P = (Uc[:, :, None, :, None] * Uc[:, None, :, None, :]).reshape(-1, m * m)
+        return P, np.einsum("jai,jbi->jab", Uc, Uc)
+
+    def matvec(self, x):
+        """M x (B, m) for x (B, H k)."""
+        B, H, p, k = self.G.shape
+        return (self.G @ x.reshape(B, H, k, 1)).reshape(B, H * p) @ self.U.T
+
+    def rmatvec(self, w):
+        """M' w (B, H k) for w (B, m)."""
+        B, H, p, k = self.G.shape
+        return (self._GT @ (w @ self.U).reshape(B, H, p, 1)).reshape(B, H * k)
+
+    def gram(self, cols):
+        """M_F M_F' (B, m, m) = sum_j U_j G_j,F G_j,F' U_j' over the columns F where ``cols`` is True."""
+        B, H, p, k = self.G.shape
+        D = (self.G * cols.reshape(B, H, 1, k)) @ self._GT  # (B, H, p, p)
+        m = self.U.shape[0]
+        return (D.reshape(B, H * p * p) @ self._P).reshape(B, m, m)
+
+    def column_norms_sq(self):
+        """diag(M'M) (B, H k): ``G_j[:, k]' U_j'U_j G_j[:, k]``."""
+        B, H, p, k = self.G.shape
+        out = np.zeros((B, H, k))
+        for a in range(p):
+            for b in range(p):
+                out += self._Cjj[None, :, a, b, None] * self.G[:, :, a] * self.G[:, :, b]
+        return out.reshape(B, H * k)
+
+
 class MpcProblem:
     """Short-horizon tracking MPC over coil activations for one ball.
 
@@ -139,28 +191,39 @@ class MpcProblem:
         C = np.einsum("jiab,jlac->iblc", self._Phi, self._Phi).reshape(2 * H, 2 * H)
         C += np.diag(np.tile(self._rw ** 2, H))
         L = np.linalg.cholesky(C)  # C = L L', U = L'
-        self._U3 = np.ascontiguousarray(L.T.reshape(2 * H, H, 2).transpose(1, 0, 2))
+        self._U = np.ascontiguousarray(L.T)
+        self._U3 = np.ascontiguousarray(self._U.reshape(2 * H, H, 2).transpose(1, 0, 2))
+        self._products = StepBlocks.products(self._U, H)
         self._Kb = solve_triangular(L, self._Phi.transpose(1, 3, 0, 2).reshape(2 * H, 4 * H), lower=True)
         self._Ku = solve_triangular(L, np.diag(np.tile(self._rw ** 2, H)), lower=True)
         self._cx, self._cy = (np.ascontiguousarray(c) for c in self.platform.coil_positions.T)
 
-    def _coils(self, x0, xref):
-        """Force model positions r (H, 2) [m] and the coils near them or the reference
-        (Platform.coils_near over x0 and all H+1 reference positions)."""
-        H = self.H
-        r = np.empty((H, 2))
-        r[0] = x0[0], x0[2]
-        r[1:] = xref[1:H, [0, 2]]
-        px = np.concatenate([r[:1, 0], xref[:, 0]])
-        py = np.concatenate([r[:1, 1], xref[:, 2]])
-        dx = px[:, None] - self._cx[None, :]
-        dy = py[:, None] - self._cy[None, :]
-        return r, np.flatnonzero((dx * dx + dy * dy <= self.radius * self.radius).any(axis=0))
+    def _setup(self, x0s, xrefs, urefs):
+        """The per-ball data of one period for B balls at once.
 
-    def _state_residual(self, x0, xref):
-        """The weighted free-response state errors -W_j (Ad^(j+1) x0 - x*_j+1), (H, 4)."""
-        e0 = self._Pw @ x0 - xref[1:self.H + 1]
-        return -np.matmul(self._W, e0[:, :, None])[:, :, 0]
+        Args:
+            x0s: (B, 4) estimated states; xrefs: (H+1, B, 4) reference states from
+            now; urefs: (H, B, 2) reference forces [N].
+        Returns:
+            near (B, K) bool: the coils within the radius [m] of the ball or of its
+            reference over the horizon (Platform.coils_near's test); r (B, H, 2): the
+            force model positions [m], the measured one for step 0 and the reference
+            after; c (B, 2H): the ``reduced`` right-hand sides; b (B, H, 4): the
+            weighted free-response state errors ``-W_j (Ad^(j+1) x0 - x*_j+1)``.
+        """
+        H, B = self.H, x0s.shape[0]
+        r = np.empty((B, H, 2))
+        r[:, 0, 0], r[:, 0, 1] = x0s[:, 0], x0s[:, 2]
+        r[:, 1:] = xrefs[1:H][:, :, [0, 2]].transpose(1, 0, 2)
+        px = np.concatenate([x0s[:, :1], xrefs[:, :, 0].T], axis=1)  # (B, H + 2) [m]
+        py = np.concatenate([x0s[:, 2:3], xrefs[:, :, 2].T], axis=1)
+        dx = px[:, :, None] - self._cx
+        dy = py[:, :, None] - self._cy
+        near = (dx * dx + dy * dy <= self.radius * self.radius).any(axis=1)
+        e0 = np.matmul(self._Pw, x0s[:, None, :, None])[..., 0] - xrefs[1:H + 1].transpose(1, 0, 2)
+        b = -np.matmul(self._W, e0[..., None])[..., 0]  # (B, H, 4)
+        c = b.reshape(B, 4 * H) @ self._Kb.T + urefs[:H].transpose(1, 0, 2).reshape(B, 2 * H) @ self._Ku.T
+        return near, r, c, b
 
     def condensed(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
         """The box least-squares form min |A v - b|^2 + mu |v|^2, 0 <= v <= 1, of one ball's MPC.
@@ -172,57 +235,92 @@ class MpcProblem:
             (A, b, G (H, 2, K'), coils (K',)); v stacks the H steps' activations of ``coils``.
         """
         H = self.H
-        r, coils = self._coils(x0, xref)
+        near, r, _, bs = self._setup(x0[None], xref[:, None], uref[:, None])
+        coils = np.flatnonzero(near[0])
         k = coils.size
-        G = self.platform.G(r, coils)  # (H, 2, k)
+        G = self.platform.G(r[0], coils)  # (H, 2, k)
         A = np.zeros((6 * H, H * k))
         # state rows: block (j, i) = W_j Ad^(j-i) Bd G_i, block lower triangular
         A[:4 * H] = np.matmul(self._Phi, G[None]).transpose(0, 2, 1, 3).reshape(4 * H, H * k)
         # force rows: block diagonal sqrt(R) G_j
         A[4 * H:].reshape(H, 2, H, k)[np.arange(H), :, np.arange(H), :] = self._rw[:, None] * G
-        b = np.empty(6 * H)
-        b[:4 * H] = self._state_residual(x0, xref).ravel()
-        b[4 * H:] = (self._rw * uref[:H]).ravel()
+        b = np.concatenate([bs[0].ravel(), (self._rw * uref[:H]).ravel()])
         return A, b, G, coils
 
-    def reduced(self, G: np.ndarray, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
-        """``condensed``'s problem with 2H rows: (M (2H, n), c (2H,)) with ``M'M = A'A`` and
-        ``M'c = A'b`` (the same minimiser), formed from the per-step G (H, 2, K') without A."""
-        H, k = G.shape[0], G.shape[2]
-        M = np.matmul(self._U3, G).transpose(1, 0, 2).reshape(2 * H, H * k)
-        c = self._Kb @ self._state_residual(x0, xref).ravel() + self._Ku @ uref[:H].ravel()
-        return M, c
+    def reduced(self, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
+        """``condensed``'s problem with 2H rows: (M (2H, n), c (2H,), G (H, 2, K'), coils (K',))
+        with ``M'M = A'A`` and ``M'c = A'b`` (the same minimiser), formed without A."""
+        near, r, c, _ = self._setup(x0[None], xref[:, None], uref[:, None])
+        coils = np.flatnonzero(near[0])
+        G = self.platform.G(r[0], coils)
+        return self._reduced_matrix(G), c[0], G, coils
 
-    def _warm_guess(self, ball, coils):
-        """Last period's activations (H, K') of ``ball`` shifted by one step (the last step
+    def _reduced_matrix(self, G):
+        """M (2H, H K') of ``reduced``: U blockdiag(G_j) from one ball's G (H, 2, K')."""
+        return np.matmul(self._U3, G).transpose(1, 0, 2).reshape(2 * self.H, G.shape[0] * G.shape[2])
+
+    def _warm_guess(self, key, coils):
+        """Last period's activations (H, K') under ``key`` shifted by one step (the last step
         repeated) on ``coils``; NaN for coils it did not have (or no last period)."""
-        H, k = self.H, coils.size
-        guess = np.full((H, k), np.nan)
-        warm = self._warm.get(ball)
+        warm = self._warm.get(key)
+        if warm is not None and np.array_equal(warm[0], coils):
+            return np.vstack([warm[1][1:], warm[1][-1:]])
+        guess = np.full((self.H, coils.size), np.nan)
         if warm is not None and warm[0].size:
             prev_coils, prev_v = warm
             shifted = np.vstack([prev_v[1:], prev_v[-1:]])
             pos = np.minimum(np.searchsorted(prev_coils, coils), prev_coils.size - 1)
             hit = prev_coils[pos] == coils
             guess[:, hit] = shifted[:, pos[hit]]
-        return guess.ravel()
+        return guess
+
+    def _solve_balls(self, keys, x0s, xrefs, urefs):
+        """Forces (B, 2) [N] now and per ball (activations (H, K'), coils (K',), G (H, 2, K')).
+
+        The B reduced problems are padded to the widest coil set (zero columns, held
+        at 0) and solved together (allocator.solve_box_lsq_batch), each warm-started
+        under its key.
+        """
+        from magman_drake.control.allocator import _solve_bvls, initial_partition, solve_box_lsq_batch
+
+        H, B = self.H, x0s.shape[0]
+        near, r, c, _ = self._setup(x0s, xrefs, urefs)
+        coils = [np.flatnonzero(row) for row in near]
+        kmax = max(cb.size for cb in coils)
+        G = np.zeros((B, H, 2, kmax))
+        guess = np.zeros((B, H, kmax))
+        for b, (key, cb) in enumerate(zip(keys, coils)):
+            G[b, :, :, :cb.size] = self.platform.G(r[b], cb)
+            guess[b, :, :cb.size] = self._warm_guess(key, cb)
+        M = StepBlocks(self._U, G, self._products)
+        v, _ = solve_box_lsq_batch(M, c, self.mu, initial_partition(guess.reshape(B, -1), M.rmatvec(c)))
+        for b in np.flatnonzero(np.isnan(v[:, 0]) if kmax else []):  # pivoting did not finish
+            v[b] = _solve_bvls(self._reduced_matrix(G[b]), c[b], self.mu)[0]
+        vv = v.reshape(B, H, kmax)
+        per_ball = []
+        for b, (key, cb) in enumerate(zip(keys, coils)):
+            vb = vv[b, :, :cb.size].copy()
+            per_ball.append((vb, cb, G[b, :, :, :cb.size]))
+            self._warm[key] = (cb, vb)
+        return np.einsum("bak,bk->ba", G[:, 0], vv[:, 0]), per_ball
 
     def solve(self, ball: int, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
         """Desired force (2,) [N] for one ball now, and the activations (H, K') with their coils.
 
         Arguments as for ``condensed``; ``ball`` keys the warm start.
         """
-        from magman_drake.control.allocator import _solve_bvls, initial_partition, solve_box_lsq_wide
+        forces, [(vv, coils, _)] = self._solve_balls([ball], x0[None], xref[:, None], uref[:, None])
+        return forces[0], vv, coils
 
-        r, coils = self._coils(x0, xref)
-        G = self.platform.G(r, coils)
-        M, c = self.reduced(G, x0, xref, uref)
-        v, _ = solve_box_lsq_wide(M, c, self.mu, initial_partition(self._warm_guess(ball, coils), M.T @ c))
-        if v is None:  # pivoting did not finish: the exact (slower) bounded least squares
-            v, _ = _solve_bvls(M, c, self.mu)
-        vv = v.reshape(self.H, coils.size)
-        self._warm[ball] = (coils, vv)
-        return G[0] @ vv[0], vv, coils
+    def solve_all(self, x0s: np.ndarray, xrefs: np.ndarray, urefs: np.ndarray) -> np.ndarray:
+        """Desired forces (B, 2) [N] for B balls now: ``solve`` for every ball b (warm start
+        keyed b), the B problems formed and solved together.
+
+        Args:
+            x0s: (B, 4) estimated states; xrefs: (H+1, B, 4) reference states from now;
+            urefs: (H, B, 2) reference forces [N].
+        """
+        return self._solve_balls(range(x0s.shape[0]), x0s, xrefs, urefs)[0]
 
 
 class MpcTracker(LeafSystem):
@@ -249,14 +347,16 @@ class MpcTracker(LeafSystem):
         _declare_tracker_ports(self, m, self._calc)
 
     def _horizon(self, time: float):
-        """Reference states (H+1, M, 4) and forces (H, M, 2) from ``time``, held after the end."""
-        H = self._problem.H
-        xs, us = [], []
-        for j in range(H + 1):
-            x, u = self._traj.reference_at(time + j * self._ts)
-            xs.append(x)
-            us.append(u)
-        return np.array(xs), np.array(us[:H])
+        """Reference states (H+1, M, 4) and forces (H, M, 2) from ``time``, held after the end
+        (Trajectory.reference_at at time + j period, j = 0..H)."""
+        tr, H = self._traj, self._problem.H
+        n = np.searchsorted(tr.t, time + np.arange(H + 1) * self._ts + 1e-9, side="right") - 1
+        n = np.clip(n, 0, len(tr.t) - 1)
+        if len(tr.t) < 2:
+            return tr.x[n], np.zeros((H,) + tr.x.shape[1:2] + (2,))
+        us = tr.u[np.minimum(n[:H], len(tr.t) - 2)]
+        us[n[:H] >= len(tr.t) - 1] = 0.0
+        return tr.x[n], us
 
     def _calc(self, context, output):
         import time as _time
@@ -264,8 +364,6 @@ class MpcTracker(LeafSystem):
         t0 = _time.perf_counter()
         xh = self._xhat.Eval(context).reshape(-1, 4)
         xr, ur = self._horizon(context.get_time())
-        out = np.empty((xh.shape[0], 2))
-        for b in range(xh.shape[0]):
-            out[b], _, _ = self._problem.solve(b, xh[b], xr[:, b], ur[:, b])
+        out = self._problem.solve_all(xh, xr, ur)
         self.solve_times_s.append(_time.perf_counter() - t0)
         output.SetFromVector(out.ravel())

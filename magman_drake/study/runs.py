@@ -92,8 +92,7 @@ def mpc_replay_times(traj, log, platform, config) -> dict:
         xr = np.array([r[0] for r in refs])
         ur = np.array([r[1] for r in refs[:prob.H]])
         w0, c0 = time.perf_counter(), time.process_time()
-        for b in range(xhat.shape[1]):
-            prob.solve(b, xhat[k, b], xr[:, b], ur[:, b])
+        prob.solve_all(xhat[k], xr, ur)
         wall.append(time.perf_counter() - w0)
         cpu.append(time.process_time() - c0)
     return {"wall_s": wall, "cpu_s": cpu}
