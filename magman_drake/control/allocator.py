@@ -186,6 +186,10 @@ class DenseBatch:
         """diag(M'M) (B, n)."""
         return np.einsum("bij,bij->bj", self.M, self.M)
 
+    def take(self, rows):
+        """The problems selected by ``rows`` (a (B,) mask or indices)."""
+        return DenseBatch(self.M[rows])
+
 
 def solve_box_lsq_batch(M, c: np.ndarray, mu: float, state: np.ndarray,
                         max_iter: int | None = None, murty_after: int | None = None):
@@ -202,6 +206,7 @@ def solve_box_lsq_batch(M, c: np.ndarray, mu: float, state: np.ndarray,
     Args:
         M: (B, m, n) array, or an operator with ``shape`` and the methods of
             :class:`DenseBatch` (a structured M); c: (B, m); mu: > 0.
+            Finished problems are dropped from the rounds (``take``).
         state: (B, n) int8 first partition (:func:`initial_partition`), consumed.
         max_iter, murty_after: as for :func:`solve_box_lsq` (n the padded width).
     Returns:
@@ -218,37 +223,61 @@ def solve_box_lsq_batch(M, c: np.ndarray, mu: float, state: np.ndarray,
     dinv = 1.0 / (op.column_norms_sq() + mu)  # 1 / diag(M'M + mu I)
     mu_eye = mu * np.eye(m)
     best, backups = np.full(B, n + 1), np.full(B, 3)
-    active = np.ones(B, dtype=bool)
+    rows = np.arange(B)  # the problems still pivoting (finished ones are dropped)
     for it in range(1, max_iter + 1):
         upper = (state == _UPPER).astype(float)
         free = state == _FREE
-        w = np.linalg.solve(op.gram(free) + mu_eye, (c - op.matvec(upper))[:, :, None])[:, :, 0]
+        w = _spd_solve(op.gram(free) + mu_eye, c - op.matvec(upper))
         Mtw = op.rmatvec(w)
         x = np.where(free, Mtw, upper)
         res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
-        bad = (np.abs(res) > 1e-10) & active[:, None]
+        bad = np.abs(res) > 1e-10
         nbad = bad.sum(axis=1)
-        done = active & (nbad == 0)
+        done = nbad == 0
         if done.any():
-            x_out[done] = np.minimum(np.maximum(x[done], 0.0), 1.0)
-            its[done] = it
-            active &= ~done
-            if not active.any():
+            x_out[rows[done]] = np.minimum(np.maximum(x[done], 0.0), 1.0)
+            its[rows[done]] = it
+            keep = ~done
+            if not keep.any():
                 break
-        improved = nbad < best
-        every = improved | (backups > 0)  # exchange every violation, else a single one
-        best = np.where(improved, nbad, best)
-        backups = np.where(improved, 3, np.where(every, backups - 1, backups))
-        single = active & ~every
-        if single.any():
-            pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if it < murty_after
-                    else n - 1 - bad[:, ::-1].argmax(axis=1))  # worst violation, or Murty's rule
-            one = np.zeros_like(bad)
-            one[np.arange(B), pick] = True
-            bad = np.where(single[:, None], bad & one, bad)
-        flipped = np.where(state == _FREE, np.where(x < 0.0, _LOWER, _UPPER), _FREE)
-        state = np.where(bad, flipped, state).astype(np.int8)
+            op = op.take(keep)
+            rows, c, state, dinv, best, backups, x, res, bad, nbad = (
+                a[keep] for a in (rows, c, state, dinv, best, backups, x, res, bad, nbad))
+        state, best, backups = _exchange(state, x, res, bad, nbad, best, backups, it < murty_after)
     return x_out, its
+
+
+def _spd_solve(S, r):
+    """w (B, m) with S_b w_b = r_b for positive definite S (B, m, m): LAPACK's Cholesky solve
+    one by one for a few problems (less overhead), NumPy's batched LU solve for more."""
+    if S.shape[0] > 2:
+        return np.linalg.solve(S, r[:, :, None])[:, :, 0]
+    w = np.empty_like(r)
+    for b in range(S.shape[0]):
+        _, w[b], info = _dposv(S[b], r[b])
+        if info != 0:
+            w[b] = np.linalg.solve(S[b], r[b])
+    return w
+
+
+def _exchange(state, x, res, bad, nbad, best, backups, worst_first):
+    """One pivoting round of :func:`solve_box_lsq_batch` on the violations ``bad`` (B, n):
+    every violation while their count falls (or for ``backups`` more rounds), else one (the
+    worst one, or Murty's largest index).  Returns (state, best, backups)."""
+    improved = nbad < best
+    every = improved | (backups > 0)
+    best = np.where(improved, nbad, best)
+    backups = np.where(improved, 3, np.where(every, backups - 1, backups))
+    single = ~every
+    if single.any():
+        n = bad.shape[1]
+        pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if worst_first
+                else n - 1 - bad[:, ::-1].argmax(axis=1))
+        one = np.zeros_like(bad)
+        one[np.arange(bad.shape[0]), pick] = True
+        bad = np.where(single[:, None], bad & one, bad)
+    flipped = np.where(state == _FREE, np.where(x < 0.0, _LOWER, _UPPER), _FREE)
+    return np.where(bad, flipped, state).astype(np.int8), best, backups
 
 
 def _solve_bvls(A, b, mu):

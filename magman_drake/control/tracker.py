@@ -116,6 +116,10 @@ class StepBlocks:
         m = self.U.shape[0]
         return (D.reshape(B, H * p * p) @ self._P).reshape(B, m, m)
 
+    def take(self, rows):
+        """The problems selected by ``rows`` (a (B,) mask or indices)."""
+        return StepBlocks(self.U, self.G[rows], (self._P, self._Cjj))
+
     def column_norms_sq(self):
         """diag(M'M) (B, H k): ``G_j[:, k]' U_j'U_j G_j[:, k]``."""
         B, H, p, k = self.G.shape
