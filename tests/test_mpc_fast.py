@@ -232,3 +232,13 @@ def test_closed_loop_matches_the_reference_mpc(monkeypatch):
     for key in ("x", "x_hat", "forces_desired", "forces", "currents"):
         scale = np.abs(ref[key]).max()
         assert np.abs(np.asarray(fast[key]) - ref[key]).max() <= 1e-9 * scale, key
+
+
+def test_bench_period_rows_report_percentiles_in_ms():
+    from magman_drake.bench.tracking import MPC_PERIOD_CASE, _percentile_rows
+
+    rows = _percentile_rows("mpc_period_cpu", np.arange(1, 101) * 1e-4)  # 0.1 .. 10 ms
+    got = {r["metric"]: r["value"] for r in rows}
+    assert all(r["case"] == MPC_PERIOD_CASE and r["unit"] == "ms" for r in rows)
+    assert got == pytest.approx({"mpc_period_cpu_median": 5.05, "mpc_period_cpu_p95": 9.505,
+                                 "mpc_period_cpu_p99": 9.901, "mpc_period_cpu_max": 10.0})

@@ -8,6 +8,14 @@ final error < 2 mm and maximal error < 5 mm, study.run_succeeded),
 MPC fixes, ``mpc_solve_p95`` (ms, every period of every seed).  A scenario
 whose plan fails gets one row ``plan_failed`` with the planner's message.
 
+``MPC_PERIOD_CASE`` (``thesis_eight_balls/mpc_period``, in quick runs too) times the MPC of
+one control period for all eight balls (:func:`mpc_period_rows`): one closed-loop run of the
+eight-ball plan with the MPC on the realistic plant (seed 0), then ``study.mpc_replay_times``
+re-solving every logged period (1 pass quick, 3 full).  Rows ``mpc_period_{wall,cpu}_{median,
+p95,p99,max}`` (ms, the replay: wall and process CPU time per period) and
+``mpc_period_loop_{median,p95,p99,max}`` (ms, the closed loop's own wall time per period, which
+includes the reference lookup).  Target: p99 under 5 ms of the 10 ms period.
+
 Plans are cached (study.cached_plan) in ``$MAGMAN_STUDY_CACHE`` or the system
 temporary directory, keyed by the scenario file, plan settings and planner
 sources, so a repeated run only simulates.
@@ -52,12 +60,49 @@ def engine_options() -> dict:
     return {"workers": workers, "cluster": os.environ.get("MAGMAN_CLUSTER", "").strip() or None}
 
 
+MPC_PERIOD_CASE = "thesis_eight_balls/mpc_period"
+
+
+def _percentile_rows(prefix: str, times_s) -> list[dict]:
+    import numpy as np
+
+    q = np.percentile(np.asarray(times_s) * 1e3, [50, 95, 99, 100])
+    return [{"case": MPC_PERIOD_CASE, "metric": f"{prefix}_{name}", "value": float(v), "unit": "ms"}
+            for name, v in zip(("median", "p95", "p99", "max"), q)]
+
+
+def mpc_period_rows(passes: int) -> list[dict]:
+    """Per-period MPC solve times for the eight balls of thesis_eight_balls (see the module doc)."""
+    import dataclasses
+
+    from magman_drake.config import load_system_config
+    from magman_drake.model.platform import Platform
+    from magman_drake.study.fixes import SYSTEMS_DIR
+
+    scen = study._load_scenario("thesis_eight_balls")
+    cfg = load_system_config(str(SYSTEMS_DIR / "realistic.yaml"))
+    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc"))
+    params = scen.platform_params(cfg.platform)
+    traj, info = study.cached_plan(scen, {}, params, cfg.control_period_s, cache_dir())
+    if traj is None:
+        return [{"case": MPC_PERIOD_CASE, "metric": "plan_failed", "value": info["error"], "unit": ""}]
+    platform = Platform(params)
+    _, log, loop_s = study.simulate(traj, cfg, platform, scen)
+    wall, cpu = [], []
+    for _ in range(passes):
+        rep = study.mpc_replay_times(traj, log, platform, cfg)
+        wall += rep["wall_s"]
+        cpu += rep["cpu_s"]
+    return (_percentile_rows("mpc_period_wall", wall) + _percentile_rows("mpc_period_cpu", cpu)
+            + _percentile_rows("mpc_period_loop", loop_s))
+
+
 def rows(quick: bool = False) -> list[dict]:
+    out = mpc_period_rows(1 if quick else 3)
     scenarios = QUICK_SCENARIOS if quick else FULL_SCENARIOS
     fixes = QUICK_FIXES if quick else FULL_FIXES
     res = study.run_study(scenarios, fixes, QUICK_SEEDS if quick else FULL_SEEDS, cache_dir(),
                           plants=("realistic",), keep_logs=False, progress_bar=True, **engine_options())
-    out = []
     for r in res.summary:
         case = f"{r['scenario']}/{r['fix']}"
         if r["plan_error"]:
