@@ -87,6 +87,7 @@ class StepBlocks:
         B, H, p, k = G.shape
         self.U, self.G = U, G
         self._GT = G.transpose(0, 1, 3, 2)
+        self._GG = (G[:, :, :, None, :] * G[:, :, None, :, :]).reshape(B, H, p * p, k)  # G_ak G_bk
         self._P, self._Cjj = products if products is not None else self.products(U, H)
         self.shape = (B, U.shape[0], H * k)
 
@@ -112,7 +113,7 @@ class StepBlocks:
     def gram(self, cols):
         """M_F M_F' (B, m, m) = sum_j U_j G_j,F G_j,F' U_j' over the columns F where ``cols`` is True."""
         B, H, p, k = self.G.shape
-        D = (self.G * cols.reshape(B, H, 1, k)) @ self._GT  # (B, H, p, p)
+        D = self._GG @ cols.reshape(B, H, k, 1).astype(float)  # (B, H, p p, 1): G_j,F G_j,F'
         m = self.U.shape[0]
         return (D.reshape(B, H * p * p) @ self._P).reshape(B, m, m)
 
