@@ -242,3 +242,25 @@ def test_bench_period_rows_report_percentiles_in_ms():
     assert all(r["case"] == MPC_PERIOD_CASE and r["unit"] == "ms" for r in rows)
     assert got == pytest.approx({"mpc_period_cpu_median": 5.05, "mpc_period_cpu_p95": 9.505,
                                  "mpc_period_cpu_p99": 9.901, "mpc_period_cpu_max": 10.0})
+
+
+def test_unfinished_pivoting_falls_back_to_bvls(platform, monkeypatch):
+    from magman_drake.control import allocator
+
+    H = 10
+    tr = minimum_jerk(platform, [[0.03, 0, 0.04, 0], [0.15, 0, 0.05, 0]], [[0.14, 0, 0.12, 0], [0.02, 0, 0.13, 0]], 0.5)
+    x0s = tr.x[20] + np.array([[2e-3, 0, -1e-3, 1e-2], [0, -2e-2, 1e-3, 0]])
+    xr, ur = tr.x[20:21 + H], tr.u[20:20 + H]
+    exact = MpcProblem(platform, 0.01, TrackerConfig(), H).solve_all(x0s, xr, ur)
+    batch = allocator.solve_box_lsq_batch
+    rounds = []
+
+    def one_round(M, c, mu, state):
+        x, its = batch(M, c, mu, state, max_iter=1)
+        rounds.append(its)
+        return x, its
+
+    monkeypatch.setattr(allocator, "solve_box_lsq_batch", one_round)
+    forces = MpcProblem(platform, 0.01, TrackerConfig(), H).solve_all(x0s, xr, ur)
+    assert np.all(rounds[0] == 2)  # neither ball's cold start was its answer
+    np.testing.assert_allclose(forces, exact, rtol=1e-6, atol=1e-9)

@@ -23,6 +23,8 @@ Pires 1994, with single-pivot safeguards; finite for positive definite
 Hessians); each iteration is one small Cholesky solve on the free coils.
 The alternatives (SciPy's BVLS, Drake's OSQP / Clarabel) are available through
 ``Allocator(solver=...)`` for comparison; see ``magman_drake.bench.allocator``.
+:func:`solve_box_lsq_batch` runs the same pivoting on many wide problems at once
+(the tracking MPC's, one per ball), with m x m solves in the dual form.
 
 Units: positions [m], forces [N], currents [A], activations dimensionless.
 """
