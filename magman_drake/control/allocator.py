@@ -23,6 +23,8 @@ Pires 1994, with single-pivot safeguards; finite for positive definite
 Hessians); each iteration is one small Cholesky solve on the free coils.
 The alternatives (SciPy's BVLS, Drake's OSQP / Clarabel) are available through
 ``Allocator(solver=...)`` for comparison; see ``magman_drake.bench.allocator``.
+:func:`solve_box_lsq_batch` runs the same pivoting on many wide problems at once
+(the tracking MPC's, one per ball), with m x m solves in the dual form.
 
 Units: positions [m], forces [N], currents [A], activations dimensionless.
 """
@@ -147,6 +149,137 @@ def solve_box_lsq(A: np.ndarray, b: np.ndarray, mu: float, x0: np.ndarray | None
             else:
                 state[i] = _FREE
     return _solve_bvls(A, b, mu)[0], max_iter + 1
+
+
+def initial_partition(x0: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """A first active-set guess (same shape as x0, int8) for :func:`solve_box_lsq_batch`.
+
+    As :func:`solve_box_lsq` reads a warm start ``x0``: at 0 where x0 <= 0, at 1
+    where x0 >= 1, else inside; where x0 is NaN (no guess) as without one:
+    inside where the linear term ``g`` (A'b) pulls the variable up (g > 0), else at 0.
+    """
+    state = np.where(x0 <= 0.0, _LOWER, np.where(x0 >= 1.0, _UPPER, _FREE)).astype(np.int8)
+    unknown = np.isnan(x0)
+    state[unknown] = (g[unknown] > 0.0).astype(np.int8)
+    return state
+
+
+class DenseBatch:
+    """B dense (m, n) matrices M (B, m, n) as :func:`solve_box_lsq_batch` uses them."""
+
+    def __init__(self, M: np.ndarray):
+        self.M = np.asarray(M, dtype=float)
+        self.shape = self.M.shape
+
+    def matvec(self, x):
+        """M x (B, m) for x (B, n)."""
+        return (self.M @ x[:, :, None])[:, :, 0]
+
+    def rmatvec(self, w):
+        """M' w (B, n) for w (B, m)."""
+        return (self.M.transpose(0, 2, 1) @ w[:, :, None])[:, :, 0]
+
+    def gram(self, cols):
+        """M_F M_F' (B, m, m) over the columns F where ``cols`` (B, n) is True."""
+        MF = self.M * cols[:, None, :]
+        return MF @ MF.transpose(0, 2, 1)
+
+    def column_norms_sq(self):
+        """diag(M'M) (B, n)."""
+        return np.einsum("bij,bij->bj", self.M, self.M)
+
+    def take(self, rows):
+        """The problems selected by ``rows`` (a (B,) mask or indices)."""
+        return DenseBatch(self.M[rows])
+
+
+def solve_box_lsq_batch(M, c: np.ndarray, mu: float, state: np.ndarray,
+                        max_iter: int | None = None, murty_after: int | None = None):
+    """:func:`solve_box_lsq`'s pivoting on B independent problems at once (lockstep rounds):
+    ``min 1/2 |M_b x - c_b|^2 + mu/2 |x|^2`` s.t. ``0 <= x <= 1`` for every b.
+
+    Made for wide M (m < n rows, as the MPC's 2H rows): each round solves the inside
+    variables F of every problem in the dual form ``x_F = M_F' (M_F M_F' + mu I)^-1
+    (c - M_U 1)`` (U: the variables at 1), one m x m solve per problem and no n x n
+    Hessian; the gradient ``mu (x - M'w)`` (w the m-vector solved for) is zero on F.
+    The pivoting rules, per problem, are those of :func:`solve_box_lsq`.  A zero
+    column (padding) started at 0 stays there.
+
+    Args:
+        M: (B, m, n) array, or an operator with ``shape`` and the methods of
+            :class:`DenseBatch` (a structured M); c: (B, m); mu: > 0.
+            Finished problems are dropped from the rounds (``take``).
+        state: (B, n) int8 first partition (:func:`initial_partition`), consumed.
+        max_iter, murty_after: as for :func:`solve_box_lsq` (n the padded width).
+    Returns:
+        (x (B, n), iterations (B,)); a problem not finished in ``max_iter`` rounds
+        has iterations ``max_iter + 1`` and a NaN row (the caller solves it another way).
+    """
+    op = DenseBatch(M) if isinstance(M, np.ndarray) else M
+    B, m, n = op.shape
+    if n == 0:
+        return np.zeros((B, 0)), np.zeros(B, dtype=int)
+    murty_after = 4 * n + 20 if murty_after is None else murty_after
+    max_iter = murty_after + 10 * n if max_iter is None else max_iter
+    x_out, its = np.full((B, n), np.nan), np.full(B, max_iter + 1)
+    dinv = 1.0 / (op.column_norms_sq() + mu)  # 1 / diag(M'M + mu I)
+    mu_eye = mu * np.eye(m)
+    best, backups = np.full(B, n + 1), np.full(B, 3)
+    rows = np.arange(B)  # the problems still pivoting (finished ones are dropped)
+    for it in range(1, max_iter + 1):
+        upper = (state == _UPPER).astype(float)
+        free = state == _FREE
+        w = _spd_solve(op.gram(free) + mu_eye, c - op.matvec(upper))
+        Mtw = op.rmatvec(w)
+        x = np.where(free, Mtw, upper)
+        res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
+        bad = np.abs(res) > 1e-10
+        nbad = bad.sum(axis=1)
+        done = nbad == 0
+        if done.any():
+            x_out[rows[done]] = np.minimum(np.maximum(x[done], 0.0), 1.0)
+            its[rows[done]] = it
+            keep = ~done
+            if not keep.any():
+                break
+            op = op.take(keep)
+            rows, c, state, dinv, best, backups, x, res, bad, nbad = (
+                a[keep] for a in (rows, c, state, dinv, best, backups, x, res, bad, nbad))
+        state, best, backups = _exchange(state, x, res, bad, nbad, best, backups, it < murty_after)
+    return x_out, its
+
+
+def _spd_solve(S, r):
+    """w (B, m) with S_b w_b = r_b for positive definite S (B, m, m): LAPACK's Cholesky solve
+    one by one for a few problems (less overhead), NumPy's batched LU solve for more."""
+    if S.shape[0] > 2:
+        return np.linalg.solve(S, r[:, :, None])[:, :, 0]
+    w = np.empty_like(r)
+    for b in range(S.shape[0]):
+        _, w[b], info = _dposv(S[b], r[b])
+        if info != 0:
+            w[b] = np.linalg.solve(S[b], r[b])
+    return w
+
+
+def _exchange(state, x, res, bad, nbad, best, backups, worst_first):
+    """One pivoting round of :func:`solve_box_lsq_batch` on the violations ``bad`` (B, n):
+    every violation while their count falls (or for ``backups`` more rounds), else one (the
+    worst one, or Murty's largest index).  Returns (state, best, backups)."""
+    improved = nbad < best
+    every = improved | (backups > 0)
+    best = np.where(improved, nbad, best)
+    backups = np.where(improved, 3, np.where(every, backups - 1, backups))
+    single = ~every
+    if single.any():
+        n = bad.shape[1]
+        pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if worst_first
+                else n - 1 - bad[:, ::-1].argmax(axis=1))
+        one = np.zeros_like(bad)
+        one[np.arange(bad.shape[0]), pick] = True
+        bad = np.where(single[:, None], bad & one, bad)
+    flipped = np.where(state == _FREE, np.where(x < 0.0, _LOWER, _UPPER), _FREE)
+    return np.where(bad, flipped, state).astype(np.int8), best, backups
 
 
 def _solve_bvls(A, b, mu):
