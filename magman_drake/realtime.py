@@ -163,7 +163,7 @@ def collect_before_opening() -> None:
 
 
 def open_realtime_loop(config, platform, trajectory, *, homing=None, meshcat=None, contacts=None,
-                       config_path: str = "<system config>"):
+                       config_path: str = "<system config>", replanner=None, disturbances=()):
     """The closed loop of a hardware or emulated ``config`` with its station open.
 
     Without ``homing`` the controller is built first and the hardware opened last (the first
@@ -171,19 +171,22 @@ def open_realtime_loop(config, platform, trajectory, *, homing=None, meshcat=Non
     (``magman run --home``) the station opens first, finds the balls anywhere on the plate,
     and the controller tracks ``homing(station.initial_positions)``: a move from where the
     balls are to the start of ``trajectory``, then ``trajectory`` (``loop.trajectory``).
+    ``replanner``: a planning.replan.Replanner (``blocking=False`` in real time) the controller's
+    trajectory source takes new plans from; ``disturbances``: the scenario's pushes and holds,
+    applied by the emulated platform (times from its first set packet; station.make_station).
     The session is closed if anything after its opening fails.
     """
     from magman_drake.controller import make_controller
     from magman_drake.diagram import assemble_closed_loop
     from magman_drake.station import make_station
 
-    controller = None if homing is not None else make_controller(config, platform, trajectory)
+    controller = None if homing is not None else make_controller(config, platform, trajectory, replanner=replanner)
     station = make_station(config, platform, trajectory.x[0], contacts=contacts, config_path=config_path,
-                           search_anywhere=homing is not None)
+                           search_anywhere=homing is not None, disturbances=disturbances)
     try:
         if controller is None:
             trajectory = homing(station.initial_positions)
-            controller = make_controller(config, platform, trajectory)
+            controller = make_controller(config, platform, trajectory, replanner=replanner)
         return assemble_closed_loop(config, platform, trajectory, station, controller, meshcat=meshcat)
     except BaseException:
         if station.hardware_session is not None:

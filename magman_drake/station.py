@@ -79,13 +79,16 @@ def make_station(config: SystemConfig, platform: Platform, initial_states, *, co
             (``hardware_session.initial_positions`` then says where, e.g. for homing).
         disturbances: pushes and holds (model.disturbances) the simulated physics applies; a
             simulation with any must be advanced by ``model.plant.physics_stepper``
-            (``diagram.run_closed_loop`` does).  Not applied by the hardware or the emulator.
+            (``diagram.run_closed_loop`` does).  The emulated platform applies them too, their
+            times counted from its first set-currents packet (hardware.emulator_device); real
+            hardware ignores them.
     """
     x0 = np.asarray(initial_states, float).reshape(-1, 4)
     contacts = contacts if contacts is not None else Contacts.from_config(config)
     if config.kind == "simulation":
         return _simulated_station(config, platform, x0, contacts, tuple(disturbances))
-    return _hardware_station(config, platform, x0, contacts, config_path, search_anywhere)
+    return _hardware_station(config, platform, x0, contacts, config_path, search_anywhere,
+                             tuple(disturbances) if config.kind == "emulated" else ())
 
 
 def _simulated_station(config: SystemConfig, platform: Platform, x0: np.ndarray, contacts: Contacts,
@@ -110,12 +113,13 @@ def _simulated_station(config: SystemConfig, platform: Platform, x0: np.ndarray,
 
 
 def _hardware_station(config: SystemConfig, platform: Platform, x0: np.ndarray, contacts: Contacts,
-                      config_path: str, search_anywhere: bool) -> Station:
+                      config_path: str, search_anywhere: bool, disturbances: tuple = ()) -> Station:
     from magman_drake.hardware.block import make_hardware_system
 
     m = x0.shape[0]
     hw, session = make_hardware_system(config, platform, m, x0[:, [0, 2]], config_path=config_path,
-                                       search_anywhere=search_anywhere, contacts=contacts)
+                                       search_anywhere=search_anywhere, contacts=contacts,
+                                       disturbances=disturbances)
     try:
         builder = DiagramBuilder()
         block = builder.AddNamedSystem("magman_hardware", hw)

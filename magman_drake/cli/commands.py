@@ -260,7 +260,10 @@ def cmd_run(args) -> int:
     from magman_drake.realtime import collect_before_opening
 
     collect_before_opening()
-    loop = open_realtime_loop(config, platform, traj, homing=homing, meshcat=meshcat, config_path=system_path)
+    if scenario.disturbances and config.kind == "hardware":
+        say(f"warning: {scenario.path}: disturbances are not applied on hardware (only simulated and emulated)")
+    loop = open_realtime_loop(config, platform, traj, homing=homing, meshcat=meshcat, config_path=system_path,
+                              disturbances=scenario.disturbances)
     session = loop.hardware_session
     try:  # the port is open from here: a signal or error before the run still closes it, and says so
         traj = loop.trajectory

@@ -375,7 +375,7 @@ def command_offset_for(period_s: float) -> float:
     return min(5e-4, period_s / 4)
 
 
-def _open_platform(config, platform, r0, config_path: str, contacts):
+def _open_platform(config, platform, r0, config_path: str, contacts, disturbances=()):
     """``(hardware config, frame source or None, calibration, emulator or None)`` of ``config``;
     for ``emulated`` the emulator is started (balls at ``r0`` + ``initial_offset_m``) and the
     hardware config points at its pty."""
@@ -385,7 +385,8 @@ def _open_platform(config, platform, r0, config_path: str, contacts):
 
         offset = np.asarray(hw.emulator.initial_offset_m, dtype=float)
         try:  # a child process (hardware.emulator.separate_process) or threads here
-            emulator = start_emulator(config, platform, r0 + offset[None, :], contacts=contacts)
+            emulator = start_emulator(config, platform, r0 + offset[None, :], contacts=contacts,
+                                      disturbances=disturbances)
         except EmulatorProcessError as e:
             raise HardwareError(f"{config_path}: hardware.emulator: {e}") from None
         try:
@@ -420,7 +421,7 @@ def _first_measurement(camera, tracker, hw, config_path: str, gate_px: float) ->
 
 def make_hardware_system(config, platform, num_balls: int, initial_positions,
                          config_path: str = "systems/hardware.yaml", search_anywhere: bool = False,
-                         contacts=None):
+                         contacts=None, disturbances=()):
     """Build the hardware block for a SystemConfig of kind ``hardware`` or ``emulated``.
 
     Opens the serial port (for ``emulated`` the emulator's pty), the camera and
@@ -429,7 +430,8 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
     the first frame's detections are assigned to the nearest initial positions, for
     homing).  ``session.initial_positions`` holds the first measurement (M, 2) [m].
     ``contacts``: for ``emulated`` only, the model.contacts.Contacts of the emulated
-    physics (default from the config).
+    physics (default from the config); ``disturbances``: for ``emulated`` only, the pushes and
+    holds (model.disturbances) the emulator applies, their times from its first set packet.
     Returns ``(MagmanHardware, HardwareSession)``;
     use the session as a context manager so the coils go off on every exit.
     Raises HardwareError / CalibrationError (one line) on set-up errors.
@@ -440,7 +442,7 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
     emulator = driver = camera = None
     monitor = RealtimeMonitor(config.control_period_s, config.hardware.overrun_margin_s)
     try:
-        hw, source, calibration, emulator = _open_platform(config, platform, r0, config_path, contacts)
+        hw, source, calibration, emulator = _open_platform(config, platform, r0, config_path, contacts, disturbances)
         driver = open_coil_driver(hw, platform, config_path)
         if source is None:
             source = open_frame_source(hw.camera, config_path)

@@ -17,7 +17,8 @@ from magman_drake.hardware.emulator_process import (EmulatorProcess, EmulatorPro
                                                     SharedFrameSource)
 
 
-def start_emulator(config, platform, initial_positions, colors=None, separate_process=None, contacts=None):
+def start_emulator(config, platform, initial_positions, colors=None, separate_process=None, contacts=None,
+                   disturbances=()):
     """Create and start the emulated platform for a SystemConfig.
 
     Args:
@@ -28,12 +29,15 @@ def start_emulator(config, platform, initial_positions, colors=None, separate_pr
         separate_process: an :class:`EmulatorProcess` (default ``hardware.emulator.separate_process``),
             else an in-process :class:`Emulator`.
         contacts: the physics' model.contacts.Contacts (default from the config: walls from ``plant.walls``).
+        disturbances: the scenario's pushes and holds (model.disturbances), their times [s] from
+            the first set-currents packet (emulator_device).
     """
     if separate_process is None:
         separate_process = bool(getattr(config.hardware.emulator, "separate_process", True))
     if separate_process:
-        return EmulatorProcess(config, platform, initial_positions, colors, contacts=contacts)
-    return Emulator(config, platform, initial_positions, colors, contacts=contacts).start()
+        return EmulatorProcess(config, platform, initial_positions, colors, contacts=contacts,
+                               disturbances=disturbances)
+    return Emulator(config, platform, initial_positions, colors, contacts=contacts, disturbances=disturbances).start()
 
 
 __all__ = ["Emulator", "EmulatorPhysics", "EmulatorProcess", "EmulatorProcessError", "FrameRing",

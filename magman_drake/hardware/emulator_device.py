@@ -21,6 +21,12 @@ a second thread renders a frame (camera.SyntheticCamera) of the state every
 it, stamped with the capture time, in its ``frame_source`` (an in-process
 frames.QueueSource, or the shared-memory ring of emulator_process).
 
+The scenario's disturbances (pushes, holds) act on the emulated balls with their times
+counted from the first set-currents packet the device decodes, on its wall clock: the loop
+sends that packet at loop time 0.5 ms (the command offset of its first tick), so a push at
+``time_s`` lands at loop time ``time_s`` plus the serial latency (about a millisecond) while
+the loop keeps real time; a loop that falls behind real time sees it earlier in loop time.
+
 The emulated camera is "calibrated" by running vision.calibrate on a frame
 without balls, i.e. through the same code path as the real set-up.
 """
@@ -54,6 +60,8 @@ class Emulator:
         camera: a SyntheticCamera (default from ``hardware.camera`` and ``hardware.emulator``).
         frame_source: where frames go (any object with ``put(frame, t)``; default a QueueSource).
         contacts: the physics' model.contacts.Contacts (default from the config).
+        disturbances: pushes and holds (model.disturbances) applied to the balls, their times
+            [s] from the first set-currents packet (module docstring).
 
     Attributes (read under ``lock``): ``physics`` (EmulatorPhysics, physics time 0 at
     ``t_start``), ``r``, ``v`` (M, 2) true state, ``currents`` (K,) applied [A],
@@ -68,11 +76,11 @@ class Emulator:
     """
 
     def __init__(self, config, platform, initial_positions, colors=None, camera: SyntheticCamera = None,
-                 frame_source=None, contacts=None):
+                 frame_source=None, contacts=None, disturbances=()):
         self.platform = platform
         ecfg = config.hardware.emulator
         r0 = np.array(initial_positions, dtype=float).reshape(-1, 2)
-        self.physics = EmulatorPhysics(config, platform, r0, contacts)
+        self.physics = EmulatorPhysics(config, platform, r0, contacts, disturbances)
         self.frame_period = 1.0 / ecfg.frame_rate_hz if ecfg.frame_rate_hz > 0 else 0.0
         self.device_timeout = float(ecfg.device_timeout_s)
         # without packets the serial thread keeps the physics this close to now [s] (the camera
@@ -157,10 +165,16 @@ class Emulator:
                 self.off_commands += 1
             elif cmd == CMD_SET and addr in idx:
                 if self.t_first_set is None:
-                    self.t_first_set = self.t_sim
+                    self._start_run()
                 self.currents[self.codec.map.coils[idx[addr]]] = cur
                 self.max_abs_current = max(self.max_abs_current, float(np.max(np.abs(cur))))
         self.physics.set_currents(self.currents)
+
+    def _start_run(self):
+        """The first set packet: the run (and the disturbances' clock) starts at the physics' present."""
+        self.t_first_set = now = self.t_sim
+        self.physics.start_run()
+        self.t_start = now - self.physics.t  # t_sim stays continuous
 
     def _advance(self, now):
         """Integrate (under the lock) from the physics' present time to ``now`` [s, time.monotonic]

@@ -8,6 +8,14 @@ Drake Simulator configured by plant.configure_simulator.  The emulator calls
 each serial read) and ``set_currents`` when a packet arrives: the currents are
 held (a fixed input value) between packets.  Tests call the same methods with
 chosen times.
+
+Disturbances (a scenario's pushes and holds, model.disturbances) are part of the same
+physics diagram and applied by the same driver (model.plant.physics_stepper).  Their times
+count from the start of the run, which the physics learns only when it comes: until
+:meth:`EmulatorPhysics.start_run` (the emulator calls it at the first set-currents packet)
+the physics time runs from ``-PRE_RUN_S``, so no disturbance is reached; ``start_run`` sets
+it to 0, and a push at ``time_s`` acts ``time_s`` after that packet on the emulator's wall
+clock.
 """
 
 import time
@@ -17,7 +25,9 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from magman_drake.model.contacts import Contacts
-from magman_drake.model.plant import configure_simulator, make_physics
+from magman_drake.model.plant import configure_simulator, make_physics, physics_stepper
+
+PRE_RUN_S = 1.0e6  # with disturbances, the physics time before the run starts is -PRE_RUN_S + elapsed [s]
 
 
 class EmulatorPhysics:
@@ -28,6 +38,8 @@ class EmulatorPhysics:
         platform: the platform model.
         initial_positions: (M, 2) [m]; the balls start at rest.
         contacts: walls and bars; None: ``Contacts.from_config(config)``.
+        disturbances: pushes and holds (model.disturbances), their times [s] from
+            :meth:`start_run` (module docstring).
 
     Attributes:
         strikes: ball-bar contact onsets ``(t [s, physics time], ball, bar, approach speed [m/s])``.
@@ -36,14 +48,15 @@ class EmulatorPhysics:
             physics' own cost, without the time a loaded machine or the GIL keeps it waiting).
     """
 
-    def __init__(self, config, platform, initial_positions, contacts: Contacts | None = None):
+    def __init__(self, config, platform, initial_positions, contacts: Contacts | None = None, disturbances=()):
         r0 = np.array(initial_positions, dtype=float).reshape(-1, 2)
         self.num_balls = m = r0.shape[0]
         x0 = np.zeros((m, 4))
         x0[:, 0], x0[:, 2] = r0[:, 0], r0[:, 1]
         self.contacts = contacts if contacts is not None else Contacts.from_config(config)
+        self.disturbances = tuple(disturbances)
         builder = DiagramBuilder()
-        physics = make_physics(platform, m, x0, config.plant, self.contacts)
+        physics = make_physics(platform, m, x0, config.plant, self.contacts, self.disturbances)
         body = builder.AddNamedSystem("physics", physics.diagram)
         builder.ExportInput(body.GetInputPort("coil_currents"), "coil_currents")
         self._monitor = None
@@ -67,6 +80,10 @@ class EmulatorPhysics:
         self._input = self.diagram.get_input_port(0)
         self.currents = np.zeros(platform.num_coils)
         self._input.FixValue(self._context, self.currents)
+        self._step = physics_stepper(physics.systems, platform, config.plant)
+        self.run_started = not self.disturbances
+        if not self.run_started:
+            self._context.SetTime(-PRE_RUN_S)
         self.simulator.Initialize()
         self.advance_s = 0.0
         self.advance_cpu_s = 0.0
@@ -75,6 +92,15 @@ class EmulatorPhysics:
     def t(self) -> float:
         """Physics time [s]."""
         return float(self._context.get_time())
+
+    def start_run(self) -> None:
+        """The run starts now: physics time 0, from which the disturbances' times count (no-op
+        without disturbances, or when the run has started already)."""
+        if self.run_started:
+            return
+        self.run_started = True
+        self._context.SetTime(0.0)
+        self.simulator.Initialize()
 
     def set_currents(self, currents) -> None:
         """Command the coil currents ``currents`` (K,) [A] from the present time on (held until
@@ -88,7 +114,7 @@ class EmulatorPhysics:
         """Integrate with the held currents up to time ``t`` [s] (no-op for ``t`` not after the present)."""
         if t > self.t:
             t0, c0 = time.perf_counter(), time.thread_time()
-            self.simulator.AdvanceTo(float(t))
+            self._step(self.simulator, float(t))
             self.advance_s += time.perf_counter() - t0
             self.advance_cpu_s += time.thread_time() - c0
 

@@ -186,7 +186,8 @@ def _emulator_stats(emu, history: bool) -> dict:
     return d
 
 
-def _emulator_child(conn, event, config, platform, initial_positions, colors, ring_name, slots, contacts=None):
+def _emulator_child(conn, event, config, platform, initial_positions, colors, ring_name, slots, contacts=None,
+                    disturbances=()):
     """Entry point of the child process (spawn): run an Emulator, serve requests on ``conn``."""
     # Ctrl+C, a closed terminal (SIGHUP to the process group) or a service manager's SIGTERM to the
     # whole group are the parent's to handle: it switches the coils off through the pty, then stops
@@ -203,7 +204,7 @@ def _emulator_child(conn, event, config, platform, initial_positions, colors, ri
         cam = config.hardware.camera
         ring = FrameRing(cam.height, cam.width, slots, name=ring_name)
         emu = Emulator(config, platform, initial_positions, colors, frame_source=_RingWriter(ring, event),
-                       contacts=contacts)
+                       contacts=contacts, disturbances=disturbances)
         calibration_frame = emu.camera.render(np.zeros((0, 2)))
         emu.start()
         conn.send(("ready", emu.port_name, calibration_frame))
@@ -287,14 +288,15 @@ class EmulatorProcess:
     statistics ``packets``, ``off_commands``, ``crc_errors``, ``frames``,
     ``max_abs_current`` [A], ``t_first_set`` [s], ``history`` (list of (t, r)
     per frame), ``render_s``, ``physics_s``, ``physics_cpu_s``, ``max_advance_s``, ``bar_strikes``, ``error``; ``stop()``.
-    ``contacts``: as for :class:`Emulator` (plain data, pickled to the child).  Starting waits up to
+    ``contacts``, ``disturbances``: as for :class:`Emulator` (plain data, pickled to the child at its
+    start; the disturbances' times count from the first set packet).  Starting waits up to
     ``startup_timeout_s`` for the child (it imports numpy, OpenCV and Drake).
 
     Raises EmulatorProcessError (one line) if the child cannot start.
     """
 
     def __init__(self, config, platform, initial_positions, colors=None, slots: int = 4,
-                 startup_timeout_s: float = 60.0, contacts=None):
+                 startup_timeout_s: float = 60.0, contacts=None, disturbances=()):
         import multiprocessing as mp
 
         hw = config.hardware
@@ -319,7 +321,7 @@ class EmulatorProcess:
                 self.process = ctx.Process(
                     target=_emulator_child, name="magman-emulator", daemon=True,
                     args=(child_conn, self.event, config, platform, r0, list(cols), self.ring.name, slots,
-                          contacts))
+                          contacts, tuple(disturbances)))
                 with _spawn_without_main():
                     self.process.start()
             child_conn.close()
