@@ -4,8 +4,25 @@ The page gets a ``ball`` slider (which ball), ``goal x [m]`` and ``goal y [m]`` 
 ``Move goal`` button and a ``Stop`` button.  ``Move goal`` hands the chosen goal to the
 :class:`~magman_drake.planning.replan.Replanner`, which plans from the measured state in its
 worker while the loop keeps tracking the old plan; the trajectory source switches to the new
-plan at a control tick once it is verified, and the page draws it.  ``Stop`` (or Ctrl+C, or the
-duration) ends the session.  Simulated systems only: the loop runs at real-time rate.
+plan at a control tick once it is verified, and the page draws it.
+
+Systems of every kind:
+
+* ``simulation``: the simulated closed loop at real-time rate (``realtime_rate``);
+* ``emulated`` and ``hardware``: the hardware diagram (realtime.open_realtime_loop) run by
+  realtime.run_realtime, the replanner never waiting for a plan (``blocking=False``) and
+  planning in a :class:`PlanningProcess` (in a thread of this process the planner held the GIL
+  long enough to stall the 100 Hz loop by up to 0.3 s); a plan that arrives after its start time
+  while the balls still wait at its start begins when it arrives (:class:`LateStart`); the page
+  is polled every
+  :data:`CHUNK_S` of loop time, and the run ends as every real-time run does (coils off and
+  confirmed, then the report: ``fault``, ``coils_off_confirmed``, ``exit_status``,
+  ``stopped_by``).
+
+The session ends (on a real-time system: the coils off) when ``Stop`` is pressed, when the page
+is closed (:class:`PageWatch`: the page had a browser and has none now; reloading the page
+counts as closing it), on the duration, on Ctrl+C / SIGTERM / SIGHUP, and (real time) on a
+hardware fault.
 
 :class:`LiveSession` is the session without the page loop, so tests (and other front ends) can
 drive it: :meth:`LiveSession.move_goal` is what the button does.
@@ -13,51 +30,262 @@ drive it: :meth:`LiveSession.move_goal` is what the button does.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import threading
 import time
 
 import numpy as np
-from pydrake.systems.analysis import Simulator
 
 from magman_drake.config import ReplanConfig
-from magman_drake.diagram import build_closed_loop, collect_log
-from magman_drake.model.plant import configure_simulator, physics_stepper
 from magman_drake.planning.replan import Replanner
 from magman_drake.visualization import draw_reference, draw_scene
 
 BALL, GOAL_X, GOAL_Y = "ball", "goal x [m]", "goal y [m]"
 MOVE, STOP = "Move goal", "Stop"
-CHUNK_S = 0.05  # simulated seconds between looks at the page
+CHUNK_S = 0.05  # loop seconds between looks at the page
+STOP_PRESSED, PAGE_CLOSED = "Stop pressed", "page closed"
+# replan.error_threshold_m of a real-time session whose system config has no enabled replan:
+# section: the emulated camera's 30-90 ms latency alone puts a ball following a 0.16 m/s plan
+# about 5 mm behind it, over ReplanConfig's 4 mm [m]
+REALTIME_ERROR_THRESHOLD_M = 0.01
+
+
+class PageWatch:
+    """The page-closed rule: closed once ``GetNumActiveConnections()`` is 0 after having been > 0."""
+
+    def __init__(self, meshcat):
+        self.meshcat = meshcat
+        self.seen = False  # a browser has had the page open
+
+    def closed(self) -> bool:
+        if self.meshcat is None:
+            return False
+        if self.meshcat.GetNumActiveConnections() > 0:
+            self.seen = True
+            return False
+        return self.seen
+
+
+def _planning_child(conn) -> None:
+    """The planning process: run ``(key, fn, args, kwargs)`` requests, send ``(key, ok, value)`` back."""
+    import os
+    import pickle
+    import signal
+
+    from magman_drake.interrupts import SIGNALS
+
+    for sig in SIGNALS:  # the parent handles Ctrl+C and the like, and ends this process
+        signal.signal(sig, signal.SIG_IGN)
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the session
+    except Exception:
+        pass
+    os.nice(10)  # the emulator's frames and the camera thread come first
+    conn.send("ready")  # imported (the planner with this module): the first plan does not pay for it
+    while True:
+        try:
+            key, fn, args, kwargs = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            out = (key, True, fn(*args, **kwargs))
+        except Exception as e:  # noqa: BLE001 - the replanner records why
+            out = (key, False, e)
+        try:
+            pickle.dumps(out[2])
+        except Exception:
+            out = (key, False, RuntimeError(f"{type(out[2]).__name__}: {out[2]}"))
+        conn.send(out)
+
+
+class PlanningProcess:
+    """A one-worker executor (``submit`` -> concurrent.futures.Future) in a child process (spawn).
+
+    The replanner of a real-time session plans here: the loop's process keeps its GIL.  The
+    child ignores SIGINT / SIGTERM / SIGHUP (the session ends it: :meth:`shutdown`) and dies with
+    its parent.  Requests run one at a time, in order; a plan still running at shutdown is
+    abandoned (its future fails).
+    """
+
+    def __init__(self):
+        import multiprocessing as mp
+
+        from magman_drake.hardware.emulator_process import _signals_blocked_for_children, _spawn_without_main
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._futures: dict[int, concurrent.futures.Future] = {}
+        self._lock = threading.Lock()
+        self._next = 0
+        self.process = ctx.Process(target=_planning_child, args=(child,), name="magman-planner", daemon=True)
+        with _signals_blocked_for_children(), _spawn_without_main():
+            self.process.start()
+        child.close()
+        self._ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="magman-planner-results", daemon=True)
+        self._reader.start()
+
+    def wait_ready(self, timeout_s: float = 60.0) -> bool:
+        """Wait (at most ``timeout_s`` [s]) until the child has imported the planner; whether it has."""
+        return self._ready.wait(timeout_s)
+
+    def submit(self, fn, *args, **kwargs) -> concurrent.futures.Future:
+        future = concurrent.futures.Future()
+        future.set_running_or_notify_cancel()
+        with self._lock:
+            key, self._next = self._next, self._next + 1
+            self._futures[key] = future
+            try:
+                self._conn.send((key, fn, args, kwargs))
+            except (OSError, ValueError) as e:
+                self._futures.pop(key)
+                future.set_exception(RuntimeError(f"planning process: {e}"))
+        return future
+
+    def _read(self) -> None:
+        while True:
+            try:
+                msg = self._conn.recv()
+            except (EOFError, OSError, TypeError):
+                break
+            if msg == "ready":
+                self._ready.set()
+                continue
+            key, ok, value = msg
+            with self._lock:
+                future = self._futures.pop(key, None)
+            if future is not None:
+                future.set_result(value) if ok else future.set_exception(value)
+        with self._lock:
+            left, self._futures = list(self._futures.values()), {}
+        for future in left:
+            future.set_exception(RuntimeError("planning process ended"))
+
+    def shutdown(self, wait: bool = False, cancel_futures: bool = True) -> None:
+        """End the child (idempotent); pending plans fail."""
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(timeout=2.0)
+        self._conn.close()
+        self._reader.join(timeout=2.0)
+
+
+class LateStart:
+    """The replanner as a real-time loop's trajectory source asks it (``poll``, ``consider``).
+
+    A non-blocking replan often arrives after the start time it was planned for (planning takes
+    seconds on a loaded machine; ``replan.lead_s`` is 0.1 s).  Handed over as it is, its reference
+    is already part-way (or at its end): the tracker would pull the balls there in a jump, and
+    the error would trigger one more replan.  When every ball is still within
+    ``replan.error_threshold_m`` of the plan's start (a goal moved while the balls rest), the plan
+    is shifted to begin at the tick it arrives; otherwise it is handed over unchanged.
+    """
+
+    def __init__(self, replanner):
+        self.replanner = replanner
+        self.shifted = []  # (tick [s], shift [s]) of every plan started late
+        self._states = None
+
+    def poll(self, t: float):
+        traj = self.replanner.poll(t)
+        if traj is None or self._states is None or t <= float(traj.t[0]) + 1e-9:
+            return traj
+        start = np.asarray(traj.x[0])[:, [0, 2]]
+        off = np.hypot(*(self._states[:, [0, 2]] - start).T)
+        if np.max(off) > self.replanner.settings.error_threshold_m:
+            return traj
+        shift = t - float(traj.t[0])
+        self.shifted.append((t, shift))
+        return dataclasses.replace(traj, t=np.asarray(traj.t) + shift)
+
+    def consider(self, t: float, states, active) -> None:
+        self._states = np.array(states, float).reshape(-1, 4)
+        self.replanner.consider(t, states, active)
 
 
 class LiveSession:
-    """One live closed loop on a simulated system.
+    """One live closed loop (module docstring).
 
     Args:
-        scenario, config, platform: the task, the system config (``kind: simulation``) and the
-            platform model.
+        scenario, config, platform: the task, the system config (any ``kind``) and the platform model.
         trajectory: the first plan.
         meshcat: the Meshcat instance the page shows (None: no page; tests).
-        realtime_rate: 1.0 runs at wall-clock speed; 0 as fast as it goes (tests).
+        realtime_rate: simulation only: 1.0 runs at wall-clock speed; 0 as fast as it goes, the
+            replanner then awaiting each plan (tests).  Real-time systems always run at rate 1.
+            The replanner's settings are the config's ``replan:`` section when enabled, else
+            ReplanConfig's defaults (on real-time systems with ``error_threshold_m``
+            :data:`REALTIME_ERROR_THRESHOLD_M`).
+        config_path: the system config's file, for error messages.
+
+    On ``emulated`` and ``hardware`` systems the platform is open from construction on (the
+    coils stay off until :meth:`run`); :meth:`run` (or :meth:`close`) closes it.
     """
 
-    def __init__(self, scenario, config, platform, trajectory, meshcat=None, realtime_rate: float = 1.0):
-        settings = config.replan if config.replan.enabled else dataclasses.replace(ReplanConfig(), enabled=True)
+    def __init__(self, scenario, config, platform, trajectory, meshcat=None, realtime_rate: float = 1.0,
+                 config_path: str = "<system config>"):
+        self.realtime = config.kind != "simulation"
+        settings = config.replan if config.replan.enabled else dataclasses.replace(
+            ReplanConfig(), enabled=True, error_threshold_m=REALTIME_ERROR_THRESHOLD_M if self.realtime
+            else ReplanConfig.error_threshold_m)
         self.scenario, self.config, self.platform, self.meshcat = scenario, config, platform, meshcat
+        self.planner_process = PlanningProcess() if self.realtime else None
         self.replanner = Replanner(scenario, platform, config.control_period_s, settings,
-                                   blocking=realtime_rate == 0.0)
-        self.loop = build_closed_loop(config, platform, trajectory, meshcat=meshcat,
-                                      disturbances=scenario.disturbances, replanner=self.replanner)
+                                   blocking=not self.realtime and realtime_rate == 0.0,
+                                   executor=self.planner_process)
+        self.simulator = self.end = None
+        self.stopped_by = ""
+        self._context = None
+        if self.realtime:
+            self._open_realtime(trajectory, config_path)
+        else:
+            self._open_simulation(trajectory, realtime_rate)
         self.source = self.loop.systems["trajectory_source"]
-        self.simulator = Simulator(self.loop.diagram)
-        self.simulator.set_target_realtime_rate(realtime_rate)
-        configure_simulator(self.simulator, config)
-        self.simulator.Initialize()
-        self._advance = physics_stepper(self.loop.systems, platform, config.plant)
+        self.watch = PageWatch(meshcat)
         self._shown = 0
         if meshcat is not None:
-            draw_scene(meshcat, platform, scenario.obstacles, trajectory)
-            self._add_controls()
+            try:
+                draw_scene(meshcat, platform, scenario.obstacles, trajectory)
+                self._add_controls()
+            except BaseException:
+                self.close()
+                raise
+
+    def _open_simulation(self, trajectory, realtime_rate: float) -> None:
+        from pydrake.systems.analysis import Simulator
+
+        from magman_drake.diagram import build_closed_loop
+        from magman_drake.model.plant import configure_simulator, physics_stepper
+
+        self.loop = build_closed_loop(self.config, self.platform, trajectory, meshcat=self.meshcat,
+                                      disturbances=self.scenario.disturbances, replanner=self.replanner)
+        self.simulator = Simulator(self.loop.diagram)
+        self.simulator.set_target_realtime_rate(realtime_rate)
+        configure_simulator(self.simulator, self.config)
+        self.simulator.Initialize()
+        self._context = self.simulator.get_context()
+        self._advance = physics_stepper(self.loop.systems, self.platform, self.config.plant)
+
+    def _open_realtime(self, trajectory, config_path: str) -> None:
+        from magman_drake.realtime import collect_before_opening, open_realtime_loop
+
+        collect_before_opening()
+        try:
+            self.late_start = LateStart(self.replanner)
+            self.loop = open_realtime_loop(self.config, self.platform, trajectory, meshcat=self.meshcat,
+                                           config_path=config_path, replanner=self.late_start,
+                                           disturbances=self.scenario.disturbances)
+        except BaseException:
+            self._close_planner()
+            raise
+        self.planner_process.wait_ready()  # its imports must not compete with the first seconds of the run
+
+    def _close_planner(self) -> None:
+        self.replanner.close()
+        if self.planner_process is not None:
+            self.planner_process.shutdown()
 
     def _add_controls(self) -> None:
         m = self.meshcat
@@ -69,50 +297,109 @@ class LiveSession:
         m.AddSlider(GOAL_Y, float(lo[1] + rb), float(hi[1] - rb), 0.0025, float(goal[1]))
         m.AddButton(MOVE)
         m.AddButton(STOP)
-        self._clicks = {MOVE: 0, STOP: 0}
+        self._clicks = {MOVE: m.GetButtonClicks(MOVE), STOP: m.GetButtonClicks(STOP)}
 
     @property
     def time_s(self) -> float:
-        return float(self.simulator.get_context().get_time())
+        """Loop time [s] (of the last chunk on a real-time system)."""
+        return float(self._context.get_time()) if self._context is not None else 0.0
 
     def move_goal(self, ball: int, goal_m) -> None:
         """Give ball ``ball`` the goal ``goal_m`` (2,) [m]: the next control tick replans."""
         self.replanner.set_goal(int(ball), np.asarray(goal_m, float))
 
-    def step(self, duration_s: float = CHUNK_S) -> None:
-        """Run the loop ``duration_s`` [s] further and draw a plan it switched to."""
-        self._advance(self.simulator, self.time_s + duration_s)
-        active = self.source.active(self.source.GetMyContextFromRoot(self.simulator.get_context()))
+    @property
+    def switches(self) -> list:
+        """``(loop time [s], reason)`` of every switch to a new plan so far."""
+        if self._context is None:
+            return []
+        return list(self.source.active(self.source.GetMyContextFromRoot(self._context)).switches)
+
+    def _draw_switches(self) -> None:
+        active = self.source.active(self.source.GetMyContextFromRoot(self._context))
         if self.meshcat is not None and len(active.switches) != self._shown:
             self._shown = len(active.switches)
             draw_reference(self.meshcat, active.trajectory)
 
+    def step(self, duration_s: float = CHUNK_S) -> None:
+        """Simulation: run the loop ``duration_s`` [s] further and draw a plan it switched to."""
+        if self.realtime:
+            raise RuntimeError("LiveSession.step: a real-time session runs with run()")
+        self._advance(self.simulator, self.time_s + duration_s)
+        self._draw_switches()
+
     def poll_page(self) -> bool:
-        """Act on the page's buttons; False once Stop was pressed."""
+        """Act on the page's buttons; False (and ``stopped_by`` set) once Stop was pressed or the
+        page was closed."""
         m = self.meshcat
-        if m is None:
-            return True
+        if m is None or self.stopped_by:
+            return not self.stopped_by
         if m.GetButtonClicks(MOVE) > self._clicks[MOVE]:
             self._clicks[MOVE] = m.GetButtonClicks(MOVE)
             self.move_goal(round(m.GetSliderValue(BALL)), [m.GetSliderValue(GOAL_X), m.GetSliderValue(GOAL_Y)])
-        return m.GetButtonClicks(STOP) == 0
+        if m.GetButtonClicks(STOP) > self._clicks[STOP]:
+            self.stopped_by = STOP_PRESSED
+        elif self.watch.closed():
+            self.stopped_by = PAGE_CLOSED
+        return not self.stopped_by
+
+    def stop(self) -> None:
+        """What the Stop button does: the session ends at its next look at the page."""
+        self.stopped_by = self.stopped_by or STOP_PRESSED
+
+    def _between_chunks(self, context):
+        """run_realtime's hook: draw a new plan, act on the page; the reason to end, or None."""
+        self._context = context
+        self._draw_switches()
+        return None if self.poll_page() else self.stopped_by
 
     def run(self, duration_s: float, say=print) -> dict:
-        """Run until Stop, ``duration_s`` [s] of loop time, or Ctrl+C; the log of the session."""
+        """Run until Stop, the page closed, ``duration_s`` [s] of loop time, a signal or (real time)
+        a fault; the log of the session (real time: also ``self.end``, realtime.RealtimeEnd)."""
+        try:
+            if self.realtime:
+                from magman_drake.realtime import run_realtime
+
+                self.end = run_realtime(self.loop, duration_s, say=say, between_chunks=self._between_chunks,
+                                        chunk_s=CHUNK_S)
+                log = self.end.log
+            else:
+                log = self._run_simulation(duration_s, say)
+        finally:
+            self._close_planner()
+        for r in self.replanner.records:
+            say(f"replan at {r.requested_s:.2f} s ({r.reason}): {r.outcome}")
+        return log
+
+    def _run_simulation(self, duration_s: float, say) -> dict:
+        from magman_drake.diagram import collect_log
+
         t_end = self.time_s + duration_s
         try:
             while self.time_s < t_end - 1e-9 and self.poll_page():
                 self.step(min(CHUNK_S, t_end - self.time_s))
         except KeyboardInterrupt:
             say("magman: live session interrupted")
-        finally:
-            self.replanner.close()
-        for r in self.replanner.records:
-            say(f"replan at {r.requested_s:.2f} s ({r.reason}): {r.outcome}")
+        if self.stopped_by:
+            say(f"live session ended: {self.stopped_by}")
         return collect_log(self.loop, self.simulator.get_context())
 
+    def close(self) -> None:
+        """Stop the replanner and (real time) close the platform, coils off (idempotent)."""
+        self._close_planner()
+        session = getattr(self.loop, "hardware_session", None) if hasattr(self, "loop") else None
+        if session is not None:
+            session.close()
+
     def final_errors_m(self) -> np.ndarray:
-        """Per-ball distance [m] of the true position from its (possibly moved) goal."""
+        """Per-ball distance [m] from its (possibly moved) goal: of the true position in
+        simulation, of the last measured position on a real-time system."""
+        if self.realtime:
+            log = self.end.log if self.end is not None else None
+            if log is None or not len(log["t"]):
+                return np.full(len(self.replanner.goals), np.nan)
+            p = np.asarray(log["measured"])[-1]
+            return np.hypot(p[:, 0] - self.replanner.goals[:, 0], p[:, 1] - self.replanner.goals[:, 1])
         plant = self.loop.systems["ball_plant"]
         x = plant.GetOutputPort("ball_states").Eval(plant.GetMyContextFromRoot(self.simulator.get_context()))
         s = np.asarray(x).reshape(-1, 4)

@@ -13,6 +13,11 @@ SIGINT / SIGTERM / SIGHUP (interrupts.Interrupted):
    ``fault`` ("" / the fault / "signal SIGTERM") and ``coils_off_confirmed``, and the exit
    status the command should end with (0, :data:`EXIT_FAULT`, 128 + signum, 1).
 
+With ``between_chunks`` (``magman live``) the run goes in chunks of ``chunk_s`` of loop time and
+``between_chunks(root context)`` is asked after each: a reason (a string, e.g. "Stop pressed")
+ends the run there, the same way as above (the report's ``stopped_by``; fault "" and exit
+status 0), None goes on.
+
 Before the run it asks for real-time scheduling (SCHED_FIFO) of the control thread and,
 when granted, pins it to one CPU; when the OS refuses it says so once (the report's
 ``realtime_scheduling``).  After it, a run with more than :data:`OVERRUN_WARN_FRACTION` of
@@ -23,6 +28,7 @@ import contextlib
 import gc
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 
 from magman_drake.interrupts import GUARD, Interrupted
@@ -47,6 +53,7 @@ class RealtimeEnd:
     exit_status: int = 0
     coils_off_confirmed: bool = None
     report: dict = field(default_factory=dict)
+    stopped_by: str = ""
 
     @property
     def unexpected(self) -> bool:
@@ -226,8 +233,45 @@ def realtime_process(say=_say):
         sys.setswitchinterval(switch)
 
 
-def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
-    """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring)."""
+def run_in_chunks(loop, duration_s: float, between_chunks, chunk_s: float = 0.05, realtime_rate: float = 1.0):
+    """diagram.run_closed_loop in chunks of ``chunk_s`` [s] of loop time, asking ``between_chunks(root
+    context)`` after each; returns ``(log, reason)``: the log (also ``loop.last_log``, a partial one
+    with ``interrupted`` when an exception ends the run, which is re-raised) and the reason
+    ``between_chunks`` gave to end the run early ("" when it ran ``duration_s``)."""
+    import numpy as np
+    from pydrake.systems.analysis import Simulator
+
+    from magman_drake.diagram import collect_log
+    from magman_drake.model.plant import configure_simulator, physics_stepper
+
+    simulator = Simulator(loop.diagram)
+    simulator.set_target_realtime_rate(realtime_rate)
+    configure_simulator(simulator, loop.config)
+    simulator.Initialize()
+    advance = physics_stepper(loop.systems, loop.platform, loop.config.plant)
+    t_start = time.perf_counter()
+    reason, error = None, None
+    try:
+        t = 0.0
+        while t < duration_s - 1e-12 and not reason:
+            t = min(duration_s, t + chunk_s)
+            advance(simulator, t)
+            reason = between_chunks(simulator.get_context())
+    except BaseException as e:  # noqa: B036 - keep what was recorded, then re-raise
+        error = e
+    log = collect_log(loop, simulator.get_context())
+    log["wall_time_s"] = np.array(time.perf_counter() - t_start)
+    log["interrupted"] = np.array(error is not None)
+    loop.last_log = log
+    if error is not None:
+        raise error
+    return log, str(reason or "")
+
+
+def run_realtime(loop, duration_s: float, say=_say, between_chunks=None, chunk_s: float = 0.05) -> RealtimeEnd:
+    """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring);
+    ``between_chunks(root context) -> reason or None``, asked every ``chunk_s`` [s] of loop time, may
+    end it early."""
     from magman_drake.diagram import run_closed_loop
 
     session = loop.hardware_session
@@ -238,14 +282,17 @@ def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
         sched = process.enter_context(realtime_process(say))
         if session is not None and hasattr(session, "wait_fresh_frame"):
             session.wait_fresh_frame(getattr(session, "startup_timeout_s", 5.0))
-        end.log = run_closed_loop(loop, duration_s, realtime_rate=1.0)
+        if between_chunks is None:
+            end.log = run_closed_loop(loop, duration_s, realtime_rate=1.0)
+        else:
+            end.log, end.stopped_by = run_in_chunks(loop, duration_s, between_chunks, chunk_s)
     except BaseException as e:  # noqa: B036 - every ending is handled the same way below
         end.error = e
     with GUARD.deferred():
         try:
             end.fault, end.exit_status = _classify(end.error, session)
-            if end.error is not None:  # the cause first; the coils' state once it is known
-                say(f"run ended: {end.fault}")
+            if end.error is not None or end.stopped_by:  # the cause first; the coils' state once it is known
+                say(f"run ended: {end.fault or end.stopped_by}")
             end.coils_off_confirmed = close_session(session, say)  # first of all: coils off
         finally:
             process.close()
@@ -263,6 +310,7 @@ def run_realtime(loop, duration_s: float, say=_say) -> RealtimeEnd:
         report["coils_off_confirmed"] = end.coils_off_confirmed
         report["realtime_scheduling"] = sched
         report["exit_status"] = end.exit_status
+        report["stopped_by"] = end.stopped_by
         ticks = int(report.get("ticks", 0) or 0)
         over = int(report.get("overruns", 0) or 0)
         report["overrun_fraction"] = over / max(ticks - 1, 1) if ticks > 1 else 0.0

@@ -4,13 +4,20 @@ The session is driven as the page drives it: the sliders set through Meshcat's o
 button's action (LiveSession.move_goal with the sliders' values, what poll_page does on a click).
 """
 
+import dataclasses
+import json
+import os
+import signal
+
 import numpy as np
+import pytest
 
 from magman_drake.config import load_system_config
-from magman_drake.live import BALL, GOAL_X, GOAL_Y, MOVE, STOP, LiveSession
+from magman_drake.live import BALL, GOAL_X, GOAL_Y, MOVE, PAGE_CLOSED, STOP, STOP_PRESSED, LiveSession, PageWatch
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
-from magman_drake.scenario import load_scenario
+from magman_drake.scenario import Ball, load_scenario
+from magman_drake.trajectory import minimum_jerk
 from magman_drake.visualization import make_meshcat
 
 
@@ -36,3 +43,146 @@ def test_a_goal_moved_on_the_page_is_reached():
     assert session.poll_page()  # Stop was not pressed
     session.replanner.close()
     np.testing.assert_array_less(session.final_errors_m(), 2e-3)
+
+
+class ScriptedPage:
+    """A Meshcat page driven by a test: a real Meshcat draws and holds the sliders; the buttons'
+    click counts and the browser connections are the script's (``script(page)`` runs at every look
+    at the buttons, i.e. once per chunk of the session)."""
+
+    def __init__(self, script=None, connections: int = 0):
+        self._meshcat = make_meshcat()
+        self.script = script
+        self.clicks = {MOVE: 0, STOP: 0}
+        self.connections = connections
+
+    def __getattr__(self, name):
+        return getattr(self._meshcat, name)
+
+    def GetButtonClicks(self, name):
+        if self.script is not None and name == MOVE:
+            self.script(self)
+        return self.clicks.get(name, 0)
+
+    def GetNumActiveConnections(self):
+        return self.connections
+
+
+class FakeConnections:
+    def __init__(self):
+        self.connections = 0
+
+    def GetNumActiveConnections(self):
+        return self.connections
+
+
+def test_page_closed_means_the_last_browser_left():
+    page = FakeConnections()
+    watch = PageWatch(page)
+    assert not watch.closed()  # nobody opened it yet: not closed (magman live --no-wait)
+    page.connections = 2
+    assert not watch.closed()
+    page.connections = 1
+    assert not watch.closed()  # one of two tabs closed
+    page.connections = 0
+    assert watch.closed()
+    page.connections = 1
+    assert not watch.closed()  # a reload comes back: open again
+    assert not PageWatch(None).closed()
+
+
+def test_closing_the_page_ends_a_simulated_session():
+    scenario = load_scenario("scenarios/simple.yaml")
+    config = load_system_config("systems/simulation_replan.yaml")
+    platform = Platform(scenario.platform_params(config.platform))
+    traj = minimum_jerk(platform, scenario.start_states(), scenario.goal_states(), 1.0)
+
+    def script(page):
+        page.connections = 1 if session.time_s < 0.3 - 1e-9 else 0
+
+    page = ScriptedPage(connections=1)
+    session = LiveSession(scenario, config, platform, traj, meshcat=page, realtime_rate=0.0)
+    page.script = script
+    session.run(5.0, say=lambda msg: None)
+    assert session.stopped_by == PAGE_CLOSED
+    assert session.time_s == pytest.approx(0.3)  # the first look with no browser
+
+
+def _emulated(tmp_path):
+    config = load_system_config("systems/emulated.yaml")
+    hw = config.hardware
+    # generous frame age and watchdog, and half the frames to render and search: this checks the
+    # session, not how busy the test machine is (with the other jobs of a loaded 2-core machine the
+    # frames at 100 Hz came 100+ ms late and the loop lost the ball)
+    emulator = dataclasses.replace(hw.emulator, frame_rate_hz=50.0, record_file=str(tmp_path / "last_packet.json"))
+    return dataclasses.replace(config, hardware=dataclasses.replace(
+        hw, watchdog_timeout_s=1.0, camera=dataclasses.replace(hw.camera, max_frame_age_s=1.0), emulator=emulator,
+        vision=dataclasses.replace(hw.vision, gate_m=0.04, max_missed_frames=10)))
+
+
+def test_emulated_session_reaches_a_moved_goal_and_stop_switches_the_coils_off(tmp_path):
+    """On the emulated platform, in real time: the goal moved through the page's sliders and Move
+    goal replans (without waiting for the plan), the ball gets there, Stop ends the run with the
+    coils off (their last packet the off packet) and the report says so.  The ball rests at its
+    goal first (a gentle task: a loaded machine delays frames by up to ~0.2 s)."""
+    rest = np.array([0.1125, 0.0875])
+    scenario = load_scenario("scenarios/simple.yaml")
+    scenario = dataclasses.replace(scenario, balls=[Ball(start=rest.copy(), goal=rest.copy())])
+    config = _emulated(tmp_path)
+    platform = Platform(scenario.platform_params(config.platform))
+    traj = minimum_jerk(platform, scenario.start_states(), scenario.goal_states(), 0.5)
+    goal = np.array([0.0875, 0.1])
+    said = []
+    near_since = [None]
+
+    def script(page):  # Move goal at 0.5 s; Stop once the estimate has been within 1.5 mm of the goal for 0.5 s
+        t = session.time_s
+        if t >= 0.5 and page.clicks[MOVE] == 0:
+            page.SetSliderValue(GOAL_X, float(goal[0]))
+            page.SetSliderValue(GOAL_Y, float(goal[1]))
+            page.clicks[MOVE] = 1
+        x = estimator.GetOutputPort("estimated_states").Eval(estimator.GetMyContextFromRoot(session._context))
+        near = session.switches and np.hypot(x[0] - goal[0], x[2] - goal[1]) < 1.5e-3
+        near_since[0] = (near_since[0] if near_since[0] is not None else t) if near else None
+        if (near and t - near_since[0] >= 0.5) or t >= 20.0:
+            page.clicks[STOP] = 1
+
+    page = ScriptedPage(connections=1)
+    session = LiveSession(scenario, config, platform, traj, meshcat=page)
+    estimator = session.loop.systems["estimator"]
+    page.script = script
+    assert session.replanner.blocking is False
+    emulator = session.loop.hardware_session.emulator
+    session.run(30.0, say=said.append)
+    end = session.end
+    rec = session.replanner.records
+    assert rec and rec[0].reason.startswith("goal of ball 0 moved to [0.0875, 0.1]") and rec[0].outcome == "used"
+    assert session.stopped_by == STOP_PRESSED and 2.0 < session.time_s < 20.0, end.report["fault"]
+    assert end.report["stopped_by"] == STOP_PRESSED and end.report["fault"] == "" and end.exit_status == 0
+    assert end.coils_off_confirmed is True and end.report["coils_off_confirmed"] is True
+    assert any(m.startswith("coils off: off packet written") for m in said)
+    last = json.loads((tmp_path / "last_packet.json").read_text())["last_packet"]
+    assert last["kind"] == "off" and last["currents_a"] == [0.0] * len(last["currents_a"])
+    assert np.all(emulator.state()[2] == 0.0)  # the emulated coils' currents after the session
+    np.testing.assert_array_less(session.final_errors_m(), 3e-3)  # as the camera saw it
+    np.testing.assert_allclose(emulator.state()[0][0], goal, atol=3e-3)  # the emulated ball itself
+
+
+def test_magman_live_on_the_emulated_platform_ends_on_sigterm_as_every_real_time_run(tmp_path):
+    """The command: `magman live --system <emulated>` runs, and SIGTERM ends it as every real-time
+    run ends (coils off first, report with the fault, exit status 143, no process left)."""
+    from test_signals import _finish, _start
+
+    args = ["live", "scenarios/simple.yaml", "--reference", "straight", "--no-wait", "--duration", "30"]
+    proc, report_path, kids, shm = _start(tmp_path, args=args, started="running ", settle_s=1.0)
+    assert len(kids) >= 2  # the emulator and the planning process
+    os.kill(proc.pid, signal.SIGTERM)
+    rc, stderr = _finish(proc, tmp_path, kids, shm)
+    assert rc == 143, stderr
+    assert "Traceback" not in stderr
+    report = json.loads(report_path.read_text())
+    assert report["fault"] == "signal SIGTERM" and report["coils_off_confirmed"] is True
+    assert report["exit_status"] == 143 and report["stopped_by"] == "" and report["ticks"] > 20
+    rec = json.loads((tmp_path / "last_packet.json").read_text())["last_packet"]
+    assert rec["kind"] == "off" and rec["currents_a"] == [0.0] * 4
+    assert stderr.index("run ended: signal SIGTERM") < stderr.index("coils off: off packet written")

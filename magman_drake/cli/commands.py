@@ -167,22 +167,61 @@ def cmd_sim(args) -> int:
 
 def cmd_live(args) -> int:
     from magman_drake.live import LiveSession, wait_for_page
-    from magman_drake.visualization import make_meshcat
+    from magman_drake.visualization import draw_scene, make_meshcat
 
     scenario, config, system_path, platform = _load(args.scenario, args.system)
-    if config.kind != "simulation":
-        raise UserError(f"{system_path}: kind is {config.kind!r}; `magman live` runs simulated systems")
     traj, _ = _reference(args, scenario, platform, config.control_period_s)
+    _check_reach(traj, config)
     meshcat = make_meshcat()
-    session = LiveSession(scenario, config, platform, traj, meshcat=meshcat)
-    say(f"Meshcat at {meshcat.web_url()}: choose a ball and its goal with the sliders, press "
-        "'Move goal'; 'Stop' (or Ctrl+C) ends the session")
-    if not args.no_wait:
-        wait_for_page(meshcat, say)
-    session.run(args.duration or 600.0, say=say)
+    realtime = config.kind != "simulation"
+    if realtime:  # the page before the platform opens: the coils stay off while nobody watches
+        draw_scene(meshcat, platform, scenario.obstacles, traj)
+        say(f"Meshcat at {meshcat.web_url()}: open it to start the {config.kind} session")
+        if not args.no_wait:
+            wait_for_page(meshcat, say)
+    session = LiveSession(scenario, config, platform, traj, meshcat=meshcat, config_path=system_path)
+    try:
+        say(f"Meshcat at {meshcat.web_url()}: choose a ball and its goal with the sliders, press "
+            "'Move goal'; 'Stop', closing the page or Ctrl+C ends the session"
+            + (" (coils off)" if realtime else ""))
+        if not args.no_wait and not realtime:
+            wait_for_page(meshcat, say)
+        duration = args.duration or 600.0
+        if realtime:
+            pid = getattr(getattr(session.loop.hardware_session, "emulator", None), "pid", None)
+            say(f"running {scenario.name} live on {system_path} ({config.kind}) for at most {duration:.2f} s "
+                "at real-time rate 1.0" + (f" (emulator pid {pid})" if pid else ""))
+    except BaseException:
+        session.close()
+        raise
+    session.run(duration, say=say)
     errors = session.final_errors_m()
-    say("final distance to the goals: " + ", ".join(f"ball {k} {1e3 * e:.2f} mm" for k, e in enumerate(errors)))
-    return 0
+    seen = "measured" if realtime else "true"
+    say(f"final distance to the goals ({seen}): "
+        + ", ".join(f"ball {k} {1e3 * e:.2f} mm" for k, e in enumerate(errors)))
+    return _live_end(args, session.end) if realtime else 0
+
+
+def _live_end(args, end) -> int:
+    """Say (and with --report write) a real-time live session's report; its exit status."""
+    from magman_drake.interrupts import GUARD
+
+    with GUARD.deferred():
+        for k, v in end.report.items():
+            say(f"  {k}: {v}")
+        if getattr(args, "report", None):
+            from magman_drake.atomic import write_text
+            from magman_drake.trajectory import jsonable
+
+            write_text(args.report, json.dumps(jsonable(end.report), indent=2, default=float))
+            say(f"wrote {args.report}")
+    if end.unexpected:
+        raise end.error
+    if end.error is not None and end.exit_status < 128:
+        say(f"magman: error: run ended by a fault: {end.fault}")
+    elif end.exit_status >= 128:
+        say(f"magman: interrupted by {end.fault.removeprefix('signal ')}")
+    return end.exit_status
 
 
 def cmd_plan(args) -> int:

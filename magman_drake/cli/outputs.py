@@ -33,6 +33,7 @@ _OUTPUTS = {
             "--report": ("report", (".json",))},
     "play": {"--html": ("html", (".html", ".htm")), "--wav": ("wav", (".wav",)),
              "--report": ("report", (".json",)), "--plots": ("plots", "dir")},
+    "live": {"--report": ("report", (".json",))},
     "identify": {"--out": ("out", (".yaml", ".yml"))},
     "calibrate": {"--out": ("out", (".yaml", ".yml", ".json"))},
     "maps": {"--out": ("out", "dir")},

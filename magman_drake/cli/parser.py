@@ -59,14 +59,16 @@ def _add_sim(sub) -> None:
 
 
 def _add_live(sub) -> None:
-    s = sub.add_parser("live", help="the simulated closed loop in real time; move goals live in the Meshcat page")
+    s = sub.add_parser("live", help="the closed loop in real time (simulated, emulated or hardware); move goals "
+                                    "live in the Meshcat page")
     s.add_argument("scenario")
     s.add_argument("--system", default="systems/simulation_replan.yaml",
-                   help="a simulated system config (default %(default)s)")
+                   help="a system config of any kind (default %(default)s)")
     s.add_argument("--trajectory")
     s.add_argument("--reference", choices=("plan", "straight"), default="plan")
     s.add_argument("--duration", type=float, help="real-time seconds at most (default 600)")
     s.add_argument("--no-wait", action="store_true", help="start without waiting for a browser on the page")
+    s.add_argument("--report", help="emulated/hardware: write the run's report (JSON) here")
     s.set_defaults(func=cmd_live)
 
 
