@@ -163,3 +163,45 @@ def test_first_tick_waits_for_a_fresh_frame():
     t0 = time.monotonic()
     assert session.wait_fresh_frame(0.05) == pytest.approx(0.3, abs=0.05) and time.monotonic() - t0 < 0.5
     assert session.close() is True
+
+
+def test_run_in_chunks_asks_between_chunks_and_stops_where_told():
+    from magman_drake.config import load_system_config
+    from magman_drake.model.platform import Platform
+    from magman_drake.trajectory import minimum_jerk
+
+    config = load_system_config("systems/simulation.yaml")
+    platform = Platform(config.platform)
+    traj = minimum_jerk(platform, [[0.05, 0, 0.1, 0]], [[0.1, 0, 0.1, 0]], 0.5)
+    loop = D.build_closed_loop(config, platform, traj)
+    asked = []
+
+    def between(context):
+        asked.append(context.get_time())
+        return "Stop pressed" if context.get_time() >= 0.2 - 1e-9 else None
+
+    log, reason = R.run_in_chunks(loop, 1.0, between, chunk_s=0.05, realtime_rate=0.0)
+    assert reason == "Stop pressed" and loop.last_log is log
+    np.testing.assert_allclose(asked, [0.05, 0.1, 0.15, 0.2])
+    assert log["t"][-1] == pytest.approx(0.2) and log["x"][-1, 0, 0] > 0.05  # the ball moved on its plan
+    log, reason = R.run_in_chunks(D.build_closed_loop(config, platform, traj), 0.12, lambda c: None, chunk_s=0.05,
+                                  realtime_rate=0.0)
+    assert reason == "" and log["t"][-1] == pytest.approx(0.12)
+
+
+def test_a_stop_between_chunks_ends_the_run_as_every_run_ends(monkeypatch, no_rt):
+    session = Session()
+    session.driver.send(np.full(64, 0.1))
+    said = []
+
+    def chunks(loop, duration, between, chunk_s):
+        assert between("context") is None and chunk_s == 0.05
+        loop.last_log = {"t": np.arange(5) * 0.01}
+        return loop.last_log, "page closed"
+
+    monkeypatch.setattr(R, "run_in_chunks", chunks)
+    end = R.run_realtime(_loop(session), 10.0, say=said.append, between_chunks=lambda c: None)
+    assert end.stopped_by == "page closed" and end.report["stopped_by"] == "page closed"
+    assert end.fault == "" and end.exit_status == 0 and end.error is None and end.log["t"].shape == (5,)
+    assert end.coils_off_confirmed is True and _is_off(session.port.writes[-1]) and session.closes == 1
+    assert said[-2:] == ["run ended: page closed", "coils off: off packet written to /dev/fake"]
