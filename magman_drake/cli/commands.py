@@ -174,6 +174,8 @@ def cmd_live(args) -> int:
     _check_reach(traj, config)
     meshcat = make_meshcat()
     realtime = config.kind != "simulation"
+    if scenario.disturbances and config.kind == "hardware":
+        say(f"warning: {scenario.path}: disturbances are not applied on hardware (only simulated and emulated)")
     if realtime:  # the page before the platform opens: the coils stay off while nobody watches
         draw_scene(meshcat, platform, scenario.obstacles, traj)
         say(f"Meshcat at {meshcat.web_url()}: open it to start the {config.kind} session")
