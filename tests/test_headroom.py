@@ -58,18 +58,28 @@ def test_utilisation_is_the_share_of_the_largest_force_in_that_direction():
     x[:, :, 0], x[:, :, 2] = r[:, 0], r[:, 1]
     u = rng.normal(size=(3, 3, 2)) * 0.01
     tr = Trajectory(t=np.arange(4) * 0.01, x=x, u=u)
-    got = headroom.force_utilisation(P, tr).reshape(2, 3)  # knots 0 and 2
+    got = headroom.force_utilisation(P, tr)  # knots 0 and 2
+    assert got.shape == (2, 3)
     for i, k in enumerate((0, 2)):
         for b in range(3):
             assert got[i, b] == pytest.approx(_lp_free_utilisation(r[b], u[k, b]), rel=1e-6)
 
 
 def test_stretched_horizon_brings_the_peak_to_the_limit():
-    util = np.array([0.3, 0.9, 1.0, 0.95])
+    util = np.array([[0.3], [0.9], [1.0], [0.95]])  # one ball, four samples
     T2 = headroom.stretched_horizon(1.5, util, 0.01)
     assert T2 == pytest.approx(math.ceil(100 * 1.5 * math.sqrt(1 / headroom.LIMIT)) / 100)
     assert 1.0 * (1.5 / T2) ** 2 <= headroom.LIMIT  # forces along a path scale with 1/T^2
-    assert headroom.is_tight(util) and not headroom.is_tight(np.array([0.9, 0.3, 0.2]))
+    assert headroom.is_tight(util) and not headroom.is_tight(np.array([[0.9], [0.3], [0.2]]))
+
+
+def test_one_ball_at_the_limit_makes_the_task_tight():
+    nan = np.nan
+    util = np.array([[0.9, 0.1, 0.2], [0.95, 0.2, nan], [0.8, 0.1, nan], [0.3, 0.2, 0.1]])  # (S, M)
+    assert headroom.share_above_tight(util) == pytest.approx(0.75)  # ball 0: 3 of its 4 samples
+    assert float(np.nanmean(util > 0.7)) < 0.5  # pooled over the balls it would not count
+    assert headroom.is_tight(util)
+    assert headroom.share_above_tight(np.full((3, 2), nan)) == 0.0  # no force at all
 
 
 @pytest.fixture(scope="module")

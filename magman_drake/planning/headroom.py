@@ -9,13 +9,14 @@ tasks with 6-46 mm, and two balls of env2 hit the obstacle).  ``plan.headroom: t
 
 * minimum time (``horizon: min``): every activation at most :data:`LIMIT` (0.5; the
   study: 1.28-1.38 mm RMS at 0.5, 1.94-2.18 mm at 0.7; T 0.98 s instead of 0.69 s);
-* a fixed horizon that is tight for its task: if more than :data:`TIGHT_SHARE` of the
-  plan's forces use more than :data:`TIGHT_UTILISATION` of what the coils can give in
-  that direction (:func:`force_utilisation`; the 1.5 s obstacle tasks: 80-96 %), the task
+* a fixed horizon that is tight for its task: if, for some ball, more than
+  :data:`TIGHT_SHARE` of its plan's forces use more than :data:`TIGHT_UTILISATION` of
+  what the coils can give in that direction (:func:`force_utilisation`; the 1.5 s
+  obstacle tasks: 80-96 %; one ball of a random six-ball task: 75 %), the task
   is planned again on the horizon stretched so the same path needs at most :data:`LIMIT`
   of it (:func:`stretched_horizon`), with activations at most :data:`LIMIT` (at 0.7
   environment 2 still tracked with up to 23 mm RMS).  Fixed horizons with room (every
-  other bundled task: at most 42 % of samples above 0.7) are planned exactly as asked.
+  other bundled task: at most 42 % of a ball's samples above 0.7) are planned exactly as asked.
 
 ``plan.headroom: off`` (false), or an ``activation_limit`` below 1 (the user's own reserve),
 plans the task as written: the thesis's raw times.  The plan's report says what was
@@ -57,12 +58,14 @@ def force_utilisation(platform, trajectory, radius_m: float = ALLOCATOR_RADIUS_M
     """Per sampled knot and ball, |u| over the largest force [N] the coils within ``radius_m``
     can give at that position in u's direction with 0 <= v <= 1 (a linear programme:
     max s s.t. G v = s u/|u|).  1 means the plan asks for everything in that direction.
-    Returns a flat array (forces below 1 uN are left out)."""
+    Returns (S, M), S the knots sampled (every :data:`SAMPLE_EVERY`-th); NaN where the
+    force is below 1 uN."""
     from scipy.optimize import linprog
 
     x, u = trajectory.x, trajectory.u
-    out = []
-    for k in range(0, u.shape[0], SAMPLE_EVERY):
+    knots = range(0, u.shape[0], SAMPLE_EVERY)
+    out = np.full((len(knots), u.shape[1]), np.nan)
+    for i, k in enumerate(knots):
         for b in range(u.shape[1]):
             norm = float(np.linalg.norm(u[k, b]))
             if norm < 1e-6:
@@ -75,20 +78,32 @@ def force_utilisation(platform, trajectory, radius_m: float = ALLOCATOR_RADIUS_M
             a_eq = np.hstack([G, -(u[k, b] / norm)[:, None]])
             res = linprog(c, A_eq=a_eq, b_eq=np.zeros(2), bounds=[(0.0, 1.0)] * n + [(0.0, None)],
                           method="highs")
-            out.append(norm / res.x[-1] if res.status == 0 and res.x[-1] > 0 else math.inf)
-    return np.asarray(out, dtype=float)
+            out[i, b] = norm / res.x[-1] if res.status == 0 and res.x[-1] > 0 else math.inf
+    return out
+
+
+def share_above_tight(utilisation: np.ndarray) -> float:
+    """The largest over the balls of the share of a ball's samples above :data:`TIGHT_UTILISATION`
+    (one ball at the limit for most of its move is enough: the others do not lend it force)."""
+    u = np.atleast_2d(np.asarray(utilisation, float))
+    counted = np.isfinite(u) | np.isinf(u)
+    n = counted.sum(axis=0)
+    above = (np.nan_to_num(u, nan=0.0) > TIGHT_UTILISATION).sum(axis=0)
+    return float(np.max(np.where(n > 0, above / np.maximum(n, 1), 0.0), initial=0.0))
 
 
 def is_tight(utilisation: np.ndarray) -> bool:
-    """More than :data:`TIGHT_SHARE` of the samples above :data:`TIGHT_UTILISATION`."""
-    return utilisation.size > 0 and float(np.mean(utilisation > TIGHT_UTILISATION)) > TIGHT_SHARE
+    """Some ball has more than :data:`TIGHT_SHARE` of its samples above :data:`TIGHT_UTILISATION`."""
+    return share_above_tight(utilisation) > TIGHT_SHARE
 
 
 def stretched_horizon(horizon_s: float, utilisation: np.ndarray, period_s: float) -> float:
     """The horizon [s] on which the same path needs at most :data:`LIMIT` of the force:
     forces along a path scale with 1/T^2, so T' = T sqrt(peak / LIMIT), rounded up to
     the control period."""
-    peak = float(np.max(utilisation[np.isfinite(utilisation)], initial=1.0))
+    u = np.asarray(utilisation, float)
+    finite = u[np.isfinite(u)]
+    peak = float(np.max(finite, initial=1.0))
     t = horizon_s * math.sqrt(max(peak, LIMIT) / LIMIT)
     return math.ceil(t / period_s - 1e-9) * period_s
 
@@ -119,9 +134,10 @@ def summary(mode: str, utilisation: np.ndarray | None = None, requested_s: float
             planned_s: float | None = None, limit: float | None = None, note: str | None = None) -> dict:
     """The report's ``headroom`` entry: what was done and the figures it was decided on."""
     out = {"mode": mode}
-    if utilisation is not None and utilisation.size:
-        out["share_above_tight"] = float(np.mean(utilisation > TIGHT_UTILISATION))
-        out["peak_utilisation"] = float(np.max(utilisation))
+    finite = None if utilisation is None else np.asarray(utilisation, float)
+    if finite is not None and np.isfinite(finite).any():
+        out["share_above_tight"] = share_above_tight(finite)
+        out["peak_utilisation"] = float(np.nanmax(finite))
     if requested_s is not None:
         out["requested_horizon_s"] = float(requested_s)
     if planned_s is not None:

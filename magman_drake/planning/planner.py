@@ -500,10 +500,9 @@ def _plan_fixed_with_headroom(scenario, platform, period_s, rrt_path_out, t_star
         res.report.headroom = headroom.summary("as asked", util, T, T)
         return res
     T2 = headroom.stretched_horizon(T, util, period_s)
-    tight = headroom.TIGHT_UTILISATION
-    log.warning("plan: the %.2f s horizon needs more than %.0f %% of the coils' force on %.0f %% of the plan, "
-                "leaving the tracker too little; planning %.2f s instead (plan.headroom: off keeps %.2f s)",
-                T, 100 * tight, 100 * float(np.mean(util > tight)), T2, T)
+    log.warning("plan: the %.2f s horizon needs more than %.0f %% of the coils' force on %.0f %% of a ball's "
+                "plan, leaving the tracker too little; planning %.2f s instead (plan.headroom: off keeps %.2f s)",
+                T, 100 * headroom.TIGHT_UTILISATION, 100 * headroom.share_above_tight(util), T2, T)
     stretched = headroom.stretched_scenario(scenario, T2)
     try:
         res2 = _plan_once(stretched, platform, period_s, rrt_path_out, None, t_start)
