@@ -13,6 +13,7 @@ then ends with its status after the clean-up (:meth:`SignalGuard.pending`).
 import contextlib
 import os
 import signal
+import sys
 
 SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
 
@@ -106,3 +107,46 @@ class SignalGuard:
 
 
 GUARD = SignalGuard()
+
+
+@contextlib.contextmanager
+def signals_blocked_for_children():
+    """Block SIGINT, SIGTERM and SIGHUP in this thread while child processes are started.
+
+    A child inherits the blocked mask across exec: multiprocessing's resource tracker (which
+    ignores SIGINT and SIGTERM itself, but not SIGHUP: a closing terminal killed it, and the
+    parent's later unregister calls then printed KeyError tracebacks from a fresh tracker)
+    never receives them, and the emulator child is shielded until it ignores them itself.
+    A signal arriving meanwhile stays pending for this process and is handled after the block.
+    """
+    sigs = set(SIGNALS)
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextlib.contextmanager
+def spawn_without_main():
+    """Hide ``__main__``'s file and spec while starting a spawn child.
+
+    The child then does not re-run the parent's main script (which would start
+    a second emulator from a script without an ``if __name__ == "__main__"``
+    guard, and costs the import of the CLI or pytest); its target and
+    arguments live in importable package modules.
+    """
+    main = sys.modules.get("__main__")
+    saved = {a: main.__dict__[a] for a in ("__spec__", "__file__") if main is not None and a in main.__dict__}
+    try:
+        if main is not None:
+            main.__dict__.pop("__file__", None)
+            main.__dict__["__spec__"] = None
+        yield
+    finally:
+        if main is not None:
+            main.__dict__.pop("__spec__", None)
+            main.__dict__.update(saved)

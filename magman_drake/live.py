@@ -113,7 +113,7 @@ class PlanningProcess:
     def __init__(self):
         import multiprocessing as mp
 
-        from magman_drake.hardware.emulator_process import _signals_blocked_for_children, _spawn_without_main
+        from magman_drake.interrupts import signals_blocked_for_children, spawn_without_main
 
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
@@ -121,7 +121,7 @@ class PlanningProcess:
         self._lock = threading.Lock()
         self._next = 0
         self.process = ctx.Process(target=_planning_child, args=(child,), name="magman-planner", daemon=True)
-        with _signals_blocked_for_children(), _spawn_without_main():
+        with signals_blocked_for_children(), spawn_without_main():
             self.process.start()
         child.close()
         self._ready = threading.Event()

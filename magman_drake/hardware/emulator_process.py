@@ -21,7 +21,6 @@ switches the coils off through the pty before it stops the child.
 """
 
 import atexit
-import contextlib
 import signal
 import sys
 import threading
@@ -30,6 +29,7 @@ import time
 import numpy as np
 
 from magman_drake.hardware.emulator_device import Emulator
+from magman_drake.interrupts import signals_blocked_for_children, spawn_without_main
 
 
 class EmulatorProcessError(RuntimeError):
@@ -236,49 +236,6 @@ def _emulator_child(conn, event, config, platform, initial_positions, colors, ri
         ring.close(unlink=False)
 
 
-@contextlib.contextmanager
-def _signals_blocked_for_children():
-    """Block SIGINT, SIGTERM and SIGHUP in this thread while child processes are started.
-
-    A child inherits the blocked mask across exec: multiprocessing's resource tracker (which
-    ignores SIGINT and SIGTERM itself, but not SIGHUP: a closing terminal killed it, and the
-    parent's later unregister calls then printed KeyError tracebacks from a fresh tracker)
-    never receives them, and the emulator child is shielded until it ignores them itself.
-    A signal arriving meanwhile stays pending for this process and is handled after the block.
-    """
-    sigs = {s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None}
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-@contextlib.contextmanager
-def _spawn_without_main():
-    """Hide ``__main__``'s file and spec while starting a spawn child.
-
-    The child then does not re-run the parent's main script (which would start
-    a second emulator from a script without an ``if __name__ == "__main__"``
-    guard, and costs the import of the CLI or pytest); its target and
-    arguments live in importable package modules.
-    """
-    main = sys.modules.get("__main__")
-    saved = {a: main.__dict__[a] for a in ("__spec__", "__file__") if main is not None and a in main.__dict__}
-    try:
-        if main is not None:
-            main.__dict__.pop("__file__", None)
-            main.__dict__["__spec__"] = None
-        yield
-    finally:
-        if main is not None:
-            main.__dict__.pop("__spec__", None)
-            main.__dict__.update(saved)
-
-
 class EmulatorProcess:
     """The emulated platform in a child process; the surface of :class:`Emulator` the session uses.
 
@@ -311,7 +268,7 @@ class EmulatorProcess:
         self._calibration = None
         try:
             ctx = mp.get_context("spawn")
-            with _signals_blocked_for_children():
+            with signals_blocked_for_children():
                 from multiprocessing import resource_tracker
 
                 resource_tracker.ensure_running()  # started here, so it never sees SIGHUP either
@@ -322,7 +279,7 @@ class EmulatorProcess:
                     target=_emulator_child, name="magman-emulator", daemon=True,
                     args=(child_conn, self.event, config, platform, r0, list(cols), self.ring.name, slots,
                           contacts, tuple(disturbances)))
-                with _spawn_without_main():
+                with spawn_without_main():
                     self.process.start()
             child_conn.close()
             atexit.register(self.stop)
