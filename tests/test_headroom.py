@@ -170,3 +170,28 @@ def test_the_re_timed_guess_keeps_the_path_and_scales_the_forces(tight):
     c = first.duration / T2
     np.testing.assert_allclose(np.abs(g.u).max(), c * c * np.abs(first.u).max(), rtol=0.05)
     assert g.v.max() <= headroom.LIMIT
+
+
+def test_minimum_time_phase_two_that_fails_is_tried_again_on_a_longer_horizon(monkeypatch):
+    from magman_drake.planning import planner
+    from magman_drake.planning.report import PlanningError
+
+    real = planner._margin_rounds
+    horizons = []
+
+    def rounds(task, N, T, guess, from_coarse):
+        horizons.append(T)
+        if len(horizons) == 1:
+            task.report.error = "phase 2 (test)"
+            raise PlanningError("phase 2: no feasible trajectory (test)", {"success": False})
+        return real(task, N, T, guess, from_coarse)
+
+    monkeypatch.setattr(planner, "_margin_rounds", rounds)
+    scen = _scenario(horizon="min", cost="current", phase1_knots=12)
+    res = plan(scen, P, period_s=PERIOD)
+    T1 = res.report.phase1_horizon_s
+    assert len(horizons) == 2 and horizons[1] > horizons[0]
+    assert horizons[1] == pytest.approx(max(horizons[0] + PERIOD, math.ceil(T1 * 1.02 / PERIOD - 1e-9) * PERIOD))
+    assert res.trajectory.duration == pytest.approx(horizons[1])
+    assert "error" not in res.report.to_dict() and res.report.success
+    assert verify_plan(scen, res, P)["ok"]

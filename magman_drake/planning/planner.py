@@ -43,7 +43,7 @@ from magman_drake.planning.options import FineSolveError, PlanOptions
 from magman_drake.planning.polish import window_polish
 from magman_drake.planning.refine import (coarse_factor, continuation_solve, on_solution_sets, optimality,
                                           refine_fine, refine_solution)
-from magman_drake.planning.report import CoilsPerKnot, PlanReport, PlanningError, fail
+from magman_drake.planning.report import NOT_SET, CoilsPerKnot, PlanReport, PlanningError, fail
 from magman_drake.planning.scp import minimum_time_scp, solve_scp, time_scale
 from magman_drake.scenario import PlanConfig, Scenario
 from magman_drake.trajectory import Trajectory, jsonable, knot_count, minimum_jerk
@@ -62,6 +62,7 @@ WINDOW_WARM_TRUST_MM = 3.0      # their SCP's initial trust radius [mm] (a whole
 KNOT_MARGIN_M = 1e-4       # added to the knot constraints [m]: the arcs between knots bulge ~h^2 a / 8
 MARGIN_GROWTH = 1.5        # a margin round adds this multiple of the shortfall ...
 MARGIN_STEP_M = 1e-4       # ... plus this [m] to the knot margin
+PHASE2_STRETCHES = (1.02, 1.05)  # minimum time: phase 2 tried again on phase 1's T times these
 
 
 @dataclass
@@ -250,7 +251,27 @@ def _minimum_time_phase1(task: _Task, path, clearance, period_s: float):
     report.phase1_horizon_s = s1.T
     log.info(f"phase 1: T = {s1.T * 1e3:.1f} ms in {s1.wall_time_s:.2f} s; "
              f"phase 2 on {N} knots, T = {T * 1e3:.0f} ms")
-    return T, N, resample(s1, N, T, cfg.activation_limit)
+    return T, N, s1
+
+
+def _minimum_time_phase2(task: _Task, T: float, N: int, s1: NlpSolution, period_s: float):
+    """Phase 2 of Algorithm 2 on the control grid from phase 1's solution re-timed to T; if it
+    fails there (phase 1's coarse knots at the force limit can leave the fine grid no slack), again
+    on T longer by each of :data:`PHASE2_STRETCHES` in turn.  Returns (problem, solution,
+    continuous-time distances, T [s], N)."""
+    limit = task.cfg.activation_limit
+    for k, stretch in enumerate((1.0,) + PHASE2_STRETCHES):
+        if k:
+            T = max(T + period_s, (knot_count(s1.T * stretch, period_s) - 1) * period_s)
+            N = knot_count(T, period_s)
+            log.info(f"phase 2 failed ({failure}); again on T = {T * 1e3:.0f} ms ({N} knots)")
+        try:
+            return _margin_rounds(task, N, T, resample(s1, N, T, limit), False) + (T, N)
+        except PlanningError as e:
+            if k == len(PHASE2_STRETCHES) or e.report.get("time_limit_reached"):
+                raise
+            failure = str(e)
+            task.report.error = NOT_SET  # the failed attempt stays in report.phases
 
 
 def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: Trajectory | None = None):
@@ -537,10 +558,10 @@ def _plan_once(scenario: Scenario, platform: Platform | None, period_s: float, r
     if initial is not None:
         task.report.init = "initial trajectory"
     if task.cfg.horizon is None and initial is None:
-        T, N, guess = _minimum_time_phase1(task, path, clearance, period_s)
-        from_coarse = False
+        T, N, s1 = _minimum_time_phase1(task, path, clearance, period_s)
+        problem, sol, cont, T, N = _minimum_time_phase2(task, T, N, s1, period_s)
     else:
         T, N, guess, from_coarse = _fixed_horizon_seed(task, path, clearance, period_s, initial)
-    problem, sol, cont = _margin_rounds(task, N, T, guess, from_coarse)
+        problem, sol, cont = _margin_rounds(task, N, T, guess, from_coarse)
     sol, task.report.optimality = optimality(problem, sol)
     return _result(task, sol, cont, N, T, path, t_start)
