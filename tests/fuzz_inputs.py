@@ -33,6 +33,7 @@ SCENARIO_FIELDS = {
     ("plan", "time_limit_s"): [0, -1, 1e9] + BAD_NUMBERS,
     ("plan", "coil_radius_m"): [0, -0.04, 5.0] + BAD_NUMBERS[:5],
     ("plan", "activation_limit"): [0, -0.5, 1.5] + BAD_NUMBERS,
+    ("plan", "headroom"): ["auto", 2, "maybe", [True], {"on": 1}, 0.5],
     ("plan", "model_drag_n_s_per_m"): [-0.1, 100.0] + BAD_NUMBERS,
     ("plan", "solver_options"): [{"no_such_option": 1}, {"max_iterations": -1}, {"max_iterations": 1e9},
                                  {"multires": "yes"}, {"fine_solve": "half"}, {"qp_solver": "gurobi"},
