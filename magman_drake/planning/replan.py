@@ -66,6 +66,7 @@ class ReplanRecord:
     outcome: str = "pending"  # "used", "failed: ...", "rejected: ...", "pending"
     horizon_s: float = math.nan
     safety_margin_m: float = math.nan  # the margin the new plan was planned and verified with [m]
+    held_clearance_m: float = 0.0  # the held balls' extra obstacle radius beyond ball radius and margin [m]
     held: tuple = ()     # the balls planned at rest where they are (taken as held)
     resumed: tuple = ()  # the held balls planned to their goals again
 
@@ -211,6 +212,28 @@ def replan_margin(scenario, platform, starts: np.ndarray, force_n: float = math.
     return max(MIN_REPLAN_MARGIN_M, min(float(scenario.plan.safety_margin), allowed))
 
 
+def held_clearance(platform, starts: np.ndarray, held, margin_m: float, wanted_m: float,
+                   force_n: float) -> float:
+    """The extra radius [m] the held balls (indices) get as obstacles, beyond the ball radius
+    and the margin ``margin_m`` [m]: ``wanted_m`` [m], or what the start states ``starts``
+    (M, 4) allow, less :data:`MARGIN_SLACK_M`: the smallest surface gap between a held ball
+    and another less the other's braking distance m c^2 / (2 F) towards it at ``force_n``
+    [N] and less the margin; at least 0."""
+    s = np.asarray(starts, float).reshape(-1, 4)
+    rb, m = platform.ball_radius, platform.m_eff
+    allowed = wanted_m
+    for i in held:
+        for j in range(len(s)):
+            if j in held:
+                continue
+            d = s[j, [0, 2]] - s[i, [0, 2]]
+            dist = float(np.linalg.norm(d))
+            closing = max(0.0, -float(np.dot(d, s[j, [1, 3]])) / max(dist, 1e-9))
+            gap = dist - 2 * rb - m * closing ** 2 / (2 * force_n)
+            allowed = min(allowed, gap - margin_m - MARGIN_SLACK_M)
+    return max(0.0, float(allowed))
+
+
 def braking_force(platform, v_max: float = 1.0, samples: int = 15) -> float:
     """A force [N] the coils can give a ball in any direction over most of the coil grid: per
     sampled point the smallest over 8 directions of the sum of each coil's positive
@@ -283,13 +306,15 @@ def warm_start(old: Trajectory, start_s: float, starts: np.ndarray, num_knots: i
 
 
 def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float,
-                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0):
+                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0,
+                    force_reserve: float = 0.0):
     """The scenario of a replan: the same task (obstacles, costs, solver) from the states
     ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
     with the safety margin ``margin_m`` [m] (None: the scenario's).  The balls ``held``
     (indices) are left out of it and are obstacles instead: circles of radius
     ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
-    :func:`with_held`)."""
+    :func:`with_held`).  ``force_reserve``: the share of ``plan.activation_limit`` the plan
+    leaves unused (headroom for the tracker)."""
     from magman_drake.model.obstacles import Circle
     balls = [dataclasses.replace(b, start=np.array([s[0], s[2]]), start_velocity=np.array([s[1], s[3]]),
                                  goal=np.asarray(g, float), goal_velocity=np.zeros(2))
@@ -300,7 +325,7 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
     margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
     # the horizon is the replanner's choice (braking_horizon): plan.headroom does not stretch it
     plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin,
-                               headroom=False)
+                               headroom=False, activation_limit=scenario.plan.activation_limit * (1.0 - force_reserve))
     return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
 
 
@@ -313,6 +338,19 @@ def with_held(trajectory: Trajectory, starts: np.ndarray, held) -> Trajectory:
         x = np.insert(x, i, np.broadcast_to(at, (x.shape[0], 4)), axis=1)
         u = np.insert(u, i, 0.0, axis=1)
     return dataclasses.replace(trajectory, x=x, u=u)
+
+
+def held_at_rest(trajectory: Trajectory, states: np.ndarray, held) -> Trajectory:
+    """``trajectory`` with the balls ``held`` (indices) at rest where ``states`` (M, 4)
+    measure them, zero forces, the others' plan unchanged: what the loop follows from the
+    moment a ball is taken as held until the plan around it starts (the tracker no longer
+    drives the coils against the hold, nor with them the balls nearby)."""
+    s = np.asarray(states, float).reshape(-1, 4)
+    rest = np.array([[s[i, 0], 0.0, s[i, 2], 0.0] for i in range(len(s))])
+    out = with_held(without_held(trajectory, held), rest, held)
+    report = dict(trajectory.report) if isinstance(trajectory.report, dict) else {}
+    out.report = report
+    return out
 
 
 def without_held(trajectory: Trajectory, held) -> Trajectory:
@@ -375,6 +413,8 @@ class Replanner:
         self.records: list[ReplanRecord] = []
         self.held: dict[int, float] = {}  # ball -> loop time [s] it was taken as held
         self._resumed: tuple = ()  # the balls let go for the next request
+        self._stop: tuple = ()  # the balls just taken as held
+        self._at_rest: Trajectory | None = None  # the active plan with them at rest, for the next poll
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         self._own_executor = executor is None
         self._plan_fn = plan_fn
@@ -383,7 +423,8 @@ class Replanner:
         self._goal_changed: str | None = None
         self._last_request_s = -math.inf
         self._separation_m = 2 * platform.ball_radius + scenario.plan.safety_margin
-        self._brake_n = braking_force(platform, scenario.plan.activation_limit)
+        # the force a new plan may count on (the share left after the tracker's reserve) [N]
+        self._brake_n = braking_force(platform, scenario.plan.activation_limit * (1.0 - self.settings.force_reserve))
 
     def set_goal(self, ball: int, goal_m) -> None:
         """Move ball ``ball``'s goal to ``goal_m`` (2,) [m]; the next tick replans."""
@@ -417,6 +458,7 @@ class Replanner:
                                        self.settings.held_speed_mps) if i not in self.held]
         if new:
             self.held.update({i: t for i in new})
+            self._stop = tuple(new)
             err = tracking_error(s, trajectory, t)
             return "; ".join(f"ball {i} does not follow its plan ({err[i] * 1e3:.1f} mm off, "
                              f"{np.hypot(s[i, 1], s[i, 3]) * 1e3:.0f} mm/s): held" for i in new)
@@ -438,6 +480,10 @@ class Replanner:
         at once, dropping a plan being made) and none is running."""
         event = self.held_event(t, states, active.trajectory)
         if event is not None:
+            if self._stop:
+                self._at_rest = held_at_rest(active.trajectory, states, self._stop)
+                self._at_rest.report["replan_reason"] = f"{event} (at rest until the plan around it)"
+                self._stop = ()
             if self._pending is not None:
                 self._drop_pending(f"superseded: {event}")
             self.request(t, states, active.trajectory, event)
@@ -449,10 +495,12 @@ class Replanner:
             self.request(t, states, active.trajectory, reason)
 
     def _drop_pending(self, outcome: str) -> None:
-        """Drop the plan being made; a worker of our own still running it is left to finish
-        in the background and a new one plans from now on (the next plan does not queue)."""
+        """Drop the plan being made.  Real time: a worker of our own still running it is left
+        to finish in the background and a new one plans from now on (the next plan does not
+        queue).  Blocking (simulation): the next plan queues behind it on the same worker, as
+        two planners in parallel threads can break pydrake's argument conversions."""
         p, self._pending = self._pending, None
-        if not p.future.cancel() and self._own_executor:
+        if not p.future.cancel() and self._own_executor and not self.blocking:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         p.record.outcome = outcome
@@ -508,8 +556,10 @@ class Replanner:
             return record
         horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals, record.resumed)
         held = record.held
+        extra_m = record.held_clearance_m = held_clearance(self.platform, starts, held, record.safety_margin_m,
+                                 self.settings.held_clearance_m, self._brake_n) if held else 0.0
         scen = replan_scenario(self.scenario, starts, goals, horizon, record.safety_margin_m, held,
-                               self.platform.ball_radius)
+                               self.platform.ball_radius + extra_m, self.settings.force_reserve)
         log.info("replan at %.3f s (%s): new plan from %.3f s, horizon %.2f s, margin %.1f mm", t, reason,
                  start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
@@ -537,6 +587,9 @@ class Replanner:
     def poll(self, t: float) -> Trajectory | None:
         """A verified new plan once its start time is due: the plan if it is ready (blocking: awaited),
         else None (a late plan is handed over at the first tick after it is ready)."""
+        if self._at_rest is not None:
+            out, self._at_rest = self._at_rest, None
+            return out
         p = self._pending
         if p is None or t < p.record.start_s - 1e-9:  # a plan starts at its start time, not before
             return None
