@@ -107,16 +107,12 @@ class ReplanConfig:
     min_interval_s: no new request sooner than this after the last one [s].
     min_horizon_s: the shortest horizon of a new plan [s].
     held_speed_mps: a ball measured slower than this [m/s] while its plan moves it at more
-        than twice this, and more than ``error_threshold_m`` off its plan, is taken as held
-        (it does not respond to the coils): it is planned at rest where it is, the others
-        around it, at once (no ``min_interval_s``; a plan being made is dropped); 0: off.
+        than twice this, and more than ``held_error_m`` off its plan, is taken as held
+        (it does not respond to the coils): at once it is planned at rest where it is (the
+        others keep their plan) and a plan around it is asked for (no ``min_interval_s``;
+        a plan being made is dropped); 0: off.
+    held_error_m: how far off its plan [m] a ball slower than ``held_speed_mps`` is taken as held.
     held_retry_s: a ball taken as held is planned to its goal again this long [s] after.
-    held_clearance_m: the others are planned this much further [m] from a held ball than
-        the ball radius and the safety margin (an allowance for their tracking error),
-        as far as their start allows.
-    force_reserve: the share of the coils' activation a new plan leaves unused, for the
-        tracker to correct the force model's errors with (0: the scenario's
-        ``activation_limit`` in full).
     """
 
     enabled: bool = False
@@ -125,10 +121,9 @@ class ReplanConfig:
     lead_s: float = 0.1
     min_interval_s: float = 0.3
     min_horizon_s: float = 0.6
-    held_speed_mps: float = 0.02
+    held_speed_mps: float = 0.05
+    held_error_m: float = 0.002
     held_retry_s: float = 0.3
-    held_clearance_m: float = 0.0
-    force_reserve: float = 0.0
 
 
 @dataclass
@@ -236,9 +231,8 @@ register(ReplanConfig, {
     "min_interval_s": _interval(0.0, 60.0, "seconds"),
     "min_horizon_s": _interval(0.05, 60.0, "seconds"),
     "held_speed_mps": _interval(0.0, 1.0, "metres per second; 0: a held ball is not looked for"),
+    "held_error_m": _interval(0.0, 0.1, "metres", open_lo=True),
     "held_retry_s": _interval(0.0, 60.0, "seconds", open_lo=True),
-    "held_clearance_m": _interval(0.0, 0.05, "metres"),
-    "force_reserve": _interval(0.0, 0.9, "share of the activation limit"),
 })
 
 

@@ -10,3 +10,6 @@ replan:
   lead_s: 0.1
   min_interval_s: 0.3
   min_horizon_s: 0.6
+  held_speed_mps: 0.05
+  held_error_m: 0.002
+  held_retry_s: 0.3

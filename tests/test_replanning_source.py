@@ -240,6 +240,12 @@ def test_a_ball_that_does_not_follow_is_planned_at_rest_as_an_obstacle_then_trie
     first, held = rp.records
     assert first.outcome == "superseded: ball 0 does not follow its plan (6.0 mm off, 15 mm/s): held"
     assert held.held == (0,) and rp.held == {0: pytest.approx(0.21)}
+    stop = rp.poll(0.22)                                  # at once: ball 0 at rest where measured,
+    np.testing.assert_allclose(stop.x[:, 0], np.broadcast_to([est[0, 0], 0.0, est[0, 2], 0.0], (len(stop.t), 4)))
+    assert np.allclose(stop.u[:, 0], 0.0)
+    np.testing.assert_allclose(stop.x[:, 1], tr.x[:, 1])  # ball 1 kept to its plan until the new one
+    assert stop.report["replan_reason"].endswith("(at rest until the plan around it)")
+    assert rp.poll(0.23) is None                          # the plan around it starts at its start time
     new = rp.poll(held.start_s)
     scen = seen[round(held.start_s, 6)]
     assert len(scen.balls) == 1 and np.allclose(scen.balls[0].goal, [0.1, 0.05])   # ball 1 only ...

@@ -9,7 +9,10 @@ for a new plan when
 * a goal changed (:meth:`Replanner.set_goal`), or
 * a ball does not follow its plan (:func:`unresponsive`: off it and nearly at rest while
   the plan moves it, as when a finger holds it): it is taken as held, at once (no
-  ``min_interval_s``; a plan being made is dropped).  Until ``held_retry_s`` later (or
+  ``min_interval_s``; a plan being made is dropped).  From the next tick the loop follows
+  the active plan with it at rest where it is (:func:`held_at_rest`: the tracker stops
+  driving the coils against the hold, which pulled the balls nearby towards it) until the
+  plan around it starts.  Until ``held_retry_s`` later (or
   until it is seen moving) every new plan keeps it at rest where it was measured, a
   stationary obstacle for the others (:func:`replan_scenario`, :func:`with_held`); then
   it is planned to its goal again, and taken as held again if it still does not follow.
@@ -66,7 +69,6 @@ class ReplanRecord:
     outcome: str = "pending"  # "used", "failed: ...", "rejected: ...", "pending"
     horizon_s: float = math.nan
     safety_margin_m: float = math.nan  # the margin the new plan was planned and verified with [m]
-    held_clearance_m: float = 0.0  # the held balls' extra obstacle radius beyond ball radius and margin [m]
     held: tuple = ()     # the balls planned at rest where they are (taken as held)
     resumed: tuple = ()  # the held balls planned to their goals again
 
@@ -212,28 +214,6 @@ def replan_margin(scenario, platform, starts: np.ndarray, force_n: float = math.
     return max(MIN_REPLAN_MARGIN_M, min(float(scenario.plan.safety_margin), allowed))
 
 
-def held_clearance(platform, starts: np.ndarray, held, margin_m: float, wanted_m: float,
-                   force_n: float) -> float:
-    """The extra radius [m] the held balls (indices) get as obstacles, beyond the ball radius
-    and the margin ``margin_m`` [m]: ``wanted_m`` [m], or what the start states ``starts``
-    (M, 4) allow, less :data:`MARGIN_SLACK_M`: the smallest surface gap between a held ball
-    and another less the other's braking distance m c^2 / (2 F) towards it at ``force_n``
-    [N] and less the margin; at least 0."""
-    s = np.asarray(starts, float).reshape(-1, 4)
-    rb, m = platform.ball_radius, platform.m_eff
-    allowed = wanted_m
-    for i in held:
-        for j in range(len(s)):
-            if j in held:
-                continue
-            d = s[j, [0, 2]] - s[i, [0, 2]]
-            dist = float(np.linalg.norm(d))
-            closing = max(0.0, -float(np.dot(d, s[j, [1, 3]])) / max(dist, 1e-9))
-            gap = dist - 2 * rb - m * closing ** 2 / (2 * force_n)
-            allowed = min(allowed, gap - margin_m - MARGIN_SLACK_M)
-    return max(0.0, float(allowed))
-
-
 def braking_force(platform, v_max: float = 1.0, samples: int = 15) -> float:
     """A force [N] the coils can give a ball in any direction over most of the coil grid: per
     sampled point the smallest over 8 directions of the sum of each coil's positive
@@ -306,15 +286,13 @@ def warm_start(old: Trajectory, start_s: float, starts: np.ndarray, num_knots: i
 
 
 def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float,
-                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0,
-                    force_reserve: float = 0.0):
+                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0):
     """The scenario of a replan: the same task (obstacles, costs, solver) from the states
     ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
     with the safety margin ``margin_m`` [m] (None: the scenario's).  The balls ``held``
     (indices) are left out of it and are obstacles instead: circles of radius
     ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
-    :func:`with_held`).  ``force_reserve``: the share of ``plan.activation_limit`` the plan
-    leaves unused (headroom for the tracker)."""
+    :func:`with_held`)."""
     from magman_drake.model.obstacles import Circle
     balls = [dataclasses.replace(b, start=np.array([s[0], s[2]]), start_velocity=np.array([s[1], s[3]]),
                                  goal=np.asarray(g, float), goal_velocity=np.zeros(2))
@@ -325,7 +303,7 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
     margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
     # the horizon is the replanner's choice (braking_horizon): plan.headroom does not stretch it
     plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin,
-                               headroom=False, activation_limit=scenario.plan.activation_limit * (1.0 - force_reserve))
+                               headroom=False)
     return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
 
 
@@ -423,8 +401,7 @@ class Replanner:
         self._goal_changed: str | None = None
         self._last_request_s = -math.inf
         self._separation_m = 2 * platform.ball_radius + scenario.plan.safety_margin
-        # the force a new plan may count on (the share left after the tracker's reserve) [N]
-        self._brake_n = braking_force(platform, scenario.plan.activation_limit * (1.0 - self.settings.force_reserve))
+        self._brake_n = braking_force(platform, scenario.plan.activation_limit)
 
     def set_goal(self, ball: int, goal_m) -> None:
         """Move ball ``ball``'s goal to ``goal_m`` (2,) [m]; the next tick replans."""
@@ -454,7 +431,7 @@ class Replanner:
         """Why to replan at once because a ball is taken as held or let go again, or None;
         updates :attr:`held`."""
         s = np.asarray(states, float).reshape(-1, 4)
-        new = [i for i in unresponsive(s, trajectory, t, self.settings.error_threshold_m,
+        new = [i for i in unresponsive(s, trajectory, t, self.settings.held_error_m,
                                        self.settings.held_speed_mps) if i not in self.held]
         if new:
             self.held.update({i: t for i in new})
@@ -556,10 +533,8 @@ class Replanner:
             return record
         horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals, record.resumed)
         held = record.held
-        extra_m = record.held_clearance_m = held_clearance(self.platform, starts, held, record.safety_margin_m,
-                                 self.settings.held_clearance_m, self._brake_n) if held else 0.0
         scen = replan_scenario(self.scenario, starts, goals, horizon, record.safety_margin_m, held,
-                               self.platform.ball_radius + extra_m, self.settings.force_reserve)
+                               self.platform.ball_radius)
         log.info("replan at %.3f s (%s): new plan from %.3f s, horizon %.2f s, margin %.1f mm", t, reason,
                  start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
