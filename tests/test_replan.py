@@ -4,7 +4,8 @@ ends at the goals, and passes the same independent check as any plan."""
 import numpy as np
 import pytest
 
-from magman_drake.config import ReplanConfig
+from magman_drake.config import ReplanConfig, TrackerConfig
+from magman_drake.control.tracker import lqr_gain
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
 from magman_drake.planning.replan import (Replanner, braking_force, braking_horizon, directed_force,
@@ -34,15 +35,22 @@ def test_a_pushed_ball_gets_a_verified_plan_from_where_it_will_be(simple):
     rp.close()
     assert record.outcome == "used", record.outcome
     assert new.t[0] == pytest.approx(0.45)
-    # it starts where the plan will be after the lead time, plus the error moved on at the
-    # velocity error, braked over the lead by the largest force the coils give the ball there
-    # against it: 8 mm + 50 mm/s * 0.05 s - a 0.05^2 / 2 sideways, at 50 mm/s - a 0.05
-    planned = first.trajectory.reference_at(0.45)[0][0]
-    acc = directed_force(platform, state[:, [0, 2]], np.array([[0.0, -1.0]]))[0] / platform.m_eff
-    assert 0.05 * acc < 0.05                    # not braked to a stop within the lead
-    want = planned + [0.0, 0.0, 0.008 + 0.05 * 0.05 - acc * 0.05 ** 2 / 2, 0.05 - acc * 0.05]
-    np.testing.assert_allclose(new.x[0, 0], want, atol=1e-9)
-    assert new.x[0, 0, 2] < planned_start(state, first.trajectory, t, 0.45)[0, 2]  # less than unbraked
+    # it starts where the tracker's law on the old plan takes it over the lead (5 steps of
+    # 10 ms on the double integrator, each force clipped to what the coils can give there)
+    K = lqr_gain(platform, PERIOD, TrackerConfig())
+    x = state[0].copy()
+    Ad, Bd = platform.discrete_double_integrator(PERIOD)
+    for k in range(5):
+        ref_x, ref_u = first.trajectory.reference_at(t + k * PERIOD)
+        u = ref_u[0] - K @ (x - ref_x[0])
+        most = directed_force(platform, x[[0, 2]][None], (u / np.linalg.norm(u))[None])[0]
+        u = u * min(1.0, most / np.linalg.norm(u))
+        x = Ad @ x + Bd @ u
+    np.testing.assert_allclose(new.x[0, 0], x, atol=1e-9)
+    braked = planned_start(state, first.trajectory, t, 0.45, platform)[0]
+    # not the braked-error guess: the clipped force also cuts the plan's own push along x
+    assert braked[1] - x[1] > 0.01
+    assert x[2] < planned_start(state, first.trajectory, t, 0.45)[0, 2]  # less than unbraked
     gx, gy = scen.balls[0].goal
     np.testing.assert_allclose(new.x[-1, 0], [gx, 0.0, gy, 0.0], atol=1e-6)  # at rest at the goal
     # horizon: what was left of the old plan (0.55 s), at least min_horizon_s (0.6 s) and

@@ -17,6 +17,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 from magman_drake.control.replanning_source import ActivePlan, ReplanningTrajectorySource
 from magman_drake.config import PlatformParams, ReplanConfig
 from magman_drake.model.platform import Platform
+from magman_drake.planning.replan_start import closed_loop_start
 from magman_drake.planning.replan import (Replanner, directed_force, predicted_start, shifted_min_separation,
                                           tracking_error)
 from magman_drake.trajectory import Trajectory
@@ -164,14 +165,21 @@ def test_the_request_starts_from_the_predicted_state_on_the_period_grid():
     rp.poll(1.0)
     assert seen["start_s"] == pytest.approx(0.38)  # 0.33 + 5 periods (>= 45 ms)
     b = seen["scen"].balls[0]
-    dt = 0.38 - 0.33
-    # on the plan's velocity along x; the 0.2 m/s off it along -y braked over the lead by the
-    # largest force the coils give the (small) ball there along +y: stopped within the lead,
-    # after 0.2^2 / (2 a) (the plan's line is at y = 0)
-    acc = directed_force(PLATFORM, np.array([[0.02, 0.01]]), np.array([[0.0, 1.0]]))[0] / PLATFORM.m_eff
-    assert acc * dt > 0.2
-    np.testing.assert_allclose(b.start, [0.02 + 0.1 * dt, 0.01 - 0.2 ** 2 / (2 * acc)])
-    np.testing.assert_allclose(b.start_velocity, [0.1, 0.0], atol=1e-12)
+    line = _line([0.0], [0.1])
+    # the tracker's law rolled over the 5 periods: the 0.2 m/s off the plan along -y braked ...
+    want = closed_loop_start(state, line, 0.33, 0.38, PLATFORM, rp.tracker_gain, PERIOD)[0]
+    np.testing.assert_allclose(b.start, want[[0, 2]])
+    np.testing.assert_allclose(b.start_velocity, want[[1, 3]])
+    assert -0.2 < b.start_velocity[1] < 0.0 and b.start[1] < 0.01 - 0.0  # ... not stopped, still moving off
+    # ... where with no feedback (zero gain) the plan's 1 mN feedforward alone would act
+    coast = Replanner(scen, PLATFORM, PERIOD, blocking=True, settings=ReplanConfig(lead_s=0.045), plan_fn=capture,
+                      tracker_gain=np.zeros((2, 4)))
+    coast.request(0.33, state, line, "test")
+    coast.poll(1.0)
+    push = 0.5 * 0.001 / PLATFORM.m_eff * 0.05 ** 2
+    np.testing.assert_allclose(seen["scen"].balls[0].start, [0.02 + 0.1 * 0.05 + push, 0.01 - 0.2 * 0.05 + push],
+                               atol=1e-12)
+    coast.close()
     np.testing.assert_allclose(b.goal, [0.1, 0.0])
     assert seen["scen"].plan.horizon == pytest.approx(max(0.6, 1.0 - 0.38))
     assert seen["scen"].plan.init == "straight"  # one ball and no obstacle

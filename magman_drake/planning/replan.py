@@ -18,8 +18,9 @@ for a new plan when
   it is planned to its goal again, and taken as held again if it still does not follow.
 
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
-then (the active plan's state then plus the measured error, moved on at the velocity
-error: :func:`planned_start`), and ends at the goals; its horizon is what is left of
+then (the tracker's law on the active plan rolled forward from the estimate with the
+coils' force limits: :func:`~magman_drake.planning.replan_start.closed_loop_start`), and
+ends at the goals; its horizon is what is left of
 the old plan, at least ``min_horizon_s`` and at least what the coils need to take out
 the deviation from the plan (:func:`braking_horizon`; for a ball let go after a hold:
 to take it from where it is to its goal).  A start
@@ -53,6 +54,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from magman_drake.config import ReplanConfig
+from magman_drake.planning.replan_start import (closed_loop_start, directed_force, planned_start,  # noqa: F401
+                                                predicted_start)
 from magman_drake.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -78,49 +81,6 @@ class _Pending:
     future: concurrent.futures.Future
     record: ReplanRecord
     starts: np.ndarray | None = None  # the start states (M, 4) the plan was asked from
-
-
-def predicted_start(states: np.ndarray, lead_s: float) -> np.ndarray:
-    """Ball states (M, 4) [x, xd, y, yd] ``lead_s`` [s] ahead at constant velocity."""
-    s = np.array(states, dtype=float).reshape(-1, 4)
-    s[:, 0] += s[:, 1] * lead_s
-    s[:, 2] += s[:, 3] * lead_s
-    return s
-
-
-def directed_force(platform, positions: np.ndarray, directions: np.ndarray, v_max: float = 1.0) -> np.ndarray:
-    """The largest force [N] (M,) the coils can give each ball at ``positions`` (M, 2) [m]
-    along ``directions`` (M, 2) (unit vectors): the sum of each coil's positive component
-    along it, times ``v_max`` (the ball alone on the plate)."""
-    G = platform.G(np.asarray(positions, float).reshape(-1, 2))  # (M, 2, K)
-    comp = np.einsum("ma,mak->mk", np.asarray(directions, float).reshape(-1, 2), G)
-    return v_max * np.clip(comp, 0.0, None).sum(axis=1)
-
-
-def planned_start(states: np.ndarray, trajectory: Trajectory, t: float, start_s: float,
-                  platform=None, v_max: float = 1.0) -> np.ndarray:
-    """Ball states (M, 4) at ``start_s`` [s] of balls measured in ``states`` at ``t`` [s] that
-    follow ``trajectory`` until then: its state at ``start_s`` plus the error at ``t``, the
-    position error moved on at the velocity error (:func:`predicted_start` relative to the
-    plan: a ball the plan accelerates is predicted accelerated).  With ``platform``, the
-    tracker is counted on to brake each velocity error over that time with the largest force
-    the coils can give the ball there against it (:func:`directed_force`, activations up to
-    ``v_max``), down to zero error at most."""
-    s = np.asarray(states, float).reshape(-1, 4)
-    err = s - trajectory.reference_at(t)[0]
-    lead = start_s - t
-    if platform is None:
-        err = predicted_start(err, lead)
-    else:
-        dv = err[:, [1, 3]]
-        speed = np.linalg.norm(dv, axis=1)
-        unit = dv / np.maximum(speed, 1e-12)[:, None]
-        acc = directed_force(platform, s[:, [0, 2]], -unit, v_max) / platform.m_eff
-        tau = np.minimum(lead, speed / np.maximum(acc, 1e-12))
-        moved = speed * tau - 0.5 * acc * tau ** 2
-        err[:, [0, 2]] += unit * moved[:, None]
-        err[:, [1, 3]] = unit * (speed - acc * tau)[:, None]
-    return np.array(trajectory.reference_at(start_s)[0], float) + err
 
 
 def tracking_error(states: np.ndarray, trajectory: Trajectory, t: float) -> np.ndarray:
@@ -380,10 +340,13 @@ class Replanner:
         warm: warm-start each replan from the rest of the active plan (:func:`warm_start`,
             passed to ``plan_fn`` as ``initial=`` if it takes that argument); False: plan from
             ``plan.init``.
+        tracker_gain: the loop's LQR gain (2, 4) [N/m, N s/m] the start prediction runs
+            (default: :func:`~magman_drake.control.tracker.lqr_gain` of the default tracker).
     """
 
     def __init__(self, scenario, platform, period_s: float, settings: ReplanConfig | None = None,
-                 blocking: bool = True, executor=None, plan_fn=plan_and_verify, warm: bool = True):
+                 blocking: bool = True, executor=None, plan_fn=plan_and_verify, warm: bool = True,
+                 tracker_gain=None):
         self.scenario, self.platform, self.period_s = scenario, platform, period_s
         self.settings = settings if settings is not None else ReplanConfig(enabled=True)
         self.blocking = blocking
@@ -402,6 +365,11 @@ class Replanner:
         self._last_request_s = -math.inf
         self._separation_m = 2 * platform.ball_radius + scenario.plan.safety_margin
         self._brake_n = braking_force(platform, scenario.plan.activation_limit)
+        if tracker_gain is None:
+            from magman_drake.config import TrackerConfig
+            from magman_drake.control.tracker import lqr_gain
+            tracker_gain = lqr_gain(platform, period_s, TrackerConfig())
+        self.tracker_gain = np.asarray(tracker_gain, float)
 
     def set_goal(self, ball: int, goal_m) -> None:
         """Move ball ``ball``'s goal to ``goal_m`` (2,) [m]; the next tick replans."""
@@ -485,9 +453,9 @@ class Replanner:
 
     def _starts_and_goals(self, t: float, start_s: float, states: np.ndarray, trajectory: Trajectory):
         """The new plan's start states (M, 4) and goals (M, 2): the estimate moved on to
-        ``start_s`` along the active plan (:func:`planned_start`), and the held balls at rest
+        ``start_s`` by the tracker on the active plan (:func:`closed_loop_start`), and the held balls at rest
         where they are, their goals there."""
-        starts = planned_start(states, trajectory, t, start_s, self.platform, self.scenario.plan.activation_limit)
+        starts = closed_loop_start(states, trajectory, t, start_s, self.platform, self.tracker_gain, self.period_s)
         goals = self.goals.copy()
         s = np.asarray(states, float).reshape(-1, 4)
         for i in self.held:
