@@ -1,14 +1,23 @@
-# Three balls crossing side by side; at 0.6 s the middle ball is pushed towards the lower one.
-# Without replanning the tracker pulls it back along a path through its neighbour's lane;
-# with systems/simulation_replan.yaml the loop plans again from where the push left it.
-# The push (0.28 m/s) is beyond recovery: the coils' typical 14 mN need ~0.9 s and ~130 mm
-# to stop the ball, and the replans from 0.1 s after it are infeasible for the force model
-# or start from touching balls (centres 6.0 mm apart without replanning, 2.5 mm with).
-# Measured on the nominal loop: up to 0.0115 N s the tracker alone stops the ball in time
-# (21.8 mm between centres), from 0.0118 N s no replan does better.
-base: three_balls.yaml
+# Three balls following each other along one lane, 45 mm apart; at 0.5 s the middle one is
+# pushed back (0.011 N s, 0.24 m/s) towards the one behind it.  Without replanning the
+# tracker stops the pushed ball but the ball behind keeps to its plan and runs into it;
+# with replanning the loop plans again from where the push left the balls, and the one
+# behind brakes.  (The 0.1 s lead leaves little room: from 0.012 N s no plan from the
+# start 0.1 s after the push keeps them apart.)
 name: push_three_balls
-description: "Three balls in parallel lanes; the middle one is pushed towards its neighbour at 0.6 s."
+description: "Three balls in one lane; the middle one is pushed back towards the one behind it at 0.5 s."
+balls:
+  - start: [0.025, 0.0875]
+    goal: [0.075, 0.0875]
+  - start: [0.070, 0.0875]
+    goal: [0.120, 0.0875]
+  - start: [0.115, 0.0875]
+    goal: [0.165, 0.0875]
 duration: 2.5
+plan:
+  horizon: 1.2
+  cost: current
+  init: straight
+  safety_margin: 0.005
 disturbances:
-  - {time_s: 0.6, ball: 1, impulse_n_s: [0.0, -0.013]}
+  - {time_s: 0.5, ball: 1, impulse_n_s: [-0.011, 0.0]}

@@ -206,6 +206,7 @@ def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: 
     return float(min(need.max(), _HORIZON_MAX_S))
 
 
+VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the estimate's velocity is a push [m/s]
 WARM_DECAY_S = 0.3           # time constant [s] of the warm start's offset decay
 
 
@@ -355,6 +356,7 @@ class Replanner:
         self.held: dict[int, float] = {}  # ball -> loop time [s] it was taken as held
         self._resumed: tuple = ()  # the balls let go for the next request
         self._stop: tuple = ()  # the balls just taken as held
+        self._prev = None  # the last tick's (time [s], estimate (M, 4))
         self._at_rest: Trajectory | None = None  # the active plan with them at rest, for the next poll
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         self._own_executor = executor is None
@@ -423,7 +425,9 @@ class Replanner:
     def consider(self, t: float, states: np.ndarray, active) -> None:
         """Called every tick: start a replan if one is due (a ball taken as held or let go:
         at once, dropping a plan being made) and none is running."""
-        event = self.held_event(t, states, active.trajectory)
+        prev, self._prev = self._prev, (t, np.array(states, float).reshape(-1, 4))
+        states = self._start_estimate(prev, t, self._prev[1])
+        event = self.held_event(t, self._prev[1], active.trajectory)
         if event is not None:
             if self._stop:
                 self._at_rest = held_at_rest(active.trajectory, states, self._stop)
@@ -435,9 +439,22 @@ class Replanner:
             return
         if self._pending is not None or t - self._last_request_s < self.settings.min_interval_s:
             return
-        reason = self.trigger(t, states, active.trajectory)
+        reason = self.trigger(t, self._prev[1], active.trajectory)
         if reason is not None:
             self.request(t, states, active.trajectory, reason)
+
+    def _start_estimate(self, prev, t: float, states: np.ndarray) -> np.ndarray:
+        """The estimate (M, 4) a new plan is predicted from: ``states``, with a ball's velocity
+        replaced by its displacement since the last tick's estimate ``prev`` (time [s],
+        states) where the two differ by more than :data:`VELOCITY_STEP_MPS` (a push the
+        estimator's velocity filter has not caught up with)."""
+        if prev is None or not 0 < t - prev[0] <= 1.5 * self.period_s:
+            return states
+        out = states.copy()
+        moved = (states[:, [0, 2]] - prev[1][:, [0, 2]]) / (t - prev[0])
+        step = np.linalg.norm(moved - states[:, [1, 3]], axis=1) > VELOCITY_STEP_MPS
+        out[np.ix_(step, [1, 3])] = moved[step]
+        return out
 
     def _drop_pending(self, outcome: str) -> None:
         """Drop the plan being made.  Real time: a worker of our own still running it is left
