@@ -1,4 +1,5 @@
-"""Replanning in the closed loop recovers a disturbed ball; replans from a start inside the
+"""Replanning in the closed loop recovers a held ball (nominal and realistic plant) and a
+pushed one (nominal plant); replans from a start inside the
 safety margin are verified against the margin they were planned with; the warm start
 from the rest of the plan needs fewer SCP iterations than a cold start."""
 
@@ -34,6 +35,30 @@ def test_without_replanning_the_held_ball_is_run_into(tmp_path):
 def test_with_replanning_the_held_ball_is_avoided_and_the_goals_reached(tmp_path):
     with_replan = _sim(tmp_path, HOLD, "systems/simulation_replan.yaml")
     assert with_replan["min_separation_m"] >= 0.020
+    assert with_replan["final_error_m"] < 0.002
+
+
+PUSH = "scenarios/push_three_balls.yaml"
+
+
+def test_without_replanning_the_ball_behind_the_pushed_one_runs_into_it(tmp_path):
+    without = _sim(tmp_path, PUSH, "systems/simulation.yaml")
+    assert without["min_separation_m"] < 0.020
+
+
+def test_with_replanning_the_ball_behind_brakes_and_the_goals_are_reached(tmp_path):
+    with_replan = _sim(tmp_path, PUSH, "systems/simulation_replan.yaml")
+    assert with_replan["min_separation_m"] >= 0.020
+    assert with_replan["final_error_m"] < 0.002
+
+
+def test_on_the_realistic_plant_the_held_ball_is_avoided_with_replanning_only():
+    from magman_drake.bench.replan import disturbed_run
+
+    without = disturbed_run("hold_crossing.yaml", "realistic.yaml", 1)
+    assert without["collision"] and without["min_separation_m"] < 0.010
+    with_replan = disturbed_run("hold_crossing.yaml", "realistic_replan.yaml", 1)
+    assert not with_replan["collision"] and with_replan["min_separation_m"] >= 0.021
     assert with_replan["final_error_m"] < 0.002
 
 
@@ -84,7 +109,9 @@ def test_balls_already_touching_fail_fast(three):
     with pytest.raises(ReplanInfeasible):
         replan_margin(scen, platform, starts)
     rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
-    rec = rp.request(0.6, starts, first, "touching")
+    closing = _pushed(first, 0.6, 0.028)
+    closing[1, 3] -= 0.3                      # 22 mm apart and closing at 0.3 m/s: ~2 mm apart at 0.7 s
+    rec = rp.request(0.6, closing, first, "touching")
     rp.close()
     assert rec.outcome.startswith("failed: ") and rp.poll(0.7) is None
 

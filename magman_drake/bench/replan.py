@@ -12,6 +12,13 @@ under 50 ms and 8 balls under 500 ms at p95.
 
 Cases: ``simple`` (1 ball, no obstacle), ``four_balls_current`` (4 balls, current cost, a
 central obstacle), ``thesis_eight_balls`` (8 balls, the thesis's swap).
+
+Recovery rows (:func:`recovery_rows`): the disturbance scenarios (``hold_crossing``,
+``push_three_balls``) run in the closed loop on the nominal plant and on the realistic one
+(seeds 0-2), without replanning (``systems/simulation.yaml``, ``realistic.yaml``) and with
+(``simulation_replan.yaml``, ``realistic_replan.yaml``): the share of runs that end at the
+goals (final error under 2 mm) with no collision, and the smallest distance between two
+ball centres over the runs [mm] (under 20 mm the balls touch).
 """
 
 from __future__ import annotations
@@ -27,7 +34,11 @@ from magman_drake.planning import planner
 from magman_drake.planning.replan import Replanner
 from magman_drake.scenario import load_scenario
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIOS = ROOT / "scenarios"
+RECOVERY_SCENARIOS = ("hold_crossing.yaml", "push_three_balls.yaml")
+RECOVERY_PLANTS = (("nominal", "simulation", (0,)), ("realistic", "realistic", (0, 1, 2)))
+RECOVERY_FINAL_M = 0.002
 CASES = (("1 ball", "simple.yaml"), ("4 balls", "four_balls_current.yaml"), ("8 balls", "thesis_eight_balls.yaml"))
 PERIOD_S = 0.01
 PUSH_M, PUSH_MPS = 0.006, 0.04
@@ -79,9 +90,62 @@ def case_rows(label: str, file: str, repeats: int) -> list[dict]:
     return out
 
 
+def disturbed_run(scenario_file: str, system_file: str, seed: int) -> dict:
+    """One closed-loop run of a scenario with its disturbances (as ``magman sim`` runs it),
+    the plant's and sensor's seeds set to ``seed``; the tracking metrics."""
+    import dataclasses
+
+    from magman_drake.analysis.metrics import tracking_metrics
+    from magman_drake.config import load_system_config
+    from magman_drake.controller import make_controller
+    from magman_drake.diagram import assemble_closed_loop, run_closed_loop, scenario_platform
+    from magman_drake.station import make_station
+
+    path = str(ROOT / "systems" / system_file)
+    config = load_system_config(path)
+    config = dataclasses.replace(config, plant=dataclasses.replace(config.plant, seed=seed),
+                                 sensor=dataclasses.replace(config.sensor, seed=seed),
+                                 visualization=dataclasses.replace(config.visualization, meshcat=False))
+    scen = load_scenario(SCENARIOS / scenario_file)
+    platform = scenario_platform(config, scen.platform_overrides)
+    traj = planner.plan(scen, platform, period_s=config.control_period_s).trajectory
+    rp = None
+    if config.replan.enabled:
+        rp = Replanner(scen, platform, config.control_period_s, config.replan, blocking=True)
+    station = make_station(config, platform, traj.x[0], config_path=path, disturbances=scen.disturbances)
+    loop = assemble_closed_loop(config, platform, traj, station, make_controller(config, platform, traj, replanner=rp),
+                                meshcat=None)
+    try:
+        log = run_closed_loop(loop, max(scen.duration or 0.0, traj.duration + 0.5))
+    finally:
+        if rp is not None:
+            rp.close()
+    return tracking_metrics(log, traj, platform, scen.obstacles)
+
+
+def recovery_rows() -> list[dict]:
+    """Per disturbance scenario and plant, without and with replanning: the share of runs
+    ending at the goals with no collision, and the smallest centre distance [mm]."""
+    out = []
+    for file in RECOVERY_SCENARIOS:
+        for plant, system, seeds in RECOVERY_PLANTS:
+            for mode, suffix in (("without", ""), ("with", "_replan")):
+                runs = [disturbed_run(file, f"{system}{suffix}.yaml", s) for s in seeds]
+                ok = [not m["collision"] and m["final_error_m"] < RECOVERY_FINAL_M for m in runs]
+                case = f"replan/recovery {file[:-5]} {plant} {mode} replanning"
+                out += [{"case": case, "metric": "success", "value": sum(ok) / len(ok),
+                         "unit": f"share of {len(ok)} seeds"},
+                        {"case": case, "metric": "min_separation_worst",
+                         "value": min(m["min_separation_m"] for m in runs) * 1e3, "unit": "mm"},
+                        {"case": case, "metric": "final_error_worst",
+                         "value": max(m["final_error_m"] for m in runs) * 1e3, "unit": "mm"}]
+    return out
+
+
 def rows(quick: bool = False) -> list[dict]:
-    """Rows per case; ``quick``: 3 requests and the 1- and 4-ball cases only."""
+    """Rows per case; ``quick``: 3 requests and the 1- and 4-ball cases only; then the
+    recovery rows (the same in both)."""
     out = []
     for label, file in CASES[:2] if quick else CASES:
         out += case_rows(label, file, 3 if quick else 8)
-    return out
+    return out + recovery_rows()
