@@ -9,14 +9,18 @@ for a new plan when
 * a goal changed (:meth:`Replanner.set_goal`), or
 * a ball does not follow its plan (:func:`unresponsive`: off it and nearly at rest while
   the plan moves it, as when a finger holds it): it is taken as held, at once (no
-  ``min_interval_s``; a plan being made is dropped).  Until ``held_retry_s`` later (or
+  ``min_interval_s``; a plan being made is dropped).  From the next tick the loop follows
+  the active plan with it at rest where it is (:func:`held_at_rest`: the tracker stops
+  driving the coils against the hold, which pulled the balls nearby towards it) until the
+  plan around it starts.  Until ``held_retry_s`` later (or
   until it is seen moving) every new plan keeps it at rest where it was measured, a
   stationary obstacle for the others (:func:`replan_scenario`, :func:`with_held`); then
   it is planned to its goal again, and taken as held again if it still does not follow.
 
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
-then (the active plan's state then plus the measured error, moved on at the velocity
-error: :func:`planned_start`), and ends at the goals; its horizon is what is left of
+then (the tracker's law on the active plan rolled forward from the estimate with the
+coils' force limits: :func:`~magman_drake.planning.replan_start.closed_loop_start`), and
+ends at the goals; its horizon is what is left of
 the old plan, at least ``min_horizon_s`` and at least what the coils need to take out
 the deviation from the plan (:func:`braking_horizon`; for a ball let go after a hold:
 to take it from where it is to its goal).  A start
@@ -50,6 +54,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from magman_drake.config import ReplanConfig
+from magman_drake.planning.replan_start import (closed_loop_start, directed_force, planned_start,  # noqa: F401
+                                                predicted_start)
 from magman_drake.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -75,49 +81,6 @@ class _Pending:
     future: concurrent.futures.Future
     record: ReplanRecord
     starts: np.ndarray | None = None  # the start states (M, 4) the plan was asked from
-
-
-def predicted_start(states: np.ndarray, lead_s: float) -> np.ndarray:
-    """Ball states (M, 4) [x, xd, y, yd] ``lead_s`` [s] ahead at constant velocity."""
-    s = np.array(states, dtype=float).reshape(-1, 4)
-    s[:, 0] += s[:, 1] * lead_s
-    s[:, 2] += s[:, 3] * lead_s
-    return s
-
-
-def directed_force(platform, positions: np.ndarray, directions: np.ndarray, v_max: float = 1.0) -> np.ndarray:
-    """The largest force [N] (M,) the coils can give each ball at ``positions`` (M, 2) [m]
-    along ``directions`` (M, 2) (unit vectors): the sum of each coil's positive component
-    along it, times ``v_max`` (the ball alone on the plate)."""
-    G = platform.G(np.asarray(positions, float).reshape(-1, 2))  # (M, 2, K)
-    comp = np.einsum("ma,mak->mk", np.asarray(directions, float).reshape(-1, 2), G)
-    return v_max * np.clip(comp, 0.0, None).sum(axis=1)
-
-
-def planned_start(states: np.ndarray, trajectory: Trajectory, t: float, start_s: float,
-                  platform=None, v_max: float = 1.0) -> np.ndarray:
-    """Ball states (M, 4) at ``start_s`` [s] of balls measured in ``states`` at ``t`` [s] that
-    follow ``trajectory`` until then: its state at ``start_s`` plus the error at ``t``, the
-    position error moved on at the velocity error (:func:`predicted_start` relative to the
-    plan: a ball the plan accelerates is predicted accelerated).  With ``platform``, the
-    tracker is counted on to brake each velocity error over that time with the largest force
-    the coils can give the ball there against it (:func:`directed_force`, activations up to
-    ``v_max``), down to zero error at most."""
-    s = np.asarray(states, float).reshape(-1, 4)
-    err = s - trajectory.reference_at(t)[0]
-    lead = start_s - t
-    if platform is None:
-        err = predicted_start(err, lead)
-    else:
-        dv = err[:, [1, 3]]
-        speed = np.linalg.norm(dv, axis=1)
-        unit = dv / np.maximum(speed, 1e-12)[:, None]
-        acc = directed_force(platform, s[:, [0, 2]], -unit, v_max) / platform.m_eff
-        tau = np.minimum(lead, speed / np.maximum(acc, 1e-12))
-        moved = speed * tau - 0.5 * acc * tau ** 2
-        err[:, [0, 2]] += unit * moved[:, None]
-        err[:, [1, 3]] = unit * (speed - acc * tau)[:, None]
-    return np.array(trajectory.reference_at(start_s)[0], float) + err
 
 
 def tracking_error(states: np.ndarray, trajectory: Trajectory, t: float) -> np.ndarray:
@@ -243,6 +206,7 @@ def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: 
     return float(min(need.max(), _HORIZON_MAX_S))
 
 
+VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the estimate's velocity is a push [m/s]
 WARM_DECAY_S = 0.3           # time constant [s] of the warm start's offset decay
 
 
@@ -315,6 +279,19 @@ def with_held(trajectory: Trajectory, starts: np.ndarray, held) -> Trajectory:
     return dataclasses.replace(trajectory, x=x, u=u)
 
 
+def held_at_rest(trajectory: Trajectory, states: np.ndarray, held) -> Trajectory:
+    """``trajectory`` with the balls ``held`` (indices) at rest where ``states`` (M, 4)
+    measure them, zero forces, the others' plan unchanged: what the loop follows from the
+    moment a ball is taken as held until the plan around it starts (the tracker no longer
+    drives the coils against the hold, nor with them the balls nearby)."""
+    s = np.asarray(states, float).reshape(-1, 4)
+    rest = np.array([[s[i, 0], 0.0, s[i, 2], 0.0] for i in range(len(s))])
+    out = with_held(without_held(trajectory, held), rest, held)
+    report = dict(trajectory.report) if isinstance(trajectory.report, dict) else {}
+    out.report = report
+    return out
+
+
 def without_held(trajectory: Trajectory, held) -> Trajectory:
     """``trajectory`` without the balls ``held`` (indices)."""
     keep = [i for i in range(trajectory.num_balls) if i not in held]
@@ -364,10 +341,13 @@ class Replanner:
         warm: warm-start each replan from the rest of the active plan (:func:`warm_start`,
             passed to ``plan_fn`` as ``initial=`` if it takes that argument); False: plan from
             ``plan.init``.
+        tracker_gain: the loop's LQR gain (2, 4) [N/m, N s/m] the start prediction runs
+            (default: :func:`~magman_drake.control.tracker.lqr_gain` of the default tracker).
     """
 
     def __init__(self, scenario, platform, period_s: float, settings: ReplanConfig | None = None,
-                 blocking: bool = True, executor=None, plan_fn=plan_and_verify, warm: bool = True):
+                 blocking: bool = True, executor=None, plan_fn=plan_and_verify, warm: bool = True,
+                 tracker_gain=None):
         self.scenario, self.platform, self.period_s = scenario, platform, period_s
         self.settings = settings if settings is not None else ReplanConfig(enabled=True)
         self.blocking = blocking
@@ -375,6 +355,9 @@ class Replanner:
         self.records: list[ReplanRecord] = []
         self.held: dict[int, float] = {}  # ball -> loop time [s] it was taken as held
         self._resumed: tuple = ()  # the balls let go for the next request
+        self._stop: tuple = ()  # the balls just taken as held
+        self._prev = None  # the last tick's (time [s], estimate (M, 4))
+        self._at_rest: Trajectory | None = None  # the active plan with them at rest, for the next poll
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         self._own_executor = executor is None
         self._plan_fn = plan_fn
@@ -384,6 +367,11 @@ class Replanner:
         self._last_request_s = -math.inf
         self._separation_m = 2 * platform.ball_radius + scenario.plan.safety_margin
         self._brake_n = braking_force(platform, scenario.plan.activation_limit)
+        if tracker_gain is None:
+            from magman_drake.config import TrackerConfig
+            from magman_drake.control.tracker import lqr_gain
+            tracker_gain = lqr_gain(platform, period_s, TrackerConfig())
+        self.tracker_gain = np.asarray(tracker_gain, float)
 
     def set_goal(self, ball: int, goal_m) -> None:
         """Move ball ``ball``'s goal to ``goal_m`` (2,) [m]; the next tick replans."""
@@ -413,10 +401,11 @@ class Replanner:
         """Why to replan at once because a ball is taken as held or let go again, or None;
         updates :attr:`held`."""
         s = np.asarray(states, float).reshape(-1, 4)
-        new = [i for i in unresponsive(s, trajectory, t, self.settings.error_threshold_m,
+        new = [i for i in unresponsive(s, trajectory, t, self.settings.held_error_m,
                                        self.settings.held_speed_mps) if i not in self.held]
         if new:
             self.held.update({i: t for i in new})
+            self._stop = tuple(new)
             err = tracking_error(s, trajectory, t)
             return "; ".join(f"ball {i} does not follow its plan ({err[i] * 1e3:.1f} mm off, "
                              f"{np.hypot(s[i, 1], s[i, 3]) * 1e3:.0f} mm/s): held" for i in new)
@@ -436,23 +425,44 @@ class Replanner:
     def consider(self, t: float, states: np.ndarray, active) -> None:
         """Called every tick: start a replan if one is due (a ball taken as held or let go:
         at once, dropping a plan being made) and none is running."""
-        event = self.held_event(t, states, active.trajectory)
+        prev, self._prev = self._prev, (t, np.array(states, float).reshape(-1, 4))
+        states = self._start_estimate(prev, t, self._prev[1])
+        event = self.held_event(t, self._prev[1], active.trajectory)
         if event is not None:
+            if self._stop:
+                self._at_rest = held_at_rest(active.trajectory, states, self._stop)
+                self._at_rest.report["replan_reason"] = f"{event} (at rest until the plan around it)"
+                self._stop = ()
             if self._pending is not None:
                 self._drop_pending(f"superseded: {event}")
             self.request(t, states, active.trajectory, event)
             return
         if self._pending is not None or t - self._last_request_s < self.settings.min_interval_s:
             return
-        reason = self.trigger(t, states, active.trajectory)
+        reason = self.trigger(t, self._prev[1], active.trajectory)
         if reason is not None:
             self.request(t, states, active.trajectory, reason)
 
+    def _start_estimate(self, prev, t: float, states: np.ndarray) -> np.ndarray:
+        """The estimate (M, 4) a new plan is predicted from: ``states``, with a ball's velocity
+        replaced by its displacement since the last tick's estimate ``prev`` (time [s],
+        states) where the two differ by more than :data:`VELOCITY_STEP_MPS` (a push the
+        estimator's velocity filter has not caught up with)."""
+        if prev is None or not 0 < t - prev[0] <= 1.5 * self.period_s:
+            return states
+        out = states.copy()
+        moved = (states[:, [0, 2]] - prev[1][:, [0, 2]]) / (t - prev[0])
+        step = np.linalg.norm(moved - states[:, [1, 3]], axis=1) > VELOCITY_STEP_MPS
+        out[np.ix_(step, [1, 3])] = moved[step]
+        return out
+
     def _drop_pending(self, outcome: str) -> None:
-        """Drop the plan being made; a worker of our own still running it is left to finish
-        in the background and a new one plans from now on (the next plan does not queue)."""
+        """Drop the plan being made.  Real time: a worker of our own still running it is left
+        to finish in the background and a new one plans from now on (the next plan does not
+        queue).  Blocking (simulation): the next plan queues behind it on the same worker, as
+        two planners in parallel threads can break pydrake's argument conversions."""
         p, self._pending = self._pending, None
-        if not p.future.cancel() and self._own_executor:
+        if not p.future.cancel() and self._own_executor and not self.blocking:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         p.record.outcome = outcome
@@ -460,9 +470,9 @@ class Replanner:
 
     def _starts_and_goals(self, t: float, start_s: float, states: np.ndarray, trajectory: Trajectory):
         """The new plan's start states (M, 4) and goals (M, 2): the estimate moved on to
-        ``start_s`` along the active plan (:func:`planned_start`), and the held balls at rest
+        ``start_s`` by the tracker on the active plan (:func:`closed_loop_start`), and the held balls at rest
         where they are, their goals there."""
-        starts = planned_start(states, trajectory, t, start_s, self.platform, self.scenario.plan.activation_limit)
+        starts = closed_loop_start(states, trajectory, t, start_s, self.platform, self.tracker_gain, self.period_s)
         goals = self.goals.copy()
         s = np.asarray(states, float).reshape(-1, 4)
         for i in self.held:
@@ -537,6 +547,9 @@ class Replanner:
     def poll(self, t: float) -> Trajectory | None:
         """A verified new plan once its start time is due: the plan if it is ready (blocking: awaited),
         else None (a late plan is handed over at the first tick after it is ready)."""
+        if self._at_rest is not None:
+            out, self._at_rest = self._at_rest, None
+            return out
         p = self._pending
         if p is None or t < p.record.start_s - 1e-9:  # a plan starts at its start time, not before
             return None
