@@ -457,14 +457,11 @@ class Replanner:
         return out
 
     def _drop_pending(self, outcome: str) -> None:
-        """Drop the plan being made.  Real time: a worker of our own still running it is left
-        to finish in the background and a new one plans from now on (the next plan does not
-        queue).  Blocking (simulation): the next plan queues behind it on the same worker, as
-        two planners in parallel threads can break pydrake's argument conversions."""
+        """Drop the plan being made: cancelled if it has not started, else its result is ignored
+        and the next plan queues behind it on the same worker (two planners in parallel threads
+        broke pydrake's argument conversions: the second plan failed)."""
         p, self._pending = self._pending, None
-        if not p.future.cancel() and self._own_executor and not self.blocking:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
+        p.future.cancel()
         p.record.outcome = outcome
         log.info("replan at %.3f s dropped: %s", p.record.requested_s, outcome)
 

@@ -187,7 +187,7 @@ def _configs_for_task(nominal, realistic):
 def _plan_signature(fix: Fix) -> tuple:
     """What a fix's plan depends on: fixes with the same signature share one plan (the estimator
     and the tracker do not change the plan)."""
-    return (fix.as_written, fix.headroom, fix.headroom_limit if fix.headroom else None, fix.identified)
+    return (fix.headroom, fix.headroom_limit if fix.headroom else None, fix.identified, fix.as_written)
 
 
 def _plan_task(scen_path, fix_name, params, period_s, cache_dir, ident, progress=None):
