@@ -145,3 +145,24 @@ def test_light_strikes_after_a_run_keys_the_recording():
     assert mc.rec.calls == [(49, obj, "material.color", BAR_RGB), (50, obj, "material.color", LIT_RGB),
                             (59, obj, "material.color", LIT_RGB), (60, obj, "material.color", BAR_RGB)]
     assert mc.live == []  # after the run: the recording only
+
+
+def test_near_bars_is_false_only_where_no_ball_can_touch_a_bar():
+    from magman_drake.model.contacts import bar_gaps, near_bars
+
+    rng = np.random.default_rng(5)
+    lo = np.array([[0.0, 0.2], [0.03, 0.2]])
+    hi = lo + [0.022, 0.03]
+    r = 0.01
+    near_seen = far_seen = 0
+    for _ in range(2000):
+        p = rng.uniform([-0.03, 0.15], [0.08, 0.26], size=(2, 2))
+        gap, _ = bar_gaps(p, lo, hi, r)
+        if near_bars(p, lo, hi, r):
+            near_seen += 1
+        else:
+            far_seen += 1
+            assert gap.min() > 0  # exact: far means no contact
+    assert near_seen > 100 and far_seen > 100
+    corner = np.array([[hi[0, 0] + r * 0.75, hi[0, 1] + r * 0.75]])  # in the box, 10.6 mm from the corner
+    assert near_bars(corner, lo[:1], hi[:1], r) and bar_gaps(corner, lo[:1], hi[:1], r)[0].min() > 0

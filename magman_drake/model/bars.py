@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from magman_drake.model.contacts import (DEFAULT_BAR_STIFFNESS_N_PER_M, BarsError, Contacts, bar_forces, bar_gaps,
-                                         damping_for_restitution, restitution_of)
+                                         damping_for_restitution, near_bars, restitution_of)
 from magman_drake.model.platform import Platform
 
 contact_forces = bar_forces  # the bar law, by the name the demos use
@@ -174,9 +174,12 @@ class XylophoneBars(LeafSystem):
         t = context.get_time()
         s = self._x.Eval(context).reshape(self._m, 4)
         p = s[:, [0, 2]]
-        gap, _ = bar_gaps(p, self._min, self._max, self._r)
-        if self._prev is not None and t > self._prev[0]:
+        # gaps only near a bar (a strike needs a gap <= 0 now); the previous ones computed when needed
+        gap = bar_gaps(p, self._min, self._max, self._r)[0] if near_bars(p, self._min, self._max, self._r) else None
+        if gap is not None and self._prev is not None and t > self._prev[0]:
             t_a, s_a, gap_a = self._prev
+            if gap_a is None:
+                gap_a = bar_gaps(s_a[:, [0, 2]], self._min, self._max, self._r)[0]
             hit = (gap_a > 0) & (gap <= 0)
             if np.any(hit):
                 p_a, v_a = s_a[:, [0, 2]], s_a[:, [1, 3]]

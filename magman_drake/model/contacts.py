@@ -91,6 +91,24 @@ def bar_gaps(positions, bar_min, bar_max, ball_radius: float):
     return signed - ball_radius, normal
 
 
+def near_bars(positions, bar_min, bar_max, ball_radius: float) -> bool:
+    """Whether any ball centre (M, 2) [m] lies within ``ball_radius`` of a rectangle's box: the
+    only way a ball can touch a bar (a gap below 0 needs the centre within r_ball of it).  A
+    cheap test before :func:`bar_gaps`, which the integrator would otherwise evaluate at every
+    stage for balls nowhere near the bars."""
+    p = np.atleast_2d(np.asarray(positions, float))[:, None, :]
+    lo = np.asarray(bar_min, float).reshape(1, -1, 2) - ball_radius
+    hi = np.asarray(bar_max, float).reshape(1, -1, 2) + ball_radius
+    return bool(np.any(np.all((p >= lo) & (p <= hi), axis=-1)))
+
+
+def _bar_force_from(gap, n, v, stiffness: float, damping: float) -> np.ndarray:
+    delta = -gap
+    delta_dot = -np.einsum("mba,ma->mb", n, v)
+    mag = np.where(delta > 0, np.maximum(0.0, stiffness * delta + damping * delta_dot), 0.0)
+    return np.einsum("mb,mba->ma", mag, n)
+
+
 def bar_forces(states, bar_min, bar_max, ball_radius: float, stiffness: float, damping: float) -> np.ndarray:
     """Bar contact forces [N] (M, 2) on balls with states (M, 4) or 4M [x, xd, y, yd].
 
@@ -99,13 +117,10 @@ def bar_forces(states, bar_min, bar_max, ball_radius: float, stiffness: float, d
     """
     s = np.asarray(states, float).reshape(-1, 4)
     p, v = s[:, [0, 2]], s[:, [1, 3]]
-    if np.asarray(bar_min).size == 0:
+    if np.asarray(bar_min).size == 0 or not near_bars(p, bar_min, bar_max, ball_radius):
         return np.zeros_like(p)
     gap, n = bar_gaps(p, bar_min, bar_max, ball_radius)
-    delta = -gap
-    delta_dot = -np.einsum("mba,ma->mb", n, v)
-    mag = np.where(delta > 0, np.maximum(0.0, stiffness * delta + damping * delta_dot), 0.0)
-    return np.einsum("mb,mba->ma", mag, n)
+    return _bar_force_from(gap, n, v, stiffness, damping)
 
 
 def restitution_of(zeta: float) -> float:
@@ -250,12 +265,12 @@ class ContactForces(LeafSystem):
         f = np.zeros((s.shape[0], 2))
         if c.walls:
             f += wall_forces(s, *self._plate, c.wall_stiffness_n_per_m, c.wall_damping_n_s_per_m)
-        if self.bars:
+        if self.bars and near_bars(s[:, [0, 2]], self._min, self._max, self._radius):
             gap, n = bar_gaps(s[:, [0, 2]], self._min, self._max, self._radius)
             if c.walls:
                 touching = (gap < 0)[..., None] & (np.abs(n) > 1e-9)  # (M, B, 2)
                 f[touching.any(axis=1)] = 0.0
-            f += bar_forces(s, self._min, self._max, self._radius, self._k, self._c)
+            f += _bar_force_from(gap, n, s[:, [1, 3]], self._k, self._c)
         return f
 
     def _calc_forces(self, context, output):
