@@ -146,6 +146,17 @@ def build_closed_loop(config: SystemConfig, platform: Platform, trajectory: Traj
         raise
 
 
+def loop_simulator(loop: ClosedLoop, realtime_rate: float = 0.0):
+    """(simulator, advance): an initialised Simulator of the loop's diagram with the physics'
+    integrator settings and the real-time rate ``realtime_rate`` (0: as fast as it goes), and
+    ``advance(simulator, t)``, which steps it to ``t`` [s] applying the disturbances at their times."""
+    simulator = Simulator(loop.diagram)
+    simulator.set_target_realtime_rate(realtime_rate)
+    configure_simulator(simulator, loop.config)
+    simulator.Initialize()
+    return simulator, physics_stepper(loop.systems, loop.platform, loop.config.plant)
+
+
 def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float = 0.0,
                     progress=None, progress_every_s: float = 0.5) -> dict:
     """Simulate (or run on hardware) for ``duration_s`` and return the log.
@@ -159,11 +170,7 @@ def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float
     interrupted, the partial log is stored there with ``interrupted`` True and the
     exception is re-raised.
     """
-    simulator = Simulator(loop.diagram)
-    simulator.set_target_realtime_rate(realtime_rate)
-    configure_simulator(simulator, loop.config)
-    simulator.Initialize()
-    advance = physics_stepper(loop.systems, loop.platform, loop.config.plant)
+    simulator, advance = loop_simulator(loop, realtime_rate)
     t_start = time.perf_counter()
     interrupted = None
     try:

@@ -239,16 +239,10 @@ def run_in_chunks(loop, duration_s: float, between_chunks, chunk_s: float = 0.05
     with ``interrupted`` when an exception ends the run, which is re-raised) and the reason
     ``between_chunks`` gave to end the run early ("" when it ran ``duration_s``)."""
     import numpy as np
-    from pydrake.systems.analysis import Simulator
 
-    from magman_drake.diagram import collect_log
-    from magman_drake.model.plant import configure_simulator, physics_stepper
+    from magman_drake.diagram import collect_log, loop_simulator
 
-    simulator = Simulator(loop.diagram)
-    simulator.set_target_realtime_rate(realtime_rate)
-    configure_simulator(simulator, loop.config)
-    simulator.Initialize()
-    advance = physics_stepper(loop.systems, loop.platform, loop.config.plant)
+    simulator, advance = loop_simulator(loop, realtime_rate)
     t_start = time.perf_counter()
     reason, error = None, None
     try:
