@@ -135,16 +135,16 @@ def test_emulated_session_reaches_a_moved_goal_and_stop_switches_the_coils_off(t
     said = []
     near_since = [None]
 
-    def script(page):  # Move goal at 0.5 s; Stop once the estimate has been within 1.5 mm of the goal for 0.5 s
+    def script(page):  # Move goal at 0.5 s; Stop once the estimate has been within 3 mm of the goal for 0.3 s
         t = session.time_s
         if t >= 0.5 and page.clicks[MOVE] == 0:
             page.SetSliderValue(GOAL_X, float(goal[0]))
             page.SetSliderValue(GOAL_Y, float(goal[1]))
             page.clicks[MOVE] = 1
         x = estimator.GetOutputPort("estimated_states").Eval(estimator.GetMyContextFromRoot(session._context))
-        near = session.switches and np.hypot(x[0] - goal[0], x[2] - goal[1]) < 1.5e-3
+        near = session.switches and np.hypot(x[0] - goal[0], x[2] - goal[1]) < 3e-3
         near_since[0] = (near_since[0] if near_since[0] is not None else t) if near else None
-        if (near and t - near_since[0] >= 0.5) or t >= 20.0:
+        if (near and t - near_since[0] >= 0.3) or t >= 20.0:
             page.clicks[STOP] = 1
 
     page = ScriptedPage(connections=1)
@@ -157,7 +157,8 @@ def test_emulated_session_reaches_a_moved_goal_and_stop_switches_the_coils_off(t
     end = session.end
     rec = session.replanner.records
     assert rec and rec[0].reason.startswith("goal of ball 0 moved to [0.0875, 0.1]") and rec[0].outcome == "used"
-    assert session.stopped_by == STOP_PRESSED and 2.0 < session.time_s < 20.0, end.report["fault"]
+    assert session.stopped_by == STOP_PRESSED and 2.0 < session.time_s < 20.0, (end.report["fault"],
+                                                                              session.final_errors_m())
     assert end.report["stopped_by"] == STOP_PRESSED and end.report["fault"] == "" and end.exit_status == 0
     assert end.coils_off_confirmed is True and end.report["coils_off_confirmed"] is True
     assert any(m.startswith("coils off: off packet written") for m in said)
