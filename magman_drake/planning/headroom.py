@@ -31,12 +31,14 @@ import math
 
 import numpy as np
 
+from magman_drake.config import AllocatorConfig
+
 log = logging.getLogger(__name__)
 
 LIMIT = 0.5             # activation limit (share of the coils' force) of the plans that keep headroom
 TIGHT_UTILISATION = 0.7  # a fixed horizon is tight when more than TIGHT_SHARE of its forces
 TIGHT_SHARE = 0.5        # use more than TIGHT_UTILISATION of what the coils can give
-ALLOCATOR_RADIUS_M = 0.06   # coils within this distance [m] of the ball (the allocator's neighbourhood)
+ALLOCATOR_RADIUS_M = AllocatorConfig().neighbourhood_radius_m  # the coils the tracker's allocator uses [m]
 SAMPLE_EVERY = 2        # utilisation measured at every SAMPLE_EVERY-th knot
 
 
