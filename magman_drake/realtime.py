@@ -26,17 +26,16 @@ its periods overrun says so (``overrun_warning`` in the report).
 
 import contextlib
 import gc
-import os
 import sys
 import time
 from dataclasses import dataclass, field
 
+from magman_drake.hardware.scheduling import request_realtime_scheduling
 from magman_drake.interrupts import GUARD, Interrupted
 
 EXIT_FAULT = 3  # a real-time run ended by a hardware fault (coils off)
 EXIT_ERROR = 1  # an unexpected exception in the loop (a bug: traceback after the report)
 OVERRUN_WARN_FRACTION = 0.05
-RT_PRIORITY = 50
 
 
 def _say(msg: str) -> None:
@@ -78,53 +77,6 @@ def _fault_types():
     except ImportError:  # pragma: no cover
         pass
     return tuple(types)
-
-
-def request_realtime_scheduling(priority: int = RT_PRIORITY):
-    """SCHED_FIFO for the calling thread and, if granted, pin it to the last allowed CPU.
-
-    Returns ``(description, restore)``: what was obtained (or why not), and a callable that
-    restores the previous policy and affinity.
-    """
-    if os.environ.get("MAGMAN_REALTIME_SCHED", "1") == "0":
-        return "off (MAGMAN_REALTIME_SCHED=0)", lambda: None
-    if not hasattr(os, "sched_setscheduler"):
-        return "unavailable: this OS has no sched_setscheduler", lambda: None
-    try:
-        old_policy = os.sched_getscheduler(0)
-        old_param = os.sched_getparam(0)
-        old_cpus = os.sched_getaffinity(0)
-    except OSError as e:
-        return f"unavailable: {e.strerror or e}", lambda: None
-    try:
-        prio = min(int(priority), os.sched_get_priority_max(os.SCHED_FIFO))
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except OSError as e:
-        return (f"unavailable: SCHED_FIFO refused ({e.strerror or e}; needs CAP_SYS_NICE or an rtprio limit); "
-                "no CPU pinning at normal priority"), lambda: None
-    desc = f"SCHED_FIFO priority {prio}"
-    pinned = None
-    if len(old_cpus) > 1:
-        cpu = max(old_cpus)
-        try:
-            os.sched_setaffinity(0, {cpu})
-            pinned = cpu
-            desc += f", control thread on CPU {cpu}"
-        except OSError as e:
-            desc += f", CPU pinning refused ({e.strerror or e})"
-
-    def restore():
-        try:
-            os.sched_setscheduler(0, old_policy, old_param)
-        except OSError:
-            pass
-        if pinned is not None:
-            try:
-                os.sched_setaffinity(0, old_cpus)
-            except OSError:
-                pass
-
-    return desc, restore
 
 
 def _classify(e, session):

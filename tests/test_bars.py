@@ -166,3 +166,33 @@ def test_near_bars_is_false_only_where_no_ball_can_touch_a_bar():
     assert near_seen > 100 and far_seen > 100
     corner = np.array([[hi[0, 0] + r * 0.75, hi[0, 1] + r * 0.75]])  # in the box, 10.6 mm from the corner
     assert near_bars(corner, lo[:1], hi[:1], r) and bar_gaps(corner, lo[:1], hi[:1], r)[0].min() > 0
+
+
+def test_contact_forces_per_ball_equal_the_array_formula():
+    """ContactForces visits bars ball by ball in floats; the forces are those of bar_gaps and the
+    spring-damper law over all (ball, bar) pairs, with the wall giving way to a touched bar."""
+    from magman_drake.model.contacts import ContactForces, Contacts, _bar_force_from, bar_gaps, wall_forces
+    from magman_drake.model.platform import Platform, PlatformParams
+
+    plat = Platform(PlatformParams())
+    bars = [((0.0, 0.19), (0.03, 0.2)), ((0.04, 0.19), (0.07, 0.2)), ((0.18, 0.0), (0.19, 0.05)),
+            ((0.1, 0.1), (0.11, 0.12))]
+    rng = np.random.default_rng(11)
+    for walls in (False, True):
+        c = Contacts(walls=walls, bars=bars, bar_restitution=0.7)
+        cf = ContactForces(plat, 5, c)
+        lo, hi = c.bar_rectangles()
+        touched = 0
+        for _ in range(3000):
+            s = np.column_stack([rng.uniform(-0.01, 0.2, 5), rng.normal(0, 0.2, 5),
+                                 rng.uniform(-0.01, 0.21, 5), rng.normal(0, 0.2, 5)])
+            f = np.zeros((5, 2))
+            if walls:
+                f += wall_forces(s, plat.plate_min, plat.plate_max, c.wall_stiffness_n_per_m, c.wall_damping_n_s_per_m)
+            gap, n = bar_gaps(s[:, [0, 2]], lo, hi, plat.ball_radius)
+            if walls:
+                f[((gap < 0)[..., None] & (np.abs(n) > 1e-9)).any(axis=1)] = 0.0
+            f += _bar_force_from(gap, n, s[:, [1, 3]], cf._k, cf._c)
+            touched += int((gap < 0).any())
+            np.testing.assert_allclose(cf.forces(s), f, rtol=1e-12, atol=1e-12)
+        assert touched > 500  # many samples in contact, inside bars too

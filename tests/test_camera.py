@@ -77,3 +77,18 @@ def test_colors():
     p = np.array([[10.0, 20.0]])
     q = apply_homography(H, p)
     assert np.allclose(q, [[(20 + 2 + 3) / (1 + 1e-3 + 4e-3), (2 + 30 - 1) / (1 + 1e-3 + 4e-3)]])
+
+
+def test_noise_is_the_saturated_sum_of_the_frame_and_its_noise_bank():
+    """render adds the seeded int16 noise bank with saturation at 0 and 255 (two uint8 steps)."""
+    import cv2
+
+    cam = SyntheticCamera(seed=4, noise_std=40.0)  # large noise: saturation at both ends happens
+    clean = SyntheticCamera(seed=4, noise_std=0.0).render(np.zeros((0, 2)))
+    bank = np.empty((2 * cam.height, cam.width, 3), np.int16)
+    cv2.setRNGSeed(4)
+    cv2.randn(bank, (0.0, 0.0, 0.0), (40.0,) * 3)
+    off = int(np.random.default_rng(4).integers(0, cam.height))
+    expected = np.clip(clean.astype(int) + bank[off:off + cam.height], 0, 255)
+    frame = cam.render(np.zeros((0, 2)))
+    assert np.array_equal(frame, expected) and (frame == 255).any() and (frame == 0).any()

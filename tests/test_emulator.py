@@ -157,16 +157,30 @@ def test_realistic_emulation_shows_drag(cfg, plat):
     assert end["realistic"][1] < 0.85 * v0 and end["realistic"][0] < end["nominal"][0] - 5e-3
 
 
-def test_emulator_physics_cost_per_frame_is_well_under_the_frame_period(cfg, plat):
-    """Median wall time of one 10 ms camera-frame advance, a ball pulled across the plate."""
+def test_emulator_physics_work_per_frame(cfg, plat):
+    """Derivative evaluations per 10 ms camera-frame advance (the physics' cost in units that do
+    not depend on the machine; its wall time is in ``magman bench --only vision``): a ball pulled
+    across the plate needs a few; a bar strike (a 3 ms stiff contact) about a hundred."""
+    from magman_drake.model.contacts import Contacts
+
     phys = EmulatorPhysics(load_system_config("systems/emulated_realistic.yaml"), plat, [[0.066, 0.052]])
     phys.set_currents(_coil_currents(plat, 0.2))
-    cost = []
+    integrator = phys.simulator.get_integrator()
+    evals = []
     for k in range(1, 301):
-        before = phys.advance_s
+        before = integrator.get_num_derivative_evaluations()
         phys.advance_to(0.01 * k)
-        cost.append(phys.advance_s - before)
-    assert np.median(cost) < 0.005  # half the 10 ms frame period, on a loaded test machine
+        evals.append(integrator.get_num_derivative_evaluations() - before)
+    assert np.median(evals) <= 6
+    bar = ((0.04, 0.2 + plat.ball_radius), (0.06, 0.21 + plat.ball_radius))
+    phys = EmulatorPhysics(cfg, plat, [[0.05, 0.1865]], contacts=Contacts(walls=True, bars=[bar]))
+    phys.set_velocities([[0.0, 0.14]])
+    phys.advance_to(0.09)
+    integrator = phys.simulator.get_integrator()
+    before = integrator.get_num_derivative_evaluations()
+    phys.advance_to(0.1)
+    assert len(phys.strikes) == 1 and 0.09 < phys.strikes[0][0] <= 0.1
+    assert 30 <= integrator.get_num_derivative_evaluations() - before <= 200
 
 
 def test_serial_link_clipping_and_off(cfg, plat):

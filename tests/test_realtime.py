@@ -205,3 +205,22 @@ def test_a_stop_between_chunks_ends_the_run_as_every_run_ends(monkeypatch, no_rt
     assert end.fault == "" and end.exit_status == 0 and end.error is None and end.log["t"].shape == (5,)
     assert end.coils_off_confirmed is True and _is_off(session.port.writes[-1]) and session.closes == 1
     assert said[-2:] == ["run ended: page closed", "coils off: off packet written to /dev/fake"]
+
+
+def test_thread_priorities_order_and_the_camera_thread_is_not_pinned(monkeypatch):
+    from magman_drake.hardware import scheduling as S
+
+    assert S.EMULATOR_PRIORITY > S.CONTROL_PRIORITY > S.CAMERA_PRIORITY  # the device, the loop, the vision
+    calls, aff = [], []
+    monkeypatch.setattr(os, "sched_setscheduler", lambda pid, pol, param: calls.append((pol, param.sched_priority)))
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: os.SCHED_OTHER)
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(0))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cpus: aff.append(set(cpus)))
+    desc, _ = S.request_realtime_scheduling(S.CAMERA_PRIORITY, cpu=None, role="camera thread")
+    assert desc == f"SCHED_FIFO priority {S.CAMERA_PRIORITY}" and aff == []
+    desc, _ = S.request_realtime_scheduling(S.EMULATOR_PRIORITY, cpu="first", role="emulator")
+    assert desc == f"SCHED_FIFO priority {S.EMULATOR_PRIORITY}, emulator on CPU 0" and aff == [{0}]
+    monkeypatch.setenv("MAGMAN_REALTIME_SCHED", "0")
+    assert S.request_realtime_scheduling()[0] == "off (MAGMAN_REALTIME_SCHED=0)"
+    assert [c[1] for c in calls] == [S.CAMERA_PRIORITY, S.EMULATOR_PRIORITY]

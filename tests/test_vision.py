@@ -180,3 +180,26 @@ def test_make_tracker_measures_metres():
     res = tr.update(cam.render(r, ["steel", "red"]), 0.0)
     assert res.found.all()
     assert np.max(np.abs(cal.pixel_to_plate(res.positions) - r)) < 1e-4  # 0.1 mm
+
+
+def test_tracker_finds_a_ball_that_bounced_during_a_gap_between_frames(cam):
+    """80 ms without frames (a stalled camera) while the ball bounces back: the prediction runs on
+    past the bar, 27 mm from the ball; the widened gate of the full-frame search finds it."""
+    v, y_bar = 0.14, 0.150  # [m/s], where it turns [m]
+    tracker = BallTracker(BallDetector(34.0), cam.project([[0.06, 0.10]]), ["steel"], gate_px=0.02 * PX_PER_M,
+                          max_missed=3)
+
+    def y_at(t):
+        y = 0.10 + v * t
+        return y if y <= y_bar else 2 * y_bar - y
+
+    t_frames = list(np.arange(0.0, 0.34, 0.01)) + [0.44, 0.45, 0.46]  # the gap: 0.33 -> 0.44 s
+    for t in t_frames:
+        r = np.array([[0.06, y_at(t)]])
+        res = tracker.update(cam.render(r), t)
+        assert res.found.all() and not res.lost
+        assert np.hypot(*(res.positions[0] - cam.project(r)[0])) < 0.5  # px
+    plain = BallTracker(BallDetector(34.0), cam.project([[0.06, 0.10]]), ["steel"], gate_px=0.02 * PX_PER_M)
+    pred = 0.10 + v * 0.44 - y_at(0.44)  # how far the straight-line prediction ends from the ball [m]
+    assert pred > 0.02 and plain.assign(cam.project([[0.06, 0.10 + v * 0.44]]),
+                                        BallDetector(34.0).detect(cam.render([[0.06, y_at(0.44)]])))[0] == -1

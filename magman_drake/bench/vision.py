@@ -8,6 +8,12 @@ of a full-frame search (vision.BallDetector.detect without predictions), and
 the median / 95th percentile position error [mm] in plate coordinates through
 the calibration found on the same synthetic camera.  OpenCV runs on one
 thread.  Frames show balls moving at about 0.2 m/s at 100 frames/s.
+
+The emulated platform's own cost per 10 ms camera frame (:func:`emulator_rows`): the
+rendering of a 1280 x 1024 frame, and the physics of one frame period with a ball in
+free flight and with a ball striking a xylophone bar (a ~3 ms stiff contact), median
+wall time and derivative evaluations.  The child makes a frame every 10 ms only while
+physics plus rendering stay under that.
 """
 
 
@@ -90,9 +96,50 @@ def rows(quick: bool = True) -> list:
                     {"case": case, "metric": "position error (95th percentile)",
                      "value": float(np.percentile(errs, 95)), "unit": "mm"},
                 ]
-        return out
+        return out + emulator_rows(quick)
     finally:
         cv2.setNumThreads(threads)
+
+
+def emulator_rows(quick: bool = True) -> list:
+    """The emulator's rendering and physics cost per camera frame (module docstring)."""
+    from magman_drake.config import load_system_config
+    from magman_drake.hardware.emulator_physics import EmulatorPhysics
+    from magman_drake.model.contacts import Contacts
+    from magman_drake.model.platform import Platform
+
+    cam = SyntheticCamera(seed=11)
+    n = 20 if quick else 100
+    render = []
+    for k in range(n):
+        t0 = time.perf_counter()
+        cam.render([[0.05 + 1e-4 * k, 0.08]])
+        render.append(time.perf_counter() - t0)
+    config = load_system_config("systems/emulated.yaml")
+    platform = Platform(config.platform)
+    bar = ((0.04, 0.2 + platform.ball_radius), (0.06, 0.2 + platform.ball_radius + 0.006))
+    free, strike, evals_free, evals_strike = [], [], [], []
+    for _ in range(3 if quick else 10):  # a ball at 0.14 m/s strikes the bar within the 10th frame
+        phys = EmulatorPhysics(config, platform, [[0.05, 0.1865]], contacts=Contacts(walls=True, bars=[bar]))
+        phys.set_velocities([[0.0, 0.14]])
+        integrator = phys.simulator.get_integrator()
+        for k in range(1, 13):
+            e0, t0 = integrator.get_num_derivative_evaluations(), time.perf_counter()
+            phys.advance_to(0.01 * k)
+            dt, de = time.perf_counter() - t0, integrator.get_num_derivative_evaluations() - e0
+            hit = bool(phys.strikes) and phys.strikes[-1][0] > 0.01 * (k - 1)
+            (strike if hit else free).append(dt)
+            (evals_strike if hit else evals_free).append(de)
+    case = "emulator, 1 ball, per 10 ms frame"
+    return [
+        {"case": case, "metric": "rendering 1280 x 1024 (median)", "value": float(np.median(render) * 1e3), "unit": "ms"},
+        {"case": case, "metric": "physics, free flight (median)", "value": float(np.median(free) * 1e3), "unit": "ms"},
+        {"case": case, "metric": "physics, bar strike (median)", "value": float(np.median(strike) * 1e3), "unit": "ms"},
+        {"case": case, "metric": "derivative evaluations, free flight (median)", "value": float(np.median(evals_free)),
+         "unit": ""},
+        {"case": case, "metric": "derivative evaluations, bar strike (median)",
+         "value": float(np.median(evals_strike)), "unit": ""},
+    ]
 
 
 if __name__ == "__main__":

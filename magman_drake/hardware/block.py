@@ -40,6 +40,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from magman_drake.hardware.coil_protocol import HardwareError, open_coil_driver
 from magman_drake.hardware.frames import (FrameSource, OpenCVSource, PylonSource, QueueSource,  # noqa: F401
                                           open_frame_source)
+from magman_drake.hardware.scheduling import CAMERA_PRIORITY, request_realtime_scheduling
 from magman_drake.hardware.vision import Calibration, CalibrationError, make_tracker
 
 MEASURE_LEAD_S = 1e-3  # the measurement update runs this long before each tick (module docstring)
@@ -118,9 +119,12 @@ class CameraThread(threading.Thread):
         self._first = threading.Event()
         self.error = None
         self.processing_s = []
+        self.scheduling = ""
 
     def run(self):
         seq = 0
+        # below the control thread (which is pinned to one CPU), unpinned
+        self.scheduling, _ = request_realtime_scheduling(CAMERA_PRIORITY, cpu=None, role="camera thread")
         try:
             while not self._halt.is_set():
                 frame, t = self.source.read()
@@ -252,6 +256,7 @@ class HardwareSession:
         r = self.monitor.report()
         proc = np.asarray(self.camera.processing_s) if self.camera is not None else np.zeros(0)
         r["vision_time_median_s"] = float(np.median(proc)) if proc.size else float("nan")
+        r["camera_scheduling"] = getattr(self.camera, "scheduling", "") if self.camera is not None else ""
         r["fault"] = self.fault or self.driver.fault or ""
         r["coils_off_confirmed"] = self.coils_off_confirmed if self._closed else bool(self.driver.off_confirmed)
         r["off_packets_sent"] = int(getattr(self.driver, "off_sent", 0))
@@ -265,6 +270,7 @@ class HardwareSession:
                 for name in ("physics_s", "physics_cpu_s", "render_s"):
                     cost = np.asarray(getattr(self.emulator, name, []), float)
                     r[f"emulator_{name[:-2]}_median_s"] = float(np.median(cost)) if cost.size else float("nan")
+                r["emulator_scheduling"] = str(getattr(self.emulator, "scheduling", ""))
             except Exception:  # a dead child has no statistics
                 pass
             process = getattr(self.emulator, "process", None)

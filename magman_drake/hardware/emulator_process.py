@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from magman_drake.hardware.emulator_device import Emulator
+from magman_drake.hardware.scheduling import EMULATOR_PRIORITY, request_realtime_scheduling
 from magman_drake.interrupts import signals_blocked_for_children, spawn_without_main
 
 
@@ -180,7 +181,7 @@ def _emulator_stats(emu, history: bool) -> dict:
                  crc_errors=emu.crc_errors, frames=emu.frames, t_first_set=emu.t_first_set, error=emu.error,
                  max_advance_s=emu.max_advance_s, render_s=np.array(emu.render_s), physics_s=np.array(emu.physics_s),
                  physics_cpu_s=np.array(emu.physics_cpu_s),
-                 bar_strikes=list(emu.bar_strikes))
+                 bar_strikes=list(emu.bar_strikes), scheduling=getattr(emu, "scheduling", ""))
     if history:
         d["history"] = list(emu.history)
     return d
@@ -196,6 +197,9 @@ def _emulator_child(conn, event, config, platform, initial_positions, colors, ri
         if sig is not None:
             signal.signal(sig, signal.SIG_IGN)
     sys.setswitchinterval(5e-4)  # the serial thread must not wait 5 ms for the render thread
+    # the device's serial and camera threads (created below, they inherit it) stand for hardware
+    # that no other program slows down: above the control loop, on the CPU it is not pinned to
+    scheduling, _ = request_realtime_scheduling(EMULATOR_PRIORITY, cpu="first", role="emulator")
     ring = emu = None
     try:
         import cv2
@@ -205,6 +209,7 @@ def _emulator_child(conn, event, config, platform, initial_positions, colors, ri
         ring = FrameRing(cam.height, cam.width, slots, name=ring_name)
         emu = Emulator(config, platform, initial_positions, colors, frame_source=_RingWriter(ring, event),
                        contacts=contacts, disturbances=disturbances)
+        emu.scheduling = scheduling
         calibration_frame = emu.camera.render(np.zeros((0, 2)))
         emu.start()
         conn.send(("ready", emu.port_name, calibration_frame))
@@ -346,6 +351,8 @@ class EmulatorProcess:
     physics_cpu_s = property(lambda self: self._stats()["physics_cpu_s"].copy(),
                              doc="CPU time of the physics per frame period [s].")
     render_s = property(lambda self: self._stats()["render_s"].copy(), doc="Render time of each frame [s].")
+    scheduling = property(lambda self: self._stats()["scheduling"],
+                          doc="The child's real-time scheduling (scheduling.request_realtime_scheduling).")
     bar_strikes = property(lambda self: list(self._stats()["bar_strikes"]),
                            doc="Ball-bar bounces (t [s, time.monotonic], ball, bar, approach speed [m/s]).")
 

@@ -23,7 +23,10 @@ position and a velocity [px/s]; a frame is searched only in windows around
 the predicted positions (a full-frame search when a ball was missed), and
 detections are assigned to balls by ``scipy.optimize.linear_sum_assignment``
 on the distance to the prediction, with colour mismatches and distances over
-the gate forbidden.  A ball missing for more than ``max_missed`` frames is lost.
+the gate forbidden; in the full-frame search after a miss a ball's gate widens by
+twice the distance it travels (at its tracked speed) since it was last found, so a
+ball that bounced during a gap between frames is found again.  A ball missing for
+more than ``max_missed`` frames is lost.
 
 Calibration (:func:`calibrate`): the ArUco markers of ``camera.DEFAULT_MARKERS``
 (or the given ones) are found with sub-pixel corners and
@@ -357,22 +360,25 @@ class BallTracker:
         self.full_every = int(full_search_every)
         self.frames = 0
         self.t_last = None
+        self.t_seen = np.zeros(m)  # when each ball was last found [s]
 
     @property
     def num_balls(self) -> int:
         return self.pos.shape[0]
 
-    def assign(self, predictions, dets):
-        """Optimal assignment ball -> detection index (-1 when none within the gate)."""
+    def assign(self, predictions, dets, gates=None):
+        """Optimal assignment ball -> detection index (-1 when none within the gate; ``gates``
+        (M,) [px] per ball, default the tracker's gate)."""
         m, n = len(predictions), len(dets)
         out = -np.ones(m, dtype=int)
         if n == 0:
             return out
+        gates = np.full(m, self.gate) if gates is None else np.asarray(gates, float)
         big = 1e9
         C = np.full((m, n), big)
         for j, d in enumerate(dets):
             dist = np.hypot(*(predictions - d.center[None, :]).T)
-            ok = (dist <= self.gate) & np.array([d.color == c for c in self.colors])
+            ok = (dist <= gates) & np.array([d.color == c for c in self.colors])
             C[ok, j] = dist[ok]
         rows, cols = linear_sum_assignment(C)
         for i, j in zip(rows, cols):
@@ -391,8 +397,12 @@ class BallTracker:
         dets = [] if full else self.det.detect(frame, pred, search_px=min(self.gate, self.det.R + speed_px))
         idx = self.assign(pred, dets) if dets else -np.ones(self.num_balls, dtype=int)
         if full or np.any(idx < 0):
+            # a ball that was not where it was predicted may have turned (a bounce) during the gap
+            # since the last frame: over the whole frame, the gate widens by twice its travel
+            since = t - self.t_seen if self.t_last is not None else np.zeros(self.num_balls)
+            gates = self.gate + 2.0 * np.hypot(*self.vel.T) * since
             dets = self.det.detect(frame)
-            idx = self.assign(pred, dets)
+            idx = self.assign(pred, dets, gates)
         found = idx >= 0
         new = pred.copy()
         for i in np.nonzero(found)[0]:
@@ -403,6 +413,7 @@ class BallTracker:
             self.vel = np.where(found[:, None], a * v_meas + (1 - a) * self.vel, self.vel)
         self.pos = new
         self.missed = np.where(found, 0, self.missed + 1)
+        self.t_seen = np.where(found, t, self.t_seen)
         self.t_last = t
         return TrackResult(new.copy(), found, bool(np.any(self.missed > self.max_missed)), len(dets))
 

@@ -91,6 +91,22 @@ def bar_gaps(positions, bar_min, bar_max, ball_radius: float):
     return signed - ball_radius, normal
 
 
+def bar_contact(x: float, y: float, x0: float, y0: float, x1: float, y1: float, ball_radius: float):
+    """:func:`bar_gaps` of one ball centre (x, y) [m] and one rectangle [x0, x1] x [y0, y1] [m]
+    in plain floats: ``(gap [m], normal x, normal y)``, the same definitions."""
+    dx = x - min(max(x, x0), x1)
+    dy = y - min(max(y, y0), y1)
+    dist = math.hypot(dx, dy)
+    if dist > 0.0:
+        return dist - ball_radius, dx / dist, dy / dist
+    # centre inside: the nearest face (the first of x_min, y_min, x_max, y_max on a tie)
+    depth, nx, ny = x - x0, -1.0, 0.0
+    for d, fx, fy in ((y - y0, 0.0, -1.0), (x1 - x, 1.0, 0.0), (y1 - y, 0.0, 1.0)):
+        if d < depth:
+            depth, nx, ny = d, fx, fy
+    return -depth - ball_radius, nx, ny
+
+
 def near_bars(positions, bar_min, bar_max, ball_radius: float) -> bool:
     """Whether any ball centre (M, 2) [m] lies within ``ball_radius`` of a rectangle's box: the
     only way a ball can touch a bar (a gap below 0 needs the centre within r_ball of it).  A
@@ -238,6 +254,7 @@ class ContactForces(LeafSystem):
         self._plate = (platform.plate_min.copy(), platform.plate_max.copy())
         self._radius = platform.ball_radius
         self._min, self._max = contacts.bar_rectangles()
+        self._rects = [tuple(lo) + tuple(hi) for lo, hi in zip(self._min.tolist(), self._max.tolist())]
         self._k = float(contacts.bar_stiffness_n_per_m)
         self._c = damping_for_restitution(contacts.bar_restitution, self._k, platform.m_eff) if self.bars else 0.0
         self._x = self.DeclareVectorInputPort("ball_states", 4 * num_balls)
@@ -258,19 +275,40 @@ class ContactForces(LeafSystem):
         """Contact forces [N] (M, 2) for states (M, 4) or 4M.
 
         Where a ball touches a bar, the bar is the plate's rim: the wall does not act on
-        the axes of that bar's contact normal.
+        the axes of that bar's contact normal.  The bars are visited ball by ball in plain
+        Python (:func:`bar_contact`, only for the bars whose box a ball is within a radius
+        of): the integrator evaluates this at every stage, and during a strike's ~3 ms
+        contact that is ~100 evaluations per 10 ms, where NumPy's per-call cost on these
+        few numbers dominated the emulator's physics.
         """
         c = self._contacts
         s = np.asarray(states, float).reshape(-1, 4)
         f = np.zeros((s.shape[0], 2))
         if c.walls:
             f += wall_forces(s, *self._plate, c.wall_stiffness_n_per_m, c.wall_damping_n_s_per_m)
-        if self.bars and near_bars(s[:, [0, 2]], self._min, self._max, self._radius):
-            gap, n = bar_gaps(s[:, [0, 2]], self._min, self._max, self._radius)
-            if c.walls:
-                touching = (gap < 0)[..., None] & (np.abs(n) > 1e-9)  # (M, B, 2)
-                f[touching.any(axis=1)] = 0.0
-            f += _bar_force_from(gap, n, s[:, [1, 3]], self._k, self._c)
+        if self.bars:
+            r, k, damping = self._radius, self._k, self._c
+            for i, (x, vx, y, vy) in enumerate(s.tolist()):
+                fx = fy = 0.0
+                rim = [False, False]  # axes on which a touched bar takes the wall's place
+                for x0, y0, x1, y1 in self._rects:
+                    if x < x0 - r or x > x1 + r or y < y0 - r or y > y1 + r:
+                        continue
+                    gap, nx, ny = bar_contact(x, y, x0, y0, x1, y1, r)
+                    if gap >= 0.0:
+                        continue
+                    rim[0] |= abs(nx) > 1e-9
+                    rim[1] |= abs(ny) > 1e-9
+                    mag = max(0.0, k * -gap + damping * -(nx * vx + ny * vy))
+                    fx += mag * nx
+                    fy += mag * ny
+                if c.walls:
+                    if rim[0]:
+                        f[i, 0] = 0.0
+                    if rim[1]:
+                        f[i, 1] = 0.0
+                f[i, 0] += fx
+                f[i, 1] += fy
         return f
 
     def _calc_forces(self, context, output):
