@@ -41,7 +41,9 @@ class EstimatorConfig:
     driven by the desired force, with a random-walk force disturbance state
     per axis (it absorbs force-model bias and resistance): measurement noise
     std [m], force process noise std per step [N], disturbance random-walk std
-    per step [N].
+    per step [N].  ``kalman_delay_steps``: the camera's latency in control
+    periods, which the filter compensates (KalmanEstimator: its estimate is
+    carried forward over that many periods with the forces asked for in them).
     """
 
     kind: str = "filtered_derivative"
@@ -49,6 +51,7 @@ class EstimatorConfig:
     kalman_measurement_std_m: float = 1e-4
     kalman_force_std_n: float = 2e-3
     kalman_disturbance_std_n: float = 2e-4
+    kalman_delay_steps: int = 0
 
 
 @dataclass
@@ -210,6 +213,7 @@ register(EstimatorConfig, {
     "kalman_measurement_std_m": _interval(0.0, 0.01, "metres", open_lo=True),
     "kalman_force_std_n": _interval(0.0, 1.0, "newtons", open_lo=True),
     "kalman_disturbance_std_n": _interval(0.0, 1.0, "newtons", open_lo=True),
+    "kalman_delay_steps": _interval(0, 10, "control periods"),
 })
 register(TrackerConfig, {
     "kind": Check(choices=("lqr", "mpc")),

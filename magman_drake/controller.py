@@ -58,7 +58,7 @@ def _estimator(config: SystemConfig, platform: Platform, m: int, p0: np.ndarray)
     if est.kind == "kalman":
         return KalmanEstimator(m, platform.m_eff, period_s=ts, measurement_std_m=est.kalman_measurement_std_m,
                                force_std_n=est.kalman_force_std_n, disturbance_std_n=est.kalman_disturbance_std_n,
-                               initial_positions=p0)
+                               initial_positions=p0, delay_steps=est.kalman_delay_steps)
     return FilteredDerivativeEstimator(m, period_s=ts, time_constant_s=est.time_constant_s, initial_positions=p0)
 
 

@@ -9,8 +9,12 @@ control_period_s: 0.01
 plant:
   walls: true                      # the plate's rim
 estimator:
-  kind: filtered_derivative
-  time_constant_s: 0.02
+  # The camera's frames reach the loop 11-15 ms after capture (rendering, vision, the wait for
+  # the tick): the Kalman filter carries its estimate over one period with the forces asked for.
+  # Emulated xylophone_mary, true onset error RMS over idle runs: filtered derivative 15-17.5 ms,
+  # kalman 31-39 ms, kalman with kalman_delay_steps 1: 4.8-16.9 ms (median 10), 2: 8-14 ms.
+  kind: kalman
+  kalman_delay_steps: 1
 tracker:
   # Thesis eq. 5.6, in units of mm (position), cm/s (velocity), cN (force).
   q: [2.0, 3.0, 2.0, 3.0]

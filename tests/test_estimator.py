@@ -101,3 +101,41 @@ def test_kalman_recovers_velocity_and_a_constant_disturbance_force():
         x = x + np.array([x[1] * h + a[0] * h * h / 2, a[0] * h, x[3] * h + a[1] * h * h / 2, a[1] * h])
     np.testing.assert_allclose(dh, d, atol=5e-4)
     assert np.sqrt(np.mean(np.square(err_v[150:]))) < 2e-3  # m/s; 0.1 mm noise through D(z) alone gives ~7e-3
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_kalman_with_delay_steps_outputs_the_present_state_from_delayed_measurements(delay):
+    """Noise-free positions ``delay`` periods old, a double integrator driven by the forces the
+    estimator is told: the compensated output converges to the present state exactly; the
+    uncompensated filter on the same data lags by about delay x velocity."""
+    from magman_drake.control.estimator import KalmanEstimator, kalman_model
+
+    m, h = 0.0329, 0.01
+    A, B, _ = kalman_model(m, h)
+    errors = {}
+    for d in (0, delay):
+        est = KalmanEstimator(1, m, period_s=h, delay_steps=d, initial_positions=[0.0, 0.0])
+        assert est.delay_steps == d
+        ctx = est.CreateDefaultContext()
+        z = [np.zeros((2, 3))]  # true (p, v, disturbance 0) per axis, at every sample
+        err = []
+        for k in range(400):
+            u = 0.002 * np.sin(0.05 * k + np.array([0.0, 1.0]))
+            est.GetInputPort("ball_positions").FixValue(ctx, z[max(k - delay, 0)][:, 0])
+            xh = est.GetOutputPort("estimated_states").Eval(ctx)
+            err.append(np.abs(xh[[0, 2]] - z[k][:, 0]).max())
+            est.GetInputPort("applied_forces").FixValue(ctx, u)
+            state = est.AllocateDiscreteVariables()
+            est.CalcForcedDiscreteVariableUpdate(ctx, state)
+            ctx.SetDiscreteState(state)
+            z.append(z[k] @ A.T + u[:, None] * B[:, 0][None, :])
+        errors[d] = max(err[-100:])
+    assert errors[delay] < 1e-12
+    assert errors[0] > 1e-4 * delay  # [m]: ~ delay x 10 ms x the ~6 cm/s speeds of this motion
+
+
+def test_kalman_rejects_a_negative_delay():
+    from magman_drake.control.estimator import KalmanEstimator
+
+    with pytest.raises(ValueError, match="delay_steps"):
+        KalmanEstimator(1, 0.03, delay_steps=-1)

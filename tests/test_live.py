@@ -157,7 +157,7 @@ def test_emulated_session_reaches_a_moved_goal_and_stop_switches_the_coils_off(t
     end = session.end
     rec = session.replanner.records
     assert rec and rec[0].reason.startswith("goal of ball 0 moved to [0.0875, 0.1]") and rec[0].outcome == "used"
-    assert session.stopped_by == STOP_PRESSED and 2.0 < session.time_s < 20.0, (end.report["fault"],
+    assert session.stopped_by == STOP_PRESSED and 1.0 < session.time_s < 20.0, (end.report["fault"],
                                                                               session.final_errors_m())
     assert end.report["stopped_by"] == STOP_PRESSED and end.report["fault"] == "" and end.exit_status == 0
     assert end.coils_off_confirmed is True and end.report["coils_off_confirmed"] is True

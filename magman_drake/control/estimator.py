@@ -100,6 +100,12 @@ class KalmanEstimator(LeafSystem):
     x_hat[k|k] = x_hat[k|k-1] + L (y_k - p_hat[k|k-1]), x_hat[k|k-1] = A x_hat[k-1|k-1] + B u_(k-1),
     where u is the desired force the tracker asked for at the previous sample.
 
+    With ``delay_steps`` D > 0 the measurement y_k is the position D periods old (a camera's
+    latency): the filter runs on the measurement times (its prediction takes the force of
+    D + 1 samples ago), and the estimate it outputs is carried forward over the D periods
+    since with the forces the tracker asked for in them (a Smith predictor; exact for the
+    model when the delay is D periods).
+
     Ports:
         input ``ball_positions`` (2M) [m], input ``applied_forces`` (2M) [N] (the
         tracker's desired forces; read at the update, so there is no algebraic loop);
@@ -107,17 +113,22 @@ class KalmanEstimator(LeafSystem):
     """
 
     def __init__(self, num_balls: int, m_eff: float, period_s: float = 0.01, measurement_std_m: float = 1e-4,
-                 force_std_n: float = 2e-3, disturbance_std_n: float = 2e-4, initial_positions=None):
+                 force_std_n: float = 2e-3, disturbance_std_n: float = 2e-4, initial_positions=None,
+                 delay_steps: int = 0):
         super().__init__()
         n = 2 * num_balls  # number of axes
         self._n = n
+        self._d = int(delay_steps)
+        if self._d < 0:
+            raise ValueError(f"delay_steps must be >= 0, got {delay_steps}")
         self._A, self._B, _ = kalman_model(m_eff, period_s)
         self._L = kalman_gain(m_eff, period_s, measurement_std_m, force_std_n, disturbance_std_n)[:, 0]
-        # state: z (3 per axis: p, v, d) then last applied force (1 per axis)
+        # state: z (3 per axis: p, v, d) at the last measurement's time, then the applied forces of
+        # the last D + 1 samples, oldest first (1 per axis each)
         z0 = np.zeros((n, 3))
         if initial_positions is not None:
             z0[:, 0] = np.asarray(initial_positions, float).ravel()
-        self._state = self.DeclareDiscreteState(np.concatenate([z0.ravel(), np.zeros(n)]))
+        self._state = self.DeclareDiscreteState(np.concatenate([z0.ravel(), np.zeros(n * (self._d + 1))]))
         self._y = self.DeclareVectorInputPort("ball_positions", n)
         self._u = self.DeclareVectorInputPort("applied_forces", n)
         self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
@@ -128,21 +139,39 @@ class KalmanEstimator(LeafSystem):
         self._dist = self.DeclareVectorOutputPort("estimated_disturbances", n, self._calc_dist,
                                                   prerequisites_of_calc=prereq)
 
+    @property
+    def delay_steps(self) -> int:
+        return self._d
+
     def set_initial_positions(self, context, positions) -> None:
         z = np.zeros((self._n, 3))
         z[:, 0] = np.asarray(positions, float).ravel()
-        context.get_mutable_discrete_state(self._state).SetFromVector(np.concatenate([z.ravel(), np.zeros(self._n)]))
+        context.get_mutable_discrete_state(self._state).SetFromVector(
+            np.concatenate([z.ravel(), np.zeros(self._n * (self._d + 1))]))
 
-    def _corrected(self, context) -> np.ndarray:
+    def _split(self, context):
         s = context.get_discrete_state(self._state).get_value()
         z = s[:3 * self._n].reshape(self._n, 3)
-        u = s[3 * self._n:]
-        pred = z @ self._A.T + u[:, None] * self._B[:, 0][None, :]
+        forces = s[3 * self._n:].reshape(self._d + 1, self._n)  # oldest first
+        return z, forces
+
+    def _corrected(self, context) -> np.ndarray:
+        """The filtered estimate (n, 3) at the time of the present measurement."""
+        z, forces = self._split(context)
+        pred = z @ self._A.T + forces[0][:, None] * self._B[:, 0][None, :]
         innov = self._y.Eval(context) - pred[:, 0]
         return pred + innov[:, None] * self._L[None, :]
 
-    def _calc_states(self, context, output):
+    def _now(self, context) -> np.ndarray:
+        """The estimate (n, 3) carried from the measurement's time to now."""
         z = self._corrected(context)
+        _, forces = self._split(context)
+        for u in forces[1:]:
+            z = z @ self._A.T + u[:, None] * self._B[:, 0][None, :]
+        return z
+
+    def _calc_states(self, context, output):
+        z = self._now(context)
         out = np.empty(2 * self._n)
         out[0::4], out[2::4] = z[0::2, 0], z[1::2, 0]
         out[1::4], out[3::4] = z[0::2, 1], z[1::2, 1]
@@ -153,5 +182,6 @@ class KalmanEstimator(LeafSystem):
 
     def _update(self, context, discrete_state):
         z = self._corrected(context)
-        discrete_state.get_mutable_vector(self._state).SetFromVector(
-            np.concatenate([z.ravel(), self._u.Eval(context)]))
+        _, forces = self._split(context)
+        forces = np.vstack([forces[1:], self._u.Eval(context)[None, :]])
+        discrete_state.get_mutable_vector(self._state).SetFromVector(np.concatenate([z.ravel(), forces.ravel()]))
