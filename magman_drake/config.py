@@ -189,8 +189,22 @@ def _platform_cross(p: PlatformParams, where: str, fail, context) -> None:
 
 
 register(PlatformParams, PLATFORM_CHECKS, _platform_cross)
+def _system_cross(c: SystemConfig, where: str, fail, context) -> None:
+    """On the platform (hardware, emulated) the latency the Kalman filter compensates is younger
+    than the oldest frame the loop accepts (the measurement is taken that far back)."""
+    est = c.estimator
+    if c.kind in ("hardware", "emulated") and est.kind == "kalman" and est.kalman_delay_steps > 0:
+        age = est.kalman_delay_steps * c.control_period_s
+        limit = c.hardware.camera.max_frame_age_s
+        if age >= limit:
+            raise fail(typed_config.dotted(where, "estimator.kalman_delay_steps"),
+                       f"{est.kalman_delay_steps} periods ({age * 1e3:g} ms) must be younger than "
+                       f"hardware.camera.max_frame_age_s ({limit * 1e3:g} ms)")
+
+
 register(SystemConfig, {"kind": Check(choices=SYSTEM_KINDS),
-                        "control_period_s": _interval(1e-3, 0.1, "seconds; the loop runs at 100 Hz (0.01 s)")})
+                        "control_period_s": _interval(1e-3, 0.1, "seconds; the loop runs at 100 Hz (0.01 s)")},
+         _system_cross)
 register(SensorConfig, {
     "noise_std_m": _interval(0.0, 0.01, "metres"),
     "delay_steps": _interval(0, 100, "control periods"),

@@ -268,3 +268,57 @@ def test_currents_of_a_tick_are_computed_from_the_measurement_made_just_before_i
     assert [round(t, 4) for t, _ in session.frame_ages[:2]] == [0.009, 0.019]
     with pytest.raises(ValueError, match="measure_lead_s"):
         MagmanHardware(session, K, cam.positions, 0.01, 5e-4, 0.05, measure_lead_s=0.0097)
+
+
+def test_positions_at_interpolates_between_frames_and_carries_the_newest_forward_a_little():
+    from magman_drake.hardware.block import MAX_EXTRAPOLATION_S, positions_at
+
+    def meas(t, p):
+        return Measurement(np.array(p, float), np.ones(len(p), bool), False, t, t, 0)
+
+    ms = [meas(1.00, [[0.0, 0.0]]), meas(1.01, [[0.010, 0.0]]), meas(1.02, [[0.030, 0.002]])]
+    p, t = positions_at(ms, 1.015)
+    np.testing.assert_allclose(p, [[0.020, 0.001]])
+    assert t == 1.015
+    p, t = positions_at(ms, 1.01)
+    np.testing.assert_allclose(p, [[0.010, 0.0]])
+    p, t = positions_at(ms, 0.99)  # before the first frame: the first, at its own time
+    np.testing.assert_allclose(p, [[0.0, 0.0]])
+    assert t == 1.00
+    p, t = positions_at(ms, 1.025)  # after the newest: along the last two frames' line
+    np.testing.assert_allclose(p, [[0.040, 0.003]])
+    assert t == 1.025
+    p, t = positions_at(ms, 1.5)  # a stalled camera: carried at most MAX_EXTRAPOLATION_S
+    assert t == pytest.approx(1.02 + MAX_EXTRAPOLATION_S)
+    np.testing.assert_allclose(p, [[0.030 + 2.0 * MAX_EXTRAPOLATION_S, 0.002 + 0.2 * MAX_EXTRAPOLATION_S]])
+    p, t = positions_at(ms[:1], 1.5)
+    np.testing.assert_allclose(p, [[0.0, 0.0]])
+    assert t == 1.00
+
+
+def test_kalman_delay_compensation_takes_the_measurement_that_many_periods_back():
+    from magman_drake.config import EstimatorConfig
+    from magman_drake.hardware.block import sample_age_for
+
+    cfg = SystemConfig(kind="emulated", estimator=EstimatorConfig(kind="kalman", kalman_delay_steps=2))
+    assert sample_age_for(cfg, 1e-3) == pytest.approx(0.019)  # stored 1 ms before the tick: 2 T - lead
+    assert sample_age_for(replace(cfg, estimator=EstimatorConfig(kind="kalman")), 1e-3) == 0.0
+    assert sample_age_for(replace(cfg, estimator=EstimatorConfig(kalman_delay_steps=2)), 1e-3) == 0.0
+    _, _, session, *_ = build()
+    with pytest.raises(ValueError, match="sample_age_s"):
+        MagmanHardware(session, K, np.zeros((2, 2)), 0.01, 5e-4, 0.05, sample_age_s=0.06)
+    session.close()
+
+
+def test_a_compensated_latency_older_than_the_frame_age_limit_is_a_config_error(tmp_path):
+    from magman_drake.config import ConfigError, load_system_config
+
+    path = tmp_path / "s.yaml"
+    path.write_text("kind: emulated\nestimator: {kind: kalman, kalman_delay_steps: 5}\n"
+                    "hardware: {camera: {max_frame_age_s: 0.05}}\n")
+    with pytest.raises(ConfigError, match=r"s.yaml: estimator.kalman_delay_steps: 5 periods \(50 ms\) must be "
+                                          r"younger than hardware.camera.max_frame_age_s \(50 ms\)"):
+        load_system_config(str(path))
+    path.write_text("kind: simulation\nestimator: {kind: kalman, kalman_delay_steps: 5}\n"
+                    "hardware: {camera: {max_frame_age_s: 0.05}}\n")
+    assert load_system_config(str(path)).estimator.kalman_delay_steps == 5  # no camera in a simulation

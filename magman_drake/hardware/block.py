@@ -11,7 +11,10 @@ plant + sensor: input ``coil_currents`` (K,) [A], output ``ball_positions``
   updates at the same instant all read the state from before any of them ran,
   so a measurement stored at ``n T`` would reach the currents one period late
   (measured on the emulated xylophone: 22 ms instead of 12 ms from frame to
-  command, onset errors up to 70 ms);
+  command, onset errors up to 70 ms).  With a Kalman estimator that compensates
+  D periods of latency the stored positions are those of ``(n - D) T``,
+  interpolated between the frames around it (:func:`positions_at`): a
+  measurement of constant age instead of one 4-14 ms old by chance;
 * at ``t = n T + command_offset`` (a publish event) the ``coil_currents`` input,
   computed at ``n T`` from that measurement, is evaluated and sent through the
   CoilDriver (the single clipping point).
@@ -29,6 +32,7 @@ vision.BallTracker and converted to metres with the calibration.
 
 
 import atexit
+import collections
 import dataclasses
 import threading
 import time
@@ -114,6 +118,7 @@ class CameraThread(threading.Thread):
         self.cal = calibration
         self.monitor = monitor
         self._latest = None
+        self._recent = collections.deque(maxlen=4)  # the newest measurements, oldest first
         self._lock = threading.Lock()
         self._halt = threading.Event()
         self._first = threading.Event()
@@ -144,6 +149,7 @@ class CameraThread(threading.Thread):
                 m = Measurement(pos, res.found, res.lost, t, time.monotonic(), seq)
                 with self._lock:
                     self._latest = m
+                    self._recent.append(m)
                 self._first.set()
         except Exception as e:  # reported to the control loop, which faults
             self.error = f"camera thread: {type(e).__name__}: {e}"
@@ -152,6 +158,11 @@ class CameraThread(threading.Thread):
     def latest(self):
         with self._lock:
             return self._latest
+
+    def recent(self) -> list:
+        """The last few Measurements, oldest first."""
+        with self._lock:
+            return list(self._recent)
 
     def wait_first(self, timeout: float) -> bool:
         return self._first.wait(timeout)
@@ -285,6 +296,29 @@ class HardwareSession:
 # ---------------------------------------------------------------------------
 # the Drake system
 # ---------------------------------------------------------------------------
+MAX_EXTRAPOLATION_S = 0.01  # positions_at carries the newest frame at most this far forward
+
+
+def positions_at(measurements, t: float):
+    """Ball positions (M, 2) [m] at time ``t`` [s] from ``measurements`` (oldest first, by capture
+    time) and the time they hold: linear between the two frames around ``t``; at or before the
+    first (or with one frame), the first frame's; after the newest, carried forward along the last two frames' line by at most
+    :data:`MAX_EXTRAPOLATION_S` (returned time: ``t`` or where it stopped)."""
+    ms = list(measurements)
+    if len(ms) == 1 or t <= ms[0].t_capture:
+        return ms[0].positions, ms[0].t_capture
+    for a, b in zip(ms[:-1], ms[1:]):
+        if a.t_capture <= t <= b.t_capture:
+            w = (t - a.t_capture) / (b.t_capture - a.t_capture) if b.t_capture > a.t_capture else 1.0
+            return (1.0 - w) * a.positions + w * b.positions, t
+    a, b = ms[-2], ms[-1]
+    t_held = min(t, b.t_capture + MAX_EXTRAPOLATION_S)
+    if b.t_capture <= a.t_capture:
+        return b.positions, b.t_capture
+    w = (t_held - a.t_capture) / (b.t_capture - a.t_capture)
+    return (1.0 - w) * a.positions + w * b.positions, t_held
+
+
 class MagmanHardware(LeafSystem):
     """The platform as a Drake block: ``coil_currents`` (K,) [A] in, ``ball_positions`` (2M,) [m] out.
 
@@ -297,11 +331,15 @@ class MagmanHardware(LeafSystem):
         max_frame_age_s: a measurement older than this at an update faults [s].
         measure_lead_s: the measurement update runs this long before each tick [s]
             (module docstring), 0 < lead < T - command_offset.
+        sample_age_s: 0: each update stores the newest frame's positions, whatever their age;
+            > 0: the positions at ``sample_age_s`` [s] before the update, interpolated between
+            the frames around that time (:func:`positions_at`), so the estimator sees a
+            measurement of constant age (estimator ``kalman_delay_steps`` D: D T - lead).
     """
 
     def __init__(self, session: HardwareSession, num_coils: int, initial_positions, period_s: float,
                  command_offset_s: float = 5e-4, max_frame_age_s: float = 0.05,
-                 measure_lead_s: float = MEASURE_LEAD_S):
+                 measure_lead_s: float = MEASURE_LEAD_S, sample_age_s: float = 0.0):
         super().__init__()
         r0 = np.asarray(initial_positions, dtype=float).reshape(-1, 2)
         self.session = session
@@ -313,6 +351,9 @@ class MagmanHardware(LeafSystem):
         if not 0 < measure_lead_s < period_s - command_offset_s:
             raise ValueError("measure_lead_s must be in (0, control_period_s - command_offset_s)")
         self.measure_lead_s = float(measure_lead_s)
+        if not 0.0 <= sample_age_s < self.max_age:
+            raise ValueError("sample_age_s must be in [0, max_frame_age_s)")
+        self.sample_age_s = float(sample_age_s)
         self._last_t_capture = np.nan
         self._last_seq = -1
         self._u = self.DeclareVectorInputPort("coil_currents", int(num_coils))
@@ -346,8 +387,12 @@ class MagmanHardware(LeafSystem):
                 lost = np.nonzero(~m.found)[0].tolist()
                 self._fail(f"vision: ball {lost} lost (hardware.vision.max_missed_frames exceeded)")
             self._last_t_capture = m.t_capture
+            positions = m.positions
+            if self.sample_age_s > 0.0:
+                positions, t_sample = positions_at(cam.recent(), now - self.sample_age_s)
+                age = now - t_sample
             self.session.frame_ages.append((context.get_time(), age))
-            discrete_state.get_mutable_vector(self._state).SetFromVector(m.positions.ravel())
+            discrete_state.get_mutable_vector(self._state).SetFromVector(np.asarray(positions).ravel())
         except HardwareError:
             raise
         except Exception as e:
@@ -376,6 +421,14 @@ class MagmanHardware(LeafSystem):
 # ---------------------------------------------------------------------------
 # factory
 # ---------------------------------------------------------------------------
+def sample_age_for(config, measure_lead_s: float) -> float:
+    """The age [s] of the positions each measurement update stores: with a Kalman estimator
+    that compensates D periods of latency, D T - lead (its measurement at tick k is then the
+    position at (k - D) T); otherwise 0 (the newest frame)."""
+    d = int(config.estimator.kalman_delay_steps) if config.estimator.kind == "kalman" else 0
+    return d * config.control_period_s - measure_lead_s if d > 0 else 0.0
+
+
 def command_offset_for(period_s: float) -> float:
     """Delay [s] of the command after the tick: 0.5 ms, at most a quarter period."""
     return min(5e-4, period_s / 4)
@@ -469,7 +522,8 @@ def make_hardware_system(config, platform, num_balls: int, initial_positions,
         session.initial_positions = np.array(m.positions, dtype=float).reshape(-1, 2)
         system = MagmanHardware(session, platform.num_coils, m.positions, config.control_period_s,
                                 command_offset_for(config.control_period_s), hw.camera.max_frame_age_s,
-                                measure_lead_s=session.measure_lead_s)
+                                measure_lead_s=session.measure_lead_s,
+                                sample_age_s=sample_age_for(config, session.measure_lead_s))
         return system, session
     except BaseException:
         if driver is not None:
