@@ -554,3 +554,33 @@ def test_log_sample_holds_the_measurement_made_lead_before_the_tick():
 
     ages = sample_ages(Session(), np.array([0.01, 0.02, 0.03]), 0.001)
     np.testing.assert_allclose(ages, [0.005, 0.007, 0.009])
+
+
+def test_strikes_from_the_camera_frames_on_the_loop_clock_and_the_truth_on_the_same_clock():
+    """HardwareSession keeps every frame (capture time on time.monotonic, positions) and the
+    monotonic time of each measurement update; the loop clock is monotonic minus the smallest
+    update delay (updates run late, never early).  A bounce seen in the frames is found at its
+    loop time, and the emulator's true strike is put on the same clock."""
+    from types import SimpleNamespace
+
+    from magman_drake.demos.xylophone.runner import camera_strikes, truth_strikes
+    from magman_drake.hardware.block import HardwareSession
+
+    inst = X.parse_xylophone(BARS, Platform(), "t.yaml")
+    session = HardwareSession.__new__(HardwareSession)  # only the clock and the frame history
+    base = 5000.0  # time.monotonic at loop time 0 [s]
+    late = np.array([0.0003, 0.0, 0.0021, 0.0007])  # how late each update ran [s]
+    session.update_clock = [(t, base + t + d) for t, d in zip([0.009, 0.019, 0.029, 0.039], late)]
+    assert session.loop_clock_offset_s() == pytest.approx(base)
+    tc, vc = 0.5, 0.12  # the bounce [s, loop time], approach speed [m/s]
+    t_cap = np.arange(0.3, 0.7, 0.01) + 0.0037  # frames, not on the loop's grid
+    y = np.where(t_cap < tc, 0.2 + vc * (t_cap - tc), 0.2 - 0.6 * vc * (t_cap - tc))
+    hist = [(base + t, np.array([[0.075, yy]])) for t, yy in zip(t_cap, y)]
+    session.camera = SimpleNamespace(history=hist)
+    (s,) = camera_strikes(session, inst, Platform())
+    assert s.time_s == pytest.approx(tc, abs=1e-9) and s.speed_mps == pytest.approx(vc, abs=1e-9)
+    emulator = SimpleNamespace(bar_strikes=[(base + 0.5, 0, 2, 0.12)], t_first_set=base + 0.0025)
+    assert truth_strikes(emulator, 5e-4, session.loop_clock_offset_s())[0].time_s == pytest.approx(0.5)
+    assert truth_strikes(emulator, 5e-4)[0].time_s == pytest.approx(0.5 - 0.002)  # the first-packet rule
+    session.camera = SimpleNamespace(history=[])
+    assert camera_strikes(session, inst, Platform()) is None

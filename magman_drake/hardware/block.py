@@ -125,6 +125,9 @@ class CameraThread(threading.Thread):
         self.error = None
         self.processing_s = []
         self.scheduling = ""
+        # every frame's (capture time [s, time.monotonic], positions (M, 2) [m]): what the camera saw,
+        # at the times it saw it, for analyses after the run (strike detection)
+        self.history = []
 
     def run(self):
         seq = 0
@@ -150,6 +153,7 @@ class CameraThread(threading.Thread):
                 with self._lock:
                     self._latest = m
                     self._recent.append(m)
+                self.history.append((t, pos))
                 self._first.set()
         except Exception as e:  # reported to the control loop, which faults
             self.error = f"camera thread: {type(e).__name__}: {e}"
@@ -208,6 +212,7 @@ class HardwareSession:
         self.initial_positions = None
         self.fault = None
         self.frame_ages = []  # (loop time [s], age [s] of the frame behind each measurement update)
+        self.update_clock = []  # (loop time [s], time.monotonic [s]) of each measurement update
         self.coils_off_confirmed = None  # set by close(): the last packet written was the off packet
         self._closed = False
         atexit.register(self.close)
@@ -229,6 +234,24 @@ class HardwareSession:
             if age < limit or self.camera is None or self.camera.error or time.monotonic() > deadline:
                 return age
             time.sleep(0.002)
+
+    def loop_clock_offset_s(self) -> float:
+        """time.monotonic minus loop time [s]: the smallest over the measurement updates (an update
+        runs at its loop time or late, never early); NaN before the first."""
+        if not self.update_clock:
+            return float("nan")
+        c = np.asarray(self.update_clock, float)
+        return float(np.min(c[:, 1] - c[:, 0]))
+
+    def camera_history(self):
+        """``(t, positions)``: every frame's capture time on the loop's clock (S,) [s] and the
+        ball positions the vision measured in it (S, M, 2) [m]; None without frames."""
+        hist = list(getattr(self.camera, "history", []) or [])
+        offset = self.loop_clock_offset_s()
+        if not hist or offset != offset:
+            return None
+        t = np.array([h[0] for h in hist], float) - offset
+        return t, np.stack([np.asarray(h[1], float).reshape(-1, 2) for h in hist])
 
     def trip(self, reason: str):
         """Latch a fault (first reason kept) and switch the coils off."""
@@ -392,6 +415,7 @@ class MagmanHardware(LeafSystem):
                 positions, t_sample = positions_at(cam.recent(), now - self.sample_age_s)
                 age = now - t_sample
             self.session.frame_ages.append((context.get_time(), age))
+            self.session.update_clock.append((context.get_time(), now))
             discrete_state.get_mutable_vector(self._state).SetFromVector(np.asarray(positions).ravel())
         except HardwareError:
             raise

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from magman_drake.demos.xylophone.audio import render_strikes_wav
-from magman_drake.demos.xylophone.detection import DETECT_FIT_SAMPLES, DETECT_TOLERANCE_M, strikes_from_log
+from magman_drake.demos.xylophone.detection import (DETECT_FIT_SAMPLES, DETECT_TOLERANCE_M, detect_strikes,
+                                                   strikes_from_log)
 from magman_drake.demos.xylophone.errors import XylophoneError
 from magman_drake.demos.xylophone.instrument import SECTIONS, load_song_scenario
 from magman_drake.demos.xylophone.plots import plot_timing
@@ -102,19 +103,33 @@ def sample_ages(session, t, lead: float):
     return lead + np.interp(np.asarray(t, float) - lead, a[:, 0], a[:, 1])
 
 
-def truth_strikes(emulator, command_offset_s: float) -> list[Strike]:
-    """The emulator's recorded bounces on the loop's clock: its first set packet acted at loop time
-    ``command_offset_s`` [s] (the hardware block's first command); ``[]`` without an emulator."""
+def truth_strikes(emulator, command_offset_s: float, clock_offset_s: float = float("nan")) -> list[Strike]:
+    """The emulator's recorded bounces on the loop's clock: loop time = time.monotonic -
+    ``clock_offset_s`` (HardwareSession.loop_clock_offset_s) when given, else from its first set
+    packet, taken as acting at loop time ``command_offset_s`` [s] (the hardware block's first
+    command; that packet is decoded 1-2 ms later); ``[]`` without an emulator."""
     if emulator is None:
         return []
     try:
         events, t0 = emulator.bar_strikes, emulator.t_first_set
     except Exception:
         return []
-    if t0 is None:
+    if clock_offset_s == clock_offset_s:
+        shift = -float(clock_offset_s)
+    elif t0 is None:
         return []
-    return [Strike(float(t - t0 + command_offset_s), int(k), int(j), float(v), np.full(2, np.nan))
-            for t, k, j, v in events]
+    else:
+        shift = command_offset_s - t0
+    return [Strike(float(t + shift), int(k), int(j), float(v), np.full(2, np.nan)) for t, k, j, v in events]
+
+
+def camera_strikes(session, inst, platform):
+    """Strikes detected in every camera frame the session's vision measured, at the frames'
+    capture times on the loop's clock (HardwareSession.camera_history), or None if it kept none."""
+    frames = session.camera_history() if hasattr(session, "camera_history") else None
+    if frames is None:
+        return None
+    return detect_strikes(frames[0], frames[1], inst.bars, platform.ball_radius)
 
 
 def play(scenario_path: str, system_path: str = DEFAULT_SYSTEM, *, html: str | None = None,
@@ -201,16 +216,21 @@ def _realtime_report(run: LoopRun, config, platform, plan, inst, meshcat):
     lead = float(getattr(session, "measure_lead_s", 0.0))
     lat = rt.get("latency_mean_s", float("nan"))
     delay = max(0.0, float(lat) - offset) if lat == lat else lead
+    source = "camera frames"
     try:
-        ages = sample_ages(session, run.log["t"], lead)  # per-sample frame ages
-        kw = {"sample_delay_s": ages} if ages is not None else {"delay_s": delay}
-        detected = strikes_from_log(run.log, inst, platform, **kw)
+        detected, ages = camera_strikes(session, inst, platform), None
+        if detected is None:  # no frame history: the log's samples, with their frames' ages
+            source = "measured"
+            ages = sample_ages(session, run.log["t"], lead)
+            kw = {"sample_delay_s": ages} if ages is not None else {"delay_s": delay}
+            detected = strikes_from_log(run.log, inst, platform, **kw)
     except Exception:
         if not end.fault:
             raise
         detected, ages = [], None  # a run cut short: what it played is not worth a traceback
     try:
-        truth = truth_strikes(getattr(session, "emulator", None), offset)
+        clock = session.loop_clock_offset_s() if hasattr(session, "loop_clock_offset_s") else float("nan")
+        truth = truth_strikes(getattr(session, "emulator", None), offset, clock)
     except Exception:
         if not end.fault:
             raise
@@ -221,7 +241,8 @@ def _realtime_report(run: LoopRun, config, platform, plan, inst, meshcat):
     report["fault"] = end.fault
     report["coils_off_confirmed"] = end.coils_off_confirmed
     report["exit_status"] = end.exit_status
-    report["detection"] = {"source": "measured", "camera_delay_s": delay if ages is None else "per sample",
+    report["detection"] = {"source": source, "camera_delay_s": 0.0 if source == "camera frames" else
+                           delay if ages is None else "per sample",
                            "tolerance_m": DETECT_TOLERANCE_M, "fit_samples": DETECT_FIT_SAMPLES}
     if config.kind == "emulated":
         add_truth(report, plan, bars.truth)
