@@ -196,3 +196,21 @@ def test_contact_forces_per_ball_equal_the_array_formula():
             touched += int((gap < 0).any())
             np.testing.assert_allclose(cf.forces(s), f, rtol=1e-12, atol=1e-12)
         assert touched > 500  # many samples in contact, inside bars too
+
+
+def test_gaps_near_are_the_gaps_of_the_pairs_that_can_touch():
+    from magman_drake.model.contacts import bar_gaps, gaps_near
+
+    rng = np.random.default_rng(6)
+    lo = np.array([[0.0, 0.2], [0.03, 0.2], [0.1, 0.1]])
+    hi = lo + [0.022, 0.03]
+    rects = [tuple(a) + tuple(b) for a, b in zip(lo.tolist(), hi.tolist())]
+    r, near = 0.01, 0
+    for _ in range(2000):
+        p = rng.uniform([-0.03, 0.08], [0.14, 0.26], size=(3, 2))
+        exact, fast = bar_gaps(p, lo, hi, r)[0], gaps_near(p, rects, r)
+        finite = np.isfinite(fast)
+        near += int(finite.sum())
+        np.testing.assert_allclose(fast[finite], exact[finite], rtol=0, atol=1e-15)
+        assert np.all(exact[~finite] > 0)  # the pairs left out cannot touch
+    assert near > 500

@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from magman_drake.model.contacts import (DEFAULT_BAR_STIFFNESS_N_PER_M, BarsError, Contacts, bar_forces, bar_gaps,
-                                         damping_for_restitution, near_bars, restitution_of)
+                                         damping_for_restitution, gaps_near, restitution_of)
 from magman_drake.model.platform import Platform
 
 contact_forces = bar_forces  # the bar law, by the name the demos use
@@ -124,6 +124,7 @@ class XylophoneBars(LeafSystem):
         self._r = platform.ball_radius
         self._min = np.array([b.min for b in bars], float)
         self._max = np.array([b.max for b in bars], float)
+        self._rects = [tuple(lo) + tuple(hi) for lo, hi in zip(self._min.tolist(), self._max.tolist())]
         self._k = float(stiffness_n_per_m)
         self._c = damping_for_restitution(restitution, self._k, platform.m_eff)
         self.restitution = float(restitution)
@@ -174,8 +175,11 @@ class XylophoneBars(LeafSystem):
         t = context.get_time()
         s = self._x.Eval(context).reshape(self._m, 4)
         p = s[:, [0, 2]]
-        # gaps only near a bar (a strike needs a gap <= 0 now); the previous ones computed when needed
-        gap = bar_gaps(p, self._min, self._max, self._r)[0] if near_bars(p, self._min, self._max, self._r) else None
+        # gaps only near a bar (+inf elsewhere: a strike needs a gap <= 0 now); the previous ones
+        # computed when needed
+        gap = gaps_near(p, self._rects, self._r)
+        if not np.isfinite(gap).any():
+            gap = None
         if gap is not None and self._prev is not None and t > self._prev[0]:
             t_a, s_a, gap_a = self._prev
             if gap_a is None:

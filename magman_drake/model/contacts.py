@@ -107,6 +107,18 @@ def bar_contact(x: float, y: float, x0: float, y0: float, x1: float, y1: float, 
     return -depth - ball_radius, nx, ny
 
 
+def gaps_near(positions, rects, ball_radius: float) -> np.ndarray:
+    """(M, B) gaps [m] of :func:`bar_gaps` where ball m is within ``ball_radius`` of rectangle b's
+    box (``rects``: (x0, y0, x1, y1) per rectangle [m]), +inf elsewhere (a positive gap there)."""
+    r = ball_radius
+    out = np.full((len(positions), len(rects)), np.inf)
+    for i, (x, y) in enumerate(np.asarray(positions, float).reshape(-1, 2).tolist()):
+        for j, (x0, y0, x1, y1) in enumerate(rects):
+            if x0 - r <= x <= x1 + r and y0 - r <= y <= y1 + r:
+                out[i, j] = bar_contact(x, y, x0, y0, x1, y1, r)[0]
+    return out
+
+
 def near_bars(positions, bar_min, bar_max, ball_radius: float) -> bool:
     """Whether any ball centre (M, 2) [m] lies within ``ball_radius`` of a rectangle's box: the
     only way a ball can touch a bar (a gap below 0 needs the centre within r_ball of it).  A
@@ -252,6 +264,7 @@ class ContactForces(LeafSystem):
         super().__init__()
         self._contacts = contacts
         self._plate = (platform.plate_min.copy(), platform.plate_max.copy())
+        self._plate_box = tuple(self._plate[0].tolist()) + tuple(self._plate[1].tolist())
         self._radius = platform.ball_radius
         self._min, self._max = contacts.bar_rectangles()
         self._rects = [tuple(lo) + tuple(hi) for lo, hi in zip(self._min.tolist(), self._max.tolist())]
@@ -284,11 +297,14 @@ class ContactForces(LeafSystem):
         c = self._contacts
         s = np.asarray(states, float).reshape(-1, 4)
         f = np.zeros((s.shape[0], 2))
+        rows = s.tolist()
         if c.walls:
-            f += wall_forces(s, *self._plate, c.wall_stiffness_n_per_m, c.wall_damping_n_s_per_m)
+            x0, y0, x1, y1 = self._plate_box
+            if not all(x0 <= x <= x1 and y0 <= y <= y1 for x, _, y, _ in rows):  # a ball off the plate
+                f += wall_forces(s, *self._plate, c.wall_stiffness_n_per_m, c.wall_damping_n_s_per_m)
         if self.bars:
             r, k, damping = self._radius, self._k, self._c
-            for i, (x, vx, y, vy) in enumerate(s.tolist()):
+            for i, (x, vx, y, vy) in enumerate(rows):
                 fx = fy = 0.0
                 rim = [False, False]  # axes on which a touched bar takes the wall's place
                 for x0, y0, x1, y1 in self._rects:
