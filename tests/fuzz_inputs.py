@@ -76,6 +76,7 @@ CONFIG_FIELDS = {
     ("estimator", "time_constant_s"): [0, -0.02, 1e9],
     ("estimator", "kind"): ["ukf"],
     ("estimator", "kalman_measurement_std_m"): [0, -1e-4],
+    ("estimator", "kalman_delay_steps"): [-1, 11, 1.5, "one"],
     ("sensor", "noise_std_m"): [-0.001, float("inf"), 5.0],
     ("sensor", "drop_probability"): [2, 1.0, -0.1],
     ("sensor", "delay_steps"): [-1, 10 ** 6, 1.5],
