@@ -83,6 +83,10 @@ def _planning_child(conn) -> None:
         ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the session
     except Exception:
         pass
+    try:  # never at real-time priority, whatever thread started it (SCHED_FIFO is inherited)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
     os.nice(10)  # the emulator's frames and the camera thread come first
     conn.send("ready")  # imported (the planner with this module): the first plan does not pay for it
     while True:
