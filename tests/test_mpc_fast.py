@@ -8,6 +8,7 @@ from scipy.optimize import lsq_linear
 
 from magman_drake.config import SystemConfig, TrackerConfig
 from magman_drake.control.allocator import DenseBatch, initial_partition, solve_box_lsq, solve_box_lsq_batch
+from magman_drake.control.mpc_qp import solve_racing
 from magman_drake.control.tracker import MpcProblem, StepBlocks
 from magman_drake.model.platform import Platform
 from magman_drake.trajectory import minimum_jerk
@@ -245,22 +246,100 @@ def test_bench_period_rows_report_percentiles_in_ms():
 
 
 def test_unfinished_pivoting_falls_back_to_bvls(platform, monkeypatch):
-    from magman_drake.control import allocator
+    from magman_drake.control import mpc_qp
 
     H = 10
     tr = minimum_jerk(platform, [[0.03, 0, 0.04, 0], [0.15, 0, 0.05, 0]], [[0.14, 0, 0.12, 0], [0.02, 0, 0.13, 0]], 0.5)
     x0s = tr.x[20] + np.array([[2e-3, 0, -1e-3, 1e-2], [0, -2e-2, 1e-3, 0]])
     xr, ur = tr.x[20:21 + H], tr.u[20:20 + H]
     exact = MpcProblem(platform, 0.01, TrackerConfig(), H).solve_all(x0s, xr, ur)
-    batch = allocator.solve_box_lsq_batch
+    racing = mpc_qp.solve_racing
     rounds = []
 
     def one_round(M, c, mu, state):
-        x, its = batch(M, c, mu, state, max_iter=1)
+        x, its = racing(M, c, mu, state, max_iter=1)
         rounds.append(its)
         return x, its
 
-    monkeypatch.setattr(allocator, "solve_box_lsq_batch", one_round)
+    monkeypatch.setattr(mpc_qp, "solve_racing", one_round)
     forces = MpcProblem(platform, 0.01, TrackerConfig(), H).solve_all(x0s, xr, ur)
     assert np.all(rounds[0] == 2)  # neither ball's cold start was its answer
     np.testing.assert_allclose(forces, exact, rtol=1e-6, atol=1e-9)
+
+
+def random_problems(seed, B=6, m=8, n=30):
+    """B wide box QPs (B, m, n) with some padded (zero) columns, and a poor first partition."""
+    rng = np.random.default_rng(seed)
+    M, c = rng.normal(size=(B, m, n)), rng.normal(size=(B, m)) * 4
+    widths = rng.integers(n // 3, n + 1, B)
+    M[np.arange(n) >= widths[:, None][:, None].repeat(m, axis=1)] = 0.0
+    guess = np.where(np.arange(n) < widths[:, None], rng.choice([0.0, 0.5, 1.0], size=(B, n)), 0.0)
+    return M, c, initial_partition(guess, DenseBatch(M).rmatvec(c)), widths
+
+
+@pytest.mark.parametrize("cold_after", [1, 2, 4, 10 ** 6])
+def test_racing_gives_the_pivotings_minimiser(cold_after):
+    for seed in range(4):
+        M, c, state, widths = random_problems(seed)
+        mu = 1e-2
+        x, its = solve_racing(M, c, mu, state.copy(), cold_after=cold_after)
+        x0, its0 = solve_box_lsq_batch(M, c, mu, state.copy())
+        assert np.all(its >= 1) and np.all(its <= its0)  # a racer only ends a problem sooner
+        np.testing.assert_allclose(x, x0, atol=1e-9)
+        for b, nb in enumerate(widths):
+            assert np.all(x[b, nb:] == 0.0)  # padding stays at 0
+            assert kkt_violation(M[b, :, :nb], c[b], mu, x[b, :nb]) < 1e-10
+            ref = lsq_linear(np.vstack([M[b, :, :nb], np.sqrt(mu) * np.eye(nb)]), np.concatenate([c[b], np.zeros(nb)]),
+                             bounds=(0, 1), method="bvls", tol=1e-14)
+            np.testing.assert_allclose(x[b, :nb], ref.x, atol=1e-8)
+
+
+def test_racing_same_partition_when_the_warm_line_wins_and_unfinished_rows():
+    M, c, state, _ = random_problems(11)
+    x0, its0 = solve_box_lsq_batch(M, c, 1e-2, state.copy())
+    x, its = solve_racing(M, c, 1e-2, state.copy(), cold_after=10 ** 6, forks=False)  # no racers: the pivoting itself
+    np.testing.assert_array_equal(its, its0)
+    np.testing.assert_allclose(x, x0, rtol=0, atol=1e-13)
+    x, its = solve_racing(M, c, 1e-2, np.full_like(state, 2), max_iter=1)
+    assert np.all(its == 2) and np.all(np.isnan(x))
+
+
+def test_racers_finish_a_slow_mpc_problem_with_the_same_answer(platform):
+    """A poor warm start (every activation guessed at 0) makes the pivoting slow on one case; the racing
+    solve ends sooner with the same activations (to 1e-9) and forces."""
+    H = 10
+    prob = MpcProblem(platform, 0.01, TrackerConfig(), H)
+    won = 0
+    for x0, xr, ur in cases(platform, H, 8, 21):
+        near, r, c, _ = prob._setup(x0[None], xr[:, None], ur[:, None])
+        coils = np.flatnonzero(near[0])
+        G = platform.G(r[0], coils)[None]
+        M = StepBlocks(prob._U, G, prob._products)
+        wrong = np.zeros((1, H * coils.size), dtype=np.int8)
+        x, its = solve_racing(M, c, prob.mu, wrong.copy())
+        x0_, its0 = solve_box_lsq_batch(M, c, prob.mu, wrong.copy())
+        won += its[0] < its0[0]
+        np.testing.assert_allclose(x, x0_, atol=1e-9)
+        A, b, _, _ = prob.condensed(x0, xr, ur)
+        assert kkt_violation(A, b, prob.mu, x[0]) < 1e-10
+    assert won >= 1
+
+
+def test_closed_loop_log_is_the_pivotings(monkeypatch):
+    """The closed loop with the racing solver logs what it logs with the pivoting alone."""
+    from magman_drake.control import mpc_qp
+    from magman_drake.diagram import build_closed_loop, run_closed_loop
+    from magman_drake.scenario import load_scenario
+    from magman_drake.study.fixes import SCENARIOS_DIR
+
+    scen = load_scenario(SCENARIOS_DIR / "thesis_eight_balls.yaml")
+    pf = Platform(scen.platform_params())
+    traj = minimum_jerk(pf, scen.start_states(), scen.goal_states(), 1.5)
+    cfg = SystemConfig()
+    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc"))
+    new = run_closed_loop(build_closed_loop(cfg, pf, traj), 0.3)
+    monkeypatch.setattr(mpc_qp, "solve_racing", lambda M, c, mu, state: solve_box_lsq_batch(M, c, mu, state))
+    old = run_closed_loop(build_closed_loop(cfg, pf, traj), 0.3)
+    for key in ("x", "x_hat", "forces_desired", "forces", "currents"):
+        scale = np.abs(old[key]).max()
+        assert np.abs(np.asarray(new[key]) - old[key]).max() <= 1e-12 * scale, key

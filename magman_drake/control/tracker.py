@@ -117,6 +117,12 @@ class StepBlocks:
         m = self.U.shape[0]
         return (D.reshape(B, H * p * p) @ self._P).reshape(B, m, m)
 
+    def dense(self):
+        """M (B, m, H k) as an array: column block j is ``U_j G_b,j``."""
+        B, H, p, k = self.G.shape
+        m = self.U.shape[0]
+        return np.einsum("mja,bjak->bmjk", self.U.reshape(m, H, p), self.G, optimize=True).reshape(B, m, H * k)
+
     def take(self, rows):
         """The problems selected by ``rows`` (a (B,) mask or indices)."""
         return StepBlocks(self.U, self.G[rows], (self._P, self._Cjj))
@@ -145,7 +151,8 @@ class MpcProblem:
     the activations of the coils near the ball (``condensed``).  ``solve`` forms
     the same problem with 2H instead of 6H rows (``reduced``) from the per-step G
     and the horizon's constant prediction blocks (precomputed once) and solves
-    it with the allocator's active-set box QP (allocator.solve_box_lsq_wide),
+    it with the allocator's block pivoting (allocator.solve_box_lsq_batch, all balls
+    in lockstep) with racing restarts for a slow ball (mpc_qp.solve_racing),
     warm-started from the previous period's activations shifted by one step
     (coils matched by index).  The same Q, R and units as the LQR tracker.
     """
@@ -165,6 +172,8 @@ class MpcProblem:
         self.powers = [np.linalg.matrix_power(self.Ad, j) for j in range(self.H + 1)]
         self._precompute()
         self._warm = {}
+        self.qp_method = "racing"  # or "pivoting": allocator.solve_box_lsq_batch alone (the reference)
+        self.last_iterations = None  # the last solve's rounds per ball
 
     def _precompute(self):
         """The horizon's constant prediction blocks, weights folded in.
@@ -283,10 +292,12 @@ class MpcProblem:
         """Forces (B, 2) [N] now and per ball (activations (H, K'), coils (K',), G (H, 2, K')).
 
         The B reduced problems are padded to the widest coil set (zero columns, held
-        at 0) and solved together (allocator.solve_box_lsq_batch), each warm-started
-        under its key.
+        at 0) and solved together (mpc_qp.solve_racing: allocator.solve_box_lsq_batch's
+        pivoting with racing restarts for the slow ones; ``qp_method = "pivoting"``: the
+        pivoting alone), each warm-started under its key.
         """
         from magman_drake.control.allocator import _solve_bvls, initial_partition, solve_box_lsq_batch
+        from magman_drake.control.mpc_qp import solve_racing
 
         H, B = self.H, x0s.shape[0]
         near, r, c, _ = self._setup(x0s, xrefs, urefs)
@@ -298,7 +309,9 @@ class MpcProblem:
             G[b, :, :, :cb.size] = self.platform.G(r[b], cb)
             guess[b, :, :cb.size] = self._warm_guess(key, cb)
         M = StepBlocks(self._U, G, self._products)
-        v, _ = solve_box_lsq_batch(M, c, self.mu, initial_partition(guess.reshape(B, -1), M.rmatvec(c)))
+        state = initial_partition(guess.reshape(B, -1), M.rmatvec(c))
+        solver = solve_racing if self.qp_method == "racing" else solve_box_lsq_batch
+        v, self.last_iterations = solver(M, c, self.mu, state)
         for b in np.flatnonzero(np.isnan(v[:, 0]) if kmax else []):  # pivoting did not finish
             v[b] = _solve_bvls(self._reduced_matrix(G[b]), c[b], self.mu)[0]
         vv = v.reshape(B, H, kmax)

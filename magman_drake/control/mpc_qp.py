@@ -1,0 +1,129 @@
+"""The MPC's batched box QPs (tracker.MpcProblem): block pivoting with racing restarts.
+
+For B problems ``min 1/2 |M_b x - c_b|^2 + mu/2 |x|^2`` s.t. ``0 <= x <= 1`` (wide M, the
+MPC's 2H rows), :func:`solve_racing` runs the pivoting of allocator.solve_box_lsq_batch (the
+same rounds, rules and KKT test) from each problem's warm-start partition.  Most problems
+finish in a few rounds; one whose active set changed a lot since the last period can take
+30-80 rounds (the block exchanges stop reducing the violations and single pivots take over,
+one variable per round), and, the rounds being in lockstep with a cost per round that is
+mostly fixed (NumPy calls), that one problem sets the period's time.  So a problem still
+pivoting gets racers, further lines of pivoting on the same problem solved in the same
+rounds (each costs little more than its share of the batched m x m solves):
+
+* a fork, when a line first falls back to single pivots: a copy that goes on with full
+  block exchanges (FORK_BACKUPS more rounds before it too falls back);
+* a cold restart after ``cold_after`` rounds: the partition without a warm start
+  (allocator.initial_partition with no guess: inside where M'c > 0).
+
+The first line to pass the KKT test gives the problem's answer and its other lines are
+dropped.  Every line's answer is a partition whose solve passes the same test (1e-10), so the
+answer is the one the pivoting alone gives (the QP is strictly convex: one minimiser), and when
+the warm line finishes first it is that very partition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from magman_drake.control.allocator import _FREE, _LOWER, _UPPER, DenseBatch, _exchange, _spd_solve
+
+COLD_AFTER = 4
+FORK_BACKUPS = 2
+KKT_TOL = 1e-10
+
+
+class _Lines:
+    """The pivoting lines of a racing solve: per line its problem, partition and the pivoting
+    rule's counters (``best``: fewest violations so far, ``backups``: block rounds left)."""
+
+    def __init__(self, owner, state, best, backups, forkable):
+        self.owner, self.state, self.best, self.backups, self.forkable = owner, state, best, backups, forkable
+
+    def select(self, keep):
+        return _Lines(*(a[keep] for a in (self.owner, self.state, self.best, self.backups, self.forkable)))
+
+    def extend(self, other):
+        return _Lines(*(np.concatenate([a, b]) for a, b in zip(
+            (self.owner, self.state, self.best, self.backups, self.forkable),
+            (other.owner, other.state, other.best, other.backups, other.forkable))))
+
+
+def _round(op, c, mu, mu_eye, dinv, state):
+    """One pivoting round on every line: the partition's solve x (L, n), its Newton-scaled
+    projected gradient residual res and the violations ``|res| > KKT_TOL`` (L, n)."""
+    upper = (state == _UPPER).astype(float)
+    free = state == _FREE
+    w = _spd_solve(op.gram(free) + mu_eye, c - op.matvec(upper))
+    Mtw = op.rmatvec(w)
+    x = np.where(free, Mtw, upper)
+    res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
+    return x, res, np.abs(res) > KKT_TOL
+
+
+def _forks(lines, x, bad, nbad):
+    """Copies of the lines about to fall back to single pivots (no improvement, no backups
+    left, not forked before) that take the full block exchange instead."""
+    fork = lines.forkable & (nbad >= lines.best) & (lines.backups <= 0)
+    if not fork.any():
+        return None, fork
+    st = lines.state[fork]
+    flipped = np.where(st == _FREE, np.where(x[fork] < 0.0, _LOWER, _UPPER), _FREE)
+    new = _Lines(lines.owner[fork], np.where(bad[fork], flipped, st).astype(np.int8), lines.best[fork],
+                 np.full(int(fork.sum()), FORK_BACKUPS), np.zeros(int(fork.sum()), bool))
+    return new, fork
+
+
+def solve_racing(M, c: np.ndarray, mu: float, state: np.ndarray, cold_state: np.ndarray | None = None,
+                 cold_after: int = COLD_AFTER, forks: bool = True, max_iter: int | None = None):
+    """The minimisers x (B, n) of the B box QPs and the rounds each took (B,), as
+    allocator.solve_box_lsq_batch returns them (a NaN row: not finished in ``max_iter``
+    rounds, iterations ``max_iter + 1``; the caller solves it another way).
+
+    Args:
+        M: (B, m, n) array or an operator as solve_box_lsq_batch takes (``take`` with
+            index arrays); c: (B, m); mu > 0.
+        state: (B, n) int8 warm partitions (allocator.initial_partition); cold_state: the
+            cold restarts' partitions (default: initial_partition's without a guess, inside
+            where M'c > 0, else at 0).
+        cold_after: the round after which a problem still pivoting gets its cold restart.
+        max_iter: rounds (default as solve_box_lsq_batch's, from the padded width n).
+    """
+    op_all = DenseBatch(M) if isinstance(M, np.ndarray) else M
+    B, m, n = op_all.shape
+    if n == 0:
+        return np.zeros((B, 0)), np.zeros(B, dtype=int)
+    murty_after = 4 * n + 20
+    max_iter = murty_after + 10 * n if max_iter is None else max_iter
+    x_out, its = np.full((B, n), np.nan), np.full(B, max_iter + 1)
+    dinv_all = 1.0 / (op_all.column_norms_sq() + mu)
+    lines = _Lines(np.arange(B), state, np.full(B, n + 1), np.full(B, 3), np.full(B, forks))
+    op, cc, dinv, mu_eye = op_all, c, dinv_all, mu * np.eye(m)
+    finished = np.zeros(B, bool)
+    for it in range(1, max_iter + 1):
+        x, res, bad = _round(op, cc, mu, mu_eye, dinv, lines.state)
+        nbad = bad.sum(axis=1)
+        done = nbad == 0
+        if done.any():
+            for i in np.flatnonzero(done).tolist():  # the first line of a problem to finish
+                b = lines.owner[i]
+                if not finished[b]:
+                    finished[b], its[b] = True, it
+                    x_out[b] = np.minimum(np.maximum(x[i], 0.0), 1.0)
+            keep = ~finished[lines.owner]
+            lines, x, res, bad, nbad = lines.select(keep), x[keep], res[keep], bad[keep], nbad[keep]
+        if lines.owner.size == 0:
+            break
+        forks, forked = _forks(lines, x, bad, nbad)
+        lines.forkable &= ~forked
+        lines.state, lines.best, lines.backups = _exchange(lines.state, x, res, bad, nbad, lines.best, lines.backups,
+                                                           it < murty_after)
+        new = [] if forks is None else [forks]
+        if it == cold_after:
+            o = np.flatnonzero(~finished)
+            cold = (op_all.take(o).rmatvec(c[o]) > 0.0).astype(np.int8) if cold_state is None else cold_state[o]
+            new.append(_Lines(o, cold, np.full(o.size, n + 1), np.full(o.size, 3), np.zeros(o.size, bool)))
+        if new or done.any():
+            for extra in new:
+                lines = lines.extend(extra)
+            op, cc, dinv = op_all.take(lines.owner), c[lines.owner], dinv_all[lines.owner]
+    return x_out, its
