@@ -343,3 +343,18 @@ def test_closed_loop_log_is_the_pivotings(monkeypatch):
     for key in ("x", "x_hat", "forces_desired", "forces", "currents"):
         scale = np.abs(old[key]).max()
         assert np.abs(np.asarray(new[key]) - old[key]).max() <= 1e-12 * scale, key
+
+
+def test_side_by_side_replay_times_every_period_for_each_solver(platform):
+    from magman_drake.bench.tracking import mpc_replay_side_by_side
+    from magman_drake.diagram import build_closed_loop, run_closed_loop
+
+    tr = minimum_jerk(platform, [[0.03, 0, 0.04, 0], [0.15, 0, 0.05, 0]], [[0.14, 0, 0.12, 0], [0.02, 0, 0.13, 0]], 0.3)
+    cfg = SystemConfig()
+    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc", mpc_horizon_steps=5))
+    log = run_closed_loop(build_closed_loop(cfg, platform, tr), 0.05)
+    rep = mpc_replay_side_by_side(tr, log, platform, cfg, passes=2)
+    assert set(rep) == {"racing", "pivoting"}
+    for times in rep.values():
+        assert len(times["cpu_s"]) == len(times["wall_s"]) == 2 * len(log["t"])
+        assert all(t >= 0 for t in times["cpu_s"])

@@ -10,9 +10,12 @@ whose plan fails gets one row ``plan_failed`` with the planner's message.
 
 ``MPC_PERIOD_CASE`` (``thesis_eight_balls/mpc_period``, in quick runs too) times the MPC of
 one control period for all eight balls (:func:`mpc_period_rows`): one closed-loop run of the
-eight-ball plan with the MPC on the realistic plant (seed 0), then ``study.mpc_replay_times``
-re-solving every logged period (1 pass quick, 3 full).  Rows ``mpc_period_{wall,cpu}_{median,
-p95,p99,max}`` (ms, the replay: wall and process CPU time per period) and
+eight-ball plan with the MPC on the realistic plant (seed 0), then :func:`mpc_replay_side_by_side`
+re-solving every logged period (1 pass quick, 3 full) with the MPC's solver and, interleaved
+period by period, with the previous one (``MpcProblem.qp_method = "pivoting"``: the block
+pivoting without racing restarts).  Rows ``mpc_period_{wall,cpu}_{median,p95,p99,max}`` (ms, the
+replay with the MPC's solver: wall and process CPU time per period),
+``mpc_period_cpu_pivoting_{...}`` (ms, the previous solver, same run) and
 ``mpc_period_loop_{median,p95,p99,max}`` (ms, the closed loop's own wall time per period, which
 includes the reference lookup).  Target: p99 under 5 ms of the 10 ms period.
 
@@ -71,6 +74,39 @@ def _percentile_rows(prefix: str, times_s) -> list[dict]:
             for name, v in zip(("median", "p95", "p99", "max"), q)]
 
 
+def mpc_replay_side_by_side(traj, log, platform, config, passes: int = 1,
+                            methods=("racing", "pivoting")) -> dict:
+    """``study.mpc_replay_times`` for several ``MpcProblem.qp_method`` in one run: every logged
+    period re-solved by each method in turn (the order alternating from period to period), each
+    with its own warm starts.  Returns {method: {"wall_s": [...], "cpu_s": [...]}}."""
+    import time
+
+    import numpy as np
+
+    from magman_drake.control.tracker import MpcProblem
+
+    ts, H = config.control_period_s, config.tracker.mpc_horizon_steps
+    probs = {}
+    for m in methods:
+        probs[m] = MpcProblem(platform, ts, config.tracker, H, neighbourhood_radius_m=config.allocator.neighbourhood_radius_m,
+                              regularization=config.allocator.regularization)
+        probs[m].qp_method = m
+    out = {m: {"wall_s": [], "cpu_s": []} for m in methods}
+    xhat = np.asarray(log["x_hat"])
+    for p in range(passes):
+        for prob in probs.values():
+            prob._warm.clear()
+        for k, t in enumerate(np.asarray(log["t"])):
+            refs = [traj.reference_at(t + j * ts) for j in range(H + 1)]
+            xr, ur = np.array([r[0] for r in refs]), np.array([r[1] for r in refs[:H]])
+            for m in (methods if (k + p) % 2 == 0 else methods[::-1]):
+                w0, c0 = time.perf_counter(), time.process_time()
+                probs[m].solve_all(xhat[k], xr, ur)
+                out[m]["wall_s"].append(time.perf_counter() - w0)
+                out[m]["cpu_s"].append(time.process_time() - c0)
+    return out
+
+
 def mpc_period_rows(passes: int) -> list[dict]:
     """Per-period MPC solve times for the eight balls of thesis_eight_balls (see the module doc)."""
     import dataclasses
@@ -88,12 +124,10 @@ def mpc_period_rows(passes: int) -> list[dict]:
         return [{"case": MPC_PERIOD_CASE, "metric": "plan_failed", "value": info["error"], "unit": ""}]
     platform = Platform(params)
     _, log, loop_s = study.simulate(traj, cfg, platform, scen)
-    wall, cpu = [], []
-    for _ in range(passes):
-        rep = study.mpc_replay_times(traj, log, platform, cfg)
-        wall += rep["wall_s"]
-        cpu += rep["cpu_s"]
-    return (_percentile_rows("mpc_period_wall", wall) + _percentile_rows("mpc_period_cpu", cpu)
+    rep = mpc_replay_side_by_side(traj, log, platform, cfg, passes)
+    return (_percentile_rows("mpc_period_wall", rep["racing"]["wall_s"])
+            + _percentile_rows("mpc_period_cpu", rep["racing"]["cpu_s"])
+            + _percentile_rows("mpc_period_cpu_pivoting", rep["pivoting"]["cpu_s"])
             + _percentile_rows("mpc_period_loop", loop_s))
 
 
