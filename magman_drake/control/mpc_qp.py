@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from magman_drake.control.allocator import _FREE, _LOWER, _UPPER, DenseBatch, _exchange, _spd_solve
+from magman_drake.control.allocator import _FREE, _LOWER, _UPPER, DenseBatch, _spd_solve
 
 COLD_AFTER = 4
 FORK_BACKUPS = 2
 KKT_TOL = 1e-10
+_L8, _F8, _U8 = (np.int8(v) for v in (_LOWER, _FREE, _UPPER))
 
 
 class _Lines:
@@ -60,17 +61,34 @@ def _round(op, c, mu, mu_eye, dinv, state):
     return x, res, np.abs(res) > KKT_TOL
 
 
-def _forks(lines, x, bad, nbad):
-    """Copies of the lines about to fall back to single pivots (no improvement, no backups
-    left, not forked before) that take the full block exchange instead."""
-    fork = lines.forkable & (nbad >= lines.best) & (lines.backups <= 0)
-    if not fork.any():
-        return None, fork
-    st = lines.state[fork]
-    flipped = np.where(st == _FREE, np.where(x[fork] < 0.0, _LOWER, _UPPER), _FREE)
-    new = _Lines(lines.owner[fork], np.where(bad[fork], flipped, st).astype(np.int8), lines.best[fork],
-                 np.full(int(fork.sum()), FORK_BACKUPS), np.zeros(int(fork.sum()), bool))
-    return new, fork
+def _pivot(lines, x, res, bad, nbad, worst_first):
+    """allocator._exchange's round on every line (in place): every violation flipped while
+    their count falls (or for ``backups`` more rounds), else one (the worst, or Murty's largest
+    index).  Returns the forks: copies of the lines falling back to single pivots for the first
+    time that take the full exchange instead (with FORK_BACKUPS block rounds left)."""
+    improved = nbad < lines.best
+    every = improved | (lines.backups > 0)
+    single = ~every
+    st = lines.state
+    flipped = np.where(st == _FREE, np.where(x < 0.0, _L8, _U8), _F8)
+    forks = None
+    fork = single & lines.forkable
+    if fork.any():
+        k = int(fork.sum())
+        forks = _Lines(lines.owner[fork], np.where(bad[fork], flipped[fork], st[fork]), lines.best[fork],
+                       np.full(k, FORK_BACKUPS), np.zeros(k, bool))
+        lines.forkable &= ~fork
+    if single.any():
+        n = bad.shape[1]
+        pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if worst_first
+                else n - 1 - bad[:, ::-1].argmax(axis=1))
+        one = np.zeros_like(bad)
+        one[np.arange(bad.shape[0]), pick] = True
+        bad = np.where(single[:, None], bad & one, bad)
+    lines.state = np.where(bad, flipped, st)
+    lines.best = np.where(improved, nbad, lines.best)
+    lines.backups = np.where(improved, 3, np.where(every, lines.backups - 1, lines.backups))
+    return forks
 
 
 def solve_racing(M, c: np.ndarray, mu: float, state: np.ndarray, cold_state: np.ndarray | None = None,
@@ -113,10 +131,7 @@ def solve_racing(M, c: np.ndarray, mu: float, state: np.ndarray, cold_state: np.
             lines, x, res, bad, nbad = lines.select(keep), x[keep], res[keep], bad[keep], nbad[keep]
         if lines.owner.size == 0:
             break
-        forks, forked = _forks(lines, x, bad, nbad)
-        lines.forkable &= ~forked
-        lines.state, lines.best, lines.backups = _exchange(lines.state, x, res, bad, nbad, lines.best, lines.backups,
-                                                           it < murty_after)
+        forks = _pivot(lines, x, res, bad, nbad, it < murty_after)
         new = [] if forks is None else [forks]
         if it == cold_after:
             o = np.flatnonzero(~finished)

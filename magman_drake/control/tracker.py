@@ -83,11 +83,12 @@ class StepBlocks:
         products: ``StepBlocks.products(U, H)``, passed to reuse it.
     """
 
-    def __init__(self, U: np.ndarray, G: np.ndarray, products=None):
+    def __init__(self, U: np.ndarray, G: np.ndarray, products=None, _gg=None):
         B, H, p, k = G.shape
         self.U, self.G = U, G
         self._GT = G.transpose(0, 1, 3, 2)
-        self._GG = (G[:, :, :, None, :] * G[:, :, None, :, :]).reshape(B, H, p * p, k)  # G_ak G_bk
+        self._GG = ((G[:, :, :, None, :] * G[:, :, None, :, :]).reshape(B, H, p * p, k) if _gg is None
+                    else _gg)  # G_ak G_bk
         self._P, self._Cjj = products if products is not None else self.products(U, H)
         self.shape = (B, U.shape[0], H * k)
 
@@ -117,15 +118,9 @@ class StepBlocks:
         m = self.U.shape[0]
         return (D.reshape(B, H * p * p) @ self._P).reshape(B, m, m)
 
-    def dense(self):
-        """M (B, m, H k) as an array: column block j is ``U_j G_b,j``."""
-        B, H, p, k = self.G.shape
-        m = self.U.shape[0]
-        return np.einsum("mja,bjak->bmjk", self.U.reshape(m, H, p), self.G, optimize=True).reshape(B, m, H * k)
-
     def take(self, rows):
         """The problems selected by ``rows`` (a (B,) mask or indices)."""
-        return StepBlocks(self.U, self.G[rows], (self._P, self._Cjj))
+        return StepBlocks(self.U, self.G[rows], (self._P, self._Cjj), self._GG[rows])
 
     def column_norms_sq(self):
         """diag(M'M) (B, H k): ``G_j[:, k]' U_j'U_j G_j[:, k]``."""
