@@ -2,13 +2,15 @@
 
 For B problems ``min 1/2 |M_b x - c_b|^2 + mu/2 |x|^2`` s.t. ``0 <= x <= 1`` (wide M, the
 MPC's 2H rows), :func:`solve_racing` runs the pivoting of allocator.solve_box_lsq_batch (the
-same rounds, rules and KKT test) from each problem's warm-start partition.  Most problems
+same rounds, rules (re-implemented in :func:`_pivot`) and KKT test) from each problem's
+warm-start partition.  Most problems
 finish in a few rounds; one whose active set changed a lot since the last period can take
 30-80 rounds (the block exchanges stop reducing the violations and single pivots take over,
 one variable per round), and, the rounds being in lockstep with a cost per round that is
 mostly fixed (NumPy calls), that one problem sets the period's time.  So a problem still
 pivoting gets racers, further lines of pivoting on the same problem solved in the same
-rounds (each costs little more than its share of the batched m x m solves):
+rounds (a line costs ~25 us a round against ~100 us for the round's fixed NumPy overhead, on
+the 2-core machine of the measurements):
 
 * a fork, when a line first falls back to single pivots: a copy that goes on with full
   block exchanges (FORK_BACKUPS more rounds before it too falls back);
@@ -16,7 +18,9 @@ rounds (each costs little more than its share of the batched m x m solves):
   (allocator.initial_partition with no guess: inside where M'c > 0).
 
 The first line to pass the KKT test gives the problem's answer and its other lines are
-dropped.  Every line's answer is a partition whose solve passes the same test (1e-10), so the
+dropped.  On the realistic plant's eight-ball log this cuts the slowest ball's rounds (p95 over
+periods 36 -> 15, max 83 -> 37) and the period's CPU time at p95/p99 by about a fifth; the
+median costs ~5-10 % more (the racers of balls that the warm line finishes anyway).  Every line's answer is a partition whose solve passes the same test (1e-10), so the
 answer is the one the pivoting alone gives (the QP is strictly convex: one minimiser), and when
 the warm line finishes first it is that very partition.
 """
