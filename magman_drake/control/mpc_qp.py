@@ -31,7 +31,7 @@ import numpy as np
 
 from magman_drake.control.allocator import _FREE, _LOWER, _UPPER, DenseBatch, _spd_solve
 
-COLD_AFTER = 4
+COLD_AFTER = 6
 FORK_BACKUPS = 2
 KKT_TOL = 1e-10
 _L8, _F8, _U8 = (np.int8(v) for v in (_LOWER, _FREE, _UPPER))
