@@ -83,11 +83,12 @@ class StepBlocks:
         products: ``StepBlocks.products(U, H)``, passed to reuse it.
     """
 
-    def __init__(self, U: np.ndarray, G: np.ndarray, products=None):
+    def __init__(self, U: np.ndarray, G: np.ndarray, products=None, _gg=None):
         B, H, p, k = G.shape
         self.U, self.G = U, G
         self._GT = G.transpose(0, 1, 3, 2)
-        self._GG = (G[:, :, :, None, :] * G[:, :, None, :, :]).reshape(B, H, p * p, k)  # G_ak G_bk
+        self._GG = ((G[:, :, :, None, :] * G[:, :, None, :, :]).reshape(B, H, p * p, k) if _gg is None
+                    else _gg)  # G_ak G_bk
         self._P, self._Cjj = products if products is not None else self.products(U, H)
         self.shape = (B, U.shape[0], H * k)
 
@@ -119,7 +120,7 @@ class StepBlocks:
 
     def take(self, rows):
         """The problems selected by ``rows`` (a (B,) mask or indices)."""
-        return StepBlocks(self.U, self.G[rows], (self._P, self._Cjj))
+        return StepBlocks(self.U, self.G[rows], (self._P, self._Cjj), self._GG[rows])
 
     def column_norms_sq(self):
         """diag(M'M) (B, H k): ``G_j[:, k]' U_j'U_j G_j[:, k]``."""
@@ -145,7 +146,8 @@ class MpcProblem:
     the activations of the coils near the ball (``condensed``).  ``solve`` forms
     the same problem with 2H instead of 6H rows (``reduced``) from the per-step G
     and the horizon's constant prediction blocks (precomputed once) and solves
-    it with the allocator's active-set box QP (allocator.solve_box_lsq_wide),
+    it with the allocator's block pivoting (allocator.solve_box_lsq_batch, all balls
+    in lockstep) with racing restarts for a slow ball (mpc_qp.solve_racing),
     warm-started from the previous period's activations shifted by one step
     (coils matched by index).  The same Q, R and units as the LQR tracker.
     """
@@ -165,6 +167,8 @@ class MpcProblem:
         self.powers = [np.linalg.matrix_power(self.Ad, j) for j in range(self.H + 1)]
         self._precompute()
         self._warm = {}
+        self.qp_method = "racing"  # or "pivoting": allocator.solve_box_lsq_batch alone (the reference)
+        self.last_iterations = None  # the last solve's rounds per ball
 
     def _precompute(self):
         """The horizon's constant prediction blocks, weights folded in.
@@ -283,10 +287,12 @@ class MpcProblem:
         """Forces (B, 2) [N] now and per ball (activations (H, K'), coils (K',), G (H, 2, K')).
 
         The B reduced problems are padded to the widest coil set (zero columns, held
-        at 0) and solved together (allocator.solve_box_lsq_batch), each warm-started
-        under its key.
+        at 0) and solved together (mpc_qp.solve_racing: allocator.solve_box_lsq_batch's
+        pivoting with racing restarts for the slow ones; ``qp_method = "pivoting"``: the
+        pivoting alone), each warm-started under its key.
         """
         from magman_drake.control.allocator import _solve_bvls, initial_partition, solve_box_lsq_batch
+        from magman_drake.control.mpc_qp import solve_racing
 
         H, B = self.H, x0s.shape[0]
         near, r, c, _ = self._setup(x0s, xrefs, urefs)
@@ -298,7 +304,9 @@ class MpcProblem:
             G[b, :, :, :cb.size] = self.platform.G(r[b], cb)
             guess[b, :, :cb.size] = self._warm_guess(key, cb)
         M = StepBlocks(self._U, G, self._products)
-        v, _ = solve_box_lsq_batch(M, c, self.mu, initial_partition(guess.reshape(B, -1), M.rmatvec(c)))
+        state = initial_partition(guess.reshape(B, -1), M.rmatvec(c))
+        solver = solve_racing if self.qp_method == "racing" else solve_box_lsq_batch
+        v, self.last_iterations = solver(M, c, self.mu, state)
         for b in np.flatnonzero(np.isnan(v[:, 0]) if kmax else []):  # pivoting did not finish
             v[b] = _solve_bvls(self._reduced_matrix(G[b]), c[b], self.mu)[0]
         vv = v.reshape(B, H, kmax)
