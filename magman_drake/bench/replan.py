@@ -7,8 +7,10 @@ planner, then the independent check).  The wall time of each request, from the t
 to the verified plan, is reported as median and 95th percentile with the share of
 requests that gave a verified plan, and the median SCP iterations of the verified ones;
 each case twice, planned cold (the scenario's ``plan.init``) and warm-started from the
-rest of the plan (:func:`~magman_drake.planning.replan.warm_start`).  Targets: 1 ball
-under 50 ms and 8 balls under 500 ms at p95.
+rest of the plan (:func:`~magman_drake.planning.replan.warm_start`; for one ball solved on
+every third knot and refined exactly onto the control grid,
+:mod:`~magman_drake.planning.coarse_replan`).  Targets: 1 ball under 50 ms and 8 balls
+under 500 ms at p95.
 
 Cases: ``simple`` (1 ball, no obstacle), ``four_balls_current`` (4 balls, current cost, a
 central obstacle), ``thesis_eight_balls`` (8 balls, the thesis's swap).

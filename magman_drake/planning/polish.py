@@ -78,10 +78,11 @@ def reallocate(problem: NlpProblem, x, u, v, threshold: float = FORCE_TOL_FRACTI
     bad = np.flatnonzero(defect > threshold * DEFAULT_TOLERANCES["force_model"])
     if bad.size == 0:
         return v
-    sub = dataclasses.replace(problem, num_knots=bad.size + 1, moving_circles=None,
-                              ball_coils=None if problem.ball_coils is None else problem.ball_coils[bad])
-    xs = np.concatenate([x[bad], x[-1:]])
-    vb = initial_activations(sub, xs, u[bad], regularisation=0.0)
+    rows = bad if bad.size > 1 else np.repeat(bad, 2)  # a problem has 3 knots at least
+    sub = dataclasses.replace(problem, num_knots=rows.size + 1, moving_circles=None,
+                              ball_coils=None if problem.ball_coils is None else problem.ball_coils[rows])
+    xs = np.concatenate([x[rows], x[-1:]])
+    vb = initial_activations(sub, xs, u[rows], regularisation=0.0)[:bad.size]
     new = np.max(np.abs(u[bad] - np.einsum("nmak,nk->nma", G[bad], vb)), axis=(1, 2))
     better = new < defect[bad]
     v[bad[better]] = vb[better]

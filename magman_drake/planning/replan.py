@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from magman_drake.config import ReplanConfig
+from magman_drake.planning.coarse_replan import COARSE_KNOT_FACTOR, COARSE_MAX_BALLS
 from magman_drake.planning.replan_start import (closed_loop_start, directed_force, planned_start,  # noqa: F401
                                                 predicted_start)
 from magman_drake.trajectory import Trajectory
@@ -298,19 +299,33 @@ def without_held(trajectory: Trajectory, held) -> Trajectory:
     return dataclasses.replace(trajectory, x=trajectory.x[:, keep], u=trajectory.u[:, keep])
 
 
-def plan_and_verify(scenario, platform, period_s: float, start_s: float,
-                    initial: Trajectory | None = None) -> Trajectory:
+def plan_and_verify(scenario, platform, period_s: float, start_s: float, initial: Trajectory | None = None,
+                    coarse_factor: int = COARSE_KNOT_FACTOR) -> Trajectory:
     """Plan ``scenario``, check it independently against the same (possibly relaxed) margin
     it was planned with, and shift its knot times to start at ``start_s`` [s]; ``initial``:
-    a warm start on the plan's knots (:func:`warm_start`) or None (the scenario's
-    ``plan.init``).  Raises
+    a warm start on the plan's knots (:func:`warm_start`; solved on every ``coarse_factor``-th
+    knot and refined, :func:`~magman_drake.planning.coarse_replan.plan_coarse`, falling back
+    to the ordinary plan if that fails to plan or to verify; 1: the ordinary plan) or None
+    (the scenario's ``plan.init``).  Raises
     PlanningError (planning failed) or ValueError (not verified).  Module-level, so that a
     process pool can run it."""
     from magman_drake.planning import planner
+    from magman_drake.planning.coarse_replan import plan_coarse
     from magman_drake.planning.verify import verify_plan
 
-    result = planner.plan(scenario, platform, period_s=period_s, initial=initial)
-    check = verify_plan(scenario, result, platform)
+    result = check = None
+    if initial is not None and coarse_factor > 1:
+        try:
+            result = plan_coarse(scenario, platform, period_s, initial, coarse_factor)
+        except planner.PlanningError as e:
+            log.info("coarse replan failed (%s): the ordinary plan", e)
+        check = None if result is None else verify_plan(scenario, result, platform)
+        if check is not None and not check["ok"]:
+            log.info("coarse replan not verified (%s): the ordinary plan", check["worst"])
+            result = None
+    if result is None:
+        result = planner.plan(scenario, platform, period_s=period_s, initial=initial)
+        check = verify_plan(scenario, result, platform)
     if not check["ok"]:
         raise ValueError(f"the new plan fails the independent check: {check['worst']}")
     tr = result.trajectory
@@ -343,11 +358,13 @@ class Replanner:
             ``plan.init``.
         tracker_gain: the loop's LQR gain (2, 4) [N/m, N s/m] the start prediction runs
             (default: :func:`~magman_drake.control.tracker.lqr_gain` of the default tracker).
+        knot_multiple: a warm-started replan of at most ``COARSE_MAX_BALLS`` balls has a horizon
+            of a multiple of this many periods (the coarse grid of :func:`plan_and_verify`).
     """
 
     def __init__(self, scenario, platform, period_s: float, settings: ReplanConfig | None = None,
                  blocking: bool = True, executor=None, plan_fn=plan_and_verify, warm: bool = True,
-                 tracker_gain=None):
+                 tracker_gain=None, knot_multiple: int = COARSE_KNOT_FACTOR):
         self.scenario, self.platform, self.period_s = scenario, platform, period_s
         self.settings = settings if settings is not None else ReplanConfig(enabled=True)
         self.blocking = blocking
@@ -362,6 +379,7 @@ class Replanner:
         self._own_executor = executor is None
         self._plan_fn = plan_fn
         self.warm = warm and "initial" in inspect.signature(plan_fn).parameters
+        self.knot_multiple = max(1, int(knot_multiple))
         self._pending: _Pending | None = None
         self._goal_changed: str | None = None
         self._last_request_s = -math.inf
@@ -482,7 +500,7 @@ class Replanner:
         """What is left of the old plan, at least ``min_horizon_s``, what the coils need to take
         out each ball's deviation from the old plan (a held ball: none) and to take each ball
         let go again (``resumed``; its old plan kept it at rest) to its goal
-        (:func:`braking_horizon`), on the period grid [s]."""
+        (:func:`braking_horizon`), on the period grid [s] (on ``knot_multiple`` periods when coarse)."""
         planned = np.array(trajectory.reference_at(start_s)[0], float)
         for i in self.held:
             planned[i] = starts[i]
@@ -493,7 +511,9 @@ class Replanner:
             at_goal = np.zeros((len(r), 4))
             at_goal[:, 0], at_goal[:, 2] = goals[r, 0], goals[r, 1]
             horizon = max(horizon, braking_horizon(self.platform, starts[r], at_goal, self._brake_n))
-        return math.ceil(horizon / self.period_s - 1e-9) * self.period_s
+        coarse = self.warm and len(self.goals) - len(self.held) <= COARSE_MAX_BALLS
+        step = self.period_s * (self.knot_multiple if coarse else 1)
+        return math.ceil(horizon / step - 1e-9) * step
 
     def request(self, t: float, states: np.ndarray, trajectory: Trajectory, reason: str) -> ReplanRecord:
         """Start planning from ``states`` (M, 4) measured at ``t`` [s]; returns its record (its
