@@ -40,6 +40,9 @@ log = logging.getLogger(__name__)
 
 COARSE_KNOT_FACTOR = 3   # control periods per coarse knot interval (30 ms at 10 ms)
 MIN_COARSE_INTERVALS = 6  # a horizon with fewer coarse intervals is planned on the control grid
+# the coarse SCP's settings where the scenario gives none: no exact per-knot allocation after
+# each step (step 3 allocates on the fine grid)
+COARSE_SCP_OPTIONS = {"exact_allocation": False}
 COARSE_MAX_BALLS = 1     # more balls are planned on the control grid: for four balls (four_balls_current)
                          # the coarse SCP took 34-71 iterations (9-11 s) and its refinement needed a
                          # 30 s window repair, against 12 s for the ordinary warm-started plan
@@ -129,9 +132,8 @@ def plan_coarse(scenario, platform, period_s: float, initial: Trajectory, factor
     if m is None:
         return None
     Nc = (N - 1) // m + 1
-    # no exact per-knot allocation after each coarse step (step 3 allocates on the fine grid)
     fine_options = task.options
-    task.options = dataclasses.replace(fine_options, scp=fine_options.scp.with_defaults(exact_allocation=False))
+    task.options = dataclasses.replace(fine_options, scp=fine_options.scp.with_defaults(**COARSE_SCP_OPTIONS))
     try:
         _, sol, cont = planner._margin_rounds(task, Nc, T, coarse_guess(guess, m), False)
     finally:
