@@ -227,13 +227,7 @@ def solve_box_lsq_batch(M, c: np.ndarray, mu: float, state: np.ndarray,
     best, backups = np.full(B, n + 1), np.full(B, 3)
     rows = np.arange(B)  # the problems still pivoting (finished ones are dropped)
     for it in range(1, max_iter + 1):
-        upper = (state == _UPPER).astype(float)
-        free = state == _FREE
-        w = _spd_solve(op.gram(free) + mu_eye, c - op.matvec(upper))
-        Mtw = op.rmatvec(w)
-        x = np.where(free, Mtw, upper)
-        res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
-        bad = np.abs(res) > 1e-10
+        x, res, bad = pivot_round(op, c, mu, mu_eye, dinv, state)
         nbad = bad.sum(axis=1)
         done = nbad == 0
         if done.any():
@@ -262,6 +256,32 @@ def _spd_solve(S, r):
     return w
 
 
+KKT_TOL = 1e-10  # a box QP's partition is optimal when its scaled projected gradient is below this
+
+
+def pivot_round(op, c, mu, mu_eye, dinv, state):
+    """One pivoting round of B box QPs: the partition ``state`` (B, n)'s solve x (B, n), its
+    Newton-scaled projected gradient residual res and the violations ``|res| > KKT_TOL``."""
+    upper = (state == _UPPER).astype(float)
+    free = state == _FREE
+    w = _spd_solve(op.gram(free) + mu_eye, c - op.matvec(upper))
+    Mtw = op.rmatvec(w)
+    x = np.where(free, Mtw, upper)
+    res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
+    return x, res, np.abs(res) > KKT_TOL
+
+
+def single_violation(bad, res, single, worst_first: bool):
+    """``bad`` (B, n) with the rows where ``single`` (B,) is set cut to one violation: the worst
+    (largest |res|) or Murty's largest index."""
+    n = bad.shape[1]
+    pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if worst_first
+            else n - 1 - bad[:, ::-1].argmax(axis=1))
+    one = np.zeros_like(bad)
+    one[np.arange(bad.shape[0]), pick] = True
+    return np.where(single[:, None], bad & one, bad)
+
+
 def _exchange(state, x, res, bad, nbad, best, backups, worst_first):
     """One pivoting round of :func:`solve_box_lsq_batch` on the violations ``bad`` (B, n):
     every violation while their count falls (or for ``backups`` more rounds), else one (the
@@ -272,12 +292,7 @@ def _exchange(state, x, res, bad, nbad, best, backups, worst_first):
     backups = np.where(improved, 3, np.where(every, backups - 1, backups))
     single = ~every
     if single.any():
-        n = bad.shape[1]
-        pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if worst_first
-                else n - 1 - bad[:, ::-1].argmax(axis=1))
-        one = np.zeros_like(bad)
-        one[np.arange(bad.shape[0]), pick] = True
-        bad = np.where(single[:, None], bad & one, bad)
+        bad = single_violation(bad, res, single, worst_first)
     flipped = np.where(state == _FREE, np.where(x < 0.0, _LOWER, _UPPER), _FREE)
     return np.where(bad, flipped, state).astype(np.int8), best, backups
 

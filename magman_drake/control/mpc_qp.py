@@ -29,11 +29,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from magman_drake.control.allocator import _FREE, _LOWER, _UPPER, DenseBatch, _spd_solve
+from magman_drake.control.allocator import (_FREE, _LOWER, _UPPER, DenseBatch, pivot_round,
+                                           single_violation)
 
 COLD_AFTER = 6
 FORK_BACKUPS = 2
-KKT_TOL = 1e-10
 _L8, _F8, _U8 = (np.int8(v) for v in (_LOWER, _FREE, _UPPER))
 
 
@@ -51,18 +51,6 @@ class _Lines:
         return _Lines(*(np.concatenate([a, b]) for a, b in zip(
             (self.owner, self.state, self.best, self.backups, self.forkable),
             (other.owner, other.state, other.best, other.backups, other.forkable))))
-
-
-def _round(op, c, mu, mu_eye, dinv, state):
-    """One pivoting round on every line: the partition's solve x (L, n), its Newton-scaled
-    projected gradient residual res and the violations ``|res| > KKT_TOL`` (L, n)."""
-    upper = (state == _UPPER).astype(float)
-    free = state == _FREE
-    w = _spd_solve(op.gram(free) + mu_eye, c - op.matvec(upper))
-    Mtw = op.rmatvec(w)
-    x = np.where(free, Mtw, upper)
-    res = x - np.minimum(np.maximum(x - mu * (x - Mtw) * dinv, 0.0), 1.0)
-    return x, res, np.abs(res) > KKT_TOL
 
 
 def _pivot(lines, x, res, bad, nbad, worst_first):
@@ -83,12 +71,7 @@ def _pivot(lines, x, res, bad, nbad, worst_first):
                        np.full(k, FORK_BACKUPS), np.zeros(k, bool))
         lines.forkable &= ~fork
     if single.any():
-        n = bad.shape[1]
-        pick = (np.where(bad, np.abs(res), -1.0).argmax(axis=1) if worst_first
-                else n - 1 - bad[:, ::-1].argmax(axis=1))
-        one = np.zeros_like(bad)
-        one[np.arange(bad.shape[0]), pick] = True
-        bad = np.where(single[:, None], bad & one, bad)
+        bad = single_violation(bad, res, single, worst_first)
     lines.state = np.where(bad, flipped, st)
     lines.best = np.where(improved, nbad, lines.best)
     lines.backups = np.where(improved, 3, np.where(every, lines.backups - 1, lines.backups))
@@ -122,7 +105,7 @@ def solve_racing(M, c: np.ndarray, mu: float, state: np.ndarray, cold_state: np.
     op, cc, dinv, mu_eye = op_all, c, dinv_all, mu * np.eye(m)
     finished = np.zeros(B, bool)
     for it in range(1, max_iter + 1):
-        x, res, bad = _round(op, cc, mu, mu_eye, dinv, lines.state)
+        x, res, bad = pivot_round(op, cc, mu, mu_eye, dinv, lines.state)
         nbad = bad.sum(axis=1)
         done = nbad == 0
         if done.any():

@@ -47,6 +47,7 @@ from magman_drake.hardware.frames import (FrameSource, OpenCVSource, PylonSource
 from magman_drake.hardware.scheduling import CAMERA_PRIORITY, request_realtime_scheduling
 from magman_drake.hardware.vision import Calibration, CalibrationError, make_tracker
 
+HISTORY_FRAMES = 120_000  # frames the camera thread keeps (20 min at 100 frames/s, ~25 MB for one ball)
 MEASURE_LEAD_S = 1e-3  # the measurement update runs this long before each tick (module docstring)
 
 # ---------------------------------------------------------------------------
@@ -126,8 +127,9 @@ class CameraThread(threading.Thread):
         self.processing_s = []
         self.scheduling = ""
         # every frame's (capture time [s, time.monotonic], positions (M, 2) [m]): what the camera saw,
-        # at the times it saw it, for analyses after the run (strike detection)
-        self.history = []
+        # at the times it saw it, for analyses after the run (strike detection); the last
+        # HISTORY_FRAMES of a long session
+        self.history = collections.deque(maxlen=HISTORY_FRAMES)
 
     def run(self):
         seq = 0
@@ -153,7 +155,7 @@ class CameraThread(threading.Thread):
                 with self._lock:
                     self._latest = m
                     self._recent.append(m)
-                self.history.append((t, pos))
+                    self.history.append((t, pos))
                 self._first.set()
         except Exception as e:  # reported to the control loop, which faults
             self.error = f"camera thread: {type(e).__name__}: {e}"
@@ -167,6 +169,11 @@ class CameraThread(threading.Thread):
         """The last few Measurements, oldest first."""
         with self._lock:
             return list(self._recent)
+
+    def frame_history(self) -> list:
+        """A copy of ``history``: (capture time [s, time.monotonic], positions (M, 2) [m]) per frame."""
+        with self._lock:
+            return list(self.history)
 
     def wait_first(self, timeout: float) -> bool:
         return self._first.wait(timeout)
@@ -246,7 +253,8 @@ class HardwareSession:
     def camera_history(self):
         """``(t, positions)``: every frame's capture time on the loop's clock (S,) [s] and the
         ball positions the vision measured in it (S, M, 2) [m]; None without frames."""
-        hist = list(getattr(self.camera, "history", []) or [])
+        cam = self.camera
+        hist = cam.frame_history() if hasattr(cam, "frame_history") else list(getattr(cam, "history", []) or [])
         offset = self.loop_clock_offset_s()
         if not hist or offset != offset:
             return None
