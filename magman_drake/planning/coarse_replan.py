@@ -95,20 +95,14 @@ def _repair(task, problem, fine: NlpSolution):
     coarse solutions); (solution, continuous-time distances) (success False if that fails
     or leaves the separation or clearance short between the knots)."""
     from magman_drake.planning import planner
-    from magman_drake.planning.polish import window_polish
-    from magman_drake.planning.scp import solve_scp
 
-    wopts = task.options.scp.with_defaults(warm_trust_radius_mm=planner.WINDOW_WARM_TRUST_MM)
-    sol = window_polish(problem, Guess(x=fine.x, u=fine.u, v=fine.v, T=fine.T),
-                        lambda sub, g: solve_scp(sub, g, wopts, verbose=False))
+    sol = planner.window_repair(task, problem, Guess(x=fine.x, u=fine.u, v=fine.v, T=fine.T))
     sol.iterations += fine.iterations
     sol.wall_time_s += fine.wall_time_s
     task.phases.append({"phase": "window repair", **sol.report(), "knots": problem.num_knots,
                         "windows": [[int(a), int(b)] for a, b in sol.windows]})
     cont = planner._continuous(task.platform, task.circles, sol, task.cfg.model_drag_n_s_per_m)
-    short = ((task.starts4.shape[0] > 1 and cont["min_separation_m"] < task.sep_req - planner.CONTINUOUS_TOL_M)
-             or (task.circles and cont["min_clearance_m"] < task.clr_req - planner.CONTINUOUS_TOL_M))
-    if short:
+    if max(planner.shortfalls(task, cont)) > planner.CONTINUOUS_TOL_M:
         sol.success, sol.status = False, f"{sol.status}; continuous-time separation or clearance short"
     return sol, cont
 

@@ -327,6 +327,21 @@ def _coarse_phase(task: _Task, path, clearance, T: float, N: int, m: int):
     return refine_solution(task.platform, closest, m, cfg.model_drag_n_s_per_m), False
 
 
+def window_repair(task: _Task, problem: NlpProblem, guess: Guess) -> NlpSolution:
+    """The knots of ``guess`` that miss a constraint family of ``problem`` repaired window by
+    window (polish.window_polish with the SCP, trust radius WINDOW_WARM_TRUST_MM)."""
+    wopts = task.options.scp.with_defaults(warm_trust_radius_mm=WINDOW_WARM_TRUST_MM)
+    return window_polish(problem, guess, lambda sub, g: solve_scp(sub, g, wopts, verbose=False))
+
+
+def shortfalls(task: _Task, cont: dict) -> tuple[float, float]:
+    """(separation, clearance) [m] by which the continuous-time distances ``cont`` fall short of
+    the task's requirements (negative where there is nothing to keep apart)."""
+    sep_def = task.sep_req - cont["min_separation_m"] if task.starts4.shape[0] > 1 else -1.0
+    clr_def = task.clr_req - cont["min_clearance_m"] if task.circles else -1.0
+    return sep_def, clr_def
+
+
 def _fine_solve(task: _Task, problem: NlpProblem, guess: Guess, from_coarse: bool, rnd: int):
     """One fixed-horizon solve of margin round ``rnd``: window repair (and whole-grid
     refinement for the current cost) of a refined coarse solution, or the SCP on the whole
@@ -335,8 +350,7 @@ def _fine_solve(task: _Task, problem: NlpProblem, guess: Guess, from_coarse: boo
     windowed = (from_coarse and fine_mode != "full" and guess.u is not None
                 and (fine_mode == "window" or int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS))
     if windowed:
-        wopts = options.with_defaults(warm_trust_radius_mm=WINDOW_WARM_TRUST_MM)
-        sol = window_polish(problem, guess, lambda sub, g: solve_scp(sub, g, wopts, verbose=False))
+        sol = window_repair(task, problem, guess)
         if sol.success and problem.cost == "current":
             # Windows repair feasibility only; the current cost is then far above the
             # fine grid's optimum: refine the whole grid from the repaired plan.
@@ -384,7 +398,7 @@ def _margin_rounds(task: _Task, N: int, T: float, guess: Guess, from_coarse: boo
     while separation or clearance between the knots falls short, the knot margins grow and
     the problem is re-solved from the last solution.  Returns (problem, solution,
     continuous-time distances)."""
-    report, M = task.report, task.starts4.shape[0]
+    report = task.report
     extra_sep = extra_clr = KNOT_MARGIN_M
     for rnd in range(MARGIN_ROUNDS + 1):
         problem = task.problem(N, T, guess.x, extra_sep, extra_clr)
@@ -400,8 +414,7 @@ def _margin_rounds(task: _Task, N: int, T: float, guess: Guess, from_coarse: boo
             report.set_solution(sol)
             fail(_failure_message(task.name, sol), report)
         cont = _continuous(task.platform, task.circles, sol, task.cfg.model_drag_n_s_per_m)
-        sep_def = task.sep_req - cont["min_separation_m"] if M > 1 else -1.0
-        clr_def = task.clr_req - cont["min_clearance_m"] if task.circles else -1.0
+        sep_def, clr_def = shortfalls(task, cont)
         if sep_def <= CONTINUOUS_TOL_M and clr_def <= CONTINUOUS_TOL_M:
             return problem, sol, cont
         if rnd == MARGIN_ROUNDS:
