@@ -161,3 +161,57 @@ def test_moving_circle_equals_the_static_circle_and_is_held_at_every_knot():
     d = np.linalg.norm(sol.x[:, 0, [0, 2]] - sweep[:, 0, :2], axis=1) - sweep[:, 0, 2]
     assert d.min() >= 0.012 - 1e-6
     assert sol.violations["clearance"] <= 1e-6
+
+
+def _four_balls_and_a_circle(N=21, T=1.2):
+    starts = np.array([[0.025, 0.025], [0.15, 0.025], [0.025, 0.15], [0.15, 0.15]])
+    goals = starts[[3, 2, 1, 0]]
+    xs = np.zeros((4, 4))
+    xg = np.zeros((4, 4))
+    xs[:, [0, 2]], xg[:, [0, 2]] = starts, goals
+    circ = np.array([[0.0875, 0.0875, 0.01]])
+    pb = NlpProblem(P, xs, xg, N, T, cost="force", circles=circ, clearance_m=0.005, separation_m=0.03)
+    guess = np.linspace(xs, xg, N)
+    return pb, Guess(x=guess, T=T)
+
+
+def test_dropped_keepout_rows_leave_the_qp_solution_unchanged(monkeypatch):
+    """Keep-out rows beyond the trust region's reach cannot bind: the QP without them has the
+    same solution as the QP with every row (and it really drops rows)."""
+    from magman_drake.planning import scp_program, trust_region
+    pb, guess = _four_balls_and_a_circle()
+
+    def one_qp():
+        prog = scp_program.ScpProgram(pb)
+        loop = trust_region._Loop(prog, guess, "test", verbose=False)
+        res = loop.solve_qp()
+        assert res.is_success()
+        z = res.GetSolution(prog.z)
+        return prog, (res.get_optimal_cost(), z[prog.iX], z[prog.iU])
+
+    pruned, z_pruned = one_qp()
+    monkeypatch.setattr(scp_program, "KEEPOUT_ROW_MARGIN_MM", 1e9)
+    full, z_full = one_qp()
+    assert full.sep_rows_kept == full.nrow_sep and full.clr_rows_kept == full.nrow_clr
+    assert pruned.sep_rows_kept < 0.5 * pruned.nrow_sep
+    assert pruned.clr_rows_kept < 0.5 * pruned.nrow_clr
+    # the force cost fixes the forces (strictly convex in U) and with them the states; the
+    # activations that give them need not be unique; an interior-point solution at a 1e-9
+    # gap holds the variables to about the root of it
+    assert z_pruned[0] == pytest.approx(z_full[0], rel=1e-7)
+    for a, b in zip(z_pruned[1:], z_full[1:]):
+        np.testing.assert_allclose(a, b, atol=2e-4 * np.abs(b).max())
+
+
+def test_dropped_keepout_rows_leave_the_scp_optimum_unchanged(monkeypatch):
+    from magman_drake.planning import scp_program
+    pb, guess = _four_balls_and_a_circle()
+    opts = {"rtol": 1e-5}
+    pruned = solve_scp(pb, guess, opts)
+    monkeypatch.setattr(scp_program, "KEEPOUT_ROW_MARGIN_MM", 1e9)
+    full = solve_scp(pb, guess, opts)
+    assert pruned.success and full.success, (pruned.status, full.status)
+    # each QP is the same (above); the two runs differ by the QPs' last digits, which the
+    # stopping test (predicted decrease below 1e-5 of the merit) does not resolve further
+    assert pruned.cost == pytest.approx(full.cost, rel=1e-3)
+    assert feasible(evaluate(pb, pruned.x, pruned.u, pruned.v, pb.horizon))

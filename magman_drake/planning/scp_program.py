@@ -20,6 +20,7 @@ from magman_drake.planning.options import ScpOptions
 # With many balls Clarabel spends most of each QP on equilibration and on the last digits of
 # a 1e-9 gap; without equilibration and at 1e-8 such QPs solve in about half the time.
 MANY_BALLS = 6
+KEEPOUT_ROW_MARGIN_MM = 1.0   # keep-out rows kept this far beyond the trust region's reach [mm]
 MANY_BALL_CLARABEL = {"equilibrate_enable": False, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8}
 
 
@@ -334,16 +335,15 @@ class ScpProgram:
         if self.P:
             d = R[1:-1][:, self._pi] - R[1:-1][:, self._pj]  # (N-2, P, 2)
             e = _unit(d, self._fallback_dirs(d))
-            data = np.concatenate([e.ravel(), (-e).ravel(), np.ones(self.nrow_sep)])
-            self.sep.UpdateCoefficients(self._csc(self._sep_rows, self._sep_cols, data, self.nrow_sep),
-                                        np.full(self.nrow_sep, self.rmin), np.full(self.nrow_sep, np.inf))
+            self._sep_data = np.concatenate([e.ravel(), (-e).ravel(), np.ones(self.nrow_sep)])
+            self._sep_dist = np.linalg.norm(d, axis=-1).ravel()
         if self.C:
             d = R[1:-1][:, :, None, :] - self.cc[:, None]  # (N-2, M, C, 2)
             e = _unit(d, np.broadcast_to(np.array([0.0, 1.0]), d.shape))
-            lb = self.Rc[None, None, :] + np.einsum("nmca,nca->nmc", e, self.cc)
-            data = np.concatenate([e.ravel(), np.ones(self.nrow_clr)])
-            self.clr.UpdateCoefficients(self._csc(self._clr_rows, self._clr_cols, data, self.nrow_clr),
-                                        lb.ravel(), np.full(self.nrow_clr, np.inf))
+            self._clr_lb = (self.Rc[None, None, :] + np.einsum("nmca,nca->nmc", e, self.cc)).ravel()
+            self._clr_data = np.concatenate([e.ravel(), np.ones(self.nrow_clr)])
+            self._clr_dist = np.linalg.norm(d, axis=-1).ravel()
+        self._keepout_delta = None
 
     def _fallback_dirs(self, d):
         # Coincident balls: separate them perpendicular to the pair's index direction.
@@ -372,6 +372,40 @@ class ScpProgram:
         lb[-1] = ub[-1] = pb.x_goal * POS
         self.xbox.UpdateLowerBound(lb.ravel())
         self.xbox.UpdateUpperBound(ub.ravel())
+        self._set_keepout_rows(delta)
+
+    def _set_keepout_rows(self, delta):
+        """The linearised keep-out rows that the trust region lets bind, the others dropped.
+
+        Within the trust box every ball moves at most sqrt(2) delta, so a pair at distance d
+        can come no closer in the linearised row than d - 2 sqrt(2) delta, a ball and a circle
+        no closer than d - sqrt(2) delta: a row beyond that (plus :data:`KEEPOUT_ROW_MARGIN_MM`)
+        cannot bind, and dropping it leaves the QP's solution unchanged while its KKT system
+        loses the row (the separation rows were 60 % of an eight-ball QP's time).  Its slack
+        stays a free variable at zero.  The merit and every acceptance test still use all rows."""
+        if self._keepout_delta is not None and delta <= self._keepout_delta:
+            return                               # the rows kept for a wider region cover it
+        self._keepout_delta = delta
+        reach = np.sqrt(2.0) * delta + KEEPOUT_ROW_MARGIN_MM
+        if self.P:
+            keep = np.nonzero(self._sep_dist < self.rmin + 2.0 * reach)[0]
+            self.sep_rows_kept = keep.size
+            self.sep.UpdateCoefficients(self._rows_csc(self._sep_rows, self._sep_cols, self._sep_data, keep,
+                                                       self.nrow_sep),
+                                        np.full(keep.size, self.rmin), np.full(keep.size, np.inf))
+        if self.C:
+            keep = np.nonzero(self._clr_dist < np.tile(self.Rc, self.nrow_clr // max(self.C, 1)) + reach)[0]
+            self.clr_rows_kept = keep.size
+            self.clr.UpdateCoefficients(self._rows_csc(self._clr_rows, self._clr_cols, self._clr_data, keep,
+                                                       self.nrow_clr),
+                                        self._clr_lb[keep], np.full(keep.size, np.inf))
+
+    def _rows_csc(self, rows, cols, data, keep, nrows):
+        """The rows ``keep`` of the sparse matrix (rows, cols, data) with ``nrows`` rows, renumbered."""
+        new = np.full(nrows, -1)
+        new[keep] = np.arange(keep.size)
+        sel = new[rows] >= 0
+        return self._csc(new[rows[sel]], cols[sel], data[sel], keep.size)
 
     def _full_v(self, zs):
         V = np.zeros((self.N - 1, self.K))
