@@ -28,11 +28,12 @@ class ScpProgram:
     """The SCP subproblem for one (problem, N): a MathematicalProgram whose coefficients are
     updated between iterations, rebuilt only when the per-knot coil sets change.
 
-    Force rows are sparse: the row of ball k at knot n has variables only for the coils of
-    its own set (``problem.ball_coils[n, k]``); the force of the knot's other active coils
-    on that ball is lagged (taken at the last iterate's activations and moved to the
-    right-hand side).  At a converged iterate the lag vanishes, and every acceptance test
-    and the final evaluation use the exact model over all active coils.
+    The force row of ball k at knot n has a variable for every coil of the knot's set (the
+    union of the balls' sets ``problem.ball_coils[n]``): a coil that pulls one ball pushes its
+    neighbours, and the QP sees it.  (Lagging the other balls' coils, as an earlier version
+    did, kept the rows shorter but halved the convergence rate on crowded tasks: eight random
+    balls 11 -> 5 window iterations, 28 -> 14 s, at a lower cost.)  Every acceptance test and
+    the final evaluation use the exact model over all active coils.
 
     ``solve(guess)`` runs the SCP loop; ``set_horizon(T)`` updates the dynamics
     coefficients (used by the minimum-time search).
@@ -75,10 +76,9 @@ class ScpProgram:
         self.P, self.C = P, C
         eta = pb.eta > 0 and not pb.min_time
         self.use_eta = eta
-        own = pb.own_mask()                      # (N-1, M, K)
-        mask = own.any(axis=1)                   # (N-1, K)
-        self.own, self.mask = own, mask
-        self.far = mask[:, None, :] & ~own       # lagged coils per row
+        mask = pb.own_mask().any(axis=1)         # (N-1, K): the knot's set
+        self.mask = mask
+        self.own = np.broadcast_to(mask[:, None, :], (N - 1, M, K))  # coils in each ball's rows
         nV = int(mask.sum())
         idxV = np.full((N - 1, K), -1)
         sizes = {"X": N * M * 4, "U": (N - 1) * M * 2, "V": nV, "Sp": (N - 1) * M * 2,
@@ -132,7 +132,7 @@ class ScpProgram:
         self.prog.AddConstraint(self.dyn, self.z)
 
     def _add_force_rows(self):
-        """u - G_own v - Jr r - s+ + s- = -Jr r̄ + G_far v̄ (coefficients updated per iteration)."""
+        """u - G v - Jr r - s+ + s- = -Jr r̄ over the knot's set (coefficients updated per iteration)."""
         from pydrake.solvers import LinearEqualityConstraint
         N, M, idxV = self.N, self.M, self.idxV
         own = self.own
@@ -155,7 +155,7 @@ class ScpProgram:
         self.fm_binding = self.prog.AddConstraint(self.fm, self.z)
 
     def _add_eta_rows(self):
-        """W - dG_own v - H r = -H r̄ + dG_far v̄ (Gauss-Newton eta penalty, updated)."""
+        """W - dG v - H r = -H r̄ (Gauss-Newton eta penalty, updated)."""
         from pydrake.solvers import LinearEqualityConstraint
         N, M, idxV = self.N, self.M, self.idxV
         on, ok_, oj = self._own_idx
@@ -318,19 +318,16 @@ class ScpProgram:
         G = p.G(rs, pb.coils).reshape(N - 1, M, 2, K) * FORCE
         dG = p.dG(rs, pb.coils).reshape(N - 1, M, 2, 2, K)
         Jr = np.einsum("nmabk,nk->nmab", dG, V)
-        Vfar = np.where(self.far, V[:, None, :], 0.0)  # (N-1, M, K)
-        lag = np.einsum("nmak,nmk->nma", G, Vfar)
         data = np.concatenate([self._fm_fixed, -G[on, ok_, 0, oj], -G[on, ok_, 1, oj], -Jr.ravel()])
-        rhs = (-np.einsum("nmab,nmb->nma", Jr, R[:-1]) + lag).ravel()
+        rhs = -np.einsum("nmab,nmb->nma", Jr, R[:-1]).ravel()
         self.fm.UpdateCoefficients(self._csc(self._fm_rows, self._fm_cols, data, self.nrow_fm), rhs)
         if self.use_eta:
             H = np.einsum("nmabck,nk->nmabc", d2G(p, rs, pb.coils).reshape(N - 1, M, 2, 2, 2, K), V) / POS
             dGf = dG.reshape(N - 1, M, 4, K)
             Hf = H.reshape(N - 1, M, 4, 2)
-            lag_e = np.einsum("nmik,nmk->nmi", dGf, Vfar)
             data = np.concatenate([np.ones(self.nrow_eta)] + [-dGf[on, ok_, i, oj] for i in range(4)]
                                   + [-Hf.ravel()])
-            rhs = (-np.einsum("nmic,nmc->nmi", Hf, R[:-1]) + lag_e).ravel()
+            rhs = -np.einsum("nmic,nmc->nmi", Hf, R[:-1]).ravel()
             self.etac.UpdateCoefficients(self._csc(self._eta_rows, self._eta_cols, data, self.nrow_eta), rhs)
         if self.P:
             d = R[1:-1][:, self._pi] - R[1:-1][:, self._pj]  # (N-2, P, 2)
