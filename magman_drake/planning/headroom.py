@@ -61,26 +61,40 @@ def force_utilisation(platform, trajectory, radius_m: float = ALLOCATOR_RADIUS_M
     can give at that position in u's direction with 0 <= v <= 1 (a linear programme:
     max s s.t. G v = s u/|u|).  1 means the plan asks for everything in that direction.
     Returns (S, M), S the knots sampled (every :data:`SAMPLE_EVERY`-th); NaN where the
-    force is below 1 uN."""
+    force is below 1 uN.
+
+    The programmes are independent, so they are solved as one block-diagonal LP (HiGHS):
+    maximising the sum of the s maximises each (one call instead of one per knot and ball,
+    which cost about 2 ms each in SciPy's overhead)."""
+    import scipy.sparse as sp
     from scipy.optimize import linprog
 
     x, u = trajectory.x, trajectory.u
-    knots = range(0, u.shape[0], SAMPLE_EVERY)
+    knots = list(range(0, u.shape[0], SAMPLE_EVERY))
     out = np.full((len(knots), u.shape[1]), np.nan)
-    for i, k in enumerate(knots):
-        for b in range(u.shape[1]):
-            norm = float(np.linalg.norm(u[k, b]))
-            if norm < 1e-6:
-                continue
-            r = x[k, b, [0, 2]][None, :]
-            G = platform.G(r, platform.coils_near(r, radius_m)).reshape(2, -1)
-            n = G.shape[1]
-            c = np.zeros(n + 1)
-            c[-1] = -1.0
-            a_eq = np.hstack([G, -(u[k, b] / norm)[:, None]])
-            res = linprog(c, A_eq=a_eq, b_eq=np.zeros(2), bounds=[(0.0, 1.0)] * n + [(0.0, None)],
-                          method="highs")
-            out[i, b] = norm / res.x[-1] if res.status == 0 and res.x[-1] > 0 else math.inf
+    r = x[knots][:, :, [0, 2]]                                          # (S, M, 2)
+    G_all = platform.G(r.reshape(-1, 2)).reshape(len(knots), u.shape[1], 2, -1)
+    near = np.sum((r[:, :, None, :] - platform.coil_positions[None, None]) ** 2, -1) <= radius_m ** 2
+    norms = np.linalg.norm(u[knots], axis=-1)                           # (S, M)
+    blocks, where, upper = [], [], []
+    for i, b in zip(*np.nonzero(norms >= 1e-6)):
+        G = G_all[i, b][:, near[i, b]]
+        blocks.append(np.hstack([G, -(u[knots[i], b] / norms[i, b])[:, None]]))
+        where.append((i, b, float(norms[i, b])))
+        upper.append(np.append(np.ones(G.shape[1]), np.inf))
+    if not blocks:
+        return out
+    a_eq = sp.block_diag(blocks, format="csr")
+    ends = np.cumsum([blk.shape[1] for blk in blocks]) - 1        # each block's s
+    c = np.zeros(a_eq.shape[1])
+    c[ends] = -1.0
+    ub = np.concatenate(upper)
+    res = linprog(c, A_eq=a_eq, b_eq=np.zeros(a_eq.shape[0]), bounds=np.column_stack([np.zeros(ub.size), ub]),
+                  method="highs")
+    if res.status != 0:
+        raise RuntimeError(f"force headroom LP failed: {res.message}")
+    for (i, b, norm), e in zip(where, ends):
+        out[i, b] = norm / res.x[e] if res.x[e] > 1e-12 else math.inf
     return out
 
 
