@@ -17,6 +17,18 @@ for a new plan when
   stationary obstacle for the others (:func:`replan_scenario`, :func:`with_held`); then
   it is planned to its goal again, and taken as held again if it still does not follow.
 
+When a replan is due and the active plan would take a pair inside the safety margin
+before the new plan could start (a ball pushed towards another: the plan keeps driving
+the other one into it over the lead), the pair brakes first
+(:meth:`Replanner.braking_plan`): from this tick the loop follows the active plan with
+the two at rest where they are measured (the tracker brakes them at once with what the
+coils give), and the plan to the goals is asked for once they are nearly at rest, from
+where they are then.  A start predicted over a hard braking is not to be trusted: on the
+realistic plant (push_three_balls, seed 2) the start predicted 0.1 s after the push was
+12 mm too far apart, the estimate's velocity lagging the push (-95 mm/s against -151 mm/s)
+and the coils giving 10-30 % less than
+:func:`~magman_drake.planning.replan_start.directed_force` counts on.
+
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
 then (the tracker's law on the active plan rolled forward from the estimate with the
 coils' force limits: :func:`~magman_drake.planning.replan_start.closed_loop_start`), and
@@ -160,6 +172,24 @@ def start_margin(scenario, platform, starts: np.ndarray, force_n: float = math.i
     return float(min(gaps))
 
 
+def closing_balls(platform, starts: np.ndarray, force_n: float, margin_m: float) -> list[int]:
+    """The balls (indices) of the pairs whose surface gap at the states ``starts`` (M, 4), less
+    the closing distance m c^2 / (4 F) of the pair approaching at c [m/s] when both brake with
+    ``force_n`` [N] (as in :func:`start_margin`), is under ``margin_m`` [m]."""
+    s = np.asarray(starts, float).reshape(-1, 4)
+    r, vel = s[:, [0, 2]], s[:, [1, 3]]
+    rb, m = platform.ball_radius, platform.m_eff
+    out = set()
+    for i in range(len(r)):
+        for j in range(i):
+            d = r[i] - r[j]
+            dist = float(np.linalg.norm(d))
+            closing = max(0.0, -float(np.dot(d, vel[i] - vel[j])) / max(dist, 1e-9))
+            if dist - 2 * rb - m * closing ** 2 / (4 * force_n) < margin_m:
+                out |= {i, j}
+    return sorted(out)
+
+
 def replan_margin(scenario, platform, starts: np.ndarray, force_n: float = math.inf) -> float:
     """The safety margin [m] a replan from ``starts`` (M, 4) is planned and verified with
     (held over the whole new plan): the scenario's, or, where the start (and the balls'
@@ -207,6 +237,8 @@ def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: 
     return float(min(need.max(), _HORIZON_MAX_S))
 
 
+BRAKED_SPEED_MPS = 0.03      # balls braked at once (Replanner.braking_plan) are planned from once slower than this [m/s]
+BRAKE_MAX_S = 0.3            # ... or this long [s] after they began to brake
 VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the estimate's velocity is a push [m/s]
 WARM_DECAY_S = 0.3           # time constant [s] of the warm start's offset decay
 
@@ -457,9 +489,56 @@ class Replanner:
             return
         if self._pending is not None or t - self._last_request_s < self.settings.min_interval_s:
             return
+        braked = active.trajectory.report.get("braking") if isinstance(active.trajectory.report, dict) else None
+        if braked:  # the loop brakes these balls: a plan to the goals once they are nearly at rest
+            s = self._prev[1]
+            slow = all(np.hypot(s[i, 1], s[i, 3]) < BRAKED_SPEED_MPS for i in braked)
+            if slow or t - active.trajectory.report["braking_since_s"] >= BRAKE_MAX_S - 1e-9:
+                self.request(t, states, active.trajectory, f"balls {list(braked)} braked "
+                             + ("to rest" if slow else f"for {BRAKE_MAX_S:.1f} s") + ": planned to their goals")
+            return
         reason = self.trigger(t, self._prev[1], active.trajectory)
-        if reason is not None:
-            self.request(t, states, active.trajectory, reason)
+        if reason is None:
+            return
+        interim = self.braking_plan(t, states, active.trajectory)
+        if interim is not None:
+            balls = list(interim.report["braking"])
+            interim.report["replan_reason"] = f"{reason}: balls {balls} brake at once"
+            log.info("replan at %.3f s (%s): balls %s brake first", t, reason, balls)
+            self._at_rest = interim
+            return
+        self.request(t, states, active.trajectory, reason)
+
+    def braking_plan(self, t: float, states: np.ndarray, trajectory: Trajectory) -> Trajectory | None:
+        """What the loop follows from ``t`` [s] instead of the active plan ``trajectory`` when
+        that plan would take two balls inside the safety margin over the lead: the balls
+        measured in ``states`` (M, 4) moved on to the start of a new plan, either by the
+        tracker on it (:func:`closed_loop_start`) or with their velocity error kept (the
+        tracker not counted on, :func:`planned_start`), leave a pair closer than the margin
+        less its braking distance (:func:`closing_balls`), as when a ball is pushed towards
+        another and the plan keeps driving the other into it.  Then: the plan with the balls
+        of those pairs at rest where they are measured (:func:`held_at_rest`: the tracker
+        brakes them at once with what the coils give), if that leaves them a larger margin
+        at the start (:func:`start_margin`); else None.  Its ``report["braking"]`` lists the
+        balls, ``report["braking_since_s"]`` is ``t``; the plan to the goals is asked for
+        once they are slower than :data:`BRAKED_SPEED_MPS` (or :data:`BRAKE_MAX_S` later),
+        from where they are then (:meth:`consider`)."""
+        start_s = self._start_time(t)
+        ahead = closed_loop_start(states, trajectory, t, start_s, self.platform, self.tracker_gain, self.period_s)
+        coasting = planned_start(states, trajectory, t, start_s)  # the tracker not counted on
+        margin = self.scenario.plan.safety_margin
+        balls = [i for i in sorted(set(closing_balls(self.platform, ahead, self._brake_n, margin))
+                                   | set(closing_balls(self.platform, coasting, self._brake_n, margin)))
+                 if i not in self.held]
+        if not balls:
+            return None
+        interim = held_at_rest(trajectory, states, balls)
+        braked = closed_loop_start(states, interim, t, start_s, self.platform, self.tracker_gain, self.period_s)
+        if (start_margin(self.scenario, self.platform, braked, self._brake_n)
+                <= start_margin(self.scenario, self.platform, ahead, self._brake_n)):
+            return None
+        interim.report["braking"], interim.report["braking_since_s"] = tuple(balls), t
+        return interim
 
     def _start_estimate(self, prev, t: float, states: np.ndarray) -> np.ndarray:
         """The estimate (M, 4) a new plan is predicted from: ``states``, with a ball's velocity
@@ -483,10 +562,15 @@ class Replanner:
         p.record.outcome = outcome
         log.info("replan at %.3f s dropped: %s", p.record.requested_s, outcome)
 
+    def _start_time(self, t: float) -> float:
+        """The start time [s] of a new plan asked for at ``t`` [s]: ``lead_s`` later, on the period grid."""
+        steps = max(1, math.ceil(self.settings.lead_s / self.period_s - 1e-9))
+        return round((t + steps * self.period_s) / self.period_s) * self.period_s
+
     def _starts_and_goals(self, t: float, start_s: float, states: np.ndarray, trajectory: Trajectory):
         """The new plan's start states (M, 4) and goals (M, 2): the estimate moved on to
-        ``start_s`` by the tracker on the active plan (:func:`closed_loop_start`), and the held balls at rest
-        where they are, their goals there."""
+        ``start_s`` by the tracker on ``trajectory`` (the plan the loop follows until then,
+        :func:`closed_loop_start`), and the held balls at rest where they are, their goals there."""
         starts = closed_loop_start(states, trajectory, t, start_s, self.platform, self.tracker_gain, self.period_s)
         goals = self.goals.copy()
         s = np.asarray(states, float).reshape(-1, 4)
@@ -499,7 +583,7 @@ class Replanner:
                  resumed=()) -> float:
         """What is left of the old plan, at least ``min_horizon_s``, what the coils need to take
         out each ball's deviation from the old plan (a held ball: none) and to take each ball
-        let go again (``resumed``; its old plan kept it at rest) to its goal
+        let go again or braked to rest (``resumed``; its old plan kept it at rest) to its goal
         (:func:`braking_horizon`), on the period grid [s] (on ``knot_multiple`` periods when coarse)."""
         planned = np.array(trajectory.reference_at(start_s)[0], float)
         for i in self.held:
@@ -518,8 +602,7 @@ class Replanner:
     def request(self, t: float, states: np.ndarray, trajectory: Trajectory, reason: str) -> ReplanRecord:
         """Start planning from ``states`` (M, 4) measured at ``t`` [s]; returns its record (its
         outcome "failed: ..." at once when no replan can be asked for from that state)."""
-        steps = max(1, math.ceil(self.settings.lead_s / self.period_s - 1e-9))
-        start_s = round((t + steps * self.period_s) / self.period_s) * self.period_s
+        start_s = self._start_time(t)
         starts, goals = self._starts_and_goals(t, start_s, states, trajectory)
         record = ReplanRecord(t, start_s, reason, held=tuple(sorted(self.held)), resumed=self._resumed)
         self._resumed = ()
@@ -533,7 +616,9 @@ class Replanner:
             log.info("replan at %.3f s not asked for: %s", t, e)
             self._hold_again(record, t)
             return record
-        horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals, record.resumed)
+        braked = trajectory.report.get("braking", ()) if isinstance(trajectory.report, dict) else ()
+        horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals,
+                                                   tuple(record.resumed) + tuple(braked))
         held = record.held
         scen = replan_scenario(self.scenario, starts, goals, horizon, record.safety_margin_m, held,
                                self.platform.ball_radius)
