@@ -10,7 +10,11 @@ period it asks its *replanner* two things, and never waits for an answer:
   ``t[0]`` is the time it was planned to start at, a little after it was requested);
   the source follows it from the tick at which it arrives.
 * ``consider(t, estimated_states (M, 4), active)``: look at the estimate against the
-  active plan and, if it asks for a new plan, start one in the background.
+  active plan and, if it asks for a new plan, start one in the background;
+
+and then ``poll(t)`` once more: a plan the replanner decided on in ``consider`` for this
+very tick (the real replanner's: the balls it takes as held at rest, or the balls it
+brakes at once) is followed from this tick, not the next.
 
 The outputs depend on time and on the active plan only (no direct feedthrough from
 ``estimated_states``), so the source closes the loop without an algebraic cycle.
@@ -70,16 +74,22 @@ class ReplanningTrajectorySource(LeafSystem):
 
     def _tick(self, context, state):
         t = context.get_time()
-        active = self.active(context)
-        new = self._replanner.poll(t)
-        if new is not None:
-            if new.num_balls != self._m:
-                raise ValueError(f"replanner returned a plan of {new.num_balls} balls, the loop has {self._m}")
-            reason = new.report.get("replan_reason", "new plan") if isinstance(new.report, dict) else "new plan"
-            active = ActivePlan(new, t, [*active.switches, (t, reason)])
-            state.get_mutable_abstract_state(self._active).set_value(active)
+        active = self._switch(t, self.active(context), state)
         estimate = np.asarray(self._estimate.Eval(context), float).reshape(self._m, 4)
         self._replanner.consider(t, estimate, active)
+        self._switch(t, active, state)  # a plan for this very tick (e.g. balls to brake at once)
+
+    def _switch(self, t: float, active: ActivePlan, state) -> ActivePlan:
+        """The active plan after asking the replanner for a new one at ``t`` [s] (set in ``state``)."""
+        new = self._replanner.poll(t)
+        if new is None:
+            return active
+        if new.num_balls != self._m:
+            raise ValueError(f"replanner returned a plan of {new.num_balls} balls, the loop has {self._m}")
+        reason = new.report.get("replan_reason", "new plan") if isinstance(new.report, dict) else "new plan"
+        active = ActivePlan(new, t, [*active.switches, (t, reason)])
+        state.get_mutable_abstract_state(self._active).set_value(active)
+        return active
 
     def _calc_x(self, context, output):
         output.SetFromVector(self.active(context).trajectory.reference_at(context.get_time())[0].ravel())

@@ -9,7 +9,7 @@ for a new plan when
 * a goal changed (:meth:`Replanner.set_goal`), or
 * a ball does not follow its plan (:func:`unresponsive`: off it and nearly at rest while
   the plan moves it, as when a finger holds it): it is taken as held, at once (no
-  ``min_interval_s``; a plan being made is dropped).  From the next tick the loop follows
+  ``min_interval_s``; a plan being made is dropped).  From this tick the loop follows
   the active plan with it at rest where it is (:func:`held_at_rest`: the tracker stops
   driving the coils against the hold, which pulled the balls nearby towards it) until the
   plan around it starts.  Until ``held_retry_s`` later (or
