@@ -1,5 +1,6 @@
 """Replanning in the closed loop recovers a held ball (nominal and realistic plant) and a
-pushed one (nominal plant); replans from a start inside the
+pushed one (nominal and realistic plant: the pair the push sends towards each other
+brakes at once, then is planned from rest); replans from a start inside the
 safety margin are verified against the margin they were planned with; the warm start
 from the rest of the plan needs fewer SCP iterations than a cold start."""
 
@@ -60,6 +61,37 @@ def test_on_the_realistic_plant_the_held_ball_is_avoided_with_replanning_only():
     with_replan = disturbed_run("hold_crossing.yaml", "realistic_replan.yaml", 1)
     assert not with_replan["collision"] and with_replan["min_separation_m"] >= 0.021
     assert with_replan["final_error_m"] < 0.002
+
+
+def test_on_the_realistic_plant_the_pushed_ball_is_recovered_with_replanning_only():
+    from magman_drake.bench.replan import disturbed_run
+
+    without = disturbed_run("push_three_balls.yaml", "realistic.yaml", 2)
+    assert without["collision"] and without["min_separation_m"] < 0.010
+    # seed 2, the closest of seeds 0-2 (21.4 mm; before the pair braked first: 2.8 mm, a collision)
+    with_replan = disturbed_run("push_three_balls.yaml", "realistic_replan.yaml", 2)
+    assert not with_replan["collision"] and with_replan["min_separation_m"] >= 0.0205
+    assert with_replan["final_error_m"] < 0.002
+
+
+def test_a_pair_the_plan_would_drive_together_brakes_at_once_the_others_keep_their_plan():
+    scen = load_scenario(PUSH)
+    platform = Platform(scen.platform_params())
+    first = planner.plan(scen, platform, period_s=PERIOD).trajectory
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
+    t = 0.53
+    state = first.reference_at(t)[0].copy()
+    assert rp.braking_plan(t, state, first) is None              # on its plan: nothing to brake
+    pushed = state.copy()
+    pushed[1, 0] -= 0.005                                        # ball 1 pushed back 5 mm ...
+    pushed[1, 1] = -0.15                                         # ... and moving back at 150 mm/s
+    interim = rp.braking_plan(t, pushed, first)
+    rp.close()
+    assert interim.report["braking"] == (0, 1) and interim.report["braking_since_s"] == t
+    for i in (0, 1):                                             # at rest where they are measured
+        np.testing.assert_allclose(interim.reference_at(0.8)[0][i], [pushed[i, 0], 0.0, pushed[i, 2], 0.0])
+        np.testing.assert_allclose(interim.reference_at(0.8)[1][i], 0.0)
+    np.testing.assert_allclose(interim.reference_at(0.8)[0][2], first.reference_at(0.8)[0][2])
 
 
 @pytest.fixture(scope="module")
