@@ -13,7 +13,7 @@ from magman_drake.cli import main
 from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
-from magman_drake.planning.replan import (MARGIN_SLACK_M, Replanner, ReplanInfeasible, plan_and_verify,
+from magman_drake.planning.replan import (MARGIN_SLACK_M, Replanner, ReplanInfeasible, braking_plan, plan_and_verify,
                                           replan_margin, replan_scenario, warm_start)
 from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
@@ -79,14 +79,18 @@ def test_a_pair_the_plan_would_drive_together_brakes_at_once_the_others_keep_the
     platform = Platform(scen.platform_params())
     first = planner.plan(scen, platform, period_s=PERIOD).trajectory
     rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
+    rp.close()
     t = 0.53
+
+    def brake(states):
+        return braking_plan(scen, platform, t, t + 0.1, states, first, rp.tracker_gain, PERIOD, rp._brake_n)
+
     state = first.reference_at(t)[0].copy()
-    assert rp.braking_plan(t, state, first) is None              # on its plan: nothing to brake
+    assert brake(state) is None                                  # on its plan: nothing to brake
     pushed = state.copy()
     pushed[1, 0] -= 0.005                                        # ball 1 pushed back 5 mm ...
     pushed[1, 1] = -0.15                                         # ... and moving back at 150 mm/s
-    interim = rp.braking_plan(t, pushed, first)
-    rp.close()
+    interim = brake(pushed)
     assert interim.report["braking"] == (0, 1) and interim.report["braking_since_s"] == t
     for i in (0, 1):                                             # at rest where they are measured
         np.testing.assert_allclose(interim.reference_at(0.8)[0][i], [pushed[i, 0], 0.0, pushed[i, 2], 0.0])

@@ -18,16 +18,8 @@ for a new plan when
   it is planned to its goal again, and taken as held again if it still does not follow.
 
 When a replan is due and the active plan would take a pair inside the safety margin
-before the new plan could start (a ball pushed towards another: the plan keeps driving
-the other one into it over the lead), the pair brakes first
-(:meth:`Replanner.braking_plan`): from this tick the loop follows the active plan with
-the two at rest where they are measured (the tracker brakes them at once with what the
-coils give), and the plan to the goals is asked for once they are nearly at rest, from
-where they are then.  A start predicted over a hard braking is not to be trusted: on the
-realistic plant (push_three_balls, seed 2) the start predicted 0.1 s after the push was
-12 mm too far apart, the estimate's velocity lagging the push (-95 mm/s against -151 mm/s)
-and the coils giving 10-30 % less than
-:func:`~magman_drake.planning.replan_start.directed_force` counts on.
+before the new plan could start (a ball pushed towards another), the pair brakes first
+and is planned from rest (:func:`~magman_drake.planning.replan_rest.braking_plan`).
 
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
 then (the tracker's law on the active plan rolled forward from the estimate with the
@@ -67,8 +59,22 @@ import numpy as np
 
 from magman_drake.config import ReplanConfig
 from magman_drake.planning.coarse_replan import COARSE_KNOT_FACTOR, COARSE_MAX_BALLS
-from magman_drake.planning.replan_start import (closed_loop_start, directed_force, planned_start,  # noqa: F401
-                                                predicted_start)
+from magman_drake.planning.replan_rest import (  # noqa: F401
+    BRAKE_MAX_S,
+    BRAKED_SPEED_MPS,
+    braking_plan,
+    closing_balls,
+    held_at_rest,
+    start_margin,
+    with_held,
+    without_held,
+)
+from magman_drake.planning.replan_start import (  # noqa: F401
+    closed_loop_start,
+    directed_force,
+    planned_start,
+    predicted_start,
+)
 from magman_drake.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -148,48 +154,6 @@ class ReplanInfeasible(ValueError):
     """No replan can be asked for from this state (the reason is the message)."""
 
 
-def start_margin(scenario, platform, starts: np.ndarray, force_n: float = math.inf) -> float:
-    """The largest safety margin [m] the start states (M, 4) allow: the smallest surface gap
-    between two balls (less the closing distance m c^2 / (4 F) of a pair approaching at c
-    [m/s] that both brake with ``force_n`` [N]), and between a ball and an obstacle circle
-    (less m c^2 / (2 F) of a ball approaching it); inf when nothing constrains."""
-    from magman_drake.planning import geometry
-    s = np.asarray(starts, float).reshape(-1, 4)
-    r, vel = s[:, [0, 2]], s[:, [1, 3]]
-    rb, m = platform.ball_radius, platform.m_eff
-    gaps = [math.inf]
-    for i in range(len(r)):
-        for j in range(i):
-            d = r[i] - r[j]
-            dist = float(np.linalg.norm(d))
-            closing = max(0.0, -float(np.dot(d, vel[i] - vel[j])) / max(dist, 1e-9))
-            gaps.append(dist - 2 * rb - m * closing ** 2 / (4 * force_n))
-    for c in geometry.obstacle_circles(scenario.obstacles):
-        d = r - np.asarray(c.center, float)
-        dist = np.linalg.norm(d, axis=1)
-        closing = np.clip(-np.sum(d * vel, axis=1) / np.maximum(dist, 1e-9), 0.0, None)
-        gaps += list(dist - c.radius - rb - m * closing ** 2 / (2 * force_n))
-    return float(min(gaps))
-
-
-def closing_balls(platform, starts: np.ndarray, force_n: float, margin_m: float) -> list[int]:
-    """The balls (indices) of the pairs whose surface gap at the states ``starts`` (M, 4), less
-    the closing distance m c^2 / (4 F) of the pair approaching at c [m/s] when both brake with
-    ``force_n`` [N] (as in :func:`start_margin`), is under ``margin_m`` [m]."""
-    s = np.asarray(starts, float).reshape(-1, 4)
-    r, vel = s[:, [0, 2]], s[:, [1, 3]]
-    rb, m = platform.ball_radius, platform.m_eff
-    out = set()
-    for i in range(len(r)):
-        for j in range(i):
-            d = r[i] - r[j]
-            dist = float(np.linalg.norm(d))
-            closing = max(0.0, -float(np.dot(d, vel[i] - vel[j])) / max(dist, 1e-9))
-            if dist - 2 * rb - m * closing ** 2 / (4 * force_n) < margin_m:
-                out |= {i, j}
-    return sorted(out)
-
-
 def replan_margin(scenario, platform, starts: np.ndarray, force_n: float = math.inf) -> float:
     """The safety margin [m] a replan from ``starts`` (M, 4) is planned and verified with
     (held over the whole new plan): the scenario's, or, where the start (and the balls'
@@ -237,8 +201,6 @@ def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: 
     return float(min(need.max(), _HORIZON_MAX_S))
 
 
-BRAKED_SPEED_MPS = 0.03      # balls braked at once (Replanner.braking_plan) are planned from once slower than this [m/s]
-BRAKE_MAX_S = 0.3            # ... or this long [s] after they began to brake
 VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the estimate's velocity is a push [m/s]
 WARM_DECAY_S = 0.3           # time constant [s] of the warm start's offset decay
 
@@ -299,36 +261,6 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
     plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin,
                                headroom=False)
     return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
-
-
-def with_held(trajectory: Trajectory, starts: np.ndarray, held) -> Trajectory:
-    """The plan ``trajectory`` of the balls not ``held`` with the held balls (indices) put back
-    at rest at their start states ``starts`` (M, 4) with zero forces."""
-    x, u = np.asarray(trajectory.x, float), np.asarray(trajectory.u, float)
-    for i in sorted(held):
-        at = np.array([starts[i][0], 0.0, starts[i][2], 0.0])
-        x = np.insert(x, i, np.broadcast_to(at, (x.shape[0], 4)), axis=1)
-        u = np.insert(u, i, 0.0, axis=1)
-    return dataclasses.replace(trajectory, x=x, u=u)
-
-
-def held_at_rest(trajectory: Trajectory, states: np.ndarray, held) -> Trajectory:
-    """``trajectory`` with the balls ``held`` (indices) at rest where ``states`` (M, 4)
-    measure them, zero forces, the others' plan unchanged: what the loop follows from the
-    moment a ball is taken as held until the plan around it starts (the tracker no longer
-    drives the coils against the hold, nor with them the balls nearby)."""
-    s = np.asarray(states, float).reshape(-1, 4)
-    rest = np.array([[s[i, 0], 0.0, s[i, 2], 0.0] for i in range(len(s))])
-    out = with_held(without_held(trajectory, held), rest, held)
-    report = dict(trajectory.report) if isinstance(trajectory.report, dict) else {}
-    out.report = report
-    return out
-
-
-def without_held(trajectory: Trajectory, held) -> Trajectory:
-    """``trajectory`` without the balls ``held`` (indices)."""
-    keep = [i for i in range(trajectory.num_balls) if i not in held]
-    return dataclasses.replace(trajectory, x=trajectory.x[:, keep], u=trajectory.u[:, keep])
 
 
 def plan_and_verify(scenario, platform, period_s: float, start_s: float, initial: Trajectory | None = None,
@@ -500,7 +432,8 @@ class Replanner:
         reason = self.trigger(t, self._prev[1], active.trajectory)
         if reason is None:
             return
-        interim = self.braking_plan(t, states, active.trajectory)
+        interim = braking_plan(self.scenario, self.platform, t, self._start_time(t), states, active.trajectory,
+                               self.tracker_gain, self.period_s, self._brake_n, held=tuple(self.held))
         if interim is not None:
             balls = list(interim.report["braking"])
             interim.report["replan_reason"] = f"{reason}: balls {balls} brake at once"
@@ -508,37 +441,6 @@ class Replanner:
             self._at_rest = interim
             return
         self.request(t, states, active.trajectory, reason)
-
-    def braking_plan(self, t: float, states: np.ndarray, trajectory: Trajectory) -> Trajectory | None:
-        """What the loop follows from ``t`` [s] instead of the active plan ``trajectory`` when
-        that plan would take two balls inside the safety margin over the lead: the balls
-        measured in ``states`` (M, 4) moved on to the start of a new plan, either by the
-        tracker on it (:func:`closed_loop_start`) or with their velocity error kept (the
-        tracker not counted on, :func:`planned_start`), leave a pair closer than the margin
-        less its braking distance (:func:`closing_balls`), as when a ball is pushed towards
-        another and the plan keeps driving the other into it.  Then: the plan with the balls
-        of those pairs at rest where they are measured (:func:`held_at_rest`: the tracker
-        brakes them at once with what the coils give), if that leaves them a larger margin
-        at the start (:func:`start_margin`); else None.  Its ``report["braking"]`` lists the
-        balls, ``report["braking_since_s"]`` is ``t``; the plan to the goals is asked for
-        once they are slower than :data:`BRAKED_SPEED_MPS` (or :data:`BRAKE_MAX_S` later),
-        from where they are then (:meth:`consider`)."""
-        start_s = self._start_time(t)
-        ahead = closed_loop_start(states, trajectory, t, start_s, self.platform, self.tracker_gain, self.period_s)
-        coasting = planned_start(states, trajectory, t, start_s)  # the tracker not counted on
-        margin = self.scenario.plan.safety_margin
-        balls = [i for i in sorted(set(closing_balls(self.platform, ahead, self._brake_n, margin))
-                                   | set(closing_balls(self.platform, coasting, self._brake_n, margin)))
-                 if i not in self.held]
-        if not balls:
-            return None
-        interim = held_at_rest(trajectory, states, balls)
-        braked = closed_loop_start(states, interim, t, start_s, self.platform, self.tracker_gain, self.period_s)
-        if (start_margin(self.scenario, self.platform, braked, self._brake_n)
-                <= start_margin(self.scenario, self.platform, ahead, self._brake_n)):
-            return None
-        interim.report["braking"], interim.report["braking_since_s"] = tuple(balls), t
-        return interim
 
     def _start_estimate(self, prev, t: float, states: np.ndarray) -> np.ndarray:
         """The estimate (M, 4) a new plan is predicted from: ``states``, with a ball's velocity
