@@ -406,7 +406,10 @@ class Replanner:
 
     def consider(self, t: float, states: np.ndarray, active) -> None:
         """Called every tick: start a replan if one is due (a ball taken as held or let go:
-        at once, dropping a plan being made) and none is running."""
+        at once, dropping a plan being made) and none is running; where the active plan would
+        take a pair inside the margin before it could start, brake the pair first
+        (:func:`braking_plan`, followed from this tick) and ask for the plan once they are
+        slower than :data:`BRAKED_SPEED_MPS` or :data:`BRAKE_MAX_S` later."""
         prev, self._prev = self._prev, (t, np.array(states, float).reshape(-1, 4))
         states = self._start_estimate(prev, t, self._prev[1])
         event = self.held_event(t, self._prev[1], active.trajectory)
