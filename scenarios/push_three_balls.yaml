@@ -1,14 +1,11 @@
 # Three balls following each other along one lane, 45 mm apart; at 0.5 s the middle one is
 # pushed back (0.011 N s, 0.24 m/s) towards the one behind it.  Without replanning the
 # tracker stops the pushed ball but the ball behind keeps to its plan and runs into it;
-# with replanning the loop plans again from where the push left the balls, and the one
-# behind brakes.  Measured (min distance between centres, < 20 mm is contact):
-#   nominal loop: 11.6 mm without replanning, 21.1 mm with (final error 0.03 mm); the tracker
-#   alone keeps them apart up to 0.010 N s (28.7 mm); from 0.012 N s no plan from the start
-#   0.1 s after the push keeps them apart (the planner finds none).
-#   realistic plant, seeds 0/1/2: 2.4/0.3/4.6 mm without, not recovered with (worst 0.3 mm):
-#   the replan from 0.1 s after the push is left with no margin (0-0.5 mm, or none feasible)
-#   for the 10 % weaker, spread coil forces.
+# with replanning the loop first brakes the pair the push drives together (both held at rest
+# where measured), then plans to the goals from where they stopped.  Measured (min distance
+# between centres, < 20 mm is contact; magman_drake/bench/replan.py recovery_rows):
+#   nominal loop: 12.9 mm without replanning, 33.1 mm with (goals within 0.4 mm).
+#   realistic plant, seeds 0/1/2: 2.4/0.3/4.6 mm without, 25.1/22.0/21.4 mm with.
 name: push_three_balls
 description: "Three balls in one lane; the middle one is pushed back towards the one behind it at 0.5 s."
 balls:
