@@ -37,8 +37,8 @@ Full mode: 1, 2, 4, 8 balls on 8 x 8 with and without obstacles, seeds 0 and 1;
 obstacles); 16 balls on 16 x 16 (seed 0, no obstacles).  16 balls do fit on the 8 x 8
 plate at the family's 35 mm spacing (random placement succeeds up to about 24), so
 they are kept: the rows show where the planner stops (a case past
-:data:`CASE_TIMEOUT_S` is a failed row).  About 30-40 min, most of it in the cases
-that run into the limit.  Progress lines go to ``progress``
+:data:`CASE_TIMEOUT_S` is a failed row).  About 20-25 min: 10 of them in the two 16-ball
+8 x 8 cases, which run into the limit, and 4 in the CasADi references.  Progress lines go to ``progress``
 (default stderr); ``MAGMAN_BENCH_SCALING_ECHO=1`` also echoes the planner's own.
 Run it niced: ``nice -n 10 magman bench --only scaling``.
 """
