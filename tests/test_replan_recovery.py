@@ -53,24 +53,18 @@ def test_with_replanning_the_ball_behind_brakes_and_the_goals_are_reached(tmp_pa
     assert with_replan["final_error_m"] < 0.002
 
 
-def test_on_the_realistic_plant_the_held_ball_is_avoided_with_replanning_only():
-    from magman_drake.bench.replan import disturbed_run
-
-    without = disturbed_run("hold_crossing.yaml", "realistic.yaml", 1)
-    assert without["collision"] and without["min_separation_m"] < 0.010
-    with_replan = disturbed_run("hold_crossing.yaml", "realistic_replan.yaml", 1)
-    assert not with_replan["collision"] and with_replan["min_separation_m"] >= 0.021
-    assert with_replan["final_error_m"] < 0.002
-
-
-def test_on_the_realistic_plant_the_pushed_ball_is_recovered_with_replanning_only():
-    from magman_drake.bench.replan import disturbed_run
-
-    without = disturbed_run("push_three_balls.yaml", "realistic.yaml", 2)
-    assert without["collision"] and without["min_separation_m"] < 0.010
+@pytest.mark.parametrize("scenario, seed, min_separation_m", [
+    ("hold_crossing.yaml", 1, 0.021),
     # seed 2, the closest of seeds 0-2 (21.4 mm; before the pair braked first: 2.8 mm, a collision)
-    with_replan = disturbed_run("push_three_balls.yaml", "realistic_replan.yaml", 2)
-    assert not with_replan["collision"] and with_replan["min_separation_m"] >= 0.0205
+    ("push_three_balls.yaml", 2, 0.0205),
+])
+def test_on_the_realistic_plant_the_disturbed_balls_recover_with_replanning_only(scenario, seed, min_separation_m):
+    from magman_drake.bench.replan import disturbed_run
+
+    without = disturbed_run(scenario, "realistic.yaml", seed)
+    assert without["collision"] and without["min_separation_m"] < 0.010
+    with_replan = disturbed_run(scenario, "realistic_replan.yaml", seed)
+    assert not with_replan["collision"] and with_replan["min_separation_m"] >= min_separation_m
     assert with_replan["final_error_m"] < 0.002
 
 

@@ -66,7 +66,8 @@ class ScpOptions:
     keepout_tol_mm: float = 1e-4
     qp_solver: str = "clarabel"
     clarabel_settings: dict = field(default_factory=dict)
-    clarabel_retry_settings: dict = field(default_factory=lambda: {"static_regularization_constant": 1e-7})
+    clarabel_retry_settings: dict = field(default_factory=lambda: {"static_regularization_constant": 1e-7,
+                                                                   "iterative_refinement_enable": True})
     stop_when_feasible: bool = False
     activation_trust_length_mm: float = 10.0
     activation_trust_min: float = 0.0

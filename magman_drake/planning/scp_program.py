@@ -20,6 +20,10 @@ from magman_drake.planning.options import ScpOptions
 # With many balls Clarabel spends most of each QP on equilibration and on the last digits of
 # a 1e-9 gap; without equilibration and at 1e-8 such QPs solve in about half the time.
 MANY_BALLS = 6
+# Clarabel's iterative refinement of each KKT solve costs 35 % of a small QP (a 1-ball
+# replan's: 5.7 -> 3.8 ms) and 7-12 % of an eight-ball one, for optimal costs equal to 3e-10;
+# the retry after a NumericalError turns it back on.
+NO_REFINEMENT = {"iterative_refinement_enable": False}
 KEEPOUT_ROW_MARGIN_MM = 1.0   # keep-out rows kept this far beyond the trust region's reach [mm]
 MANY_BALL_CLARABEL = {"equilibrate_enable": False, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8}
 
@@ -268,7 +272,7 @@ class ScpProgram:
         self.solver_options = SolverOptions()
         if name == "clarabel":
             self.qp = ClarabelSolver()
-            settings = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9,
+            settings = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, **NO_REFINEMENT,
                         **(MANY_BALL_CLARABEL if M >= MANY_BALLS else {}),
                         **dict(self.opt.clarabel_settings)}
             for k, v in settings.items():
