@@ -171,3 +171,26 @@ def test_the_warm_start_is_verified_in_fewer_iterations_than_a_cold_start(three)
         np.testing.assert_allclose(res.trajectory.x[0], starts, atol=1e-9)
     assert warm.report.init == "initial trajectory"
     assert warm.report.iterations < cold.report.iterations, (warm.report.iterations, cold.report.iterations)
+
+
+def test_the_exact_warm_start_follows_the_dynamics_and_ends_on_the_old_plan(three):
+    """With the platform, the warm start's states follow from its forces exactly (as the old
+    plan's do), start at the measured states and end where the old plan ends, so that a
+    large replan only repairs the knots that miss a constraint."""
+    from magman_drake.planning.nlp import discrete_dynamics
+    scen, platform, first = three
+    start_s = 0.6
+    starts = first.reference_at(start_s)[0].copy()
+    starts[1, 2] -= 0.004
+    starts[1, 3] -= 0.03
+    n = int(round((first.duration - start_s + 0.3) / PERIOD)) + 1    # past the old plan's end
+    init = warm_start(first, start_s, starts, n, PERIOD, platform)
+    Ad, Bd = discrete_dynamics(platform, PERIOD)
+    old_defect = np.max(np.abs(first.x[1:] - (first.x[:-1] @ Ad.T + first.u @ Bd.T)))
+    defect = np.max(np.abs(init.x[1:] - (init.x[:-1] @ Ad.T + init.u @ Bd.T)))
+    assert old_defect < 1e-9 and defect < 1e-9
+    np.testing.assert_allclose(init.x[0], starts)
+    np.testing.assert_allclose(init.x[-1], first.x[-1], atol=1e-12)
+    assert init.report["repair"]
+    k = min(int(np.ceil(4 * 0.3 / PERIOD)) + 2, n - 1)                  # the offset is gone after 4 tau
+    np.testing.assert_allclose(init.x[k], first.reference_at(start_s + k * PERIOD)[0], atol=1e-9)

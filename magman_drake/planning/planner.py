@@ -37,7 +37,7 @@ from magman_drake.planning import geometry, headroom
 from magman_drake.planning.initial_path import DetourPath, detour_paths, initial_path, seed_states
 from magman_drake.planning.min_time import min_time_multistart, resample
 from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, boundary_problems,
-                                       worst_family)
+                                       discrete_dynamics, worst_family)
 from magman_drake.planning.nlp_solvers import solve_nlp
 from magman_drake.planning.options import FineSolveError, PlanOptions
 from magman_drake.planning.polish import window_polish
@@ -277,10 +277,15 @@ def _minimum_time_phase2(task: _Task, T: float, N: int, s1: NlpSolution, period_
 def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: Trajectory | None = None):
     """The fine grid's start for a fixed horizon: the ``initial`` trajectory if given, else
     the seed or the refined solution of the coarse grid (multi-resolution).
-    Returns (T [s], N, guess, from_coarse)."""
+    Returns (T [s], N, guess, from_coarse): from_coarse, whether the guess is a dynamically
+    exact solution with activations that a large fine problem repairs window by window (a
+    refined coarse solution, or a warm start whose report says ``repair: true``, the
+    replanner's exact one: :func:`~magman_drake.planning.replan.warm_start`)."""
     cfg = task.cfg
     if initial is not None:
         T, N, guess = _initial_guess(task, initial, period_s)
+        repair = isinstance(initial.report, dict) and bool(initial.report.get("repair"))
+        return T, N, guess, repair and guess.v is not None and _dynamically_exact(task, guess)
     else:
         T = cfg.horizon
         N = knot_count(T, period_s)
@@ -292,6 +297,15 @@ def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: 
         return T, N, guess, False
     refined, from_coarse = _coarse_phase(task, path, clearance, T, N, m)
     return T, N, (guess if refined is None else refined), from_coarse
+
+
+def _dynamically_exact(task: _Task, guess: Guess) -> bool:
+    """Whether the guess's states follow from its forces on its knots (to 1e-9 m, 1e-9 m/s):
+    then, like a refined coarse solution, it can be repaired window by window."""
+    N = guess.x.shape[0]
+    Ad, Bd = discrete_dynamics(task.platform, guess.T / (N - 1), task.cfg.model_drag_n_s_per_m)
+    step = guess.x[1:] - (guess.x[:-1] @ Ad.T + guess.u @ Bd.T)
+    return bool(np.max(np.abs(step), initial=0.0) < 1e-9)
 
 
 def _coarse_phase(task: _Task, path, clearance, T: float, N: int, m: int):
@@ -351,7 +365,11 @@ def _fine_solve(task: _Task, problem: NlpProblem, guess: Guess, from_coarse: boo
                 and (fine_mode == "window" or int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS))
     if windowed:
         sol = window_repair(task, problem, guess)
-        if sol.success and problem.cost == "current":
+        if not sol.success:
+            log.info(f"  {sol.status}: the whole grid from the same guess instead")
+            task.check_deadline("window repair")
+            sol = solve_scp(problem, guess, options)
+        elif problem.cost == "current":
             # Windows repair feasibility only; the current cost is then far above the
             # fine grid's optimum: refine the whole grid from the repaired plan.
             sol = refine_fine(problem, sol, options)
