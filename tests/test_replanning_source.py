@@ -18,7 +18,7 @@ from magman_drake.control.replanning_source import ActivePlan, ReplanningTraject
 from magman_drake.config import PlatformParams, ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning.replan_start import closed_loop_start
-from magman_drake.planning.replan import (Replanner, directed_force, predicted_start, shifted_min_separation,
+from magman_drake.planning.replan import (Replanner, predicted_start, shifted_min_separation,
                                           tracking_error)
 from magman_drake.trajectory import Trajectory
 

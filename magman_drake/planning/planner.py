@@ -280,7 +280,7 @@ def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: 
     Returns (T [s], N, guess, from_coarse): from_coarse, whether the guess is a dynamically
     exact solution with activations that a large fine problem repairs window by window (a
     refined coarse solution, or a warm start whose report says ``repair: true``, the
-    replanner's exact one: :func:`~magman_drake.planning.replan.warm_start`)."""
+    replanner's exact one: :func:`~magman_drake.planning.replan_start.warm_start`)."""
     cfg = task.cfg
     if initial is not None:
         T, N, guess = _initial_guess(task, initial, period_s)

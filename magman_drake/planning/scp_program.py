@@ -98,7 +98,7 @@ class ScpProgram:
         self.idxV = idxV
         self.iVflat = idxV[mask]
         prog = self.prog = MathematicalProgram()
-        z = self.z = prog.NewContinuousVariables(self.nz, "z")
+        self.z = prog.NewContinuousVariables(self.nz, "z")
         self.iX = self.off["X"] + np.arange(sizes["X"]).reshape(N, M, 4)
         self.iU = self.off["U"] + np.arange(sizes["U"]).reshape(N - 1, M, 2)
         self.iSp = self.off["Sp"] + np.arange(sizes["Sp"])
