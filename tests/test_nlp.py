@@ -215,3 +215,27 @@ def test_dropped_keepout_rows_leave_the_scp_optimum_unchanged(monkeypatch):
     # stopping test (predicted decrease below 1e-5 of the merit) does not resolve further
     assert pruned.cost == pytest.approx(full.cost, rel=1e-3)
     assert feasible(evaluate(pb, pruned.x, pruned.u, pruned.v, pb.horizon))
+
+
+@pytest.mark.parametrize("settings", [{}, {"clarabel_settings": {"equilibrate_enable": True}}])
+def test_on_off_clarabel_settings_reach_the_solver_on_every_drake(settings):
+    """Six balls take the many-ball Clarabel settings (equilibration off) and every QP has
+    iterative refinement off: on/off settings must reach Clarabel as integers (drake 1.58
+    turns a Python bool into 0.0, which Clarabel refuses); the QP then solves, and its
+    solution holds the dynamics."""
+    from magman_drake.planning import scp_program, trust_region
+    N, T = 11, 1.0
+    xs = np.zeros((6, 4))
+    xs[:, 0] = 0.025 + 0.03 * np.arange(6)
+    xs[:, 2] = 0.05
+    xg = xs.copy()
+    xg[:, 2] = 0.12
+    pb = NlpProblem(P, xs, xg, N, T, cost="force", separation_m=0.025)
+    prog = scp_program.ScpProgram(pb, settings)
+    assert prog.M >= scp_program.MANY_BALLS
+    res = trust_region._Loop(prog, Guess(x=np.linspace(xs, xg, N), T=T), "test", verbose=False).solve_qp()
+    assert res.is_success(), res.get_solution_result()
+    z = res.GetSolution(prog.z)
+    X, U = z[prog.iX] / 1e3, z[prog.iU] / 1e3                    # scaled units -> SI
+    Ad, Bd = P.discrete_double_integrator(T / (N - 1))
+    np.testing.assert_allclose(X[1:], X[:-1] @ Ad.T + U @ Bd.T, atol=1e-9)

@@ -276,10 +276,10 @@ class ScpProgram:
                         **(MANY_BALL_CLARABEL if M >= MANY_BALLS else {}),
                         **dict(self.opt.clarabel_settings)}
             for k, v in settings.items():
-                self.solver_options.SetOption(ClarabelSolver.id(), k, v)
+                self.solver_options.SetOption(ClarabelSolver.id(), k, _option_value(v))
             self.retry_options = SolverOptions()
             for k, v in {**settings, **dict(self.opt.clarabel_retry_settings)}.items():
-                self.retry_options.SetOption(ClarabelSolver.id(), k, v)
+                self.retry_options.SetOption(ClarabelSolver.id(), k, _option_value(v))
         elif name == "osqp":
             self.qp = OsqpSolver()
             self.retry_options = None
@@ -516,6 +516,12 @@ class ScpProgram:
         the sets are made at the projected guess and remade whenever a ball moves past the
         margin.  Each iteration is logged (INFO, or DEBUG unless ``verbose``) with ``label``."""
         return trust_region.run(self, guess, label, verbose)
+
+
+def _option_value(value):
+    """A solver option for Drake: a bool as 0/1 (drake 1.58 passes a Python bool on as 0.0,
+    which Clarabel refuses for its on/off settings)."""
+    return int(value) if isinstance(value, bool) else value
 
 
 def _unit(d, fallback):
