@@ -84,7 +84,7 @@ def force_utilisation(platform, trajectory, radius_m: float = ALLOCATOR_RADIUS_M
         upper.append(np.append(np.ones(G.shape[1]), np.inf))
     if not blocks:
         return out
-    a_eq = sp.block_diag(blocks, format="csr")
+    a_eq = sp.block_diag([sp.coo_array(b) for b in blocks], format="csr")
     ends = np.cumsum([blk.shape[1] for blk in blocks]) - 1        # each block's s
     c = np.zeros(a_eq.shape[1])
     c[ends] = -1.0
