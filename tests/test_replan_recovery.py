@@ -13,8 +13,8 @@ from magman_drake.cli import main
 from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
-from magman_drake.planning.replan import (MARGIN_SLACK_M, Replanner, ReplanInfeasible, braking_plan, plan_and_verify,
-                                          replan_margin, replan_scenario, warm_start)
+from magman_drake.planning.replan import (MARGIN_SLACK_M, WARM_SETTLE_S, Replanner, ReplanInfeasible, braking_plan,
+                                          plan_and_verify, replan_margin, replan_scenario, warm_start)
 from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
 
@@ -162,7 +162,7 @@ def test_the_warm_start_is_verified_in_fewer_iterations_than_a_cold_start(three)
     sub = replan_scenario(scen, starts, np.array([b.goal for b in scen.balls]), rec.horizon_s,
                           rec.safety_margin_m)
     n = int(round(rec.horizon_s / PERIOD)) + 1
-    init = warm_start(first, start_s, starts, n, PERIOD)
+    init = warm_start(first, start_s, starts, n, PERIOD, platform)
     np.testing.assert_allclose(init.x[0], starts)
     cold = planner.plan(sub, platform, period_s=PERIOD)
     warm = planner.plan(sub, platform, period_s=PERIOD, initial=init)
@@ -174,9 +174,9 @@ def test_the_warm_start_is_verified_in_fewer_iterations_than_a_cold_start(three)
 
 
 def test_the_exact_warm_start_follows_the_dynamics_and_ends_on_the_old_plan(three):
-    """With the platform, the warm start's states follow from its forces exactly (as the old
-    plan's do), start at the measured states and end where the old plan ends, so that a
-    large replan only repairs the knots that miss a constraint."""
+    """The warm start's states follow from its forces exactly (as the old plan's do), start
+    at the measured states and end where the old plan ends, so that a large replan only
+    repairs the knots that miss a constraint."""
     from magman_drake.planning.nlp import discrete_dynamics
     scen, platform, first = three
     start_s = 0.6
@@ -192,5 +192,5 @@ def test_the_exact_warm_start_follows_the_dynamics_and_ends_on_the_old_plan(thre
     np.testing.assert_allclose(init.x[0], starts)
     np.testing.assert_allclose(init.x[-1], first.x[-1], atol=1e-12)
     assert init.report["repair"]
-    k = min(int(np.ceil(4 * 0.3 / PERIOD)) + 2, n - 1)                  # the offset is gone after 4 tau
+    k = min(int(np.ceil(WARM_SETTLE_S / PERIOD)) + 2, n - 1)             # the offset is gone by then
     np.testing.assert_allclose(init.x[k], first.reference_at(start_s + k * PERIOD)[0], atol=1e-9)

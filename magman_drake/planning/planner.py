@@ -281,18 +281,16 @@ def _fixed_horizon_seed(task: _Task, path, clearance, period_s: float, initial: 
     exact solution with activations that a large fine problem repairs window by window (a
     refined coarse solution, or a warm start whose report says ``repair: true``, the
     replanner's exact one: :func:`~magman_drake.planning.replan_start.warm_start`)."""
-    cfg = task.cfg
     if initial is not None:
         T, N, guess = _initial_guess(task, initial, period_s)
         repair = isinstance(initial.report, dict) and bool(initial.report.get("repair"))
         return T, N, guess, repair and guess.v is not None and _dynamically_exact(task, guess)
-    else:
-        T = cfg.horizon
-        N = knot_count(T, period_s)
-        guess = Guess(x=seed_states(path, task.starts4, task.goals4, task.platform, N, T, clearance), T=T)
-        if path is None:
-            guess.u = minimum_jerk(task.platform, task.starts4, task.goals4, T, T / (N - 1)).u
-    m = coarse_factor(N) if task.options.multires and initial is None else None
+    T = task.cfg.horizon
+    N = knot_count(T, period_s)
+    guess = Guess(x=seed_states(path, task.starts4, task.goals4, task.platform, N, T, clearance), T=T)
+    if path is None:
+        guess.u = minimum_jerk(task.platform, task.starts4, task.goals4, T, T / (N - 1)).u
+    m = coarse_factor(N) if task.options.multires else None
     if m is None:
         return T, N, guess, False
     refined, from_coarse = _coarse_phase(task, path, clearance, T, N, m)

@@ -70,8 +70,7 @@ from magman_drake.planning.replan_rest import (  # noqa: F401
     without_held,
 )
 from magman_drake.planning.replan_start import (  # noqa: F401
-    WARM_DECAY_S,
-    WARM_SETTLE_TAUS,
+    WARM_SETTLE_S,
     closed_loop_start,
     directed_force,
     planned_start,

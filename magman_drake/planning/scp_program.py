@@ -337,13 +337,13 @@ class ScpProgram:
             d = R[1:-1][:, self._pi] - R[1:-1][:, self._pj]  # (N-2, P, 2)
             e = _unit(d, self._fallback_dirs(d))
             self._sep_data = np.concatenate([e.ravel(), (-e).ravel(), np.ones(self.nrow_sep)])
-            self._sep_dist = np.linalg.norm(d, axis=-1).ravel()
+            self._sep_room = np.linalg.norm(d, axis=-1).ravel() - self.rmin    # [mm] beyond the bound
         if self.C:
             d = R[1:-1][:, :, None, :] - self.cc[:, None]  # (N-2, M, C, 2)
             e = _unit(d, np.broadcast_to(np.array([0.0, 1.0]), d.shape))
             self._clr_lb = (self.Rc[None, None, :] + np.einsum("nmca,nca->nmc", e, self.cc)).ravel()
             self._clr_data = np.concatenate([e.ravel(), np.ones(self.nrow_clr)])
-            self._clr_dist = np.linalg.norm(d, axis=-1).ravel()
+            self._clr_room = (np.linalg.norm(d, axis=-1) - self.Rc[None, None, :]).ravel()
         self._keepout_delta = None
 
     def _fallback_dirs(self, d):
@@ -389,13 +389,13 @@ class ScpProgram:
         self._keepout_delta = delta
         reach = np.sqrt(2.0) * delta + KEEPOUT_ROW_MARGIN_MM
         if self.P:
-            keep = np.nonzero(self._sep_dist < self.rmin + 2.0 * reach)[0]
+            keep = np.nonzero(self._sep_room < 2.0 * reach)[0]
             self.sep_rows_kept = keep.size
             self.sep.UpdateCoefficients(self._rows_csc(self._sep_rows, self._sep_cols, self._sep_data, keep,
                                                        self.nrow_sep),
                                         np.full(keep.size, self.rmin), np.full(keep.size, np.inf))
         if self.C:
-            keep = np.nonzero(self._clr_dist < np.tile(self.Rc, self.nrow_clr // max(self.C, 1)) + reach)[0]
+            keep = np.nonzero(self._clr_room < reach)[0]
             self.clr_rows_kept = keep.size
             self.clr.UpdateCoefficients(self._rows_csc(self._clr_rows, self._clr_cols, self._clr_data, keep,
                                                        self.nrow_clr),
