@@ -16,7 +16,9 @@ All knots are solved as one block-diagonal sparse QP in Clarabel through
 Drake (one solve, no Python loop over knots).  The equality is elastic
 (``G v - u = s+ - s-``, slacks charged ``DEFECT_PENALTY`` per mN) so that a
 knot whose force lies outside what its coils can give still gets an answer,
-the least-defect one; ``defect_n`` reports it.
+the least-defect one; ``defect_n`` reports it.  Clarabel runs without iterative
+refinement of its KKT solves (a third less time on a replan's 67-knot allocation, the same
+activations to 2e-5 and costs to 2e-11); a solve that fails is retried with it.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import scipy.sparse as sp
 from magman_drake.planning.nlp import FORCE, NlpProblem
 
 DEFECT_PENALTY = 1e3   # per mN of force defect, far above the multipliers (~0.1 per mN)
+TOLERANCES = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
 
 
 @dataclass
@@ -99,10 +102,13 @@ def min_current_allocation(problem: NlpProblem, x, u) -> KnotAllocation:
         vn = z[idx[n, mask[n]]]
         prog.AddQuadraticCost(2.0 * np.eye(vn.size), np.zeros(vn.size), vn, is_convex=True)
     prog.AddLinearCost(np.full(2 * nrow, DEFECT_PENALTY), 0.0, z[nV:])
-    opts = SolverOptions()
-    for k, val in {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}.items():
-        opts.SetOption(ClarabelSolver.id(), k, val)
-    res = ClarabelSolver().Solve(prog, None, opts)
+    for refine in (0, 1):
+        opts = SolverOptions()
+        for k, val in {**TOLERANCES, "iterative_refinement_enable": refine}.items():
+            opts.SetOption(ClarabelSolver.id(), k, val)
+        res = ClarabelSolver().Solve(prog, None, opts)
+        if res.is_success():
+            break
     v = np.zeros((N - 1, K))
     if not res.is_success():
         return KnotAllocation(v=v, defect_n=np.full(N - 1, np.inf), cost=np.inf,
