@@ -116,6 +116,10 @@ class ReplanConfig:
         a plan being made is dropped); 0: off.
     held_error_m: how far off its plan [m] a ball slower than ``held_speed_mps`` is taken as held.
     held_retry_s: a ball taken as held is planned to its goal again this long [s] after.
+    time_limit_s: a replan still planning this long [s, wall clock] after its planning
+        started is stopped and fails ("failed: replan.time_limit_s ..."): the loop keeps the active
+        plan and the next trigger asks again (the new plan's ``plan.time_limit_s``, the
+        scenario's if that is shorter).
     """
 
     enabled: bool = False
@@ -127,6 +131,7 @@ class ReplanConfig:
     held_speed_mps: float = 0.05
     held_error_m: float = 0.002
     held_retry_s: float = 0.3
+    time_limit_s: float = 10.0
 
 
 @dataclass
@@ -251,6 +256,7 @@ register(ReplanConfig, {
     "held_speed_mps": _interval(0.0, 1.0, "metres per second; 0: a held ball is not looked for"),
     "held_error_m": _interval(0.0, 0.1, "metres", open_lo=True),
     "held_retry_s": _interval(0.0, 60.0, "seconds", open_lo=True),
+    "time_limit_s": _interval(0.0, 3600.0, "seconds", open_lo=True),
 })
 
 

@@ -93,6 +93,25 @@ def test_an_impossible_replan_keeps_the_old_plan(simple):
     assert rp.records[0].outcome.startswith("failed: ")
 
 
+def test_a_replan_past_its_time_limit_fails_and_the_old_plan_stays(simple):
+    scen, platform, first = simple
+    sub = replan_scenario(scen, np.array([[0.05, 0.0, 0.09, 0.0]]), np.array([scen.balls[0].goal]), 0.6,
+                          time_limit_s=0.25)
+    assert sub.plan.time_limit_s == 0.25   # the shorter of the replan's and the scenario's (600 s)
+    assert replan_scenario(scen, np.zeros((1, 4)), np.zeros((1, 2)), 0.6, time_limit_s=1e4).plan.time_limit_s \
+        == scen.plan.time_limit_s
+    state = first.trajectory.reference_at(0.3)[0].copy()
+    state[0, 2] += 0.006
+    for warm in (True, False):   # the coarse path and the ordinary plan both stop
+        rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True, lead_s=0.05, time_limit_s=1e-4),
+                       blocking=True, warm=warm)
+        rp.request(0.3, state, first.trajectory, "pushed")
+        assert rp.poll(0.35) is None
+        rp.close()
+        assert rp.records[0].outcome.startswith("failed: replan.time_limit_s: no plan within 0.0001 s"), \
+            rp.records[0].outcome
+
+
 def test_coarse_grid_and_guess():
     assert coarse_factor_for(61, 3) == 3          # 60 intervals: 20 coarse ones
     assert coarse_factor_for(62, 3) is None       # 61 intervals do not divide

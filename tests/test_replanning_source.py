@@ -51,6 +51,7 @@ class _Plan:
     safety_margin: float = 0.002
     activation_limit: float = 1.0
     headroom: bool = True
+    time_limit_s: float = 600.0
 
 
 @dataclasses.dataclass

@@ -205,10 +205,12 @@ def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: 
 
 VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the estimate's velocity is a push [m/s]
 def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float,
-                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0):
+                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0,
+                    time_limit_s: float | None = None):
     """The scenario of a replan: the same task (obstacles, costs, solver) from the states
     ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
-    with the safety margin ``margin_m`` [m] (None: the scenario's).  The balls ``held``
+    with the safety margin ``margin_m`` [m] (None: the scenario's) and the planner's time
+    limit ``time_limit_s`` [s] (None: the scenario's ``plan.time_limit_s``; the shorter of the two).  The balls ``held``
     (indices) are left out of it and are obstacles instead: circles of radius
     ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
     :func:`with_held`)."""
@@ -221,8 +223,9 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
     init = "straight" if not obstacles and len(balls) == 1 else scenario.plan.init
     margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
     # the horizon is the replanner's choice (braking_horizon): plan.headroom does not stretch it
+    limit = scenario.plan.time_limit_s if time_limit_s is None else min(scenario.plan.time_limit_s, time_limit_s)
     plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin,
-                               headroom=False)
+                               headroom=False, time_limit_s=float(limit))
     return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
 
 
@@ -233,26 +236,42 @@ def plan_and_verify(scenario, platform, period_s: float, start_s: float, initial
     a warm start on the plan's knots (:func:`warm_start`; solved on every ``coarse_factor``-th
     knot and refined, :func:`~magman_drake.planning.coarse_replan.plan_coarse`, falling back
     to the ordinary plan if that fails to plan or to verify; 1: the ordinary plan) or None
-    (the scenario's ``plan.init``).  Raises
-    PlanningError (planning failed) or ValueError (not verified).  Module-level, so that a
+    (the scenario's ``plan.init``).  ``plan.time_limit_s`` bounds the whole call (the
+    fallback gets what the coarse attempt left).  Raises
+    PlanningError (planning failed; at the time limit its message starts
+    "replan.time_limit_s") or ValueError (not verified).  Module-level, so that a
     process pool can run it."""
     from magman_drake.planning import planner
     from magman_drake.planning.coarse_replan import plan_coarse
     from magman_drake.planning.verify import verify_plan
 
+    t0 = time.perf_counter()
+    limit_s = float(scenario.plan.time_limit_s)
     result = check = None
-    if initial is not None and coarse_factor > 1:
-        try:
-            result = plan_coarse(scenario, platform, period_s, initial, coarse_factor)
-        except planner.PlanningError as e:
-            log.info("coarse replan failed (%s): the ordinary plan", e)
-        check = None if result is None else verify_plan(scenario, result, platform)
-        if check is not None and not check["ok"]:
-            log.info("coarse replan not verified (%s): the ordinary plan", check["worst"])
-            result = None
-    if result is None:
-        result = planner.plan(scenario, platform, period_s=period_s, initial=initial)
-        check = verify_plan(scenario, result, platform)
+    try:
+        if initial is not None and coarse_factor > 1:
+            try:
+                result = plan_coarse(scenario, platform, period_s, initial, coarse_factor)
+            except planner.PlanningError as e:
+                if e.report.get("time_limit_reached"):
+                    raise
+                log.info("coarse replan failed (%s): the ordinary plan", e)
+            check = None if result is None else verify_plan(scenario, result, platform)
+            if check is not None and not check["ok"]:
+                log.info("coarse replan not verified (%s): the ordinary plan", check["worst"])
+                result = None
+        if result is None:
+            left = limit_s - (time.perf_counter() - t0)
+            if left <= 0:
+                raise planner.PlanningError("time limit", {"time_limit_reached": True})
+            rest = dataclasses.replace(scenario, plan=dataclasses.replace(scenario.plan, time_limit_s=left))
+            result = planner.plan(rest, platform, period_s=period_s, initial=initial)
+            check = verify_plan(scenario, result, platform)
+    except planner.PlanningError as e:
+        if not e.report.get("time_limit_reached"):
+            raise
+        raise planner.PlanningError(f"replan.time_limit_s: no plan within {limit_s:g} s "
+                                    f"(stopped after {time.perf_counter() - t0:.2f} s)", e.report) from None
     if not check["ok"]:
         raise ValueError(f"the new plan fails the independent check: {check['worst']}")
     tr = result.trajectory
@@ -489,7 +508,7 @@ class Replanner:
                                                    tuple(record.resumed) + tuple(braked))
         held = record.held
         scen = replan_scenario(self.scenario, starts, goals, horizon, record.safety_margin_m, held,
-                               self.platform.ball_radius)
+                               self.platform.ball_radius, self.settings.time_limit_s)
         log.info("replan at %.3f s (%s): new plan from %.3f s, horizon %.2f s, margin %.1f mm", t, reason,
                  start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
