@@ -1,10 +1,14 @@
 """``magman live``: the closed loop in real time with the Meshcat page as its control panel.
 
 The page gets a ``ball`` slider (which ball), ``goal x [m]`` and ``goal y [m]`` sliders, a
-``Move goal`` button and a ``Stop`` button.  ``Move goal`` hands the chosen goal to the
-:class:`~magman_drake.planning.replan.Replanner`, which plans from the measured state in its
-worker while the loop keeps tracking the old plan; the trajectory source switches to the new
-plan at a control tick once it is verified, and the page draws it.
+``Move goal`` button, ``obstacle x [m]``, ``obstacle y [m]`` and ``obstacle radius [m]``
+sliders with ``Add obstacle`` and ``Remove obstacle`` buttons (a circle there; the obstacle
+nearest to that point) and a ``Stop`` button.  ``Move goal`` hands the chosen goal to the
+:class:`~magman_drake.planning.replan.Replanner`, and an added or removed obstacle changes the
+obstacles it plans around; it plans from the measured state in its worker while the loop keeps
+tracking the old plan; the trajectory source switches to the new plan at a control tick once it
+is verified, and the page draws it.  An obstacle that would cover a ball (where it was last
+measured) or a goal, with the scenario's safety margin, is not added (the terminal says why).
 
 Systems of every kind:
 
@@ -39,10 +43,13 @@ import numpy as np
 
 from magman_drake.config import ReplanConfig
 from magman_drake.planning.replan import Replanner
-from magman_drake.visualization import draw_reference, draw_scene
+from magman_drake.visualization import draw_obstacles, draw_reference, draw_scene
 
 BALL, GOAL_X, GOAL_Y = "ball", "goal x [m]", "goal y [m]"
 MOVE, STOP = "Move goal", "Stop"
+OBSTACLE_X, OBSTACLE_Y, OBSTACLE_R = "obstacle x [m]", "obstacle y [m]", "obstacle radius [m]"
+ADD_OBSTACLE, REMOVE_OBSTACLE = "Add obstacle", "Remove obstacle"
+OBSTACLE_RADIUS_M = (0.005, 0.04, 0.015)  # the radius slider's range and start value [m]
 CHUNK_S = 0.05  # loop seconds between looks at the page
 STOP_PRESSED, PAGE_CLOSED = "Stop pressed", "page closed"
 # replan.error_threshold_m of a real-time session whose system config has no enabled replan:
@@ -241,6 +248,7 @@ class LiveSession:
                                    executor=self.planner_process)
         self.simulator = self.end = None
         self.stopped_by = ""
+        self.say = print  # where the page's messages go (run's ``say``)
         self._context = None
         if self.realtime:
             self._open_realtime(trajectory, config_path)
@@ -300,8 +308,15 @@ class LiveSession:
         m.AddSlider(GOAL_X, float(lo[0] + rb), float(hi[0] - rb), 0.0025, float(goal[0]))
         m.AddSlider(GOAL_Y, float(lo[1] + rb), float(hi[1] - rb), 0.0025, float(goal[1]))
         m.AddButton(MOVE)
+        centre = 0.5 * (lo + hi)
+        m.AddSlider(OBSTACLE_X, float(lo[0]), float(hi[0]), 0.0025, float(centre[0]))
+        m.AddSlider(OBSTACLE_Y, float(lo[1]), float(hi[1]), 0.0025, float(centre[1]))
+        r_lo, r_hi, r0 = OBSTACLE_RADIUS_M
+        m.AddSlider(OBSTACLE_R, r_lo, r_hi, 0.0025, r0)
+        m.AddButton(ADD_OBSTACLE)
+        m.AddButton(REMOVE_OBSTACLE)
         m.AddButton(STOP)
-        self._clicks = {MOVE: m.GetButtonClicks(MOVE), STOP: m.GetButtonClicks(STOP)}
+        self._clicks = {b: m.GetButtonClicks(b) for b in (MOVE, ADD_OBSTACLE, REMOVE_OBSTACLE, STOP)}
 
     @property
     def time_s(self) -> float:
@@ -311,6 +326,44 @@ class LiveSession:
     def move_goal(self, ball: int, goal_m) -> None:
         """Give ball ``ball`` the goal ``goal_m`` (2,) [m]: the next control tick replans."""
         self.replanner.set_goal(int(ball), np.asarray(goal_m, float))
+
+    def add_obstacle(self, centre_m, radius_m: float) -> str:
+        """Add a circular obstacle (centre (2,) [m], radius [m]) to those the replanner plans
+        around: the next tick replans.  Refused (nothing changes) when it would come closer
+        than the safety margin to a ball where it was last measured (at the start: its plan's
+        start) or to a goal; the message says which."""
+        from magman_drake.model.obstacles import Circle
+
+        circle = Circle(np.asarray(centre_m, float).reshape(2), float(radius_m))
+        keep = self.platform.ball_radius + float(self.scenario.plan.safety_margin)
+        balls = self.replanner.last_estimate
+        points = {"ball": balls[:, [0, 2]] if balls is not None else self.replanner.starts_m,
+                  "goal": self.replanner.goals}
+        for what, pts in points.items():
+            d = np.atleast_1d(circle.distance(pts))
+            if np.any(d < keep):
+                i = int(np.argmin(d))
+                return (f"obstacle at {np.round(circle.center, 4).tolist()} m, radius {circle.radius:g} m "
+                        f"not added: it would cover {what} {i} ({d[i] * 1e3:.1f} mm from its edge, "
+                        f"{keep * 1e3:.1f} mm needed)")
+        return self._set_obstacles(self.replanner.obstacles + [circle], f"obstacle added at "
+                                   f"{np.round(circle.center, 4).tolist()} m, radius {circle.radius:g} m")
+
+    def remove_obstacle(self, near_m) -> str:
+        """Remove the obstacle nearest to ``near_m`` (2,) [m] (by the distance to its edge): the
+        next tick replans.  Nothing to remove: the message says so."""
+        obstacles = self.replanner.obstacles
+        if not obstacles:
+            return "no obstacle to remove"
+        p = np.asarray(near_m, float).reshape(1, 2)
+        j = int(np.argmin([float(np.atleast_1d(o.distance(p))[0]) for o in obstacles]))
+        return self._set_obstacles(obstacles[:j] + obstacles[j + 1:], f"obstacle {j} removed")
+
+    def _set_obstacles(self, obstacles, reason: str) -> str:
+        out = self.replanner.set_obstacles(obstacles, reason)
+        if self.meshcat is not None:
+            draw_obstacles(self.meshcat, obstacles)
+        return out
 
     @property
     def switches(self) -> list:
@@ -341,6 +394,13 @@ class LiveSession:
         if m.GetButtonClicks(MOVE) > self._clicks[MOVE]:
             self._clicks[MOVE] = m.GetButtonClicks(MOVE)
             self.move_goal(round(m.GetSliderValue(BALL)), [m.GetSliderValue(GOAL_X), m.GetSliderValue(GOAL_Y)])
+        for button, act in ((ADD_OBSTACLE, lambda: self.add_obstacle(
+                [m.GetSliderValue(OBSTACLE_X), m.GetSliderValue(OBSTACLE_Y)], m.GetSliderValue(OBSTACLE_R))),
+                            (REMOVE_OBSTACLE, lambda: self.remove_obstacle(
+                                [m.GetSliderValue(OBSTACLE_X), m.GetSliderValue(OBSTACLE_Y)]))):
+            if m.GetButtonClicks(button) > self._clicks[button]:
+                self._clicks[button] = m.GetButtonClicks(button)
+                self.say(act())
         if m.GetButtonClicks(STOP) > self._clicks[STOP]:
             self.stopped_by = STOP_PRESSED
         elif self.watch.closed():
@@ -360,6 +420,7 @@ class LiveSession:
     def run(self, duration_s: float, say=print) -> dict:
         """Run until Stop, the page closed, ``duration_s`` [s] of loop time, a signal or (real time)
         a fault; the log of the session (real time: also ``self.end``, realtime.RealtimeEnd)."""
+        self.say = say
         try:
             if self.realtime:
                 from magman_drake.realtime import run_realtime

@@ -91,6 +91,25 @@ def draw_reference(meshcat: Meshcat, trajectory) -> None:
         meshcat.SetLine(f"{ROOT}/reference/{k}", _positions_xyz(pos[:, k], 0.0005), 2.0, ball_rgba(k))
 
 
+def draw_obstacles(meshcat: Meshcat, obstacles=()) -> None:
+    """(Re)draw the obstacles (scenario Circle / Rectangle [m]) as grey blocks on the plate,
+    replacing those drawn before."""
+    meshcat.Delete(f"{ROOT}/obstacles")
+    for j, obs in enumerate(obstacles or ()):
+        path = f"{ROOT}/obstacles/{j}"
+        colour = Rgba(0.35, 0.35, 0.40, 0.9)
+        if isinstance(obs, Circle):
+            meshcat.SetObject(path, Cylinder(float(obs.radius), OBSTACLE_HEIGHT_M), colour)
+            c = np.asarray(obs.center, dtype=float)
+        elif isinstance(obs, Rectangle):
+            d = np.asarray(obs.max, dtype=float) - np.asarray(obs.min, dtype=float)
+            meshcat.SetObject(path, Box(d[0], d[1], OBSTACLE_HEIGHT_M), colour)
+            c = 0.5 * (np.asarray(obs.min, dtype=float) + np.asarray(obs.max, dtype=float))
+        else:
+            raise VisualizationError(f"obstacles[{j}]: expected a Circle or Rectangle, got {type(obs).__name__}")
+        meshcat.SetTransform(path, RigidTransform([c[0], c[1], 0.5 * OBSTACLE_HEIGHT_M]))
+
+
 def draw_scene(meshcat: Meshcat, platform: Platform, obstacles=(), trajectory=None,
                num_balls: int | None = None, set_camera: bool = True) -> None:
     """Draw the static scene (plate, coils, obstacles, reference paths, balls at their start).
@@ -116,19 +135,7 @@ def draw_scene(meshcat: Meshcat, platform: Platform, obstacles=(), trajectory=No
     for n, (cx, cy) in enumerate(platform.coil_positions):
         meshcat.SetObject(coil_path(n), Cylinder(COIL_RADIUS_M, COIL_LENGTH_M), idle)
         meshcat.SetTransform(coil_path(n), RigidTransform([cx, cy, z_coil]))
-    for j, obs in enumerate(obstacles or ()):
-        path = f"{ROOT}/obstacles/{j}"
-        colour = Rgba(0.35, 0.35, 0.40, 0.9)
-        if isinstance(obs, Circle):
-            meshcat.SetObject(path, Cylinder(float(obs.radius), OBSTACLE_HEIGHT_M), colour)
-            c = np.asarray(obs.center, dtype=float)
-        elif isinstance(obs, Rectangle):
-            d = np.asarray(obs.max, dtype=float) - np.asarray(obs.min, dtype=float)
-            meshcat.SetObject(path, Box(d[0], d[1], OBSTACLE_HEIGHT_M), colour)
-            c = 0.5 * (np.asarray(obs.min, dtype=float) + np.asarray(obs.max, dtype=float))
-        else:
-            raise VisualizationError(f"obstacles[{j}]: expected a Circle or Rectangle, got {type(obs).__name__}")
-        meshcat.SetTransform(path, RigidTransform([c[0], c[1], 0.5 * OBSTACLE_HEIGHT_M]))
+    draw_obstacles(meshcat, obstacles)
     starts = None
     if trajectory is not None:
         starts = trajectory.positions()[0]

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 
 from magman_drake.config import load_system_config
-from magman_drake.live import BALL, GOAL_X, GOAL_Y, MOVE, PAGE_CLOSED, STOP, STOP_PRESSED, LiveSession, PageWatch
+from magman_drake.live import (ADD_OBSTACLE, BALL, GOAL_X, GOAL_Y, MOVE, OBSTACLE_R, OBSTACLE_X, OBSTACLE_Y, PAGE_CLOSED,
+                               REMOVE_OBSTACLE, STOP, STOP_PRESSED, LiveSession, PageWatch)
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
 from magman_drake.scenario import Ball, load_scenario
 from magman_drake.trajectory import minimum_jerk
-from magman_drake.visualization import make_meshcat
+from magman_drake.visualization import ROOT, make_meshcat
 
 
 def test_a_goal_moved_on_the_page_is_reached():
@@ -43,6 +44,56 @@ def test_a_goal_moved_on_the_page_is_reached():
     assert session.poll_page()  # Stop was not pressed
     session.replanner.close()
     np.testing.assert_array_less(session.final_errors_m(), 2e-3)
+
+
+def test_an_obstacle_added_on_the_page_is_planned_around_and_removed_again():
+    scenario = load_scenario("scenarios/simple.yaml")
+    config = load_system_config("systems/simulation_replan.yaml")
+    platform = Platform(scenario.platform_params(config.platform))
+    traj = planner.plan(scenario, platform, period_s=config.control_period_s).trajectory
+    page = ScriptedPage()
+    session = LiveSession(scenario, config, platform, traj, meshcat=page, realtime_rate=0.0)
+    said = []
+    session.say = said.append
+    assert set(page.GetSliderNames()) >= {OBSTACLE_X, OBSTACLE_Y, OBSTACLE_R}
+    session.step(0.2)
+    # on the goal: refused, nothing replanned
+    page.SetSliderValue(OBSTACLE_X, 0.1125)
+    page.SetSliderValue(OBSTACLE_Y, 0.0875)
+    page.clicks[ADD_OBSTACLE] = 1
+    assert session.poll_page()
+    assert "not added: it would cover goal 0" in said[-1] and session.replanner.obstacles == []
+    # on the rest of the ball's path (y = 87.5 mm), 10 mm radius: planned around
+    centre, radius = np.array([0.08, 0.09]), 0.01
+    page.SetSliderValue(OBSTACLE_X, centre[0])
+    page.SetSliderValue(OBSTACLE_Y, centre[1])
+    page.SetSliderValue(OBSTACLE_R, radius)
+    page.clicks[ADD_OBSTACLE] = 2
+    assert session.poll_page()
+    assert said[-1].startswith("obstacle added at [0.08, 0.09] m, radius 0.01 m")
+    assert page.HasPath(f"{ROOT}/obstacles/0")   # drawn on the page
+    ticks = []
+    for _ in range(40):
+        session.step(0.05)
+        ticks.append(session.loop.systems["ball_plant"].GetOutputPort("ball_states").Eval(
+            session.loop.systems["ball_plant"].GetMyContextFromRoot(session.simulator.get_context()))[[0, 2]])
+    rec = session.replanner.records
+    assert rec and rec[0].reason.startswith("obstacle added") and rec[0].outcome == "used", rec
+    active = session.source.active(session.source.GetMyContextFromRoot(session.simulator.get_context())).trajectory
+    t = np.arange(active.t[0], active.t[-1], 1e-3)
+    p = np.array([active.reference_at(tt)[0][0, [0, 2]] for tt in t])
+    clear = np.hypot(*(p - centre).T) - radius - platform.ball_radius
+    assert clear.min() >= scenario.plan.safety_margin - 1e-4   # the plan keeps the margin from it
+    true = np.array(ticks)
+    assert (np.hypot(*(true - centre).T) - radius - platform.ball_radius).min() > 0   # the ball never touched it
+    np.testing.assert_array_less(session.final_errors_m(), 2e-3)
+    # removed (the one nearest to the sliders' point): replanned without it
+    page.clicks[REMOVE_OBSTACLE] = 1
+    assert session.poll_page()
+    assert said[-1] == "obstacle 0 removed (0 obstacle(s))" and session.replanner.obstacles == []
+    session.step(0.3)
+    assert session.replanner.records[-1].reason.startswith("obstacle 0 removed")
+    session.replanner.close()
 
 
 class ScriptedPage:

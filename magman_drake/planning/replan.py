@@ -6,7 +6,10 @@ for a new plan when
 * a ball is further than ``error_threshold_m`` from its plan,
 * the rest of the plan, moved to where the balls are measured, brings two balls closer
   than the planned separation (a collision the old plan no longer avoids), or
-* a goal changed (:meth:`Replanner.set_goal`), or
+* a goal changed (:meth:`Replanner.set_goal`) or the obstacles did
+  (:meth:`Replanner.set_obstacles`; warm-started from the old plan like any replan, also when
+  it crosses a new obstacle: one ball around a 10 mm circle put on its path 0.43 / 0.74 s,
+  from the scenario's ``plan.init`` 0.61 / 2.1 s), or
 * a ball does not follow its plan (:func:`unresponsive`: off it and nearly at rest while
   the plan moves it, as when a finger holds it): it is taken as held, at once (no
   ``min_interval_s``; a plan being made is dropped).  From this tick the loop follows
@@ -343,6 +346,29 @@ class Replanner:
             raise ValueError(f"ball {ball} is not one of the {len(self.goals)} balls")
         self.goals[ball] = np.asarray(goal_m, float)
         self._goal_changed = f"goal of ball {ball} moved to {np.round(self.goals[ball], 4).tolist()} m"
+
+    @property
+    def obstacles(self) -> list:
+        """The obstacles every new plan keeps clear of (the scenario's, as changed by
+        :meth:`set_obstacles`)."""
+        return list(self.scenario.obstacles)
+
+    def set_obstacles(self, obstacles, reason: str = "obstacles changed") -> str:
+        """Plan around ``obstacles`` (scenario Circle / Rectangle [m]) from now on; the next
+        tick replans.  Returns the replan's reason."""
+        self.scenario = dataclasses.replace(self.scenario, obstacles=list(obstacles))
+        self._goal_changed = f"{reason} ({len(self.scenario.obstacles)} obstacle(s))"
+        return self._goal_changed
+
+    @property
+    def last_estimate(self) -> np.ndarray | None:
+        """The states (M, 4) [m, m/s] of the last tick :meth:`consider` saw, or None before it."""
+        return None if self._prev is None else self._prev[1].copy()
+
+    @property
+    def starts_m(self) -> np.ndarray:
+        """The scenario's start positions (M, 2) [m]."""
+        return np.array([b.start for b in self.scenario.balls], float)
 
     def trigger(self, t: float, states: np.ndarray, trajectory: Trajectory) -> str | None:
         """Why to replan now, or None."""
