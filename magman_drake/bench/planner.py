@@ -13,6 +13,8 @@ used with its per-knot coil sets (the same NLP) and the same horizon.  Minimum t
 compared phase 1 against phase 1 from the same start: the planner's phase 1 from its
 initial path alone (``phase1_*`` rows; the multi-start's best T is ``horizon``) against
 CasADi's phase 1 (N' knots, T free, the union of the coils) from that path.
+The minimum-time cases also get the time-optimal traversal of the plan's own path
+(:func:`path_bound_rows`, :mod:`~magman_drake.planning.path_time_bound`).
 Every run is verified independently of the solver (:func:`verify`: dynamics, force
 model, bounds and, in continuous time, separation and clearance, recomputed from the
 returned trajectory), row ``verified``.  The tasks are planned as written
@@ -71,9 +73,9 @@ def verify(scen, res) -> dict:
     return verify_plan(scen, res)
 
 
-def run_case(name: str, solver: str, with_sets: bool = False):
+def run_case(name: str, solver: str, with_plan: bool = False):
     """One planning run: (wall time [s], report dict or None, error message or None), and with
-    ``with_sets`` also the plan's per-knot coil sets ((N-1, K') bool over report["coil_indices"])."""
+    ``with_plan`` also the :class:`~magman_drake.planning.planner.PlanResult` (None if it failed)."""
     scen = load_as_written(name)
     scen.plan.solver = solver
     if solver != "scp":
@@ -84,15 +86,36 @@ def run_case(name: str, solver: str, with_sets: bool = False):
         res = plan(scen)
         report = res.trajectory.report
         out = (time.perf_counter() - t0, report, None)
-        sets = res.knot_coils
         check = verify(scen, res)
         report["verified"] = check["ok"]
         if not check["ok"]:
             out = (out[0], report, f"independent check failed: {check['worst']}")
     except PlanningError as e:
         out = (time.perf_counter() - t0, e.report, str(e))
-        sets = None
-    return out + (sets,) if with_sets else out
+        res = None
+    return out + (res,) if with_plan else out
+
+
+def path_bound_rows(case: str, name: str, res) -> list[dict]:
+    """A minimum-time plan against the shortest time along its own path
+    (:func:`~magman_drake.planning.path_time_bound.plan_path_bound`): ``path_time_bound`` [s]
+    with the plan's coil sets, activation limit and drag, ``path_time_bound_all_coils`` [s] with
+    every coil, and ``horizon_over_path_bound`` = plan T / the first.  Near 1 the planner found
+    the best timing of its path (its path itself is not judged).  The ratio can be slightly
+    below 1: the plan holds each force over a 10 ms step and meets the force model at the
+    knots only, while the bound asks for it everywhere in continuous time; and above by up to
+    10 ms / T, the plan's horizon being a whole number of control periods."""
+    from magman_drake.model.platform import Platform
+    from magman_drake.planning.path_time_bound import plan_path_bound
+
+    platform = Platform(load_as_written(name).platform_params())
+    sets, every = plan_path_bound(platform, res), plan_path_bound(platform, res, all_coils=True)
+    if not sets.success:
+        return [{"case": case, "metric": "path_time_bound_error", "value": sets.status, "unit": ""}]
+    return [{"case": case, "metric": "path_time_bound", "value": sets.T_s, "unit": "s (plan's coil sets)"},
+            {"case": case, "metric": "path_time_bound_all_coils", "value": every.T_s, "unit": "s (all coils)"},
+            {"case": case, "metric": "horizon_over_path_bound", "value": res.trajectory.duration / sets.T_s,
+             "unit": "plan T / path_time_bound (target <= 1.01)"}]
 
 
 def initial_guess(scen, platform, period_s: float = 0.01):
@@ -154,7 +177,7 @@ def rows(quick: bool, progress=None) -> list[dict]:
         case = f"{name}/{solver}"
         times, rep, err = [], None, None
         for _ in range(repeats if solver == "scp" else 1):
-            wall, rep, err, sets = run_case(name, solver, with_sets=True)
+            wall, rep, err, res = run_case(name, solver, with_plan=True)
             times.append(wall)
         rep = rep or {}
         wall = statistics.median(times)
@@ -173,6 +196,9 @@ def rows(quick: bool, progress=None) -> list[dict]:
                         "unit": "plan / per-knot minimum current - 1"})
         if rep.get("horizon_s") is not None:
             out.append({"case": case, "metric": "horizon", "value": rep.get("horizon_s"), "unit": "s"})
+        if res is not None and not err and rep.get("cost_kind") == "time" and res.trajectory.num_balls == 1:
+            out.extend(path_bound_rows(case, name, res))
+        sets = None if res is None else res.knot_coils
         starts = rep.get("min_time_starts") or []
         if starts:   # phase 1 from the initial path alone: what CasADi's phase 1 is compared with
             first = starts[0]
