@@ -9,8 +9,10 @@ requests that gave a verified plan, and the median SCP iterations of the verifie
 each case twice, planned cold (the scenario's ``plan.init``) and warm-started from the
 rest of the plan (:func:`~magman_drake.planning.replan.warm_start`; for one ball solved on
 every third knot and refined exactly onto the control grid,
-:mod:`~magman_drake.planning.coarse_replan`).  Targets: 1 ball under 50 ms and 8 balls
-under 500 ms at p95.
+:mod:`~magman_drake.planning.coarse_replan`); with several balls also warm with every ball
+replanned against the default, the pushed ball alone with the others keeping their plans
+(:mod:`~magman_drake.planning.replan_subset`), side by side.  Targets: 1 ball under 50 ms
+and 8 balls under 500 ms at p95.
 
 Cases: ``simple`` (1 ball, no obstacle), ``four_balls_current`` (4 balls, current cost, a
 central obstacle), ``thesis_eight_balls`` (8 balls, the thesis's swap).
@@ -63,14 +65,21 @@ def _requests(trajectory, n: int, rng):
 
 
 def case_rows(label: str, file: str, repeats: int) -> list[dict]:
-    """The rows of one case: cold and warm-started replans of the same requests."""
+    """The rows of one case: cold and warm-started replans of the same requests, and with
+    several balls the warm replans of every ball against those of the pushed ball alone (the
+    default, :mod:`~magman_drake.planning.replan_subset`; ``pushed alone`` the share of
+    requests that took that path); ``cost_p50`` the median cost of the verified plans."""
     scen = load_scenario(SCENARIOS / file)
     platform = Platform(scen.platform_params())
     first = planner.plan(scen, platform, period_s=PERIOD_S).trajectory
     out = []
-    for mode in ("cold", "warm"):
-        rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True), blocking=True, warm=mode == "warm")
-        times, iters, ok = [], [], 0
+    modes = [("cold", False, False), ("warm", True, False)]
+    if scen.num_balls > 1:
+        modes = [("cold", False, False), ("warm, every ball", True, False), ("warm", True, True)]
+    for mode, warm, subset in modes:
+        rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True), blocking=True, warm=warm)
+        rp.subset = subset
+        times, iters, costs, alone, ok = [], [], [], 0, 0
         for t, state, b in _requests(first, repeats, np.random.default_rng(7)):
             rec = rp.request(t, state, first, f"ball {b} pushed")
             t0 = time.perf_counter()
@@ -79,6 +88,8 @@ def case_rows(label: str, file: str, repeats: int) -> list[dict]:
             if new is not None:
                 ok += 1
                 iters.append(new.report.get("iterations", np.nan))
+                costs.append(new.report.get("cost", np.nan))
+                alone += bool(rec.replanned)
         rp.close()
         ms = np.array(times) * 1e3
         case = f"replan/{label} {mode} ({scen.name})"
@@ -88,7 +99,11 @@ def case_rows(label: str, file: str, repeats: int) -> list[dict]:
                 {"case": case, "metric": "verified", "value": ok / len(times), "unit": "share"},
                 {"case": case, "metric": "scp_iterations_p50", "value": float(np.median(iters)) if iters else np.nan,
                  "unit": ""},
+                {"case": case, "metric": "cost_p50", "value": float(np.median(costs)) if costs else np.nan,
+                 "unit": "plan cost"},
                 {"case": case, "metric": "requests", "value": len(times), "unit": ""}]
+        if subset:
+            out.append({"case": case, "metric": "pushed_alone", "value": alone / len(times), "unit": "share"})
     return out
 
 

@@ -184,7 +184,8 @@ def cmd_live(args) -> int:
     session = LiveSession(scenario, config, platform, traj, meshcat=meshcat, config_path=system_path)
     try:
         say(f"Meshcat at {meshcat.web_url()}: choose a ball and its goal with the sliders, press "
-            "'Move goal'; 'Stop', closing the page or Ctrl+C ends the session"
+            "'Move goal'; 'Add obstacle' / 'Remove obstacle' at the obstacle sliders' point; 'Stop', "
+            "closing the page or Ctrl+C ends the session"
             + (" (coils off)" if realtime else ""))
         if not args.no_wait and not realtime:
             wait_for_page(meshcat, say)

@@ -107,10 +107,12 @@ def _repair(task, problem, fine: NlpSolution):
     return sol, cont
 
 
-def plan_coarse(scenario, platform, period_s: float, initial: Trajectory, factor: int = COARSE_KNOT_FACTOR):
+def plan_coarse(scenario, platform, period_s: float, initial: Trajectory, factor: int = COARSE_KNOT_FACTOR,
+                moving=None):
     """Plan ``scenario`` (a fixed horizon) warm-started from ``initial`` (on its N control
     knots, period ``period_s`` [s]) on every ``factor``-th knot, refined exactly onto the
-    control grid (module docstring).  Returns a PlanResult, or None when the horizon has
+    control grid (module docstring); ``moving``: keep-out circles moving with the knots, as
+    :func:`~magman_drake.planning.planner.plan` takes them.  Returns a PlanResult, or None when the horizon has
     too few coarse intervals or too many balls (:func:`coarse_factor_for`): plan it the
     ordinary way.
     Raises PlanningError as the planner does."""
@@ -118,6 +120,7 @@ def plan_coarse(scenario, platform, period_s: float, initial: Trajectory, factor
 
     t_start = time.perf_counter()
     task = planner._start(scenario, platform, period_s)
+    task.moving = moving
     planner._set_coils_and_options(task, t_start)
     task.report.phases = task.phases
     task.report.init = f"initial trajectory, coarse x{factor}"

@@ -105,6 +105,7 @@ class _Task:
     options: PlanOptions = field(default_factory=PlanOptions)
     phases: list = field(default_factory=list)
     common: dict = field(default_factory=dict)   # NlpProblem arguments of every problem
+    moving: object = None        # moving(N, T) -> (N, C, 3) keep-out circles moving with the knots, or None
 
     @property
     def nlp_solver(self) -> str | None:
@@ -121,6 +122,7 @@ class _Task:
         with these margins [m] added to the required separation and clearance."""
         return NlpProblem(self.platform, self.starts4, self.goals4, N, T, eta=self.cfg.force_derivative_weight,
                           separation_m=self.sep_req + extra_sep, clearance_m=self.clr_req + extra_clr,
+                          moving_circles=None if self.moving is None else self.moving(N, T),
                           **self.common).with_coil_sets(x)
 
     def check_deadline(self, what: str) -> None:
@@ -503,7 +505,7 @@ def _initial_guess(task: _Task, initial: Trajectory, period_s: float):
 
 
 def plan(scenario: Scenario, platform: Platform | None = None, period_s: float = 0.01,
-         rrt_path_out: str | None = None, initial: Trajectory | None = None) -> PlanResult:
+         rrt_path_out: str | None = None, initial: Trajectory | None = None, moving=None) -> PlanResult:
     """Plan the scenario's trajectory (thesis Algorithm 1, or Algorithm 2 for ``horizon: min``).
 
     Args:
@@ -514,6 +516,9 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         initial: a warm start on the plan's knots (fixed horizon only): its x, u and v are
             the fine solve's initial guess: no initial path and no coarse phase (None: the
             initial path of ``plan.init``).
+        moving: with ``initial``: ``moving(N, T)`` -> (N, C, 3) [m] keep-out circles [x, y,
+            radius] that move with the N knots of a plan over T [s] (other balls following
+            plans of their own, :mod:`~magman_drake.planning.replan_subset`), or None.
     Returns:
         :class:`PlanResult`.
     Raises:
@@ -521,8 +526,10 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             meet every constraint family (``.report`` has the details).
     """
     t_start = time.perf_counter()
+    if moving is not None and initial is None:
+        raise PlanningError(f"{scenario.name}: moving keep-out circles need an initial trajectory")
     if initial is not None or not headroom.applies(scenario.plan):
-        res = _plan_once(scenario, platform, period_s, rrt_path_out, initial, t_start)
+        res = _plan_once(scenario, platform, period_s, rrt_path_out, initial, t_start, moving)
         mode = ("off" if not scenario.plan.headroom else "warm start, as given" if initial is not None
                 else "user limit")
         res.report.headroom = headroom.summary(mode)
@@ -578,9 +585,10 @@ def _plan_fixed_with_headroom(scenario, platform, period_s, rrt_path_out, t_star
 
 
 def _plan_once(scenario: Scenario, platform: Platform | None, period_s: float, rrt_path_out: str | None,
-               initial: Trajectory | None, t_start: float) -> PlanResult:
+               initial: Trajectory | None, t_start: float, moving=None) -> PlanResult:
     """One run of the planner on the scenario as given (no headroom decisions)."""
     task = _start(scenario, platform, period_s)
+    task.moving = moving
     path, clearance = (None, None) if initial is not None else _initial_path_step(task, rrt_path_out)
     _set_coils_and_options(task, t_start)
     task.report.phases = task.phases

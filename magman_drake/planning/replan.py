@@ -62,6 +62,7 @@ import numpy as np
 
 from magman_drake.config import ReplanConfig
 from magman_drake.planning.coarse_replan import COARSE_KNOT_FACTOR, COARSE_MAX_BALLS
+from magman_drake.planning.replan_subset import SUBSET_MAX_BALLS, balls_off_plan
 from magman_drake.planning.replan_rest import (  # noqa: F401
     BRAKE_MAX_S,
     BRAKED_SPEED_MPS,
@@ -98,6 +99,7 @@ class ReplanRecord:
     safety_margin_m: float = math.nan  # the margin the new plan was planned and verified with [m]
     held: tuple = ()     # the balls planned at rest where they are (taken as held)
     resumed: tuple = ()  # the held balls planned to their goals again
+    replanned: tuple = ()  # the balls planned alone, the others keeping their plans (() : every ball)
 
 
 @dataclass
@@ -233,26 +235,35 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
 
 
 def plan_and_verify(scenario, platform, period_s: float, start_s: float, initial: Trajectory | None = None,
-                    coarse_factor: int = COARSE_KNOT_FACTOR) -> Trajectory:
+                    coarse_factor: int = COARSE_KNOT_FACTOR, replanned: tuple | None = None) -> Trajectory:
     """Plan ``scenario``, check it independently against the same (possibly relaxed) margin
     it was planned with, and shift its knot times to start at ``start_s`` [s]; ``initial``:
     a warm start on the plan's knots (:func:`warm_start`; solved on every ``coarse_factor``-th
     knot and refined, :func:`~magman_drake.planning.coarse_replan.plan_coarse`, falling back
     to the ordinary plan if that fails to plan or to verify; 1: the ordinary plan) or None
-    (the scenario's ``plan.init``).  ``plan.time_limit_s`` bounds the whole call (the
+    (the scenario's ``plan.init``).  ``replanned``: with ``initial``, plan only these balls
+    and keep the others' warm start (:func:`~magman_drake.planning.replan_subset.plan_subset`),
+    every ball planned if that fails to plan or to verify.  ``plan.time_limit_s`` bounds the whole call (the
     fallback gets what the coarse attempt left).  Raises
     PlanningError (planning failed; at the time limit its message starts
     "replan.time_limit_s") or ValueError (not verified).  Module-level, so that a
     process pool can run it."""
     from magman_drake.planning import planner
     from magman_drake.planning.coarse_replan import plan_coarse
+    from magman_drake.planning.replan_subset import plan_subset
     from magman_drake.planning.verify import verify_plan
 
     t0 = time.perf_counter()
     limit_s = float(scenario.plan.time_limit_s)
     result = check = None
     try:
-        if initial is not None and coarse_factor > 1:
+        if initial is not None and replanned:
+            result = plan_subset(scenario, platform, period_s, initial, replanned)
+            check = None if result is None else verify_plan(scenario, result, platform)
+            if check is not None and not check["ok"]:
+                log.info("replan of balls %s alone not verified (%s): every ball", list(replanned), check["worst"])
+                result = None
+        if result is None and initial is not None and coarse_factor > 1:
             try:
                 result = plan_coarse(scenario, platform, period_s, initial, coarse_factor)
             except planner.PlanningError as e:
@@ -327,7 +338,9 @@ class Replanner:
         self._executor = executor or concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="replan")
         self._own_executor = executor is None
         self._plan_fn = plan_fn
-        self.warm = warm and "initial" in inspect.signature(plan_fn).parameters
+        params = inspect.signature(plan_fn).parameters
+        self.warm = warm and "initial" in params
+        self.subset = self.warm and "replanned" in params
         self.knot_multiple = max(1, int(knot_multiple))
         self._pending: _Pending | None = None
         self._goal_changed: str | None = None
@@ -492,8 +505,20 @@ class Replanner:
             goals[i] = s[i, [0, 2]]
         return starts, goals
 
+    def _replanned(self, trajectory: Trajectory, start_s: float, starts: np.ndarray, goals: np.ndarray) -> tuple:
+        """The balls a warm replan plans alone, the others keeping their plans
+        (:func:`~magman_drake.planning.replan_subset.balls_off_plan`, at most
+        ``SUBSET_MAX_BALLS`` of several, none held, the goals unchanged); () for every ball."""
+        M = len(self.goals)
+        if not (self.subset and M > 1 and not self.held):
+            return ()
+        if not np.allclose(trajectory.x[-1][:, [0, 2]], goals, rtol=0.0, atol=1e-3):
+            return ()
+        off = balls_off_plan(starts, trajectory.reference_at(start_s)[0])
+        return off if 0 < len(off) <= SUBSET_MAX_BALLS and len(off) < M else ()
+
     def _horizon(self, trajectory: Trajectory, start_s: float, starts: np.ndarray, goals: np.ndarray,
-                 resumed=()) -> float:
+                 resumed=(), planned_balls: int | None = None) -> float:
         """What is left of the old plan, at least ``min_horizon_s``, what the coils need to take
         out each ball's deviation from the old plan (a held ball: none) and to take each ball
         let go again or braked to rest (``resumed``; its old plan kept it at rest) to its goal
@@ -508,7 +533,9 @@ class Replanner:
             at_goal = np.zeros((len(r), 4))
             at_goal[:, 0], at_goal[:, 2] = goals[r, 0], goals[r, 1]
             horizon = max(horizon, braking_horizon(self.platform, starts[r], at_goal, self._brake_n))
-        coarse = self.warm and len(self.goals) - len(self.held) <= COARSE_MAX_BALLS
+        if planned_balls is None:
+            planned_balls = len(self.goals) - len(self.held)
+        coarse = self.warm and planned_balls <= COARSE_MAX_BALLS
         step = self.period_s * (self.knot_multiple if coarse else 1)
         return math.ceil(horizon / step - 1e-9) * step
 
@@ -530,8 +557,10 @@ class Replanner:
             self._hold_again(record, t)
             return record
         braked = trajectory.report.get("braking", ()) if isinstance(trajectory.report, dict) else ()
+        replanned = () if braked or record.resumed else self._replanned(trajectory, start_s, starts, goals)
         horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals,
-                                                   tuple(record.resumed) + tuple(braked))
+                                                   tuple(record.resumed) + tuple(braked),
+                                                   len(replanned) if replanned else None)
         held = record.held
         scen = replan_scenario(self.scenario, starts, goals, horizon, record.safety_margin_m, held,
                                self.platform.ball_radius, self.settings.time_limit_s)
@@ -544,6 +573,9 @@ class Replanner:
             n = int(round(horizon / self.period_s)) + 1
             extra["initial"] = without_held(warm_start(trajectory, start_s, starts, n, self.period_s, self.platform,
                                                        self.scenario.plan.model_drag_n_s_per_m), held)
+            if replanned:
+                extra["replanned"] = replanned
+                record.replanned = replanned
         if len(held) == len(goals):  # nothing to plan: all at rest
             future = concurrent.futures.Future()
             future.set_result(Trajectory(t=start_s + np.array([0.0, horizon]), x=np.zeros((2, 0, 4)),
