@@ -22,13 +22,19 @@ from magman_drake.trajectory import minimum_jerk
 from magman_drake.visualization import ROOT, make_meshcat
 
 
-def test_a_goal_moved_on_the_page_is_reached():
+def _simple_session(page):
+    """scenarios/simple.yaml planned and run live in simulation (as fast as it goes) on ``page``:
+    (scenario, platform, session)."""
     scenario = load_scenario("scenarios/simple.yaml")
     config = load_system_config("systems/simulation_replan.yaml")
     platform = Platform(scenario.platform_params(config.platform))
     traj = planner.plan(scenario, platform, period_s=config.control_period_s).trajectory
+    return scenario, platform, LiveSession(scenario, config, platform, traj, meshcat=page, realtime_rate=0.0)
+
+
+def test_a_goal_moved_on_the_page_is_reached():
     meshcat = make_meshcat()
-    session = LiveSession(scenario, config, platform, traj, meshcat=meshcat, realtime_rate=0.0)
+    _, _, session = _simple_session(meshcat)
     assert set(meshcat.GetSliderNames()) >= {BALL, GOAL_X, GOAL_Y}
     assert set(meshcat.GetButtonNames()) >= {MOVE, STOP}
     session.step(0.5)
@@ -47,12 +53,8 @@ def test_a_goal_moved_on_the_page_is_reached():
 
 
 def test_an_obstacle_added_on_the_page_is_planned_around_and_removed_again():
-    scenario = load_scenario("scenarios/simple.yaml")
-    config = load_system_config("systems/simulation_replan.yaml")
-    platform = Platform(scenario.platform_params(config.platform))
-    traj = planner.plan(scenario, platform, period_s=config.control_period_s).trajectory
     page = ScriptedPage()
-    session = LiveSession(scenario, config, platform, traj, meshcat=page, realtime_rate=0.0)
+    scenario, platform, session = _simple_session(page)
     said = []
     session.say = said.append
     assert set(page.GetSliderNames()) >= {OBSTACLE_X, OBSTACLE_Y, OBSTACLE_R}
