@@ -105,7 +105,7 @@ class _Task:
     options: PlanOptions = field(default_factory=PlanOptions)
     phases: list = field(default_factory=list)
     common: dict = field(default_factory=dict)   # NlpProblem arguments of every problem
-    moving: object = None        # moving(N, T) -> (N, C, 3) keep-out circles moving with the knots, or None
+    moving: object = None        # moving(N, T) -> (N, C, 3) keep-out circles moving with the knots
 
     @property
     def nlp_solver(self) -> str | None:
@@ -516,18 +516,14 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
         initial: a warm start on the plan's knots (fixed horizon only): its x, u and v are
             the fine solve's initial guess: no initial path and no coarse phase (None: the
             initial path of ``plan.init``).
-        moving: with ``initial``: ``moving(N, T)`` -> (N, C, 3) [m] keep-out circles [x, y,
-            radius] that move with the N knots of a plan over T [s] (other balls following
-            plans of their own, :mod:`~magman_drake.planning.replan_subset`), or None.
-    Returns:
-        :class:`PlanResult`.
+        moving: ``moving(N, T)`` -> (N, C, 3) [m] keep-out circles moving with the N knots of a
+            fixed-horizon problem over T [s] (balls on plans of their own, :mod:`.replan_subset`).
+    Returns: :class:`PlanResult`.
     Raises:
         PlanningError: infeasible boundary states, no RRT* path, or a solve that does not
             meet every constraint family (``.report`` has the details).
     """
     t_start = time.perf_counter()
-    if moving is not None and initial is None:
-        raise PlanningError(f"{scenario.name}: moving keep-out circles need an initial trajectory")
     if initial is not None or not headroom.applies(scenario.plan):
         res = _plan_once(scenario, platform, period_s, rrt_path_out, initial, t_start, moving)
         mode = ("off" if not scenario.plan.headroom else "warm start, as given" if initial is not None
