@@ -116,6 +116,9 @@ class ReplanConfig:
         a plan being made is dropped); 0: off.
     held_error_m: how far off its plan [m] a ball slower than ``held_speed_mps`` is taken as held.
     held_retry_s: a ball taken as held is planned to its goal again this long [s] after.
+    pushed_alone: of several balls, one that left its plan is replanned alone, the others
+        keeping theirs (:mod:`~magman_drake.planning.replan_subset`; every ball is replanned
+        when that fails); false: every ball, always (slower, the others' plans reconsidered).
     time_limit_s: a replan still planning this long [s, wall clock] after its planning
         started is stopped and fails ("failed: replan.time_limit_s ..."): the loop keeps the active
         plan and the next trigger asks again (the new plan's ``plan.time_limit_s``, the
@@ -131,6 +134,7 @@ class ReplanConfig:
     held_speed_mps: float = 0.05
     held_error_m: float = 0.002
     held_retry_s: float = 0.3
+    pushed_alone: bool = True
     time_limit_s: float = 10.0
 
 

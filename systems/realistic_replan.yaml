@@ -11,4 +11,5 @@ replan:
   held_speed_mps: 0.05
   held_error_m: 0.002
   held_retry_s: 0.3
+  pushed_alone: true
   time_limit_s: 10.0

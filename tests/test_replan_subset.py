@@ -71,6 +71,18 @@ def test_only_the_pushed_ball_is_replanned_and_the_joined_plan_verifies(three):
     np.testing.assert_allclose(new.x[-1][:, [0, 2]], goals, atol=1e-6)
 
 
+def test_pushed_alone_off_replans_every_ball(three):
+    scen, platform, first = three
+    state = first.reference_at(0.45)[0].copy()
+    state[1, 2] += 0.005
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True, lead_s=0.05, pushed_alone=False),
+                   blocking=True)
+    rec = rp.request(0.45, state, first, "pushed")
+    new = rp.poll(0.5)
+    rp.close()
+    assert rec.replanned == () and rec.outcome == "used" and new.report["init"] == "initial trajectory"
+
+
 def test_without_the_subset_every_ball_is_replanned(three):
     scen, platform, first = three
     state = first.reference_at(0.45)[0].copy()

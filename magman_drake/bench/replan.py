@@ -77,8 +77,8 @@ def case_rows(label: str, file: str, repeats: int) -> list[dict]:
     if scen.num_balls > 1:
         modes = [("cold", False, False), ("warm, every ball", True, False), ("warm", True, True)]
     for mode, warm, subset in modes:
-        rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True), blocking=True, warm=warm)
-        rp.subset = subset
+        rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True, pushed_alone=subset), blocking=True,
+                       warm=warm)
         times, iters, costs, alone, ok = [], [], [], 0, 0
         for t, state, b in _requests(first, repeats, np.random.default_rng(7)):
             rec = rp.request(t, state, first, f"ball {b} pushed")

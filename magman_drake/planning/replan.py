@@ -282,7 +282,7 @@ class Replanner:
         self._plan_fn = plan_fn
         params = inspect.signature(plan_fn).parameters
         self.warm = warm and "initial" in params
-        self.subset = self.warm and "replanned" in params
+        self.subset = self.warm and "replanned" in params and self.settings.pushed_alone
         self.knot_multiple = max(1, int(knot_multiple))
         self._pending: _Pending | None = None
         self._goal_changed: str | None = None
