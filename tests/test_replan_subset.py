@@ -96,3 +96,31 @@ def test_without_the_subset_every_ball_is_replanned(three):
     assert every.report["init"] != alone.report["init"] == "balls [1] replanned, the others kept"
     assert not np.allclose(every.x[:, 0], warm.x[:, 0])       # the whole-task plan moves the others too
     np.testing.assert_allclose(alone.x[:, 0], warm.x[:, 0])   # the subset plan does not
+
+
+def test_eight_balls_the_knots_the_coils_cannot_serve_together_are_repaired():
+    scen = load_scenario("scenarios/thesis_eight_balls.yaml")
+    platform = Platform(scen.platform_params())
+    first = planner.plan(scen, platform, period_s=PERIOD).trajectory
+    t = 0.2
+    state = first.reference_at(t)[0].copy()
+    state[7, 0] += 0.006 * np.cos(1.0)
+    state[7, 2] += 0.006 * np.sin(1.0)
+    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True), blocking=True)
+    rec = rp.request(t, state, first, "pushed")
+    new = rp.poll(rec.start_s)
+    rp.close()
+    assert rec.replanned == (7,) and rec.outcome == "used", rec
+    joined = new.report["phases"][-1]
+    # the pushed ball's new path asks coils near its neighbours for more than they can give
+    # everyone at some knots: those were repaired window by window, and the result verified
+    assert joined["phase"] == "joined" and joined["knots_repaired"] > 0 and joined["windows"]
+    others = [i for i in range(8) if i != 7]
+    n = new.x.shape[0]
+    outside = np.ones(n, bool)
+    for lo, hi in joined["windows"]:
+        outside[lo + 1:hi] = False   # a window's end states are held fixed
+    warm = warm_start(first, rec.start_s, new.x[0], n, PERIOD, platform)
+    # outside the repaired windows the kept balls follow their warm start exactly
+    np.testing.assert_allclose(new.x[outside][:, others], warm.x[outside][:, others], atol=1e-12)
+    assert outside.sum() > n // 2

@@ -120,6 +120,8 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
                     coil_margin_m=COIL_MARGIN_M).with_coil_sets(x)
     a = min_current_allocation(pb, x, u)
     v_all = a.v
+    joined = {"phase": "joined", "replanned": sub_idx, "knots_repaired": 0, "windows": [], "iterations": 0,
+              "wall_time_s": 0.0}
     if not a.success or float(a.defect_n.max()) > DEFAULT_TOLERANCES["force_model"]:
         worst = float(a.defect_n.max()) if a.success else float("nan")
         bad = int(np.sum(a.defect_n > DEFAULT_TOLERANCES["force_model"])) if a.success else N - 1
@@ -132,6 +134,8 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
             log.info("replan of balls %s alone: %s", sub_idx, sol.status)
             return None
         x, u, v_all = sol.x, sol.u, sol.v
+        joined.update(knots_repaired=bad, windows=[[int(w0), int(w1)] for w0, w1 in sol.windows],
+                      iterations=sol.iterations, wall_time_s=sol.wall_time_s)
     mask = pb.knot_mask
     used = np.flatnonzero(mask.any(axis=0))
     v = v_all[:, used]
@@ -139,7 +143,8 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
                                  coil_indices=[int(c) for c in used], cost=float(cost_si(pb, x, u, v_all, T)),
                                  init=f"balls {sub_idx} replanned, the others kept",
                                  max_activation=float(v.max()) if v.size else 0.0,
-                                 total_wall_time_s=time.perf_counter() - t0)
+                                 total_wall_time_s=time.perf_counter() - t0,
+                                 phases=list(sub_res.report.phases or []) + [joined])
     traj = Trajectory(t=np.linspace(0.0, T, N), x=x, u=u, v=v, currents=platform.activation_to_current(v),
                       coils=platform.coil_positions[used], report=jsonable(report.to_dict()))
     return PlanResult(trajectory=traj, report=report, circles=sub_res.circles, knot_coils=mask[:, used])
