@@ -216,7 +216,8 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
     """The scenario of a replan: the same task (obstacles, costs, solver) from the states
     ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
     with the safety margin ``margin_m`` [m] (None: the scenario's) and the planner's time
-    limit ``time_limit_s`` [s] (None: the scenario's ``plan.time_limit_s``; the shorter of the two).  The balls ``held``
+    limit ``time_limit_s`` [s] (None: the scenario's ``plan.time_limit_s``; the shorter of
+    the two).  The balls ``held``
     (indices) are left out of it and are obstacles instead: circles of radius
     ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
     :func:`with_held`)."""
@@ -285,7 +286,7 @@ class Replanner:
         self.subset = self.warm and "replanned" in params and self.settings.pushed_alone
         self.knot_multiple = max(1, int(knot_multiple))
         self._pending: _Pending | None = None
-        self._goal_changed: str | None = None
+        self._task_changed: str | None = None
         self._last_request_s = -math.inf
         self._separation_m = 2 * platform.ball_radius + scenario.plan.safety_margin
         self._brake_n = braking_force(platform, scenario.plan.activation_limit)
@@ -300,7 +301,7 @@ class Replanner:
         if not 0 <= ball < len(self.goals):
             raise ValueError(f"ball {ball} is not one of the {len(self.goals)} balls")
         self.goals[ball] = np.asarray(goal_m, float)
-        self._goal_changed = f"goal of ball {ball} moved to {np.round(self.goals[ball], 4).tolist()} m"
+        self._task_changed = f"goal of ball {ball} moved to {np.round(self.goals[ball], 4).tolist()} m"
 
     @property
     def obstacles(self) -> list:
@@ -312,8 +313,8 @@ class Replanner:
         """Plan around ``obstacles`` (scenario Circle / Rectangle [m]) from now on; the next
         tick replans.  Returns the replan's reason."""
         self.scenario = dataclasses.replace(self.scenario, obstacles=list(obstacles))
-        self._goal_changed = f"{reason} ({len(self.scenario.obstacles)} obstacle(s))"
-        return self._goal_changed
+        self._task_changed = f"{reason} ({len(self.scenario.obstacles)} obstacle(s))"
+        return self._task_changed
 
     @property
     def last_estimate(self) -> np.ndarray | None:
@@ -327,8 +328,8 @@ class Replanner:
 
     def trigger(self, t: float, states: np.ndarray, trajectory: Trajectory) -> str | None:
         """Why to replan now, or None."""
-        if self._goal_changed:
-            return self._goal_changed
+        if self._task_changed:
+            return self._task_changed
         err = tracking_error(states, trajectory, t)
         i = int(np.argmax(err))
         if err[i] > self.settings.error_threshold_m:
@@ -447,14 +448,12 @@ class Replanner:
             goals[i] = s[i, [0, 2]]
         return starts, goals
 
-    def _replanned(self, trajectory: Trajectory, start_s: float, starts: np.ndarray, goals: np.ndarray) -> tuple:
-        """The balls a warm replan plans alone, the others keeping their plans
-        (:func:`~magman_drake.planning.replan_subset.balls_off_plan`, at most
-        ``SUBSET_MAX_BALLS`` of several, none held, the goals unchanged); () for every ball."""
+    def _replanned(self, trajectory: Trajectory, start_s: float, starts: np.ndarray) -> tuple:
+        """The balls a warm replan (to the old plan's goals) plans alone, the others keeping
+        their plans (:func:`~magman_drake.planning.replan_subset.balls_off_plan`, at most
+        ``SUBSET_MAX_BALLS`` of several, none held); () for every ball."""
         M = len(self.goals)
         if not (self.subset and M > 1 and not self.held):
-            return ()
-        if not np.allclose(trajectory.x[-1][:, [0, 2]], goals, rtol=0.0, atol=1e-3):
             return ()
         off = balls_off_plan(starts, trajectory.reference_at(start_s)[0])
         return off if 0 < len(off) <= SUBSET_MAX_BALLS and len(off) < M else ()
@@ -489,7 +488,7 @@ class Replanner:
         record = ReplanRecord(t, start_s, reason, held=tuple(sorted(self.held)), resumed=self._resumed)
         self._resumed = ()
         self.records.append(record)
-        self._goal_changed = None
+        self._task_changed = None
         self._last_request_s = t
         try:
             record.safety_margin_m = replan_margin(self.scenario, self.platform, starts, self._brake_n)
@@ -499,7 +498,9 @@ class Replanner:
             self._hold_again(record, t)
             return record
         braked = trajectory.report.get("braking", ()) if isinstance(trajectory.report, dict) else ()
-        replanned = () if braked or record.resumed else self._replanned(trajectory, start_s, starts, goals)
+        same_goals = np.allclose(trajectory.x[-1][:, [0, 2]], goals, rtol=0.0, atol=1e-3)  # else no guess
+        alone = same_goals and not braked and not record.resumed
+        replanned = self._replanned(trajectory, start_s, starts) if alone else ()
         horizon = record.horizon_s = self._horizon(trajectory, start_s, starts, goals,
                                                    tuple(record.resumed) + tuple(braked),
                                                    len(replanned) if replanned else None)
@@ -510,7 +511,6 @@ class Replanner:
                  start_s, horizon, record.safety_margin_m * 1e3)
         t0 = time.perf_counter()
         extra = {}
-        same_goals = np.allclose(trajectory.x[-1][:, [0, 2]], goals, rtol=0.0, atol=1e-3)  # else no guess
         if self.warm and same_goals:
             n = int(round(horizon / self.period_s)) + 1
             extra["initial"] = without_held(warm_start(trajectory, start_s, starts, n, self.period_s, self.platform,

@@ -12,8 +12,10 @@ ball (:func:`~magman_drake.planning.replan.plan_and_verify`) costs seconds for e
 2. joins the new trajectories with the kept ones and gives every knot the minimum-current
    activations that produce all the balls' forces together
    (:func:`~magman_drake.planning.knot_allocation.min_current_allocation` over the coils
-   near every ball): a coil that pulls the replanned ball also pulls its neighbours, and the
-   joined plan is used only if the coils can give every ball its force at every knot.
+   near every ball): a coil that pulls the replanned ball also pulls its neighbours; the
+   knots where the coils cannot give every ball its force together are repaired window by
+   window (:func:`~magman_drake.planning.polish.window_polish`, every ball a variable there),
+   and the plan's report gets a ``joined`` phase that says where.
 
 The result is a plan of every ball like the planner's (a
 :class:`~magman_drake.planning.planner.PlanResult`); it is not verified here
