@@ -67,7 +67,7 @@ def _requests(trajectory, n: int, rng):
 def case_rows(label: str, file: str, repeats: int) -> list[dict]:
     """The rows of one case: cold and warm-started replans of the same requests, and with
     several balls the warm replans of every ball against those of the pushed ball alone (the
-    default, :mod:`~magman_drake.planning.replan_subset`; ``pushed alone`` the share of
+    default, :mod:`~magman_drake.planning.replan_subset`; ``pushed_alone`` the share of
     requests that took that path); ``cost_p50`` the median cost of the verified plans."""
     scen = load_scenario(SCENARIOS / file)
     platform = Platform(scen.platform_params())

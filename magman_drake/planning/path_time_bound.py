@@ -105,6 +105,23 @@ def grid(breaks, segments: int) -> np.ndarray:
     return np.concatenate(parts + [breaks[-1:]])
 
 
+def _add_cones(prog, b, c, e, w) -> None:
+    """The rotated Lorentz cones of the time epigraph (module docstring): c_k^2 <= b_k,
+    e_k (c_k + c_k+1) >= 1 and, with drag (``w`` not None), w_k^2 <= (b_k + b_k+1) / 2, w >= 0."""
+    K = e.size
+    for k in range(K + 1):     # b_k * 1 >= c_k^2
+        prog.AddRotatedLorentzConeConstraint(np.array([[1.0, 0], [0, 0], [0, 1.0]]), np.array([0, 1.0, 0]),
+                                             [b[k], c[k]])
+    for k in range(K):         # e_k (c_k + c_k+1) >= 1
+        prog.AddRotatedLorentzConeConstraint(np.array([[1.0, 0, 0], [0, 1.0, 1.0], [0, 0, 0]]),
+                                             np.array([0, 0, 1.0]), [e[k], c[k], c[k + 1]])
+    if w is not None:          # (b_k + b_k+1) / 2 >= w_k^2, w >= 0
+        prog.AddBoundingBoxConstraint(0.0, np.inf, w)
+        for k in range(K):
+            prog.AddRotatedLorentzConeConstraint(np.array([[0.5, 0.5, 0], [0, 0, 0], [0, 0, 1.0]]),
+                                                 np.array([0, 1.0, 0]), [b[k], b[k + 1], w[k]])
+
+
 def path_time_bound(platform, path_m, v_max: float = 1.0, coils=None, drag_n_s_per_m: float = 0.0,
                     coil_radius_m: float | None = None, segments: int = DEFAULT_SEGMENTS) -> PathTimeBound:
     """The shortest rest-to-rest time [s] of one ball along ``path_m`` (module docstring).
@@ -150,17 +167,7 @@ def path_time_bound(platform, path_m, v_max: float = 1.0, coils=None, drag_n_s_p
     eye = np.eye(K + 1)
     prog.AddLinearEqualityConstraint(  # b_k+1 - b_k - 2 ds a_k = 0
         np.hstack([eye[1:] - eye[:-1], -2.0 * np.diag(ds)]), np.zeros(K), np.concatenate([b, a]))
-    for k in range(K + 1):     # b_k * 1 >= c_k^2
-        prog.AddRotatedLorentzConeConstraint(np.array([[1.0, 0], [0, 0], [0, 1.0]]), np.array([0, 1.0, 0]),
-                                             [b[k], c[k]])
-    for k in range(K):         # e_k (c_k + c_k+1) >= 1
-        prog.AddRotatedLorentzConeConstraint(np.array([[1.0, 0, 0], [0, 1.0, 1.0], [0, 0, 0]]),
-                                             np.array([0, 0, 1.0]), [e[k], c[k], c[k + 1]])
-    if w is not None:          # (b_k + b_k+1) / 2 >= w_k^2, w >= 0
-        prog.AddBoundingBoxConstraint(0.0, np.inf, w)
-        for k in range(K):
-            prog.AddRotatedLorentzConeConstraint(np.array([[0.5, 0.5, 0], [0, 0, 0], [0, 0, 1.0]]),
-                                                 np.array([0, 1.0, 0]), [b[k], b[k + 1], w[k]])
+    _add_cones(prog, b, c, e, w)
     vs = []
     for k in range(K):         # m (r' a + r'' b_mid) [+ drag r' w] - G v = 0, in mN
         vk = prog.NewContinuousVariables(int(mask[k].sum()), f"v{k}")
