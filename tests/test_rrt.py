@@ -192,3 +192,27 @@ def test_seed_of_a_constant_path_and_two_balls():
     assert np.allclose(x[:, 0], [0.05, 0, 0.05, 0]) and np.allclose(x[:, 1], [0.1, 0, 0.1, 0])
     path = np.array([[[0.0, 0.0], [0.1, 0.1]], [[0.05, 0.02], [0.1, 0.15]], [[0.1, 0.0], [0.1, 0.2]]])
     _check_seed(lambda n: seed_from_path(path, n, 2.0), path, 2.0)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_flat_checks_agree_with_the_array_checks_and_dense_sampling(platform, three_obstacles, m):
+    """The plain-Python checks the OMPL callbacks use give the array methods' answer on random
+    motions (1-3 balls among the circles of three obstacles), and a motion found valid is valid at
+    2001 points along it."""
+    circles, _ = three_obstacles
+    clearance = make_clearance(platform, circles, MARGIN)
+    assert clearance._flat(m)
+    rng = np.random.default_rng(m)
+    lo, hi = platform.plate_min - 0.01, platform.plate_max + 0.01
+    s = np.linspace(0.0, 1.0, 2001)[:, None, None]
+    outcomes = set()
+    for _ in range(400):
+        qa = rng.uniform(lo, hi, size=(m, 2))
+        qb = qa + rng.normal(scale=0.04, size=(m, 2))
+        flat = clearance.motion_ok_flat(list(qa.ravel()), list(qb.ravel()))
+        assert flat == clearance.motion_ok(qa, qb)
+        assert clearance.configuration_ok_flat(list(qa.ravel())) == clearance.configuration_ok(qa)
+        if flat:
+            assert clearance.points_ok(qa[None] + s * (qb - qa)[None])
+        outcomes.add(flat)
+    assert outcomes == {True, False}

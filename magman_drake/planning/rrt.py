@@ -5,19 +5,11 @@ all M balls (2M-dimensional, bounded by the plate) with OMPL's RRT* and the
 path-length objective; :func:`seed_from_path` fits the waypoints and
 samples positions and velocities at the NLP's knots (Algorithm 1, line 4).
 
-Validity (eq. 3.7, 3.8, 3.14), with r = ball radius and r_eps = safety margin:
-
-* every ball centre within the plate bounds,
-* centre distance to every circle's centre >= circle radius + r + r_eps,
-* centre distance between every pair of balls >= 2 r + r_eps.
-
-Motions are checked *exactly*: between two joint configurations every ball
-moves on a straight line with a common parameter, so all distances are
-minimised in closed form (:class:`Clearance`, installed as OMPL's motion
-validator); the returned path is re-checked the same way afterwards
-(:func:`magman_drake.planning.geometry.polyline_min_distances`).  Constraints are
-met to within ``Clearance.tol`` = 1 nm (so that starts placed exactly at
-the margin are accepted).
+Validity (eq. 3.7, 3.8, 3.14: plate bounds, obstacle circles, ball pairs) and
+motions are checked *exactly* by :class:`magman_drake.planning.clearance.Clearance`,
+installed as OMPL's state validity checker and motion validator; the returned
+path is re-checked the same way afterwards
+(:func:`magman_drake.planning.geometry.polyline_min_distances`).
 
 Reproducibility: OMPL's random generator is re-seeded with ``seed + 1``
 before each problem (OMPL ignores seed 0).  With a pure time budget the
@@ -37,180 +29,20 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator, make_interp_spline
 
 from magman_drake.errors import MagmanError
-from magman_drake.planning.geometry import circle_arrays, polyline_min_distances
+from magman_drake.planning.clearance import Clearance, make_clearance  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
 
 class RrtError(MagmanError):
     """No usable path: ``str()`` is one line naming the ball, constraint or budget."""
-
-
-# --- Validity -------------------------------------------------------------
-
-@dataclass
-class Clearance:
-    """The keep-out constraints of the path planner (eq. 3.7, 3.8, 3.14).
-
-    centers (C, 2) [m], radii (C,) [m] of the obstacle circles; ball_radius
-    and safety_margin [m]; plate_min, plate_max (2,) [m]; labels names the
-    circles in messages (default ``circle k``).
-    """
-
-    centers: np.ndarray
-    radii: np.ndarray
-    ball_radius: float
-    safety_margin: float
-    plate_min: np.ndarray
-    plate_max: np.ndarray
-    labels: list[str] = field(default_factory=list)
-    tol: float = 1e-9
-
-    def __post_init__(self):
-        self.centers = np.asarray(self.centers, dtype=float).reshape(-1, 2)
-        self.radii = np.asarray(self.radii, dtype=float).reshape(-1)
-        self.plate_min = np.asarray(self.plate_min, dtype=float)
-        self.plate_max = np.asarray(self.plate_max, dtype=float)
-        if not self.labels:
-            self.labels = [f"circle {k}" for k in range(len(self.radii))]
-        # required centre distances, minus the tolerance, squared
-        self.obstacle_required = self.radii + self.ball_radius + self.safety_margin  # (C,)
-        self.pair_required = 2.0 * self.ball_radius + self.safety_margin
-        self._obs_req2 = np.maximum(self.obstacle_required - self.tol, 0.0) ** 2
-        self._pair_req2 = max(self.pair_required - self.tol, 0.0) ** 2
-        self._lo = self.plate_min - self.tol
-        self._hi = self.plate_max + self.tol
-        self._pairs = None
-
-    def _pair_index(self, m):
-        if self._pairs is None or self._pairs[0] != m:
-            i, j = np.triu_indices(m, 1)
-            self._pairs = (m, i, j)
-        return self._pairs[1], self._pairs[2]
-
-    def configuration_ok(self, q: np.ndarray) -> bool:
-        """Whether the joint configuration q (M, 2) [m] is valid."""
-        if np.any(q < self._lo) or np.any(q > self._hi):
-            return False
-        if self.radii.size:
-            rel = q[:, None, :] - self.centers[None]
-            if np.any(np.einsum("mck,mck->mc", rel, rel) < self._obs_req2):
-                return False
-        i, j = self._pair_index(q.shape[0])
-        if i.size:
-            d = q[i] - q[j]
-            if np.any(np.einsum("pk,pk->p", d, d) < self._pair_req2):
-                return False
-        return True
-
-    def motion_ok(self, qa: np.ndarray, qb: np.ndarray) -> bool:
-        """Whether the straight joint motion qa -> qb ((M, 2) each) is valid, exactly."""
-        if (np.any(qa < self._lo) or np.any(qa > self._hi)
-                or np.any(qb < self._lo) or np.any(qb > self._hi)):
-            return False  # the plate is convex: the ends suffice
-        d = qb - qa
-        if self.radii.size:
-            rel = qa[:, None, :] - self.centers[None]  # (M, C, 2)
-            dd = np.einsum("mk,mk->m", d, d)[:, None]
-            rd = np.einsum("mck,mk->mc", rel, d)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = np.where(dd > 0, np.clip(-rd / dd, 0.0, 1.0), 0.0)
-            w = rel + s[..., None] * d[:, None, :]
-            if np.any(np.einsum("mck,mck->mc", w, w) < self._obs_req2):
-                return False
-        i, j = self._pair_index(qa.shape[0])
-        if i.size:
-            r = qa[i] - qa[j]
-            e = d[i] - d[j]
-            ee = np.einsum("pk,pk->p", e, e)
-            re = np.einsum("pk,pk->p", r, e)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = np.where(ee > 0, np.clip(-re / ee, 0.0, 1.0), 0.0)
-            w = r + s[:, None] * e
-            if np.any(np.einsum("pk,pk->p", w, w) < self._pair_req2):
-                return False
-        return True
-
-    def points_ok(self, q: np.ndarray) -> bool:
-        """Whether every configuration in q (K, M, 2) [m] is valid (vectorised)."""
-        q = np.asarray(q, dtype=float)
-        if np.any(q < self._lo) or np.any(q > self._hi):
-            return False
-        if self.radii.size:
-            rel = q[:, :, None, :] - self.centers[None, None]
-            if np.any(np.einsum("kmcd,kmcd->kmc", rel, rel) < self._obs_req2):
-                return False
-        i, j = self._pair_index(q.shape[1])
-        if i.size:
-            d = q[:, i] - q[:, j]
-            if np.any(np.einsum("kpd,kpd->kp", d, d) < self._pair_req2):
-                return False
-        return True
-
-    def path_report(self, path: np.ndarray) -> dict:
-        """Exact minima along the polyline ``path`` (P, M, 2) and whether it is valid.
-
-        Adds ``valid`` (bool) and the slack of each constraint [m] (>= -tol if valid).
-        """
-        rep = polyline_min_distances(path, self.circles(), plate_min=self.plate_min,
-                                     plate_max=self.plate_max)
-        rep["separation_slack_m"] = rep["min_separation_m"] - self.pair_required
-        # every circle needs r_ball + r_eps beyond its own radius
-        rep["clearance_slack_m"] = rep["min_clearance_m"] - self.ball_radius - self.safety_margin
-        rep["valid"] = bool(rep["separation_slack_m"] >= -self.tol and rep["clearance_slack_m"] >= -self.tol
-                            and rep["min_plate_margin_m"] >= -self.tol)
-        return rep
-
-    def circles(self):
-        from magman_drake.model.obstacles import Circle
-        return [Circle(c.copy(), float(r)) for c, r in zip(self.centers, self.radii)]
-
-    def describe_violation(self, q: np.ndarray, what: str) -> str | None:
-        """One line naming the first violated constraint of configuration q (M, 2), or None.
-
-        ``what`` is ``start`` or ``goal``.
-        """
-        mm = lambda v: "[" + ", ".join(f"{1e3 * c:.1f}" for c in v) + "] mm"  # noqa: E731
-        for k, p in enumerate(q):
-            if np.any(p < self._lo) or np.any(p > self._hi):
-                return (f"{what} of ball {k} at {mm(p)} is off the plate "
-                        f"{mm(self.plate_min)}..{mm(self.plate_max)}")
-        for k, p in enumerate(q):
-            for c in range(self.radii.size):
-                dist = float(np.linalg.norm(p - self.centers[c]))
-                if dist < self.obstacle_required[c] - self.tol:
-                    where = "inside" if dist < self.radii[c] else "too close to"
-                    return (f"{what} of ball {k} at {mm(p)} is {where} {self.labels[c]}: centre distance "
-                            f"{1e3 * dist:.1f} mm to its centre, need >= {1e3 * self.obstacle_required[c]:.1f} mm "
-                            f"(circle radius {1e3 * self.radii[c]:.1f} + ball radius {1e3 * self.ball_radius:.1f}"
-                            f" + safety margin {1e3 * self.safety_margin:.1f} mm)")
-        m = q.shape[0]
-        for a in range(m):
-            for b in range(a + 1, m):
-                dist = float(np.linalg.norm(q[a] - q[b]))
-                if dist < self.pair_required - self.tol:
-                    return (f"{what} positions of balls {a} and {b} are {1e3 * dist:.1f} mm apart, need >= "
-                            f"{1e3 * self.pair_required:.1f} mm (2 x ball radius {1e3 * self.ball_radius:.1f}"
-                            f" + safety margin {1e3 * self.safety_margin:.1f} mm)")
-        return None
-
-
-def make_clearance(platform, circles, safety_margin: float, ball_radius: float | None = None,
-                   circle_labels: Sequence[str] | None = None) -> Clearance:
-    """The :class:`Clearance` for a platform (plate bounds, ball radius) and obstacle circles."""
-    centers, radii = circle_arrays(list(circles))
-    rb = float(platform.ball_radius if ball_radius is None else ball_radius)
-    labels = list(circle_labels) if circle_labels is not None else []
-    if labels and len(labels) != radii.size:
-        raise ValueError(f"circle_labels has {len(labels)} entries for {radii.size} circles")
-    return Clearance(centers, radii, rb, float(safety_margin), platform.plate_min, platform.plate_max, labels)
 
 
 # --- RRT* -----------------------------------------------------------------
@@ -285,9 +117,7 @@ def _make_validator_class():
 
         def checkMotion(self, s1, s2):  # noqa: N802 (OMPL API)
             n = self._n
-            qa = np.array([s1[i] for i in range(n)]).reshape(self._m, 2)
-            qb = np.array([s2[i] for i in range(n)]).reshape(self._m, 2)
-            return bool(self._c.motion_ok(qa, qb))
+            return bool(self._c.motion_ok_flat([s1[i] for i in range(n)], [s2[i] for i in range(n)]))
 
     return _ExactMotionValidator
 
@@ -340,7 +170,7 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
         ss = og.SimpleSetup(space)
 
         def state_valid(s, _c=clearance, _n=n, _m=m):
-            return bool(_c.configuration_ok(np.array([s[i] for i in range(_n)]).reshape(_m, 2)))
+            return bool(_c.configuration_ok_flat([s[i] for i in range(_n)]))
 
         ss.setStateValidityChecker(state_valid)
         si = ss.getSpaceInformation()
