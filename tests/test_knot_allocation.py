@@ -148,3 +148,28 @@ def test_time_limit_is_a_clean_failure():
     with pytest.raises(PlanningError, match="time limit of 0.05 s") as e:
         plan(scen)
     assert e.value.report["success"] is False and e.value.report["time_limit_reached"] is True
+
+
+@pytest.mark.parametrize("M", [1, 2, 4, 8])
+def test_dual_newton_meets_the_optimality_conditions_and_matches_clarabel(M):
+    """Random batches (coils missing from the sets, activations at both bounds, three
+    unreachable knots): every knot the Newton solve finishes satisfies the QP's optimality
+    conditions exactly (v = clip(G'lam/2, 0, 1), G v = b) and costs no more than Clarabel's
+    interior-point answer; the unreachable ones are left to the elastic QP."""
+    from magman_drake.planning.knot_allocation import _elastic_qp, dual_newton
+    rng = np.random.default_rng(M)
+    B, K = 60, 6 * M + 6
+    mask = rng.uniform(size=(B, K)) < 0.7
+    G = rng.normal(size=(B, 2 * M, K)) * 5.0 * mask[:, None, :]
+    vt = np.where(mask, np.clip(rng.uniform(-0.3, 1.3, (B, K)), 0, 1), 0.0)
+    b = np.einsum("brk,bk->br", G, vt)
+    b[:3] *= 100.0
+    v, lam, done = dual_newton(G, b, 1.0)
+    assert not done[:3].any() and done[3:].sum() >= B - 8
+    assert np.allclose(v[done], np.clip(0.5 * np.einsum("brk,br->bk", G[done], lam[done]), 0, 1), atol=1e-12)
+    assert np.max(np.abs(np.einsum("brk,bk->br", G[done], v[done]) - b[done])) <= 1e-9
+    assert not np.any(v[~mask])
+    vc, _, ok = _elastic_qp(G[done], b[done], mask[done], 1.0)
+    assert ok
+    assert np.all(np.sum(v[done] ** 2, axis=1) <= np.sum(vc ** 2, axis=1) + 1e-9)
+    assert np.sum(v[done] ** 2) == pytest.approx(np.sum(vc ** 2), rel=1e-5)

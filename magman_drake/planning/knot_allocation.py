@@ -12,13 +12,22 @@ this minimum, and replaced by it.  A least-squares fit of the force (BVLS,
 what :func:`~magman_drake.planning.nlp.initial_activations` does) is not this QP: it
 picks some v that gives the force, not the cheapest.
 
-All knots are solved as one block-diagonal sparse QP in Clarabel through
-Drake (one solve, no Python loop over knots).  The equality is elastic
-(``G v - u = s+ - s-``, slacks charged ``DEFECT_PENALTY`` per mN) so that a
-knot whose force lies outside what its coils can give still gets an answer,
-the least-defect one; ``defect_n`` reports it.  Clarabel runs without iterative
-refinement of its KKT solves (a third less time on a replan's 67-knot allocation, the same
-activations to 2e-5 and costs to 2e-11); a solve that fails is retried with it.
+Each knot is solved through its dual: with multipliers lam of the force rows the
+minimiser over the box is v(lam) = clip(G' lam / 2, 0, v_max), the dual function
+q(lam) = v'v - lam'(G v - u) is concave and piecewise quadratic in the 2M multipliers,
+and its gradient is u - G v(lam).  :func:`dual_newton` takes Newton steps on q for all
+knots at once (a batch of 2M x 2M solves, Armijo backtracking; damped while fewer coils
+are free than there are force rows).  A knot is done when |G v - u| <= ``NEWTON_TOL_MN``:
+v(lam) then satisfies every optimality condition of the QP (it is on the box, it gives the
+force, and it is the box's minimiser for these multipliers), so the answer is the
+minimum, not an approximation of it.  Knots whose force lies outside what their coils can
+give (the dual grows without bound) or that do not finish go to the elastic QP, all of
+them in one block-diagonal sparse Clarabel solve through Drake: ``G v - u = s+ - s-``,
+slacks charged ``DEFECT_PENALTY`` per mN, so that such a knot still gets an answer, the
+least-defect one; ``defect_n`` reports it.  Clarabel runs without iterative refinement
+of its KKT solves; a solve that fails is retried with it.  On a one-ball task's 180 knots
+the Newton solve takes 1-3 ms against 14 ms for Clarabel on all of them, and it is the
+more accurate (Clarabel's interior point stops 1e-7 above the minimum in cost).
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ import scipy.sparse as sp
 from magman_drake.planning.nlp import FORCE, NlpProblem
 
 DEFECT_PENALTY = 1e3   # per mN of force defect, far above the multipliers (~0.1 per mN)
+NEWTON_TOL_MN = 1e-9  # force residual [mN] at which the dual Newton solve of a knot is done
 TOLERANCES = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
 
 
@@ -73,32 +83,107 @@ def min_current_allocation(problem: NlpProblem, x, u) -> KnotAllocation:
         problem: coils, per-knot coil sets (``knot_mask``) and ``v_max``.
         x: (N, M, 4) states [m, m/s]; u: (N-1, M, 2) held forces [N].
     """
-    from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions
-
     N, M, K = problem.num_knots, problem.M, problem.K
     mask = problem.knot_mask                                   # (N-1, K)
-    G = knot_force_matrices(problem, x) * FORCE                # mN per unit activation
+    G = knot_force_matrices(problem, x).reshape(N - 1, 2 * M, K) * FORCE * mask[:, None, :]  # mN
+    b = np.asarray(u, float).reshape(N - 1, 2 * M) * FORCE
+    v, lam, done = dual_newton(G, b, problem.v_max)
+    if not done.all():   # unreachable forces (or a degenerate dual): the elastic QP on those knots
+        bad = ~done
+        vb, lb, ok = _elastic_qp(G[bad], b[bad], mask[bad], problem.v_max)
+        if not ok:
+            return KnotAllocation(v=np.zeros((N - 1, K)), defect_n=np.full(N - 1, np.inf), cost=np.inf,
+                                  multipliers=np.zeros((N - 1, M, 2)), success=False)
+        v[bad], lam[bad] = vb, lb
+    defect = np.max(np.abs(np.einsum("nrk,nk->nr", G, v) - b), axis=1) / FORCE
+    return KnotAllocation(v=v, defect_n=defect, cost=float(np.sum(v * v)),
+                          multipliers=lam.reshape(N - 1, M, 2) * FORCE, success=True)
+
+
+def dual_newton(G, b, v_max: float, max_iterations: int = 40, tol: float = NEWTON_TOL_MN):
+    """min v'v s.t. G_n v = b_n, 0 <= v <= v_max for every knot n at once, by Newton's method on
+    the dual (module docstring).
+
+    Args:
+        G: (B, R, K) force rows [mN per unit activation] (zero columns: coils not in the set);
+        b: (B, R) forces [mN]; v_max: activation bound.
+    Returns:
+        (v (B, K), lam (B, R) = d(cost)/d(b) [1/mN], done (B,): |G v - b| <= tol on that knot).
+    """
+    B, R, K = G.shape
+    eye = np.eye(R)
+    gram = np.einsum("brk,bsk->brs", G, G)
+    reg = 1e-12 * np.maximum(np.einsum("brr->b", gram), 1e-300)[:, None, None] * eye
+    lam = 2.0 * np.linalg.solve(gram + reg, b[..., None])[..., 0]   # the unbounded minimum
+    v, g, q = _dual_point(G, b, lam, v_max)
+    done = np.max(np.abs(g), axis=1) <= tol
+    given_up = np.zeros(B, bool)   # multipliers beyond the elastic QP's penalty: its slacks are used
+    for _ in range(max_iterations):
+        if done.all():
+            break
+        act = ~done
+        Ga, va = G[act], v[act]
+        free = (va > 0.0) & (va < v_max)
+        # too few free coils for the force rows: the dual is flat along some direction there,
+        # so the step is damped by a share of the whole Gram matrix (Levenberg-Marquardt)
+        damp = np.where(free.sum(axis=1) < R, 1e-2, 0.0)[:, None, None]
+        H = 0.5 * (np.einsum("brk,bk,bsk->brs", Ga, free.astype(float), Ga) + damp * gram[act]) + reg[act]
+        step = np.linalg.solve(H, g[act][..., None])[..., 0]
+        la, slope = lam[act], np.einsum("br,br->b", g[act], step)
+        t, pending = np.ones(len(la)), np.ones(len(la), bool)
+        for _ in range(20):    # Armijo backtracking on the concave dual, knot by knot
+            cand = la + t[:, None] * step
+            vc, gc, qc = _dual_point(Ga, b[act], cand, v_max)
+            ok = qc >= q[act] + 1e-4 * t * slope - 1e-15 * np.abs(q[act])
+            new = pending & ok
+            la[new], va[new] = cand[new], vc[new]
+            sel = np.flatnonzero(act)[new]
+            g[sel], q[sel] = gc[new], qc[new]
+            pending &= ~ok
+            if not pending.any():
+                break
+            t = np.where(pending, 0.5 * t, t)
+        lam[act], v[act] = la, va
+        done = np.max(np.abs(g), axis=1) <= tol
+        given_up |= ~done & (np.max(np.abs(lam), axis=1) > 2.0 * DEFECT_PENALTY)
+        done |= given_up
+    done &= ~given_up
+    return v, lam, done
+
+
+def _dual_point(G, b, lam, v_max):
+    """v(lam) = clip(G'lam / 2, 0, v_max), the dual's gradient b - G v and its value."""
+    v = np.clip(0.5 * np.einsum("brk,br->bk", G, lam), 0.0, v_max)
+    g = b - np.einsum("brk,bk->br", G, v)
+    return v, g, np.einsum("bk,bk->b", v, v) + np.einsum("br,br->b", lam, g)
+
+
+def _elastic_qp(G, b, mask, v_max: float):
+    """The elastic allocation QP (module docstring) of the knots given, in one Clarabel solve:
+    (v (B, K), lam (B, R) [1/mN], success)."""
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions
+
+    B, R, K = G.shape
     nV = int(mask.sum())
-    idx = np.full((N - 1, K), -1)
+    idx = np.full((B, K), -1)
     idx[mask] = np.arange(nV)
-    nrow = (N - 1) * M * 2
-    rows = np.arange(nrow).reshape(N - 1, M, 2)
-    # force rows: sum_j G[n, k, a, j] v[n, j] - s+ + s- = u[n, k, a]
+    nrow = B * R
+    rows = np.arange(nrow).reshape(B, R)
+    # force rows: sum_j G[n, r, j] v[n, j] - s+ + s- = b[n, r]
     kn, jn = np.nonzero(mask)
-    r_v = rows[kn].reshape(len(kn), M * 2).T.ravel()           # entry e, row (k, a): order (k a, e)
-    c_v = np.tile(idx[kn, jn], M * 2)
-    d_v = np.transpose(G[kn, :, :, jn], (1, 2, 0)).ravel()
+    r_v = rows[kn].T.ravel()                                   # entry e, row r: order (r, e)
+    c_v = np.tile(idx[kn, jn], R)
+    d_v = G[kn, :, jn].T.ravel()
     A = sp.csc_matrix((np.concatenate([d_v, -np.ones(nrow), np.ones(nrow)]),
                        (np.concatenate([r_v, np.arange(nrow), np.arange(nrow)]),
                         np.concatenate([c_v, nV + np.arange(nrow), nV + nrow + np.arange(nrow)]))),
                       shape=(nrow, nV + 2 * nrow))
     prog = MathematicalProgram()
     z = prog.NewContinuousVariables(nV + 2 * nrow, "z")
-    b = (np.asarray(u, float) * FORCE).ravel()
-    fm = prog.AddLinearEqualityConstraint(A, b, z)
-    prog.AddBoundingBoxConstraint(np.zeros(nV), np.full(nV, problem.v_max), z[:nV])
+    fm = prog.AddLinearEqualityConstraint(A, b.ravel(), z)
+    prog.AddBoundingBoxConstraint(np.zeros(nV), np.full(nV, v_max), z[:nV])
     prog.AddBoundingBoxConstraint(0.0, np.inf, z[nV:])
-    for n in range(N - 1):   # sum v'v, one small quadratic per knot (Hessians stay sparse)
+    for n in range(B):   # sum v'v, one small quadratic per knot (Hessians stay sparse)
         vn = z[idx[n, mask[n]]]
         prog.AddQuadraticCost(2.0 * np.eye(vn.size), np.zeros(vn.size), vn, is_convex=True)
     prog.AddLinearCost(np.full(2 * nrow, DEFECT_PENALTY), 0.0, z[nV:])
@@ -109,12 +194,8 @@ def min_current_allocation(problem: NlpProblem, x, u) -> KnotAllocation:
         res = ClarabelSolver().Solve(prog, None, opts)
         if res.is_success():
             break
-    v = np.zeros((N - 1, K))
+    v = np.zeros((B, K))
     if not res.is_success():
-        return KnotAllocation(v=v, defect_n=np.full(N - 1, np.inf), cost=np.inf,
-                              multipliers=np.zeros((N - 1, M, 2)), success=False)
-    zs = res.GetSolution(z)
-    v[mask] = np.clip(zs[:nV], 0.0, problem.v_max)
-    defect = np.max(np.abs(np.einsum("nmak,nk->nma", G / FORCE, v) - np.asarray(u, float)), axis=(1, 2))
-    lam = np.asarray(res.GetDualSolution(fm)).reshape(N - 1, M, 2) * FORCE
-    return KnotAllocation(v=v, defect_n=defect, cost=float(np.sum(v * v)), multipliers=lam, success=True)
+        return v, np.zeros((B, R)), False
+    v[mask] = np.clip(res.GetSolution(z)[:nV], 0.0, v_max)
+    return v, np.asarray(res.GetDualSolution(fm)).reshape(B, R), True
