@@ -100,7 +100,7 @@ def min_current_allocation(problem: NlpProblem, x, u) -> KnotAllocation:
                           multipliers=lam.reshape(N - 1, M, 2) * FORCE, success=True)
 
 
-def dual_newton(G, b, v_max: float, max_iterations: int = 40, tol: float = NEWTON_TOL_MN):
+def dual_newton(G, b, v_max: float, max_iterations: int = 15, tol: float = NEWTON_TOL_MN):
     """min v'v s.t. G_n v = b_n, 0 <= v <= v_max for every knot n at once, by Newton's method on
     the dual (module docstring).
 
@@ -131,7 +131,7 @@ def dual_newton(G, b, v_max: float, max_iterations: int = 40, tol: float = NEWTO
         step = np.linalg.solve(H, g[act][..., None])[..., 0]
         la, slope = lam[act], np.einsum("br,br->b", g[act], step)
         t, pending = np.ones(len(la)), np.ones(len(la), bool)
-        for _ in range(20):    # Armijo backtracking on the concave dual, knot by knot
+        for _ in range(10):    # Armijo backtracking on the concave dual, knot by knot
             cand = la + t[:, None] * step
             vc, gc, qc = _dual_point(Ga, b[act], cand, v_max)
             ok = qc >= q[act] + 1e-4 * t * slope - 1e-15 * np.abs(q[act])
