@@ -60,6 +60,11 @@ def test_plan_options_split_planner_switches_and_nlp_options():
     assert nlp.nlp == {"max_iter": 5} and nlp.scp == ScpOptions(deadline_s=3.0)
     with pytest.raises(FineSolveError, match="fine_solve must be auto, full or window, got 'half'"):
         PlanOptions.parse("scp", {"fine_solve": "half"}, None)
+    # the eta penalty tightens the default stopping tolerance; a scenario's own rtol stays
+    from magman_drake.planning.options import ETA_RTOL
+    assert PlanOptions.parse("scp", {}, None, eta=0.1).scp.rtol == ETA_RTOL < ScpOptions().rtol
+    assert PlanOptions.parse("scp", {"rtol": 2e-3}, None, eta=0.1).scp.rtol == 2e-3
+    assert PlanOptions.parse("scp", {}, None).scp.rtol == ScpOptions().rtol
 
 
 def test_cli_shows_planning_progress_only_while_planning(capsys):

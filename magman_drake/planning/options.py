@@ -112,6 +112,11 @@ DEFAULT_OPTIONS = {f.name: (f.default_factory() if f.default_factory is not data
                    for f in dataclasses.fields(ScpOptions) if f.name != "explicit"}
 
 FINE_SOLVE_MODES = ("auto", "full", "window")
+# The SCP's stopping tolerance with the eta penalty (eq. 4.8): its Gauss-Newton model there
+# under-predicts the decrease (actual / predicted reduction 1.5-1.9 over the last iterations of
+# thesis_eta_s_01), so the test on the predicted reduction stopped 1.2 % above the optimum
+# that IPOPT with exact Hessians reaches from the plan; at 1e-4 it is 0.6 % above.
+ETA_RTOL = 1e-4
 
 
 class FineSolveError(MagmanError):
@@ -140,10 +145,12 @@ class PlanOptions:
     deadline_s: float | None = None
 
     @classmethod
-    def parse(cls, solver: str, solver_options: Mapping, deadline_s: float | None) -> "PlanOptions":
+    def parse(cls, solver: str, solver_options: Mapping, deadline_s: float | None,
+              eta: float = 0.0) -> "PlanOptions":
         """``plan.solver_options`` for ``solver``: for the SCP its settings and the planner
         switches; for IPOPT / SNOPT that solver's options (the SCP that starts them runs
-        with its defaults).  Raises FineSolveError for an unknown fine_solve mode, ValueError
+        with its defaults); with the eta penalty (``eta`` > 0) the SCP's default ``rtol`` is
+        :data:`ETA_RTOL`.  Raises FineSolveError for an unknown fine_solve mode, ValueError
         for an unknown SCP key."""
         raw = dict(solver_options)
         nlp = {}
@@ -155,5 +162,7 @@ class PlanOptions:
         if fine_solve not in FINE_SOLVE_MODES:
             raise FineSolveError(f"plan.solver_options.fine_solve must be auto, full or window, got {fine_solve!r}")
         scp = ScpOptions.parse({**raw, "deadline_s": deadline_s})
+        if eta > 0:
+            scp = scp.with_defaults(rtol=ETA_RTOL)
         return cls(multires=multires, min_time_starts=min_time_starts, fine_solve=fine_solve, scp=scp,
                    nlp=nlp, deadline_s=deadline_s)

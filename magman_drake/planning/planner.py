@@ -1,8 +1,7 @@
 """The trajectory planner: Algorithms 1 and 2 of the thesis (4.5).
 
-:func:`plan` turns a :class:`~magman_drake.scenario.Scenario` into a
-:class:`PlanResult`: an initial path (RRT* or the straight line,
-:mod:`~magman_drake.planning.initial_path`), the per-knot coil sets, the NLP of
+:func:`plan` turns a :class:`~magman_drake.scenario.Scenario` into a :class:`PlanResult`: an
+initial path (RRT* or the straight line, :mod:`~magman_drake.planning.initial_path`), the per-knot coil sets, the NLP of
 eq. 4.12 solved by the scenario's solver (``scp`` default, ``ipopt`` or ``snopt``),
 the continuous-time check of separation and clearance between the knots (tightening
 the knot margins and re-solving a few rounds if needed), and for ``horizon: min`` the
@@ -204,9 +203,9 @@ def _initial_path_step(task: _Task, rrt_path_out: str | None):
 
 
 def _set_coils_and_options(task: _Task, t_start: float) -> None:
-    """Coil sets per knot: the coils within plan.coil_radius_m of each ball (made at the
-    projected seed and remade by the SCP when the path moves past the margin); the solver
-    options, with the deadline of plan.time_limit_s from ``t_start`` (perf_counter [s])."""
+    """Coil sets per knot: the coils within plan.coil_radius_m of each ball (made at the projected
+    seed, remade by the SCP when the path moves past the margin); the solver options, with the
+    deadline of plan.time_limit_s from ``t_start`` (perf_counter [s]) and eta's tolerance."""
     cfg = task.cfg
     task.common = dict(cost=cfg.cost, circles=_circle_array(task.circles), coils=np.arange(task.platform.num_coils),
                        v_max=cfg.activation_limit, drag=cfg.model_drag_n_s_per_m, coil_radius_m=cfg.coil_radius_m,
@@ -215,7 +214,8 @@ def _set_coils_and_options(task: _Task, t_start: float) -> None:
     task.report.activation_limit = cfg.activation_limit
     task.report.model_drag_n_s_per_m = cfg.model_drag_n_s_per_m
     try:
-        task.options = PlanOptions.parse(cfg.solver, cfg.solver_options, t_start + cfg.time_limit_s)
+        task.options = PlanOptions.parse(cfg.solver, cfg.solver_options, t_start + cfg.time_limit_s,
+                                         cfg.force_derivative_weight)
     except FineSolveError as e:
         fail(f"{task.name}: {e}", task.report)
 
