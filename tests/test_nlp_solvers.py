@@ -123,3 +123,16 @@ def test_knot_constraint_jacobian_matches_finite_differences_and_sparsity():
         pattern[i, j] = True
     assert not np.any((np.abs(J) > 0) & ~pattern)
     assert not pattern[0, 2] and not pattern[0, 6] and not pattern[2, 0]
+
+
+def test_planner_names_the_scp_plan_when_ipopt_runs_out_of_time():
+    """IPOPT from the SCP's plan of thesis_simple_current needs about 8 s here; with 3 s the
+    planner stops cleanly and says that the SCP's own plan is there (with its cost)."""
+    from magman_drake.planning.planner import PlanningError, plan
+    from magman_drake.scenario import load_scenario
+    from pathlib import Path
+    scen = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "thesis_simple_current.yaml")
+    scen.plan.solver, scen.plan.time_limit_s = "ipopt", 3.0
+    with pytest.raises(PlanningError, match=r"time limit of 3 s \(ipopt.*use solver: scp \(its plan, cost") as e:
+        plan(scen)
+    assert e.value.report["time_limit_reached"] is True

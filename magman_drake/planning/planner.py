@@ -124,12 +124,12 @@ class _Task:
                           moving_circles=None if self.moving is None else self.moving(N, T),
                           **self.common).with_coil_sets(x)
 
-    def check_deadline(self, what: str) -> None:
+    def check_deadline(self, what: str, instead: str = "simplify the task") -> None:
         """Fail cleanly (PlanningError) once ``plan.time_limit_s`` has passed."""
         if self.options.deadline_s is not None and time.perf_counter() > self.options.deadline_s:
             self.report.time_limit_reached = True
             fail(f"{self.name}: plan.time_limit_s: planning stopped at the time limit of "
-                 f"{self.cfg.time_limit_s:g} s ({what}); raise plan.time_limit_s or simplify the task", self.report)
+                 f"{self.cfg.time_limit_s:g} s ({what}); raise plan.time_limit_s or {instead}", self.report)
 
 
 def _failure_message(name: str, sol: NlpSolution) -> str:
@@ -395,7 +395,7 @@ def _nlp_from_scp(task: _Task, problem: NlpProblem, sol: NlpSolution, rnd: int) 
     if not nsol.success:
         task.phases.append({"phase": task.fine_phase, "round": rnd, **nsol.report(), "knots": problem.num_knots})
         task.report.set_solution(nsol)
-        task.check_deadline(f"{solver}, margin round {rnd}")
+        task.check_deadline(f"{solver}, margin round {rnd}", f"use solver: scp (its plan, cost {sol.cost:.6g})")
         fail(f"{task.name}: {solver} did not converge from the SCP's feasible solution "
              f"({nsol.status}); solver: scp gives that plan (cost {sol.cost:.6g})", task.report)
     return nsol
