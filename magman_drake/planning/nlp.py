@@ -368,7 +368,7 @@ def evaluate(problem: NlpProblem, x, u, v, T=None) -> dict:
     pred = np.einsum("ij,nmj->nmi", Ad, x[:-1]) + np.einsum("ij,nmj->nmi", Bd, u)
     dyn = float(np.max(np.abs(x[1:] - pred))) if N > 1 else 0.0
     r = x[:, :, [0, 2]]
-    G = np.stack([p.G(r[n], problem.coils) for n in range(N - 1)])  # (N-1, M, 2, K)
+    G = p.G(r[:-1].reshape(-1, 2), problem.coils).reshape(N - 1, problem.M, 2, problem.K)
     fm = float(np.max(np.abs(u - np.einsum("nmak,nk->nma", G, v))))
     outside = np.abs(v[~problem.knot_mask]) if problem.ball_coils is not None else np.zeros(1)
     vb = float(max(0.0, np.max(-v), np.max(v - problem.v_max), np.max(outside, initial=0.0)))
