@@ -278,11 +278,6 @@ def d2G(platform: Platform, r, coils=None) -> np.ndarray:
     return np.transpose(out, (0, 2, 3, 4, 1))
 
 
-def force_jacobian(platform: Platform, r, v, coils=None) -> np.ndarray:
-    """du/dr = sum_n dG_n(r) v_n per ball: (M, 2, 2) [N/m] for r (M, 2) [m], v (K',)."""
-    return np.einsum("mabn,n->mab", platform.dG(r, coils), v)
-
-
 # ---------------------------------------------------------------------------
 # Independent evaluation.
 
@@ -348,11 +343,10 @@ def cost_si(problem: NlpProblem, x, u, v, T) -> float:
 
 def eta_term(problem: NlpProblem, x, v) -> float:
     """sum_n sum_k ||du_k/dr_k [n]||_F^2 [(N/m)^2] over the N-1 force knots."""
-    total = 0.0
-    for n in range(x.shape[0] - 1):
-        J = force_jacobian(problem.platform, x[n][:, [0, 2]], v[n], problem.coils)
-        total += float(np.sum(J * J))
-    return total
+    N1, M = x.shape[0] - 1, x.shape[1]
+    dG = problem.platform.dG(np.asarray(x)[:-1][:, :, [0, 2]].reshape(-1, 2), problem.coils)
+    J = np.einsum("nmabk,nk->nmab", dG.reshape(N1, M, 2, 2, -1), np.asarray(v))
+    return float(np.sum(J * J))
 
 
 def evaluate(problem: NlpProblem, x, u, v, T=None) -> dict:
