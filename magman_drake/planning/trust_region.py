@@ -185,7 +185,7 @@ class _Loop:
         """The QP's solution with corrected (and per-knot allocated) activations, its merit
         and the ratio of actual to predicted reduction."""
         prog, opt = self.prog, self.opt
-        zs = res.GetSolution(prog.z)
+        zs = res.get_x_val()   # = GetSolution(prog.z): z is the program's only variables, in order
         model = float(res.get_optimal_cost())
         Xn, Un, Vn = zs[prog.iX], zs[prog.iU], np.clip(prog._full_v(zs), 0.0, prog.problem.v_max)
         dv_bound = max(delta_used / opt.activation_trust_length_mm, opt.activation_trust_min)
