@@ -25,9 +25,9 @@ give (the dual grows without bound) or that do not finish go to the elastic QP, 
 them in one block-diagonal sparse Clarabel solve through Drake: ``G v - u = s+ - s-``,
 slacks charged ``DEFECT_PENALTY`` per mN, so that such a knot still gets an answer, the
 least-defect one; ``defect_n`` reports it.  Clarabel runs without iterative refinement
-of its KKT solves; a solve that fails is retried with it.  On a one-ball task's 180 knots
-the Newton solve takes 1-3 ms against 14 ms for Clarabel on all of them, and it is the
-more accurate (Clarabel's interior point stops 1e-7 above the minimum in cost).
+of its KKT solves; a solve that fails is retried with it.  A whole allocation of a one-ball
+task's 180 knots takes about 5 ms this way against 15 ms with Clarabel on every knot, and the
+Newton answers are the more accurate (Clarabel's interior point stops ~1e-7 above in cost).
 """
 
 from __future__ import annotations
