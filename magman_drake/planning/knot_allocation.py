@@ -129,12 +129,13 @@ def dual_newton(G, b, v_max: float, max_iterations: int = 15, tol: float = NEWTO
         damp = np.where(free.sum(axis=1) < R, 1e-2, 0.0)[:, None, None]
         H = 0.5 * (np.einsum("brk,bk,bsk->brs", Ga, free.astype(float), Ga) + damp * gram[act]) + reg[act]
         step = np.linalg.solve(H, g[act][..., None])[..., 0]
-        la, slope = lam[act], np.einsum("br,br->b", g[act], step)
+        la, ba, qa = lam[act], b[act], q[act]
+        slope = np.einsum("br,br->b", g[act], step)
         t, pending = np.ones(len(la)), np.ones(len(la), bool)
         for _ in range(10):    # Armijo backtracking on the concave dual, knot by knot
             cand = la + t[:, None] * step
-            vc, gc, qc = _dual_point(Ga, b[act], cand, v_max)
-            ok = qc >= q[act] + 1e-4 * t * slope - 1e-15 * np.abs(q[act])
+            vc, gc, qc = _dual_point(Ga, ba, cand, v_max)
+            ok = qc >= qa + 1e-4 * t * slope - 1e-15 * np.abs(qa)
             new = pending & ok
             la[new], va[new] = cand[new], vc[new]
             sel = np.flatnonzero(act)[new]
