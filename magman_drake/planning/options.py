@@ -115,7 +115,7 @@ FINE_SOLVE_MODES = ("auto", "full", "window")
 # The SCP's stopping tolerance with the eta penalty (eq. 4.8): its Gauss-Newton model there
 # under-predicts the decrease (actual / predicted reduction 1.5-1.9 over the last iterations of
 # thesis_eta_s_01), so the test on the predicted reduction stopped 1.2 % above the optimum
-# that IPOPT with exact Hessians reaches from the plan; at 1e-4 it is 0.6 % above.
+# that IPOPT with exact Hessians reaches from the plan; at 1e-4 it is 0.7 % above.
 ETA_RTOL = 1e-4
 
 

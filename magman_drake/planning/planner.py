@@ -1,8 +1,8 @@
 """The trajectory planner: Algorithms 1 and 2 of the thesis (4.5).
 
-:func:`plan` turns a :class:`~magman_drake.scenario.Scenario` into a :class:`PlanResult`: an
-initial path (RRT* or the straight line, :mod:`~magman_drake.planning.initial_path`), the per-knot coil sets, the NLP of
-eq. 4.12 solved by the scenario's solver (``scp`` default, ``ipopt`` or ``snopt``),
+:func:`plan` turns a :class:`~magman_drake.scenario.Scenario` into a :class:`PlanResult`: an initial
+path (RRT* or the straight line, :mod:`~magman_drake.planning.initial_path`), the per-knot coil
+sets, the NLP of eq. 4.12 solved by the scenario's solver (``scp`` default, ``ipopt`` or ``snopt``),
 the continuous-time check of separation and clearance between the knots (tightening
 the knot margins and re-solving a few rounds if needed), and for ``horizon: min`` the
 two-phase minimum-time scheme (phase 1 with the SCP is a multi-start over the initial

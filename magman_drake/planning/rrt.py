@@ -113,7 +113,6 @@ def _make_validator_class():
             super().__init__(si)
             self._c = clearance
             self._n = 2 * m
-            self._m = m
 
         def checkMotion(self, s1, s2):  # noqa: N802 (OMPL API)
             n = self._n
@@ -169,7 +168,7 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, time_budget_s, max_it
         space.setBounds(bounds)
         ss = og.SimpleSetup(space)
 
-        def state_valid(s, _c=clearance, _n=n, _m=m):
+        def state_valid(s, _c=clearance, _n=n):
             return bool(_c.configuration_ok_flat([s[i] for i in range(_n)]))
 
         ss.setStateValidityChecker(state_valid)
