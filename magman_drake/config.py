@@ -67,10 +67,14 @@ class TrackerConfig:
 
     kind: ``lqr`` (eq. 5.5) or ``mpc`` (a short-horizon QP over coil activations
     each period, tracker.MpcProblem) with ``mpc_horizon_steps`` control periods.
+    mpc_max_rounds: the pivoting rounds a period's QPs get; a ball whose QP is not solved
+    in them gets the LQR law for that period (the unconstrained MPC's answer) and the
+    period's time stays bounded.  0: no bound (every QP solved exactly, however long).
     """
 
     kind: str = "lqr"
     mpc_horizon_steps: int = 10
+    mpc_max_rounds: int = 16
     q: list[float] = field(default_factory=lambda: [2.0, 3.0, 2.0, 3.0])
     r: list[float] = field(default_factory=lambda: [2.0, 2.0])
     position_unit_m: float = 1e-3
@@ -241,6 +245,7 @@ register(EstimatorConfig, {
 register(TrackerConfig, {
     "kind": Check(choices=("lqr", "mpc")),
     "mpc_horizon_steps": _interval(1, 200, "control periods"),
+    "mpc_max_rounds": _interval(0, 100000, "pivoting rounds (0: no bound)"),
     "q": _interval(0.0, 1e6, "LQR state weights", open_lo=True, length=4, shape="4 weights [x, xd, y, yd]"),
     "r": _interval(0.0, 1e6, "LQR force weights", open_lo=True, length=2, shape="2 weights [fx, fy]"),
     "position_unit_m": _interval(0.0, 1.0, "metres", open_lo=True),

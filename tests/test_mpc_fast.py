@@ -151,7 +151,8 @@ def test_mpc_solution_is_the_box_qp_minimiser(platform):
 
 def test_solve_all_is_solve_per_ball_and_warm_start_changes_no_answer(platform):
     H = 10
-    prob_all, prob_one, cold = (MpcProblem(platform, 0.01, TrackerConfig(), H) for _ in range(3))
+    exact = TrackerConfig(mpc_max_rounds=0)
+    prob_all, prob_one, cold = (MpcProblem(platform, 0.01, exact, H) for _ in range(3))
     tr = minimum_jerk(platform, [[0.03, 0, 0.04, 0], [0.15, 0, 0.05, 0], [0.06, 0, 0.14, 0]],
                       [[0.14, 0, 0.12, 0], [0.02, 0, 0.13, 0], [0.08, 0, 0.02, 0]], 0.5)
     rng = np.random.default_rng(5)
@@ -216,7 +217,8 @@ def test_closed_loop_matches_the_reference_mpc(monkeypatch):
     pf = Platform(scen.platform_params())
     traj = minimum_jerk(pf, scen.start_states(), scen.goal_states(), 1.5)
     cfg = SystemConfig()
-    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc", mpc_horizon_steps=8))
+    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc", mpc_horizon_steps=8,
+                                                               mpc_max_rounds=0))
     inside = []
     solve_balls = MpcProblem._solve_balls
 
@@ -252,19 +254,43 @@ def test_unfinished_pivoting_falls_back_to_bvls(platform, monkeypatch):
     tr = minimum_jerk(platform, [[0.03, 0, 0.04, 0], [0.15, 0, 0.05, 0]], [[0.14, 0, 0.12, 0], [0.02, 0, 0.13, 0]], 0.5)
     x0s = tr.x[20] + np.array([[2e-3, 0, -1e-3, 1e-2], [0, -2e-2, 1e-3, 0]])
     xr, ur = tr.x[20:21 + H], tr.u[20:20 + H]
-    exact = MpcProblem(platform, 0.01, TrackerConfig(), H).solve_all(x0s, xr, ur)
+    unbounded = TrackerConfig(mpc_max_rounds=0)
+    exact = MpcProblem(platform, 0.01, unbounded, H).solve_all(x0s, xr, ur)
     racing = mpc_qp.solve_racing
     rounds = []
 
-    def one_round(M, c, mu, state):
+    def one_round(M, c, mu, state, max_iter=None):
+        assert max_iter is None
         x, its = racing(M, c, mu, state, max_iter=1)
         rounds.append(its)
         return x, its
 
     monkeypatch.setattr(mpc_qp, "solve_racing", one_round)
-    forces = MpcProblem(platform, 0.01, TrackerConfig(), H).solve_all(x0s, xr, ur)
+    forces = MpcProblem(platform, 0.01, unbounded, H).solve_all(x0s, xr, ur)
     assert np.all(rounds[0] == 2)  # neither ball's cold start was its answer
     np.testing.assert_allclose(forces, exact, rtol=1e-6, atol=1e-9)
+
+
+def test_a_ball_out_of_rounds_gets_the_lqr_law_and_keeps_its_warm_start(platform):
+    """mpc_max_rounds bounds a period's pivoting: with 2 rounds the cold balls of this
+    period are unfinished and get u* - K (x_hat - x*) with the LQR tracker's K, the others
+    the unbounded MPC's answer."""
+    from magman_drake.control.tracker import lqr_gain
+
+    H = 10
+    tr = minimum_jerk(platform, [[0.03, 0, 0.04, 0], [0.15, 0, 0.05, 0]], [[0.14, 0, 0.12, 0], [0.02, 0, 0.13, 0]], 0.5)
+    x0s = tr.x[20] + np.array([[2e-3, 0, -1e-3, 1e-2], [0, -2e-2, 1e-3, 0]])
+    xr, ur = tr.x[20:21 + H], tr.u[20:20 + H]
+    bounded = MpcProblem(platform, 0.01, TrackerConfig(mpc_max_rounds=2), H)
+    exact = MpcProblem(platform, 0.01, TrackerConfig(mpc_max_rounds=0), H)
+    f_exact = exact.solve_all(x0s, xr, ur)
+    f = bounded.solve_all(x0s, xr, ur)
+    unfinished = bounded.last_iterations > 2
+    assert unfinished.any() and bounded.fallbacks == unfinished.sum()
+    lqr = ur[0] - (x0s - xr[0]) @ lqr_gain(platform, 0.01, TrackerConfig()).T
+    np.testing.assert_allclose(f[unfinished], lqr[unfinished], rtol=1e-12)
+    np.testing.assert_allclose(f[~unfinished], f_exact[~unfinished], rtol=1e-9, atol=1e-12)
+    assert np.isnan(bounded._warm[int(np.flatnonzero(unfinished)[0])][1]).all()  # no warm start yet
 
 
 def random_problems(seed, B=6, m=8, n=30):
@@ -336,9 +362,9 @@ def test_closed_loop_log_is_the_pivotings(monkeypatch):
     pf = Platform(scen.platform_params())
     traj = minimum_jerk(pf, scen.start_states(), scen.goal_states(), 1.5)
     cfg = SystemConfig()
-    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc"))
+    cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc", mpc_max_rounds=0))
     new = run_closed_loop(build_closed_loop(cfg, pf, traj), 0.3)
-    monkeypatch.setattr(mpc_qp, "solve_racing", lambda M, c, mu, state: solve_box_lsq_batch(M, c, mu, state))
+    monkeypatch.setattr(mpc_qp, "solve_racing", lambda M, c, mu, state, max_iter: solve_box_lsq_batch(M, c, mu, state))
     old = run_closed_loop(build_closed_loop(cfg, pf, traj), 0.3)
     for key in ("x", "x_hat", "forces_desired", "forces", "currents"):
         scale = np.abs(old[key]).max()
@@ -354,7 +380,9 @@ def test_side_by_side_replay_times_every_period_for_each_solver(platform):
     cfg = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, kind="mpc", mpc_horizon_steps=5))
     log = run_closed_loop(build_closed_loop(cfg, platform, tr), 0.05)
     rep = mpc_replay_side_by_side(tr, log, platform, cfg, passes=2)
-    assert set(rep) == {"racing", "pivoting"}
+    assert set(rep) == {"racing", "unbounded", "pivoting"}
     for times in rep.values():
         assert len(times["cpu_s"]) == len(times["wall_s"]) == 2 * len(log["t"])
         assert all(t >= 0 for t in times["cpu_s"])
+        assert times["ball_periods"] == 2 * 2 * len(log["t"])
+    assert rep["unbounded"]["fallbacks"] == rep["pivoting"]["fallbacks"] == 0

@@ -12,12 +12,13 @@ whose plan fails gets one row ``plan_failed`` with the planner's message.
 one control period for all eight balls (:func:`mpc_period_rows`): one closed-loop run of the
 eight-ball plan with the MPC on the realistic plant (seed 0), then :func:`mpc_replay_side_by_side`
 re-solving every logged period (1 pass quick, 3 full) with the MPC's solver and, interleaved
-period by period, with the previous one (``MpcProblem.qp_method = "pivoting"``: the block
-pivoting without racing restarts).  Rows ``mpc_period_{wall,cpu}_{median,p95,p99,max}`` (ms, the
-replay with the MPC's solver: wall and process CPU time per period),
-``mpc_period_cpu_pivoting_{...}`` (ms, the previous solver, same run) and
+period by period, with it unbounded and with the previous one (:func:`mpc_replay_side_by_side`).
+Rows ``mpc_period_{wall,cpu}_{median,p95,p99,max}`` (ms, the replay with the MPC's solver: wall
+and process CPU time per period), ``mpc_period_cpu_unbounded_{...}`` (ms, without
+``tracker.mpc_max_rounds``), ``mpc_period_cpu_pivoting_{...}`` (ms, the previous solver),
 ``mpc_period_loop_{median,p95,p99,max}`` (ms, the closed loop's own wall time per period, which
-includes the reference lookup).  Target: p99 under 5 ms of the 10 ms period.
+includes the reference lookup) and ``mpc_lqr_fallback_share`` (% of the replay's ball-periods
+that got the LQR law, out of rounds).  Target: p99 under 5 ms of the 10 ms period.
 
 Plans are cached (study.cached_plan) in ``$MAGMAN_STUDY_CACHE`` or the system
 temporary directory, keyed by the scenario file, plan settings and planner
@@ -74,11 +75,19 @@ def _percentile_rows(prefix: str, times_s) -> list[dict]:
             for name, v in zip(("median", "p95", "p99", "max"), q)]
 
 
+REPLAY_METHODS = {"racing": ("racing", None), "unbounded": ("racing", 0), "pivoting": ("pivoting", 0)}
+
+
 def mpc_replay_side_by_side(traj, log, platform, config, passes: int = 1,
-                            methods=("racing", "pivoting")) -> dict:
-    """``study.mpc_replay_times`` for several ``MpcProblem.qp_method`` in one run: every logged
-    period re-solved by each method in turn (the order alternating from period to period), each
-    with its own warm starts.  Returns {method: {"wall_s": [...], "cpu_s": [...]}}."""
+                            methods=("racing", "unbounded", "pivoting")) -> dict:
+    """``study.mpc_replay_times`` for several MPC solvers in one run: every logged period
+    re-solved by each in turn (the order alternating from period to period), each with its own
+    warm starts.  The solvers (REPLAY_METHODS): ``racing``, the MPC as configured (racing
+    restarts, ``tracker.mpc_max_rounds``); ``unbounded``, the same without the round bound;
+    ``pivoting``, the block pivoting alone, unbounded (the previous solver).  Returns
+    {method: {"wall_s": [...], "cpu_s": [...], "fallbacks": ball-periods that got the LQR law,
+    "ball_periods": ball-periods solved}}."""
+    import dataclasses
     import time
 
     import numpy as np
@@ -88,9 +97,11 @@ def mpc_replay_side_by_side(traj, log, platform, config, passes: int = 1,
     ts, H = config.control_period_s, config.tracker.mpc_horizon_steps
     probs = {}
     for m in methods:
-        probs[m] = MpcProblem(platform, ts, config.tracker, H, neighbourhood_radius_m=config.allocator.neighbourhood_radius_m,
+        qp_method, rounds = REPLAY_METHODS[m]
+        tracker = config.tracker if rounds is None else dataclasses.replace(config.tracker, mpc_max_rounds=rounds)
+        probs[m] = MpcProblem(platform, ts, tracker, H, neighbourhood_radius_m=config.allocator.neighbourhood_radius_m,
                               regularization=config.allocator.regularization)
-        probs[m].qp_method = m
+        probs[m].qp_method = qp_method
     out = {m: {"wall_s": [], "cpu_s": []} for m in methods}
     xhat = np.asarray(log["x_hat"])
     for p in range(passes):
@@ -104,6 +115,8 @@ def mpc_replay_side_by_side(traj, log, platform, config, passes: int = 1,
                 probs[m].solve_all(xhat[k], xr, ur)
                 out[m]["wall_s"].append(time.perf_counter() - w0)
                 out[m]["cpu_s"].append(time.process_time() - c0)
+    for m in methods:
+        out[m].update(fallbacks=probs[m].fallbacks, ball_periods=passes * len(log["t"]) * (xhat[0].size // 4))
     return out
 
 
@@ -125,10 +138,15 @@ def mpc_period_rows(passes: int) -> list[dict]:
     platform = Platform(params)
     _, log, loop_s = study.simulate(traj, cfg, platform, scen)
     rep = mpc_replay_side_by_side(traj, log, platform, cfg, passes)
-    return (_percentile_rows("mpc_period_wall", rep["racing"]["wall_s"])
-            + _percentile_rows("mpc_period_cpu", rep["racing"]["cpu_s"])
+    racing = rep["racing"]
+    return (_percentile_rows("mpc_period_wall", racing["wall_s"])
+            + _percentile_rows("mpc_period_cpu", racing["cpu_s"])
+            + _percentile_rows("mpc_period_cpu_unbounded", rep["unbounded"]["cpu_s"])
             + _percentile_rows("mpc_period_cpu_pivoting", rep["pivoting"]["cpu_s"])
-            + _percentile_rows("mpc_period_loop", loop_s))
+            + _percentile_rows("mpc_period_loop", loop_s)
+            + [{"case": MPC_PERIOD_CASE, "metric": "mpc_lqr_fallback_share",
+                "value": 100.0 * racing["fallbacks"] / max(racing["ball_periods"], 1),
+                "unit": f"% of ball-periods (QP unsolved in {cfg.tracker.mpc_max_rounds} rounds)"}])
 
 
 def rows(quick: bool = False) -> list[dict]:

@@ -149,13 +149,17 @@ class MpcProblem:
     it with the allocator's block pivoting (allocator.solve_box_lsq_batch, all balls
     in lockstep) with racing restarts for a slow ball (mpc_qp.solve_racing),
     warm-started from the previous period's activations shifted by one step
-    (coils matched by index).  The same Q, R and units as the LQR tracker.
+    (coils matched by index), in at most ``cfg.mpc_max_rounds`` rounds (a ball left
+    unsolved gets the LQR law for the period).  The same Q, R and units as the LQR tracker.
     """
 
     def __init__(self, platform: Platform, period_s: float, cfg: TrackerConfig, horizon_steps: int = 10,
                  neighbourhood_radius_m: float = 0.06, regularization: float = 1e-6):
         self.platform = platform
         self.H = int(horizon_steps)
+        self.max_rounds = int(cfg.mpc_max_rounds) or None
+        self._K = lqr_gain(platform, period_s, cfg)  # the fallback of a ball past max_rounds
+        self.fallbacks = 0  # ball-periods that got the LQR law (QP not solved in max_rounds)
         self.radius = neighbourhood_radius_m
         self.Ad, self.Bd = platform.discrete_double_integrator(period_s)
         self.sx = 1.0 / np.array([cfg.position_unit_m, cfg.velocity_unit_mps] * 2)
@@ -289,7 +293,11 @@ class MpcProblem:
         The B reduced problems are padded to the widest coil set (zero columns, held
         at 0) and solved together (mpc_qp.solve_racing: allocator.solve_box_lsq_batch's
         pivoting with racing restarts for the slow ones; ``qp_method = "pivoting"``: the
-        pivoting alone), each warm-started under its key.
+        pivoting alone), each warm-started under its key.  A ball whose problem is not
+        solved in ``max_rounds`` rounds gets the LQR law, u* - K (x_hat - x*) (what the MPC
+        gives while no bound is active, its terminal weight being the LQR cost-to-go); its
+        activations are then its warm start (last period's shifted, NaN where none), kept
+        for the next period.
         """
         from magman_drake.control.allocator import _solve_bvls, initial_partition, solve_box_lsq_batch
         from magman_drake.control.mpc_qp import solve_racing
@@ -306,16 +314,24 @@ class MpcProblem:
         M = StepBlocks(self._U, G, self._products)
         state = initial_partition(guess.reshape(B, -1), M.rmatvec(c))
         solver = solve_racing if self.qp_method == "racing" else solve_box_lsq_batch
-        v, self.last_iterations = solver(M, c, self.mu, state)
-        for b in np.flatnonzero(np.isnan(v[:, 0]) if kmax else []):  # pivoting did not finish
-            v[b] = _solve_bvls(self._reduced_matrix(G[b]), c[b], self.mu)[0]
+        v, self.last_iterations = solver(M, c, self.mu, state, max_iter=self.max_rounds)
+        unsolved = np.flatnonzero(np.isnan(v[:, 0]) if kmax else [])
+        if self.max_rounds is None:  # unbounded: finish every problem exactly
+            for b in unsolved:
+                v[b] = _solve_bvls(self._reduced_matrix(G[b]), c[b], self.mu)[0]
+            unsolved = unsolved[:0]
         vv = v.reshape(B, H, kmax)
+        forces = np.einsum("bak,bk->ba", G[:, 0], vv[:, 0])
+        if unsolved.size:  # out of rounds: the LQR law, warm start kept
+            forces[unsolved] = urefs[0, unsolved] - (x0s[unsolved] - xrefs[0, unsolved]) @ self._K.T
+            vv[unsolved] = guess[unsolved]
+            self.fallbacks += unsolved.size
         per_ball = []
         for b, (key, cb) in enumerate(zip(keys, coils)):
             vb = vv[b, :, :cb.size].copy()
             per_ball.append((vb, cb, G[b, :, :, :cb.size]))
             self._warm[key] = (cb, vb)
-        return np.einsum("bak,bk->ba", G[:, 0], vv[:, 0]), per_ball
+        return forces, per_ball
 
     def solve(self, ball: int, x0: np.ndarray, xref: np.ndarray, uref: np.ndarray):
         """Desired force (2,) [N] for one ball now, and the activations (H, K') with their coils.
