@@ -67,8 +67,13 @@ def knot_violations(problem: NlpProblem, x, u, v) -> np.ndarray:
 
 def reallocate(problem: NlpProblem, x, u, v, threshold: float = FORCE_TOL_FRACTION) -> np.ndarray:
     """v with the knots whose force-model defect exceeds ``threshold`` x tolerance
-    re-allocated by bounded least squares (:func:`~magman_drake.planning.nlp.initial_activations`
-    without regularisation) when that lowers their defect.  Returns (N-1, K')."""
+    re-allocated when that lowers their defect: the per-knot minimum-current activations
+    that give the held forces (:func:`~magman_drake.planning.knot_allocation.min_current_allocation`;
+    its elastic QP where the coils cannot), or, if that fails, bounded least squares
+    (:func:`~magman_drake.planning.nlp.initial_activations` without regularisation).
+    Returns (N-1, K')."""
+    from magman_drake.planning.knot_allocation import min_current_allocation
+
     p = problem.platform
     N = problem.num_knots
     r = x[:-1][:, :, [0, 2]]
@@ -82,7 +87,8 @@ def reallocate(problem: NlpProblem, x, u, v, threshold: float = FORCE_TOL_FRACTI
     sub = dataclasses.replace(problem, num_knots=rows.size + 1, moving_circles=None,
                               ball_coils=None if problem.ball_coils is None else problem.ball_coils[rows])
     xs = np.concatenate([x[rows], x[-1:]])
-    vb = initial_activations(sub, xs, u[rows], regularisation=0.0)[:bad.size]
+    a = min_current_allocation(sub, xs, u[rows])
+    vb = a.v[:bad.size] if a.success else initial_activations(sub, xs, u[rows], regularisation=0.0)[:bad.size]
     new = np.max(np.abs(u[bad] - np.einsum("nmak,nk->nma", G[bad], vb)), axis=(1, 2))
     better = new < defect[bad]
     v[bad[better]] = vb[better]
