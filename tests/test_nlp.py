@@ -239,3 +239,25 @@ def test_on_off_clarabel_settings_reach_the_solver_on_every_drake(settings):
     X, U = z[prog.iX] / 1e3, z[prog.iU] / 1e3                    # scaled units -> SI
     Ad, Bd = P.discrete_double_integrator(T / (N - 1))
     np.testing.assert_allclose(X[1:], X[:-1] @ Ad.T + U @ Bd.T, atol=1e-9)
+
+
+def test_fixed_pattern_matrices_equal_the_coordinate_construction():
+    """ScpProgram._csc with a named pattern (the order found once, then only permuted) gives
+    the matrix scipy builds from the coordinates, for the program's own rows and for a
+    pattern with repeated entries (which are summed)."""
+    import scipy.sparse as sp
+
+    from magman_drake.planning import scp_program
+
+    pb, _ = _four_balls_and_a_circle()
+    prog = scp_program.ScpProgram(pb)
+    rng = np.random.default_rng(3)
+    for rows, cols, nrows, name in ((prog._fm_rows, prog._fm_cols, prog.nrow_fm, "fm"),
+                                    (prog._dyn_r, prog._dyn_c, prog._dyn_rows, "dyn"),
+                                    (np.array([0, 2, 0, 1]), np.array([5, 1, 5, 0]), 3, "repeated")):
+        for _ in range(2):  # the second call reads the stored pattern
+            data = rng.normal(size=rows.size)
+            got = prog._csc(rows, cols, data, nrows, name)
+            want = sp.csc_matrix((data, (rows, cols)), shape=(nrows, prog.nz))
+            assert got.shape == want.shape and abs(got - want).max() == 0.0
+            np.testing.assert_array_equal(got.toarray(), want.toarray())
