@@ -87,3 +87,20 @@ def test_plots_get_the_planners_obstacle_cover():
     assert all(r > 0 for _, r in cover)
     ys = [c[1] for c, _ in cover]
     assert min(ys) < 0.02 and max(ys) > 0.03     # the cover spans the rectangle's 50 mm
+
+
+def test_sim_with_the_mpc_says_its_solve_times_and_lqr_fallbacks(tmp_path, capsys):
+    import re
+
+    p = tmp_path / "mpc.yaml"
+    p.write_text("kind: simulation\ntracker: {kind: mpc}\nvisualization: {meshcat: false}\n")
+    assert main(["sim", "scenarios/simple.yaml", "--reference", "straight", "--system", str(p),
+                 "--duration", "0.5"]) == 0
+    out = capsys.readouterr()
+    line = next(s for s in (out.out + out.err).splitlines() if s.startswith("MPC:"))
+    m = re.match(r"MPC: (\d+) periods, solve median ([\d.]+) / p99 ([\d.]+) / max ([\d.]+) ms; (\d+) of (\d+) "
+                 r"ball-periods \(([\d.]+) %\) on the LQR law \(QP unsolved in 16 rounds\)", line)
+    assert m, line
+    periods, med, p99, mx, fb, bp = (float(g) for g in m.groups()[:6])
+    assert periods == 51 and bp == periods  # one ball, a period every 10 ms from t = 0 to 0.5 s
+    assert 0 < med <= p99 <= mx and 0 <= fb <= bp

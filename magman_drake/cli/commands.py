@@ -146,6 +146,9 @@ def cmd_sim(args) -> int:
         raise
     say(f"simulated {duration:.2f} s in {float(log['wall_time_s']):.2f} s wall "
          f"({duration / max(float(log['wall_time_s']), 1e-9):.1f}x real time)")
+    tracker = loop.systems.get("tracker")
+    if hasattr(tracker, "summary"):
+        say(tracker.summary())
     if replanner is not None:
         replanner.close()
         for r in replanner.records:

@@ -375,6 +375,19 @@ class MpcTracker(LeafSystem):
         self.solve_times_s = []
         _declare_tracker_ports(self, m, self._calc)
 
+    def summary(self) -> str:
+        """One line on the periods solved so far: solve wall times [ms] and the ball-periods
+        that got the LQR law (``tracker.mpc_max_rounds``)."""
+        t = np.asarray(self.solve_times_s) * 1e3
+        if t.size == 0:
+            return "MPC: no period solved"
+        balls = t.size * self._traj.num_balls
+        fb, rounds = self._problem.fallbacks, self._problem.max_rounds
+        bound = f"QP unsolved in {rounds} rounds" if rounds else "no round bound"
+        return (f"MPC: {t.size} periods, solve median {np.median(t):.1f} / p99 {np.percentile(t, 99):.1f} / "
+                f"max {t.max():.1f} ms; {fb} of {balls} ball-periods ({100.0 * fb / balls:.1f} %) on the "
+                f"LQR law ({bound})")
+
     def _horizon(self, time: float):
         """Reference states (H+1, M, 4) and forces (H, M, 2) from ``time``, held after the end
         (Trajectory.reference_at at time + j period, j = 0..H)."""
