@@ -302,13 +302,13 @@ class ScpProgram:
         pattern that stays fixed until the next build (the dynamics, force-model and eta
         rows, updated every iteration): its order is found once, then the entries are only
         permuted into place (6x faster than from coordinates)."""
-        pat = None if pattern is None else self._patterns.get(pattern)
-        if pat is None and pattern is not None:
+        if pattern is not None and pattern not in self._patterns:
             order = np.lexsort((rows, cols))
             r, c = rows[order], cols[order]
             unique = r.size < 2 or bool(np.all((np.diff(c) > 0) | (np.diff(r) > 0)))
             indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=self.nz))]).astype(np.int32)
-            pat = self._patterns[pattern] = (order, r.astype(np.int32), indptr) if unique else None
+            self._patterns[pattern] = (order, r.astype(np.int32), indptr) if unique else None
+        pat = None if pattern is None else self._patterns[pattern]
         if pat is None:  # no pattern, or repeated entries (summed): from coordinates
             return sp.csc_matrix((data, (rows, cols)), shape=(nrows, self.nz))
         order, indices, indptr = pat
