@@ -14,8 +14,11 @@ ball (:func:`~magman_drake.planning.replan.plan_and_verify`) costs seconds for e
    (:func:`~magman_drake.planning.knot_allocation.min_current_allocation` over the coils
    near every ball): a coil that pulls the replanned ball also pulls its neighbours; the
    knots where the coils cannot give every ball its force together are repaired window by
-   window (:func:`~magman_drake.planning.polish.window_polish`, every ball a variable there),
-   and the plan's report gets a ``joined`` phase that says where.
+   window (:func:`~magman_drake.planning.polish.window_polish`, every ball a variable there;
+   each window's SCP stops at its first feasible iterate: the repair removes defects of a
+   few mN from a plan that is already near its optimum, and the iterations after it change
+   the plan's cost in the fifth digit), and the plan's report gets a ``joined`` phase that
+   says where.
 
 The result is a plan of every ball like the planner's (a
 :class:`~magman_drake.planning.planner.PlanResult`); it is not verified here
@@ -130,7 +133,8 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
         log.info("replan of balls %s alone: the coils cannot give the joined forces at %d knots (defect %.3g N): "
                  "repaired window by window", sub_idx, bad, worst)
         sol = window_polish(pb, Guess(x=x, u=u, v=v_all, T=T),
-                            lambda w, g: solve_scp(w, g, ScpOptions().with_defaults(warm_trust_radius_mm=3.0),
+                            lambda w, g: solve_scp(w, g, ScpOptions().with_defaults(warm_trust_radius_mm=3.0,
+                                                                                     stop_when_feasible=True),
                                                    verbose=False))
         if not sol.success:
             log.info("replan of balls %s alone: %s", sub_idx, sol.status)
