@@ -77,6 +77,24 @@ def test_window_repair_of_a_refined_coarse_solution_is_feasible_and_near_the_fin
     assert full.cost * (1 - 1e-6) <= sol.cost <= full.cost * 1.05
 
 
+def test_a_guess_already_allocated_skips_the_reallocation_and_gets_the_same_repair():
+    from magman_drake.planning.knot_allocation import min_current_allocation
+    coarse_pb = _problem(11).with_coil_sets(minimum_jerk(P, START, GOAL, 1.0, 0.1).x)
+    coarse = solve_scp(coarse_pb, Guess(x=minimum_jerk(P, START, GOAL, 1.0, 0.1).x, T=1.0))
+    guess = refine_solution(P, coarse, 5)
+    fine_pb = _problem(51).with_coil_sets(guess.x)
+    a = min_current_allocation(fine_pb, guess.x, guess.u)
+    assert a.success and a.defect_n.max() > 1e-5          # the coils fall short somewhere
+    allocated = Guess(x=guess.x, u=guess.u, v=a.v, T=1.0)
+    # the re-allocation of an allocated guess changes nothing (what allocated=True skips)
+    np.testing.assert_allclose(reallocate(fine_pb, guess.x, guess.u, a.v), a.v, atol=1e-9)
+    skip = window_polish(fine_pb, allocated, lambda sub, g: solve_scp(sub, g), allocated=True)
+    full = window_polish(fine_pb, allocated, lambda sub, g: solve_scp(sub, g))
+    assert skip.success and full.success and skip.windows == full.windows
+    assert feasible(evaluate(fine_pb, skip.x, skip.u, skip.v))
+    assert skip.cost == pytest.approx(full.cost, rel=1e-6)
+
+
 def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
     # Four balls swap head-on in pairs; RRT* is given 1 iteration so it finds nothing at
     # the full margin, and the planner falls back to the sideways-detour seed.

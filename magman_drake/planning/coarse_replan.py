@@ -69,7 +69,8 @@ def coarse_guess(guess: Guess, factor: int) -> Guess:
 
 def _fine_solution(task, sol: NlpSolution, factor: int, N: int, T: float):
     """The coarse solution refined onto the N knots with per-knot minimum-current
-    activations: (fine problem, NlpSolution) (success: every family within tolerance)."""
+    activations: (fine problem, NlpSolution (success: every family within tolerance),
+    whether its activations are that allocation (False: it failed, the held ones kept))."""
     from magman_drake.planning.knot_allocation import min_current_allocation
     from magman_drake.planning.planner import KNOT_MARGIN_M
     from magman_drake.planning.refine import refine_solution
@@ -86,17 +87,18 @@ def _fine_solution(task, sol: NlpSolution, factor: int, N: int, T: float):
                        violations=viol, history=sol.history, ball_coils=problem.ball_coils, qp_time_s=sol.qp_time_s,
                        num_variables=sol.num_variables, num_activation_variables=int(problem.knot_mask.sum()),
                        coil_set_rebuilds=sol.coil_set_rebuilds)
-    return problem, fine
+    return problem, fine, bool(a.success)
 
 
-def _repair(task, problem, fine: NlpSolution):
+def _repair(task, problem, fine: NlpSolution, allocated: bool):
     """The refined plan's knots that miss a constraint family repaired window by window
     (:func:`~magman_drake.planning.polish.window_polish`, the planner's repair of refined
-    coarse solutions); (solution, continuous-time distances) (success False if that fails
-    or leaves the separation or clearance short between the knots)."""
+    coarse solutions; ``allocated``: its activations are the per-knot allocation); (solution,
+    continuous-time distances) (success False if that fails or leaves the separation or
+    clearance short between the knots)."""
     from magman_drake.planning import planner
 
-    sol = planner.window_repair(task, problem, Guess(x=fine.x, u=fine.u, v=fine.v, T=fine.T))
+    sol = planner.window_repair(task, problem, Guess(x=fine.x, u=fine.u, v=fine.v, T=fine.T), allocated=allocated)
     sol.iterations += fine.iterations
     sol.wall_time_s += fine.wall_time_s
     task.phases.append({"phase": "window repair", **sol.report(), "knots": problem.num_knots,
@@ -135,10 +137,10 @@ def plan_coarse(scenario, platform, period_s: float, initial: Trajectory, factor
         _, sol, cont = planner._margin_rounds(task, Nc, T, coarse_guess(guess, m), False)
     finally:
         task.options = fine_options
-    problem, fine = _fine_solution(task, sol, m, N, T)
+    problem, fine, allocated = _fine_solution(task, sol, m, N, T)
     task.phases.append({"phase": "refined", **fine.report(), "knots": N, "coarse_knots": Nc})
     if not fine.success:
-        fine, cont = _repair(task, problem, fine)
+        fine, cont = _repair(task, problem, fine, allocated)
     if not fine.success:
         log.info("coarse replan: the windowed repair failed (%s); fine-grid SCP from the refined plan", fine.status)
         problem, fine, cont = planner._margin_rounds(task, N, T, Guess(x=fine.x, u=fine.u, v=fine.v, T=T), False)

@@ -341,11 +341,11 @@ def _coarse_phase(task: _Task, path, clearance, T: float, N: int, m: int):
     return refine_solution(task.platform, closest, m, cfg.model_drag_n_s_per_m), False
 
 
-def window_repair(task: _Task, problem: NlpProblem, guess: Guess) -> NlpSolution:
+def window_repair(task: _Task, problem: NlpProblem, guess: Guess, allocated: bool = False) -> NlpSolution:
     """The knots of ``guess`` that miss a constraint family of ``problem`` repaired window by
-    window (polish.window_polish with the SCP, trust radius WINDOW_WARM_TRUST_MM)."""
+    window (polish.window_polish, its ``allocated``, with the SCP from WINDOW_WARM_TRUST_MM)."""
     wopts = task.options.scp.with_defaults(warm_trust_radius_mm=WINDOW_WARM_TRUST_MM)
-    return window_polish(problem, guess, lambda sub, g: solve_scp(sub, g, wopts, verbose=False))
+    return window_polish(problem, guess, lambda sub, g: solve_scp(sub, g, wopts, verbose=False), allocated=allocated)
 
 
 def shortfalls(task: _Task, cont: dict) -> tuple[float, float]:

@@ -11,9 +11,9 @@ grid cannot give the held force at the intermediate positions.
 Re-solving the whole fine problem costs seconds per SCP iteration for eight
 balls (about 32k variables).  The defects are local, so instead:
 
-1. the activations are re-allocated per knot (bounded least squares, the
-   allocator's problem) where the repeated coarse activations do not give the
-   held force;
+1. the activations are re-allocated per knot (the minimum-current allocation, bounded
+   least squares where that fails) where the repeated coarse activations do not give the
+   held force (skipped when they already are that allocation);
 2. the knots that still violate a constraint family are grouped into windows
    (``pad`` knots either side, overlapping windows merged);
 3. each window is a fixed-horizon NLP of its own, every ball a variable, the
@@ -107,7 +107,8 @@ def _windows(bad: np.ndarray, pad: int, N: int) -> list[tuple[int, int]]:
     return out
 
 
-def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WINDOW_PAD_KNOTS) -> NlpSolution:
+def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WINDOW_PAD_KNOTS,
+                  allocated: bool = False) -> NlpSolution:
     """Repair ``guess`` (dynamically exact on the problem's grid, e.g. a refined coarse
     solution) window by window (module docstring).
 
@@ -116,6 +117,9 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
         guess: x (N, M, 4), u (N-1, M, 2), v (N-1, K') [SI], T.
         solve_window: callable (NlpProblem, Guess) -> NlpSolution (the SCP).
         pad: initial knots either side of a violating knot.
+        allocated: ``guess.v`` is already every knot's minimum-current allocation
+            (:func:`~magman_drake.planning.knot_allocation.min_current_allocation` of
+            ``guess``'s states and forces): step 1 would compute the same again and is skipped.
     Returns:
         NlpSolution on the whole grid; ``success`` only if every family holds on every
         knot; ``status`` says how many windows were solved and, on failure, which did not;
@@ -126,7 +130,8 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
     T = guess.T if guess.T is not None else problem.horizon
     h = T / (N - 1)
     x, u = np.array(guess.x, float), np.array(guess.u, float)
-    v = reallocate(problem, x, u, guess.v if guess.v is not None else np.zeros((N - 1, problem.K)))
+    v = guess.v if guess.v is not None else np.zeros((N - 1, problem.K))
+    v = np.array(v, float) if allocated else reallocate(problem, x, u, v)
     iterations, solved, failed = 0, [], []
     ratio = knot_violations(problem, x, u, v)
     windows = _windows(ratio > 1.0, pad, N)

@@ -135,7 +135,7 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
         sol = window_polish(pb, Guess(x=x, u=u, v=v_all, T=T),
                             lambda w, g: solve_scp(w, g, ScpOptions().with_defaults(warm_trust_radius_mm=3.0,
                                                                                      stop_when_feasible=True),
-                                                   verbose=False))
+                                                   verbose=False), allocated=bool(a.success))
         if not sol.success:
             log.info("replan of balls %s alone: %s", sub_idx, sol.status)
             return None
