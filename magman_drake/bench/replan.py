@@ -4,7 +4,8 @@ For each case the scenario is planned once; then at several times along that pla
 ball is displaced (a push: 6 mm sideways, 40 mm/s) and the replanner plans from the
 pushed state to the goals (:func:`~magman_drake.planning.replan.plan_and_verify`: the
 planner, then the independent check).  The wall time of each request, from the trigger
-to the verified plan, is reported as median and 95th percentile with the share of
+to the verified plan (for the warm ones the median of :data:`ROUNDS` plans of the same request),
+is reported as median and 95th percentile over the requests with the share of
 requests that gave a verified plan, and the median SCP iterations of the verified ones;
 each case twice, planned cold (the scenario's ``plan.init``) and warm-started from the
 rest of the plan (:func:`~magman_drake.planning.replan.warm_start`; for one ball solved on
@@ -46,6 +47,8 @@ RECOVERY_FINAL_M = 0.002
 CASES = (("1 ball", "simple.yaml"), ("4 balls", "four_balls_current.yaml"), ("8 balls", "thesis_eight_balls.yaml"))
 PERIOD_S = 0.01
 PUSH_M, PUSH_MPS = 0.006, 0.04
+ROUNDS = 3   # each warm request timed this often, its median counted: the VM's 40-100 ms freezes
+             # every few seconds otherwise set the p95 of 8 one-ball requests (~50 ms each)
 
 
 def _requests(trajectory, n: int, rng):
@@ -64,11 +67,13 @@ def _requests(trajectory, n: int, rng):
     return out
 
 
-def case_rows(label: str, file: str, repeats: int) -> list[dict]:
+def case_rows(label: str, file: str, repeats: int, rounds: int = ROUNDS) -> list[dict]:
     """The rows of one case: cold and warm-started replans of the same requests, and with
     several balls the warm replans of every ball against those of the pushed ball alone (the
     default, :mod:`~magman_drake.planning.replan_subset`; ``pushed_alone`` the share of
-    requests that took that path); ``cost_p50`` the median cost of the verified plans."""
+    requests that took that path); ``cost_p50`` the median cost of the verified plans.  Each
+    warm request is planned ``rounds`` times (the same plan) and counts with its median time
+    (``trigger_to_verified_p95_every_round``: the p95 over every round's time instead)."""
     scen = load_scenario(SCENARIOS / file)
     platform = Platform(scen.platform_params())
     first = planner.plan(scen, platform, period_s=PERIOD_S).trajectory
@@ -79,12 +84,16 @@ def case_rows(label: str, file: str, repeats: int) -> list[dict]:
     for mode, warm, subset in modes:
         rp = Replanner(scen, platform, PERIOD_S, ReplanConfig(enabled=True, pushed_alone=subset), blocking=True,
                        warm=warm)
-        times, iters, costs, alone, ok = [], [], [], 0, 0
+        times, every, iters, costs, alone, ok = [], [], [], [], 0, 0
         for t, state, b in _requests(first, repeats, np.random.default_rng(7)):
-            rec = rp.request(t, state, first, f"ball {b} pushed")
-            t0 = time.perf_counter()
-            new = rp.poll(rec.start_s)
-            times.append(time.perf_counter() - t0 if np.isnan(rec.wall_time_s) else rec.wall_time_s)
+            spent = []
+            for _ in range(rounds if warm else 1):
+                rec = rp.request(t, state, first, f"ball {b} pushed")
+                t0 = time.perf_counter()
+                new = rp.poll(rec.start_s)
+                spent.append(time.perf_counter() - t0 if np.isnan(rec.wall_time_s) else rec.wall_time_s)
+            times.append(float(np.median(spent)))
+            every += spent
             if new is not None:
                 ok += 1
                 iters.append(new.report.get("iterations", np.nan))
@@ -96,6 +105,8 @@ def case_rows(label: str, file: str, repeats: int) -> list[dict]:
         out += [{"case": case, "metric": "trigger_to_verified_p50", "value": float(np.median(ms)), "unit": "ms"},
                 {"case": case, "metric": "trigger_to_verified_p95", "value": float(np.percentile(ms, 95)),
                  "unit": "ms"},
+                {"case": case, "metric": "trigger_to_verified_p95_every_round",
+                 "value": float(np.percentile(np.array(every) * 1e3, 95)), "unit": "ms"},
                 {"case": case, "metric": "verified", "value": ok / len(times), "unit": "share"},
                 {"case": case, "metric": "scp_iterations_p50", "value": float(np.median(iters)) if iters else np.nan,
                  "unit": ""},

@@ -41,8 +41,12 @@ log = logging.getLogger(__name__)
 COARSE_KNOT_FACTOR = 3   # control periods per coarse knot interval (30 ms at 10 ms)
 MIN_COARSE_INTERVALS = 6  # a horizon with fewer coarse intervals is planned on the control grid
 # the coarse SCP's settings where the scenario gives none: no exact per-knot allocation after
-# each step (step 3 allocates on the fine grid)
-COARSE_SCP_OPTIONS = {"exact_allocation": False}
+# each step (step 3 allocates on the fine grid), and an activation trust bound of trust radius /
+# 2 mm instead of / 10 mm: after a rejected step the trust radius is a fraction of a millimetre
+# and the 10 mm bound held |dv| to ~0.02, so the activations crawled towards the optimum one
+# bounded step an iteration (40 one-ball replans, side by side: 20.0 -> 16.6 SCP iterations on
+# average, mean time -12 %, costs within -0.5 / +0.5 %; 5 mm: 16.8, +2.5 %)
+COARSE_SCP_OPTIONS = {"exact_allocation": False, "activation_trust_length_mm": 2.0}
 COARSE_MAX_BALLS = 1     # more balls are planned on the control grid: for four balls (four_balls_current)
                          # the coarse SCP took 34-71 iterations (9-11 s) and its refinement needed a
                          # 30 s window repair, against 12 s for the ordinary warm-started plan
