@@ -506,8 +506,14 @@ class ScpProgram:
 
     def _rebuild_sets(self, Xs, Vs=None):
         """Remake the per-knot sets at positions Xs [mm]; coils active in Vs (N-1, K) stay
-        (in the set of the ball nearest to them) so that no active coil is dropped."""
+        (in the set of the ball nearest to them) so that no active coil is dropped.  Sets equal
+        to the program's keep it as it is (every coefficient is set anew each iteration)."""
         new = self.problem.with_coil_sets(Xs / POS)
+        if Vs is None and new.ball_coils is not None and self.problem.ball_coils is not None \
+                and np.array_equal(new.ball_coils, self.problem.ball_coils):
+            self._set_positions = (Xs[:-1][:, :, [0, 2]] / POS).copy()
+            self.rebuilds += 1
+            return
         if Vs is not None and new.ball_coils is not None:
             pb = new
             r = Xs[:-1][:, :, [0, 2]] / POS                                     # (N-1, M, 2)
