@@ -48,8 +48,11 @@ MIN_COARSE_INTERVALS = 6  # a horizon with fewer coarse intervals is planned on 
 # average, mean time -12 %, costs within -0.5 / +0.5 %; 5 mm: 16.8, +2.5 %), and the SCP's
 # stopping tolerance rtol 1e-2 instead of 1e-3: the last iterations of a replan crawl (actual /
 # predicted reduction 0.1-0.4) for 0.1-0.3 % of its cost (the same 40: 16.6 -> 13.4 iterations,
-# mean time -12 %, costs within -4.8 / +1.7 % of those at 1e-3, median equal)
-COARSE_SCP_OPTIONS = {"exact_allocation": False, "activation_trust_length_mm": 2.0, "rtol": 1e-2}
+# mean time -12 %, costs within -4.8 / +1.7 % of those at 1e-3, median equal), and a force-model
+# tolerance of 0.01 mN (the plan check's, 1e-5 N) instead of 1e-3 mN: step 3 gives every fine knot
+# new activations anyway (13.4 -> 11.5 iterations, mean -10 %, costs within +-1 %)
+COARSE_SCP_OPTIONS = {"exact_allocation": False, "activation_trust_length_mm": 2.0, "rtol": 1e-2,
+                      "defect_tol_mN": 0.01}
 COARSE_MAX_BALLS = 1     # more balls are planned on the control grid: for four balls (four_balls_current)
                          # the coarse SCP took 34-71 iterations (9-11 s) and its refinement needed a
                          # 30 s window repair, against 12 s for the ordinary warm-started plan
