@@ -322,6 +322,30 @@ def test_no_coil_pushes_towards_the_bars_beyond_the_last_row():
     assert corner == pytest.approx(X.BRAKE_SHARE * avail) and corner < inst.brake_force_n == middle
 
 
+def test_an_approach_that_saturates_the_coils_is_planned_longer():
+    # rest at y = 100 mm to 180 mm/s at y = 170 mm (a loud strike's run-up): the shortest feasible
+    # horizon asks for over 90 % of the coils' force on most of its knots; with headroom the next
+    # longer one that does not is taken (saturated shares recomputed independently)
+    from magman_drake.demos.xylophone import segments as S
+    from magman_drake.planning.headroom import force_utilisation
+    from magman_drake.trajectory import Trajectory
+    P = Platform()
+
+    def saturated(x, u):
+        traj = Trajectory(t=np.arange(x.shape[0]) * 0.01, x=x[:, None], u=u[:, None])
+        return float(np.mean(np.nan_to_num(force_utilisation(P, traj)[:, 0]) > S.SATURATED_UTILISATION))
+
+    x0, x1 = np.array([0.05, 0.0, 0.10, 0.0]), np.array([0.05, 0.0, 0.17, 0.18])
+    xa, ua, _, na = S.plan_with_retries(P, x0, x1, 0.15, 0.6, 0.01, "t", {}, True, None)
+    xb, ub, _, nb = S.plan_with_retries(P, x0, x1, 0.15, 0.6, 0.01, "t", {}, True, None, headroom=True)
+    assert saturated(xa, ua) > S.SATURATED_SHARE >= saturated(xb, ub)
+    assert nb == na + round(S.RETRY_STEP_S / 0.01)          # the next horizon tried, not any longer one
+    assert xb[0] == pytest.approx(x0) and xb[-1] == pytest.approx(x1, abs=1e-9)
+    # no longer horizon in reach: the saturated one all the same
+    xc, uc, _, nc = S.plan_with_retries(P, x0, x1, na * 0.01, na * 0.01, 0.01, "t", {}, True, None, headroom=True)
+    assert nc == na and np.array_equal(xc, xa)
+
+
 def test_impossible_song_fails_clearly():
     sc, inst, song, P = _parse(_scenario([[0.1, 0.16]], [["G5", 0.0], ["G5", 0.3]]))
     with pytest.raises(X.XylophoneError) as info:

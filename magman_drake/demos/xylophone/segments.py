@@ -12,6 +12,8 @@ from magman_drake.model.platform import Platform
 from magman_drake.trajectory import Trajectory, minimum_jerk
 
 RETRY_STEP_S = 0.05  # horizons tried from the shortest up in steps of this [s]
+SATURATED_UTILISATION = 0.9  # an approach is passed over for a longer one when it asks for more than this
+SATURATED_SHARE = 0.5        # share of the coils' force (in its direction) on more than this share of its knots
 
 
 def lane_platform(platform: Platform, inst, lane) -> Platform:
@@ -70,6 +72,16 @@ def force_infeasible(platform: Platform, traj: Trajectory) -> str | None:
     return None
 
 
+def _tight(platform: Platform, x, u, period: float) -> bool:
+    """Whether the segment (x (N, 4), u (N-1, 2)) asks for more than :data:`SATURATED_UTILISATION`
+    of the force the coils give in its direction (:func:`~magman_drake.planning.headroom.force_utilisation`)
+    on more than :data:`SATURATED_SHARE` of its knots."""
+    from magman_drake.planning import headroom
+    traj = Trajectory(t=np.arange(x.shape[0]) * period, x=x[:, None], u=u[:, None])
+    ut = np.nan_to_num(headroom.force_utilisation(platform, traj)[:, 0], nan=0.0)
+    return bool(np.mean(ut > SATURATED_UTILISATION) > SATURATED_SHARE)
+
+
 def _horizons(t_min: float, t_max: float, period: float, name: str, prefer: float | None) -> list[int]:
     """Horizons [knots] to try: ``prefer`` [s] (clipped) first if given, then from t_min [s] (rounded
     up to the grid) in RETRY_STEP_S steps, and t_max [s]."""
@@ -88,16 +100,21 @@ def _horizons(t_min: float, t_max: float, period: float, name: str, prefer: floa
 
 
 def plan_with_retries(lane_p, x0, x1, t_min: float, t_max: float, period: float, name: str, overrides,
-                      use_planner: bool, progress, prefer: float | None = None):
+                      use_planner: bool, progress, prefer: float | None = None, headroom: bool = False):
     """:func:`plan_segment` x0 -> x1 over the first horizon in [t_min, t_max] [s] that works (``prefer``
     [s] first if given; a planner that breaks falls back to minimum jerk); returns (x, u, method,
-    steps) or raises XylophoneError with the last reason."""
+    steps) or raises XylophoneError with the last reason.  ``headroom``: a segment that saturates the
+    coils for most of its knots (:func:`_tight`) is passed over for the next longer horizon that
+    does not; if every one does, the first that works."""
     tried = _horizons(t_min, t_max, period, name, prefer)
-    last = None
+    last, first = None, None
     for n in tried:
         try:
             x, u, method = plan_segment(lane_p, x0, x1, n * period, period, name, overrides, use_planner)
-            return x, u, method, n
+            if not headroom or not _tight(lane_p, x, u, period):
+                return x, u, method, n
+            first = first or (x, u, method, n)
+            continue
         except ValueError as e:  # PlanningError is a ValueError
             last = str(e)
         except Exception as e:  # noqa: BLE001 - a broken planner: fall back to minimum jerk once
@@ -111,6 +128,8 @@ def plan_with_retries(lane_p, x0, x1, t_min: float, t_max: float, period: float,
                 return x, u, method, n
             except ValueError as e2:
                 last = str(e2)
+    if first is not None:
+        return first
     n_min, n_max = min(tried), max(tried)
     raise XylophoneError(f"{name}: no feasible motion in {n_min * period:.2f}-{n_max * period:.2f} s "
                          f"({last.split(': ', 1)[-1] if last else 'unknown'})")
@@ -120,15 +139,17 @@ def plan_approach(lane_p, x_strike, normal, depth_m: float, force_n: float, m_ef
                   t_min: float, t_max: float, period: float, name: str, overrides, use_planner: bool, progress):
     """rest -> strike in t_min..t_max [s]: a planned segment to the brake point ``depth_m`` [m] before
     the strike, then :func:`brake_segment` with the braking force ``force_n`` [N] on mass ``m_eff``
-    [kg] (depth 0: planned to the strike).  Returns (x, u, method, steps) like :func:`plan_with_retries`."""
+    [kg] (depth 0: planned to the strike), on the shortest horizon that leaves the tracker force
+    (``headroom`` of :func:`plan_with_retries`: a run-up that asks for all the coils have cannot make up
+    a lag, and its strike is late).  Returns (x, u, method, steps) like :func:`plan_with_retries`."""
     if depth_m <= 0:
         return plan_with_retries(lane_p, x_rest, x_strike, t_min, t_max, period, name, overrides,
-                                 use_planner, progress)
+                                 use_planner, progress, headroom=True)
     xb, ub = brake_segment(x_strike, normal, depth_m, force_n, m_eff, period)
     nb = ub.shape[0]
     bad = force_infeasible(lane_p, Trajectory(t=np.arange(nb + 1) * period, x=xb[:, None], u=ub[:, None]))
     if bad is not None:
         raise XylophoneError(f"{name}: the braking part needs {bad} (lower xylophone.brake_force_n)")
     x, u, method, n = plan_with_retries(lane_p, x_rest, xb[0], t_min - nb * period, t_max - nb * period,
-                                        period, name, overrides, use_planner, progress)
+                                        period, name, overrides, use_planner, progress, headroom=True)
     return np.concatenate([x, xb[1:]]), np.concatenate([u, ub]), method, n + nb
