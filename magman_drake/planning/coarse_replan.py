@@ -21,7 +21,7 @@ on the control grid (knots every ``period_s``) and the per-step knot allocations
 
 The result is a :class:`~magman_drake.planning.planner.PlanResult` like the planner's;
 its cost is at most somewhat above the fine grid's optimum (forces held ``factor`` times
-longer).  It is not a verified plan: :func:`~magman_drake.planning.replan.plan_and_verify`
+longer, and the coarse SCP stops earlier than a planner's: :data:`COARSE_SCP_OPTIONS`).  It is not a verified plan: :func:`~magman_drake.planning.replan.plan_and_verify`
 checks it (:func:`~magman_drake.planning.verify.verify_plan`) exactly as any plan.
 """
 
@@ -41,16 +41,10 @@ log = logging.getLogger(__name__)
 COARSE_KNOT_FACTOR = 3   # control periods per coarse knot interval (30 ms at 10 ms)
 MIN_COARSE_INTERVALS = 6  # a horizon with fewer coarse intervals is planned on the control grid
 # the coarse SCP's settings where the scenario gives none: no exact per-knot allocation after
-# each step (step 3 allocates on the fine grid), and an activation trust bound of trust radius /
-# 2 mm instead of / 10 mm: after a rejected step the trust radius is a fraction of a millimetre
-# and the 10 mm bound held |dv| to ~0.02, so the activations crawled towards the optimum one
-# bounded step an iteration (40 one-ball replans, side by side: 20.0 -> 16.6 SCP iterations on
-# average, mean time -12 %, costs within -0.5 / +0.5 %; 5 mm: 16.8, +2.5 %), and the SCP's
-# stopping tolerance rtol 1e-2 instead of 1e-3: the last iterations of a replan crawl (actual /
-# predicted reduction 0.1-0.4) for 0.1-0.3 % of its cost (the same 40: 16.6 -> 13.4 iterations,
-# mean time -12 %, costs within -4.8 / +1.7 % of those at 1e-3, median equal), and a force-model
-# tolerance of 0.01 mN (the plan check's, 1e-5 N) instead of 1e-3 mN: step 3 gives every fine knot
-# new activations anyway (13.4 -> 11.5 iterations, mean -10 %, costs within +-1 %)
+# each step and a force-model tolerance of the plan check's 0.01 mN (step 3 gives every fine knot
+# its own activations anyway); activation steps bounded by trust radius / 2 mm (at / 10 mm a
+# trust radius shrunk to a fraction of a millimetre held |dv| to ~0.02 an iteration); and rtol
+# 1e-2 (a replan's last iterations improve its cost by tenths of a percent)
 COARSE_SCP_OPTIONS = {"exact_allocation": False, "activation_trust_length_mm": 2.0, "rtol": 1e-2,
                       "defect_tol_mN": 0.01}
 COARSE_MAX_BALLS = 1     # more balls are planned on the control grid: for four balls (four_balls_current)
