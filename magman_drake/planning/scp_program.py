@@ -509,11 +509,8 @@ class ScpProgram:
         (in the set of the ball nearest to them) so that no active coil is dropped.  Sets equal
         to the program's keep it as it is (every coefficient is set anew each iteration)."""
         new = self.problem.with_coil_sets(Xs / POS)
-        if Vs is None and new.ball_coils is not None and self.problem.ball_coils is not None \
-                and np.array_equal(new.ball_coils, self.problem.ball_coils):
-            self._set_positions = (Xs[:-1][:, :, [0, 2]] / POS).copy()
-            self.rebuilds += 1
-            return
+        same = Vs is None and new.ball_coils is not None and self.problem.ball_coils is not None \
+            and np.array_equal(new.ball_coils, self.problem.ball_coils)
         if Vs is not None and new.ball_coils is not None:
             pb = new
             r = Xs[:-1][:, :, [0, 2]] / POS                                     # (N-1, M, 2)
@@ -521,7 +518,8 @@ class ScpProgram:
             near = np.argmin(np.sum((r[:, :, None, :] - cp[None, None]) ** 2, -1), axis=1)  # (N-1, K)
             n_idx, j_idx = np.nonzero(Vs > 0.0)
             new.ball_coils[n_idx, near[n_idx, j_idx], j_idx] = True
-        self._build(new)
+        if not same:
+            self._build(new)
         self._set_positions = (Xs[:-1][:, :, [0, 2]] / POS).copy()
         self.rebuilds += 1
 
