@@ -2,9 +2,14 @@
 
 A :class:`Trajectory` is what the planner produces and what the tracker
 follows: knots ``t`` (N,) [s], states ``x`` (N, M, 4) as [x, xd, y, yd]
-[m, m/s], held forces ``u`` (N-1, M, 2) [N] (u[n] acts on [t_n, t_n+1)),
-and optionally the coil activations ``v`` (N-1, K), currents (N-1, K) [A]
-and the coil positions (K, 2) [m] they refer to.
+[m, m/s] (or (N, M, 2) as [x, y] [m] where the dynamics are first order, DEPMan's), held forces
+``u`` (N-1, M, 2) [N] (u[n] acts on [t_n, t_n+1)), and optionally MagMan's coil activations
+``v`` (N-1, K), currents (N-1, K) [A] and the coil positions (K, 2) [m] they refer to.
+
+Every platform's actuator inputs are ``inputs`` (N-1, K) (MagMan: the activations; DEPMan:
+electrode phases [rad]; AcouMan: transducer phases [rad]) over ``actuators`` (K, 2) [m], and
+``input_detail`` holds what else a knot's inputs need (AcouMan: ``pressure_points``
+(N-1, M, 3) [m, m, Pa]); a plan file stores each under its own name.
 """
 
 from __future__ import annotations
@@ -20,6 +25,10 @@ from magman_drake import npz_input
 from magman_drake.model.platform import Platform
 from magman_drake.npz_input import NpzError, read_npz
 
+STATE_WIDTHS = (4, 2)  # [x, xd, y, yd] per ball, or [x, y] where the dynamics are first order
+# input_detail arrays a plan file may carry (name -> what it is)
+INPUT_DETAIL_KEYS = {"pressure_points": "(N-1, M, 3) pressure points [x m, y m, P Pa] (AcouMan)"}
+
 
 @dataclass
 class Trajectory:
@@ -30,16 +39,36 @@ class Trajectory:
     currents: np.ndarray | None = None
     coils: np.ndarray | None = None
     report: dict = field(default_factory=dict)
+    inputs: np.ndarray | None = None
+    actuators: np.ndarray | None = None
+    input_detail: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.t = np.asarray(self.t, dtype=float)
         self.x = np.asarray(self.x, dtype=float)
         self.u = np.asarray(self.u, dtype=float)
         n = self.t.shape[0]
-        if self.x.ndim != 3 or self.x.shape[0] != n or self.x.shape[2] != 4:
-            raise ValueError(f"x must be (N, M, 4) with N = len(t) = {n}, got {self.x.shape}")
+        if self.x.ndim != 3 or self.x.shape[0] != n or self.x.shape[2] not in STATE_WIDTHS:
+            raise ValueError(f"x must be (N, M, 4) or (N, M, 2) with N = len(t) = {n}, got {self.x.shape}")
         if self.u.shape != (n - 1, self.x.shape[1], 2):
             raise ValueError(f"u must be (N-1, M, 2) = {(n - 1, self.x.shape[1], 2)}, got {self.u.shape}")
+        if self.inputs is not None:
+            self.inputs = np.asarray(self.inputs, dtype=float)
+            if self.inputs.ndim != 2 or self.inputs.shape[0] != n - 1:
+                raise ValueError(f"inputs must be (N-1, K) with N - 1 = {n - 1}, got {self.inputs.shape}")
+        if self.actuators is not None:
+            self.actuators = np.asarray(self.actuators, dtype=float)
+            if self.inputs is not None and self.actuators.shape != (self.inputs.shape[1], 2):
+                raise ValueError(f"actuators must be (K, 2) = ({self.inputs.shape[1]}, 2), got {self.actuators.shape}")
+        self.input_detail = {k: np.asarray(a, dtype=float) for k, a in self.input_detail.items()}
+        for k, a in self.input_detail.items():
+            if a.shape[:1] != (n - 1,):
+                raise ValueError(f"input_detail {k!r} must have N - 1 = {n - 1} rows, got {a.shape}")
+
+    @property
+    def state_width(self) -> int:
+        """4 ([x, xd, y, yd]) or 2 ([x, y], first-order dynamics)."""
+        return self.x.shape[2]
 
     @property
     def num_balls(self) -> int:
@@ -77,14 +106,20 @@ class Trajectory:
 
     def positions(self) -> np.ndarray:
         """(N, M, 2) ball positions [m]."""
-        return self.x[:, :, [0, 2]]
+        return self.x if self.state_width == 2 else self.x[:, :, [0, 2]]
 
     def save(self, path: str) -> None:
         """Write an .npz with t, x, u, v, currents, coils and the report as JSON text."""
         arrays = {"t": self.t, "x": self.x, "u": self.u}
-        for k in ("v", "currents", "coils"):
+        for k in ("v", "currents", "coils", "inputs", "actuators"):
             if getattr(self, k) is not None:
                 arrays[k] = getattr(self, k)
+        if self.inputs is None and self.v is not None and self.coils is not None:
+            arrays["inputs"], arrays["actuators"] = self.v, self.coils  # every platform's names
+        for k, a in self.input_detail.items():
+            if k in arrays or k == "report":
+                raise ValueError(f"input_detail {k!r} would overwrite the plan file's {k!r}")
+            arrays[k] = a
         arrays["report"] = np.array(json.dumps(jsonable(self.report)))
         from magman_drake.atomic import save_npz
 
@@ -107,9 +142,10 @@ class Trajectory:
             raise NpzError(f"{path}: t: {len(t)} knot{'s' if len(t) != 1 else ''}; a trajectory needs at least 2")
         npz_input.strictly_increasing(t, "t", path)
         n = len(t)
-        x = npz_input.array(data, "x", path, f"(N, M, 4) = ({n}, M, 4) states [x, xd, y, yd]", ndim=3, hint=hint)
-        if x.shape[0] != n or x.shape[2] != 4 or x.shape[1] < 1:
-            raise NpzError(f"{path}: x: expected (N, M, 4) = ({n}, M, 4) states [x, xd, y, yd], got shape {x.shape}")
+        x_shape = f"(N, M, 4) = ({n}, M, 4) states [x, xd, y, yd] (or ({n}, M, 2) [x, y])"
+        x = npz_input.array(data, "x", path, x_shape, ndim=3, hint=hint)
+        if x.shape[0] != n or x.shape[2] not in STATE_WIDTHS or x.shape[1] < 1:
+            raise NpzError(f"{path}: x: expected {x_shape}, got shape {x.shape}")
         m = x.shape[1]
         u_shape = f"(N-1, M, 2) = ({n - 1}, {m}, 2) forces [N]"
         u = npz_input.array(data, "u", path, u_shape, ndim=3, hint=hint)
@@ -135,6 +171,21 @@ class Trajectory:
             if a.shape[1] != len(coils):
                 raise NpzError(f"{path}: {k}: {a.shape[1]} columns, but coils has {len(coils)} coils")
             kw[k] = a
+        if "inputs" in data and "v" not in data:
+            a = npz_input.array(data, "inputs", path, f"(N-1, K) = ({n - 1}, K) actuator inputs", ndim=2)
+            act = npz_input.array(data, "actuators", path, "(K, 2) actuator positions [m]", ndim=2)
+            if a.shape[0] != n - 1 or act.shape != (a.shape[1], 2):
+                raise NpzError(f"{path}: inputs: expected (N-1, K) = ({n - 1}, K) over actuators (K, 2), "
+                               f"got {a.shape} and {act.shape}")
+            kw["inputs"], kw["actuators"] = a, act
+            detail = {}
+            for k, what in INPUT_DETAIL_KEYS.items():
+                if k in data:
+                    d = npz_input.array(data, k, path, what, ndim=3)
+                    if d.shape[0] != n - 1:
+                        raise NpzError(f"{path}: {k}: expected {what}, got shape {d.shape}")
+                    detail[k] = d
+            kw["input_detail"] = detail
         report = {}
         if "report" in data:
             try:
@@ -278,7 +329,7 @@ class TrajectorySource(LeafSystem):
     """A planned discrete trajectory as reference signals, held at each knot.
 
     Outputs at time t the knot n with t_n <= t < t_n+1: ``reference_states``
-    (4M) x*[n] and ``reference_forces`` (2M) u*[n] [N]; after the last knot,
+    (4M, or 2M for first-order states) x*[n] and ``reference_forces`` (2M) u*[n] [N]; after the last knot,
     x*[N-1] and zero force (eq. 5.3).
     """
 
@@ -287,7 +338,7 @@ class TrajectorySource(LeafSystem):
         self._traj = trajectory
         m = trajectory.num_balls
         self._x = self.DeclareVectorOutputPort(
-            "reference_states", 4 * m, self._calc_x, prerequisites_of_calc={self.time_ticket()})
+            "reference_states", trajectory.state_width * m, self._calc_x, prerequisites_of_calc={self.time_ticket()})
         self._u = self.DeclareVectorOutputPort(
             "reference_forces", 2 * m, self._calc_u, prerequisites_of_calc={self.time_ticket()})
 
