@@ -19,7 +19,10 @@ from magman_drake import typed_config
 from magman_drake.errors import MagmanError
 from magman_drake.hardware_config import HardwareConfig, check_removed_fields
 from magman_drake.model.effects import PlantEffectsConfig  # noqa: F401 - part of SystemConfig
+from magman_drake.model.acouman import AcouManParams
+from magman_drake.model.depman import DepManParams
 from magman_drake.model.platform import Platform, PlatformParams
+from magman_drake.model.platform_variants import force_set_platform
 from magman_drake.typed_config import Check, register
 
 
@@ -208,6 +211,54 @@ def _platform_cross(p: PlatformParams, where: str, fail, context) -> None:
 
 
 register(PlatformParams, PLATFORM_CHECKS, _platform_cross)
+
+
+def _variant_cross(p, where: str, fail, context) -> None:
+    """DEPMan's or AcouMan's platform can be built from ``p`` (an array with a workspace)."""
+    try:
+        force_set_platform(p)
+    except (ValueError, ArithmeticError) as e:
+        raise fail(where or "platform", str(e)) from None
+
+
+_XY = {"length": 2, "shape": "[x, y] (two numbers in metres)"}
+register(DepManParams, {
+    "electrode_rows": _interval(5, 64, "electrodes per column (5 leave a workspace 2 pitches inside)"),
+    "electrode_cols": _interval(5, 64, "electrodes per row"),
+    "electrode_pitch_m": _interval(1e-6, 1e-2, "metres between electrode centres"),
+    "electrode_origin_m": _interval(-1.0, 1.0, "metres", **_XY),
+    "height_m": _interval(0.0, 1e-2, "metres", open_lo=True),
+    "amplitude_v": _interval(0.0, 1000.0, "volts", open_lo=True),
+    "k_dep_n_m2_per_v2": _interval(0.0, 1e-10, "N m^2/V^2", open_lo=True),
+    "cm_factor_real": _interval(-0.5, 1.0, "the Clausius-Mossotti factor's real part is in [-1/2, 1]"),
+    "cm_factor_imag": _interval(-1.0, 1.0, ""),
+    "mobility_m_per_n_s": _interval(0.0, 1e12, "m/(N s)", open_lo=True),
+    "levitation_force_n": _interval(0.0, 1e-6, "newtons", open_lo=True),
+    "control_period_s": _interval(1e-3, 1.0, "seconds"),
+    "max_lateral_force_n": _interval(0.0, 1e-6, "newtons", open_lo=True),
+    "particle_radius_m": _interval(0.0, 1e-3, "metres", open_lo=True),
+}, _variant_cross)
+register(AcouManParams, {
+    "transducer_rows": _interval(3, 64, "transducers per column (3 leave a workspace 1 pitch inside)"),
+    "transducer_cols": _interval(3, 64, "transducers per row"),
+    "transducer_pitch_m": _interval(1e-3, 0.1, "metres between transducer centres"),
+    "transducer_origin_m": _interval(-1.0, 1.0, "metres", **_XY),
+    "transducer_radius_m": _interval(0.0, 0.05, "metres", open_lo=True),
+    "source_strength_pa_m": _interval(0.0, 1e3, "Pa m", open_lo=True),
+    "frequency_hz": _interval(1e3, 1e7, "Hz"),
+    "sound_speed_m_s": _interval(1.0, 1e4, "m/s"),
+    "point_distance_m": _interval(0.0, 1.0, "metres", open_lo=True),
+    "ball_radius_m": _interval(0.0, 0.05, "metres", open_lo=True),
+    "push_gap_m": _interval(0.0, 0.05, "metres"),
+    "pressure_per_force_pa_per_n": _interval(0.0, 1e12, "Pa/N", open_lo=True),
+    "pressure_offset_pa": _interval(0.0, 1e5, "Pa"),
+    "max_pressure_pa": _interval(0.0, 1e5, "Pa", open_lo=True),
+    "min_point_separation_m": _interval(0.0, 1.0, "metres"),
+    "drag_per_s": _interval(0.0, 1e3, "1/s"),
+    "force_gain_per_kg": _interval(0.0, 1e9, "1/kg", open_lo=True),
+    "control_period_s": _interval(1e-3, 1.0, "seconds"),
+    "measurement_delay_s": _interval(0.0, 5.0, "seconds"),
+}, _variant_cross)
 def _system_cross(c: SystemConfig, where: str, fail, context) -> None:
     """On the platform (hardware, emulated) the latency the Kalman filter compensates is younger
     than the oldest frame the loop accepts (the measurement is taken that far back); replanning

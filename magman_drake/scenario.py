@@ -44,6 +44,7 @@ from magman_drake.errors import MagmanError
 from magman_drake.model.disturbances import DisturbanceError, parse_disturbances
 from magman_drake.model.obstacles import Circle, Rectangle
 from magman_drake.model.platform import Platform, PlatformParams
+from magman_drake.model.platform_variants import PlatformVariant, force_set_platform, platform_name
 from magman_drake.planning.geometry import obstacle_circles
 from magman_drake.planning.rrt import DEFAULT_ITERATIONS as DEFAULT_RRT_ITERATIONS
 from magman_drake.planning.rrt import DEFAULT_TIME_LIMIT_S as DEFAULT_RRT_TIME_LIMIT_S
@@ -154,7 +155,9 @@ class Scenario:
     """A validated task.
 
     ``platform_overrides``: the PlatformParams fields the file sets (name -> value), applied to
-    a system config's platform by :meth:`platform_params`.  ``duration``: simulated seconds for
+    a system config's platform by :meth:`platform_params` (MagMan).  ``platform_variant``: the
+    parameters of another platform the file names (``platform: !DepMan {...}``, ``!AcouMan``),
+    complete with their defaults; None for MagMan.  ``duration``: simulated seconds for
     ``magman sim`` (None: the command's default).  ``extra``: the command sections asked for
     with ``extra_keys``, as parsed.
     """
@@ -170,6 +173,7 @@ class Scenario:
     extra: dict = field(default_factory=dict)
     bases: tuple = ()  # the files this one's ``base:`` chain read, nearest first
     disturbances: tuple = ()  # pushes and holds (model.disturbances) applied while it runs
+    platform_variant: object = None  # DepManParams / AcouManParams, or None (MagMan)
     # which file of the chain holds each field (for messages; not part of the task)
     sources: typed_config.FieldSources | None = field(default=None, repr=False, compare=False)
 
@@ -201,7 +205,7 @@ class ScenarioFile:
 
     name: str | None = None
     description: str = ""
-    platform: PlatformParams = field(default_factory=PlatformParams)
+    platform: PlatformVariant = field(default_factory=PlatformParams)
     balls: list[Ball] = field(default_factory=list)
     obstacles: list[ObstacleSpec] = field(default_factory=list)
     duration: float | None = None
@@ -305,7 +309,7 @@ def _rectangle_cross(rect: Rectangle, where: str, fail, context) -> None:
 
 def _mm_pair(a: float, b: float) -> tuple[str, str]:
     """Two lengths [m] as mm, to 0.1 mm unless that shows them equal (then 0.001 mm)."""
-    digits = 1 if round(a * 1e3, 1) != round(b * 1e3, 1) else 3
+    digits = 1 if round(a * 1e3, 1) != round(b * 1e3, 1) and min(a, b) >= 1e-3 else 3
     return f"{a * 1e3:.{digits}f}", f"{b * 1e3:.{digits}f}"
 
 
@@ -327,25 +331,51 @@ def _obstacle_problem(p, circles, owners, obstacles, need: float) -> str | None:
     return None
 
 
+def _task_geometry(params, margin: float):
+    """(on the area? (p) -> bool, the area as text, object radius r [m], centre separation needed
+    [m], what r and the margin are, as text) of the platform ``params`` names."""
+    fs = force_set_platform(params)
+    if fs is None:
+        platform = Platform(params)
+        lo, hi = platform.plate_min, platform.plate_max
+        rb, need, what = platform.ball_radius, 2 * platform.ball_radius + margin, "2 r + safety margin"
+    else:
+        lo, hi = fs.workspace_min, fs.workspace_max
+        rb, need = fs.object_radius_m, fs.min_separation_m + margin
+        what = f"{platform_name(params)}'s separation {fs.min_separation_m * 1e3:g} mm + safety margin"
+
+    def on(p):
+        return bool(np.all(p >= lo - 1e-12) and np.all(p <= hi + 1e-12))
+
+    area = f"the {'plate' if fs is None else platform_name(params) + ' workspace'} [{lo.tolist()}, {hi.tolist()}] m"
+    return on, area, rb, need, what
+
+
 def _scenario_cross(spec: ScenarioFile, where: str, fail, context) -> None:
-    """Every start and goal on the plate, at least r + plan.safety_margin from every obstacle
-    (the circles the planner covers it with) and 2 r + plan.safety_margin from every other
-    ball's start (goal), so that a task no plan can meet is refused before any work."""
-    platform = Platform(spec.platform)
-    rb, margin = platform.ball_radius, spec.plan.safety_margin
+    """Every start and goal on the plate (another platform's workspace), at least r +
+    plan.safety_margin from every obstacle (the circles the planner covers it with) and the
+    platform's separation + plan.safety_margin from every other ball's start (goal), so that a task
+    no plan can meet is refused before any work; a platform planned in its force set has the force
+    cost only."""
+    margin = spec.plan.safety_margin
+    try:
+        on, area, rb, need, what = _task_geometry(spec.platform, margin)
+    except (ValueError, ArithmeticError) as e:
+        raise fail("platform", str(e)) from None
+    if force_set_platform(spec.platform) is not None and spec.plan.cost != "force":
+        raise fail("plan.cost", f"{spec.plan.cost!r}: {platform_name(spec.platform)} is planned in the force it "
+                                "can reach, with the force cost only (plan.cost: force)")
     obstacles = [o.circle if o.circle is not None else o.rectangle for o in spec.obstacles]
     circles, owners = obstacle_circles(obstacles, return_owners=True)
     sizes = f"(r = {rb * 1e3:g} mm, plan.safety_margin = {margin * 1e3:g} mm)"
     for i, ball in enumerate(spec.balls):
         for key in ("start", "goal"):
             p = getattr(ball, key)
-            if not platform.on_plate(p)[0]:
-                raise fail(f"balls[{i}].{key}", f"{p.tolist()} is off the plate "
-                                                f"[{platform.plate_min.tolist()}, {platform.plate_max.tolist()}] m")
+            if not on(p):
+                raise fail(f"balls[{i}].{key}", f"{p.tolist()} is off {area}")
             bad = _obstacle_problem(p, circles, owners, obstacles, rb + margin)
             if bad is not None:
                 raise fail(f"balls[{i}].{key}", f"{bad} {sizes}")
-    need = 2 * rb + margin
     for key in ("start", "goal"):
         for i in range(len(spec.balls)):
             for j in range(i):
@@ -353,7 +383,7 @@ def _scenario_cross(spec: ScenarioFile, where: str, fail, context) -> None:
                 if dist < need - SEPARATION_TOL_M:
                     got, want = _mm_pair(dist, need)
                     raise fail(f"balls[{i}].{key}", f"balls {i} and {j} {key} {got} mm apart, closer than "
-                                                    f"2 r + safety margin = {want} mm {sizes}")
+                                                    f"{what} = {want} mm {sizes}")
 
 
 _COORD = Check(lo=-10.0, hi=10.0, why="metres", length=2, shape=XY, required=True)
@@ -417,12 +447,14 @@ def parse_scenario(raw: Any, path: str = "<scenario>", extra_keys: set[str] = fr
                                               sources("disturbances") if sources is not None else path)
     except DisturbanceError as e:
         raise ScenarioError(str(e)) from None
-    given = raw.get("platform") or {}
+    magman = isinstance(spec.platform, PlatformParams)
+    given = (raw.get("platform") or {}) if magman else {}
     return Scenario(name=spec.name if spec.name is not None else Path(path).stem, path=path,
                     description=spec.description, balls=spec.balls,
                     obstacles=[o.circle if o.circle is not None else o.rectangle for o in spec.obstacles],
                     plan=spec.plan, platform_overrides={k: getattr(spec.platform, k) for k in given},
-                    duration=spec.duration, extra=extra, disturbances=pushes_and_holds, sources=sources)
+                    duration=spec.duration, extra=extra, disturbances=pushes_and_holds, sources=sources,
+                    platform_variant=None if magman else spec.platform)
 
 
 def load_scenario(path: str | Path, extra_keys: set[str] = frozenset()) -> Scenario:

@@ -17,6 +17,11 @@ A file goes through four steps, each reporting a problem as ``error("FILE: FIELD
 :func:`vec2` and :func:`mapping` apply the same rules to hand-parsed sections, reporting
 through ``fail = failer(SomeError, path)``: ``fail(field, message)`` is the exception to raise.
 
+Typed variants: a field whose type is a union of dataclasses (``platform: PlatformParams |
+DepManParams | AcouManParams``) is written with a YAML tag naming the variant,
+``platform: !DepMan {electrode_rows: 8}`` (the class's ``yaml_tag``, else its name); without a tag
+it is the union's first class.  :class:`Tagged` carries the tag from step 1 to step 2.
+
 This module has no ``from __future__ import annotations``: yaml_load_typed reads the field
 types of the dataclasses, which must be real types, not strings.
 """
@@ -233,6 +238,54 @@ def mapping(value, name: str, fail: Fail, allowed, required=()) -> dict:
 # ---------------------------------------------------------------------------
 # Step 2: the parsed data against the field types.
 
+class Tagged(dict):
+    """A YAML mapping written with a tag, ``!DepMan {...}``: the mapping, and the tag's name in
+    :attr:`tag` (``DepMan``)."""
+
+    def __init__(self, tag: str = "", data=()):
+        super().__init__(data)
+        self.tag = tag
+
+
+def variant_tag(cls: type) -> str:
+    """The YAML tag (without ``!``) that selects dataclass ``cls`` in a typed variant."""
+    return getattr(cls, "yaml_tag", cls.__name__)
+
+
+def variants_of(hint) -> list:
+    """The dataclasses of a typed-variant field type (a union of two or more), else []."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) >= 2 and all(dataclasses.is_dataclass(a) for a in args):
+            return args
+    return []
+
+
+def _conform_variant(variants: list, value, name: str, fail: Fail, free: list, attrs: tuple) -> None:
+    """The variant ``value`` selects by its tag (untagged: the first), built now and set on the
+    loaded object later (through ``free``) because yaml_load_typed cannot see the tag."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    tags = {variant_tag(v): v for v in variants}
+    allowed = ", ".join(f"!{t}" for t in tags)
+    if isinstance(value, Tagged):
+        cls = tags.get(value.tag)
+        if cls is None:
+            raise fail(name, f"unknown variant !{value.tag} (allowed: {allowed})")
+    elif value is None or isinstance(value, dict):
+        cls = variants[0]
+    else:
+        raise fail(name, f"expected a mapping, optionally tagged with one of {allowed}, got {type(value).__name__}")
+    inner: list = []
+    clean = conform(cls, dict(value or {}), name, fail, inner)
+    try:
+        obj = yaml_load_typed(schema=cls, data=yaml.safe_dump(clean), defaults=cls(), retain_map_defaults=True)
+    except (RuntimeError, ValueError, TypeError, AssertionError) as e:  # conform should have caught it
+        raise fail(name, " ".join(str(e).split())) from None
+    for sub, v in inner:
+        _set_path(obj, sub, copy.deepcopy(v))
+    free.append((attrs, obj))
+
 def _optional_of(hint):
     if typing.get_origin(hint) in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
@@ -274,6 +327,9 @@ def _conform_value(hint, value, name: str, c: Check, fail: Fail, free: list, att
         return None
     if hint is np.ndarray:
         return _vector(value, name, fail, c)
+    variants = variants_of(hint)
+    if variants:
+        return _conform_variant(variants, value, name, fail, free, attrs)
     if typing.get_origin(hint) is list:
         (elem,) = typing.get_args(hint)
         if elem in (float, int):
@@ -320,7 +376,7 @@ def conform(schema: type, data, where: str, fail: Fail, free: list | None = None
             raise fail(dotted(where, name), "missing" if name not in data else f"expected {c.shape or 'a value'}")
         if name in data:
             value = _conform_value(f.type, data[name], dotted(where, name), c, fail, free, attrs + (name,))
-            if not (f.type is dict or _optional_of(f.type) is dict):
+            if not (f.type is dict or _optional_of(f.type) is dict or variants_of(f.type)):
                 out[name] = value
     return out
 
@@ -353,7 +409,7 @@ def load_typed(schema: type, data, path: str, error: type, context: dict | None 
     except (RuntimeError, ValueError, TypeError, AssertionError) as e:  # conform should have caught it
         raise fail("", " ".join(str(e).split())) from None
     for attrs, value in free:
-        _set_path(obj, attrs, copy.deepcopy(value))
+        _set_path(obj, attrs, value if dataclasses.is_dataclass(value) else copy.deepcopy(value))
     validate(obj, "", fail, context or {})
     return obj
 
@@ -419,6 +475,18 @@ class UniqueKeyLoader(yaml.SafeLoader):
                         f"duplicate key {key!r} (first on line {seen[key] + 1})", key_node.start_mark)
                 seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep=deep)
+
+
+def _construct_tagged(loader: UniqueKeyLoader, suffix: str, node) -> Tagged:
+    """``!Name {mapping}`` (or a bare ``!Name``: every field at its default) -> Tagged."""
+    if isinstance(node, yaml.MappingNode):
+        return Tagged(suffix, loader.construct_mapping(node, deep=True))
+    if isinstance(node, yaml.ScalarNode) and node.value == "":
+        return Tagged(suffix, {})
+    raise yaml.constructor.ConstructorError(None, None, f"the tag !{suffix} must mark a mapping", node.start_mark)
+
+
+UniqueKeyLoader.add_multi_constructor("!", _construct_tagged)
 
 
 def _read_bytes(path: str, error: type) -> str:
@@ -489,6 +557,8 @@ def deep_merge(base, over, fail: Fail | None = None, keep_null: frozenset = froz
     silently, so it is ``fail(FIELD, ...)``.  Inside a list (replaced whole) nothing is removed."""
     if not (isinstance(base, dict) and isinstance(over, dict)):
         return _without_nulls(over, keep_null, where)
+    if isinstance(over, Tagged) and getattr(base, "tag", None) != over.tag:
+        return _without_nulls(over, keep_null, where)  # another variant: the base's fields are not its
     out = copy.deepcopy(base)
     for k, v in over.items():
         name = dotted(where, str(k))
@@ -519,8 +589,9 @@ def _without_nulls(value, keep_null: frozenset, where: str):
     keys whose value is null (:func:`deep_merge`), recursively through mappings."""
     if not isinstance(value, dict):
         return copy.deepcopy(value)
-    return {k: _without_nulls(v, keep_null, dotted(where, str(k))) for k, v in value.items()
+    kept = {k: _without_nulls(v, keep_null, dotted(where, str(k))) for k, v in value.items()
             if v is not None or dotted(where, str(k)) in keep_null}
+    return Tagged(value.tag, kept) if isinstance(value, Tagged) else kept
 
 
 class FieldSources:

@@ -221,6 +221,15 @@ def entries(cls: type, prefix: str = "", skip: tuple = ()) -> list[Entry]:
         description = described.get(f.name, "")
         default = _default(f)
         nested = None
+        variants = typed_config.variants_of(hint)
+        if variants:  # a typed variant: each class's keys under ``key (!Tag)``
+            tags = [typed_config.variant_tag(v) for v in variants]
+            kind = f"mapping tagged {', '.join('!' + t for t in tags)} (untagged: !{tags[0]})"
+            out.append(Entry(key=key, kind=kind, default="(the keys below)", accepts=accepts_text(c),
+                             unit="", description=description, owner=cls))
+            for v, t in zip(variants, tags):
+                out.extend(entries(v, f"{key} (!{t})"))
+            continue
         if dataclasses.is_dataclass(inner):
             nested, shown = inner, "(the keys below)" if default is not None else "null"
         elif typing.get_origin(inner) is list and dataclasses.is_dataclass(typing.get_args(inner)[0]):

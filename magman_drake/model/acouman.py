@@ -20,9 +20,8 @@ Identified dynamics per axis (3.5): x'' = -drag x' + gain F, sampled every 20 ms
 measured 80 ms late.  Pure NumPy/SciPy, SI units.
 """
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from scipy.special import j1
@@ -31,6 +30,8 @@ from scipy.special import j1
 @dataclass
 class AcouManParams:
     """Constants of AcouMan; defaults are DistCtrl4DistMan.jl's (field) and aa4cc/AcouMan's (model A)."""
+
+    yaml_tag: ClassVar[str] = "AcouMan"  # selects it in a typed variant: platform: !AcouMan {...}
 
     transducer_rows: int = 8  # along y
     transducer_cols: int = 8  # along x

@@ -15,9 +15,8 @@ the fixed height ``height_m``; the planar dynamics are overdamped, x' = mu F_xy.
 Every force evaluation sums over all electrodes (as the package does).  Pure NumPy, SI units.
 """
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -27,6 +26,8 @@ from magman_drake.model.dep_field import ElectrodeField
 @dataclass
 class DepManParams:
     """Constants of DEPMan; defaults are DistCtrl4DistMan.jl's (platforms.md 2.1-2.4)."""
+
+    yaml_tag: ClassVar[str] = "DepMan"  # selects it in a typed variant: platform: !DepMan {...}
 
     electrode_rows: int = 16  # along y
     electrode_cols: int = 16  # along x

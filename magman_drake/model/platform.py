@@ -14,6 +14,7 @@ Symbols follow the thesis:
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -30,6 +31,8 @@ class PlatformParams:
     Defaults are the thesis's values (1.2.1, 1.2.2, eq. 3.7) and this
     project's ball (a 10 mm steel ball).
     """
+
+    yaml_tag: ClassVar[str] = "MagMan"  # selects it in a typed variant: platform: !MagMan {...}
 
     coil_rows: int = 8
     coil_cols: int = 8
