@@ -22,7 +22,7 @@ from magman_drake.model.effects import PlantEffectsConfig  # noqa: F401 - part o
 from magman_drake.model.acouman import AcouManParams
 from magman_drake.model.depman import DepManParams
 from magman_drake.model.platform import Platform, PlatformParams
-from magman_drake.model.platform_variants import force_set_platform
+from magman_drake.model.platform_variants import FORCE_SET_PLATFORMS, PlatformVariant, force_set_platform
 from magman_drake.typed_config import Check, register
 
 
@@ -167,6 +167,69 @@ class SystemConfig:
     replan: ReplanConfig = field(default_factory=ReplanConfig)
 
 
+@dataclass
+class ForceSetSensorConfig:
+    """The simulated camera of DEPMan or AcouMan: Gaussian noise on each position [m] with a fixed
+    seed, positions reported ``measurement_delay_s`` late (null: the platform's, AcouMan 80 ms;
+    a whole number of control periods)."""
+
+    noise_std_m: float = 0.0
+    seed: int = 0
+    measurement_delay_s: float | None = None
+
+
+@dataclass
+class ForceSetEstimatorConfig:
+    """The delayed Kalman filter (a force disturbance estimated beside each object's state, the
+    delay compensated by predicting over it with the forces applied since).
+
+    measurement_std_m: its measurement noise [m] (null: the sensor's, or 1 % of the display unit);
+    force_std: an unknown force held over a period, as a fraction of the disc's radius;
+    disturbance_std: the disturbance's random walk per period, as that fraction."""
+
+    measurement_std_m: float | None = None
+    force_std: float = 0.05
+    disturbance_std: float = 0.01
+
+
+@dataclass
+class ForceSetTrackerConfig:
+    """The LQR of each object on the platform's dynamics (diagonal weights per axis and period).
+
+    q_position: weight of a position error of one display unit (1 um on DEPMan, 1 mm on AcouMan);
+    q_velocity: of a velocity error of one display unit per second (second-order dynamics only);
+    r_force: of a force correction as large as the disc's radius (max_lateral_force_n)."""
+
+    q_position: float = 1.0
+    q_velocity: float = 1.0
+    r_force: float = 100.0
+
+
+@dataclass
+class ForceSetSystemConfig:
+    """A simulated closed loop of a platform planned in its force set (``platform: !DepMan`` or
+    ``!AcouMan``): trajectory -> LQR tracker -> input allocator (phases) -> the platform's force
+    on the objects -> delayed, noisy position sensor -> delayed Kalman estimator.  Hardware for
+    these platforms is out of scope (no protocol is public).
+
+    control_period_s: null takes the platform's (DEPMan 40 ms, AcouMan 20 ms).
+    substeps: the plant recomputes the force at the objects' positions this many times per period.
+    """
+
+    kind: str = "simulation"
+    platform: PlatformVariant = field(default_factory=DepManParams)
+    control_period_s: float | None = None
+    substeps: int = 4
+    sensor: ForceSetSensorConfig = field(default_factory=ForceSetSensorConfig)
+    estimator: ForceSetEstimatorConfig = field(default_factory=ForceSetEstimatorConfig)
+    tracker: ForceSetTrackerConfig = field(default_factory=ForceSetTrackerConfig)
+    visualization: VisualizationConfig = field(default_factory=VisualizationConfig)
+
+    def period_s(self) -> float:
+        """The control period [s]: this config's, else the platform's."""
+        return self.control_period_s if self.control_period_s is not None else float(self.platform.control_period_s)
+
+
 SYSTEM_KINDS = ("simulation", "hardware", "emulated")
 REPLAN_TIME_LIMIT_MIN_S = 0.1
 SEED_MAX = 2 ** 32 - 1
@@ -248,6 +311,7 @@ register(AcouManParams, {
     "frequency_hz": _interval(1e3, 1e7, "Hz"),
     "sound_speed_m_s": _interval(1.0, 1e4, "m/s"),
     "point_distance_m": _interval(0.0, 1.0, "metres", open_lo=True),
+    "sin_theta_offset": _interval(0.0, 1e-3, "the package adds 1e-6 to sin(theta)"),
     "ball_radius_m": _interval(0.0, 0.05, "metres", open_lo=True),
     "push_gap_m": _interval(0.0, 0.05, "metres"),
     "pressure_per_force_pa_per_n": _interval(0.0, 1e12, "Pa/N", open_lo=True),
@@ -333,6 +397,53 @@ register(ReplanConfig, {
 })
 
 
+def _force_set_system_cross(c: ForceSetSystemConfig, where: str, fail, context) -> None:
+    if force_set_platform(c.platform) is None:
+        raise fail(typed_config.dotted(where, "platform"), "a force-set system config names !DepMan or !AcouMan "
+                                                           "(MagMan's systems are systems/simulation.yaml and the others)")
+
+
+register(ForceSetSystemConfig, {
+    "kind": Check(choices=("simulation",), why="DEPMan and AcouMan are simulated only: no hardware protocol is public"),
+    "control_period_s": _interval(1e-3, 1.0, "seconds; null: the platform's"),
+    "substeps": _interval(1, 100, "force evaluations per control period"),
+}, _force_set_system_cross)
+register(ForceSetSensorConfig, {"noise_std_m": _interval(0.0, 0.01, "metres"), "seed": _seed(),
+                                "measurement_delay_s": _interval(0.0, 5.0, "seconds; null: the platform's")})
+register(ForceSetEstimatorConfig, {
+    "measurement_std_m": _interval(0.0, 0.01, "metres", open_lo=True),
+    "force_std": _interval(0.0, 10.0, "of the disc's radius", open_lo=True),
+    "disturbance_std": _interval(0.0, 10.0, "of the disc's radius"),
+})
+register(ForceSetTrackerConfig, {
+    "q_position": _interval(0.0, 1e9, "per display unit squared", open_lo=True),
+    "q_velocity": _interval(0.0, 1e9, "per (display unit per second) squared"),
+    "r_force": _interval(0.0, 1e9, "per (disc radius) squared", open_lo=True),
+})
+
+
+FORCE_SET_PARAMS = tuple(FORCE_SET_PLATFORMS)
+
+
+def is_force_set_config(raw) -> bool:
+    """Whether parsed system-config data names DEPMan or AcouMan (``platform: !DepMan``)."""
+    tag = getattr(raw.get("platform"), "tag", None) if isinstance(raw, dict) else None
+    return tag in {typed_config.variant_tag(cls) for cls in FORCE_SET_PARAMS}
+
+
+def load_force_set_system_config(path: str) -> ForceSetSystemConfig:
+    """Load a DEPMan or AcouMan system config (systems/depman.yaml, acouman.yaml).  ConfigError."""
+    path = str(path)
+    files: list = []
+    raw = typed_config.read_with_bases(path, ConfigError, sources=files,
+                                       keep_null=typed_config.nulls_kept(ForceSetSystemConfig))
+    sources = typed_config.FieldSources(path, files)
+    if not is_force_set_config(raw):
+        raise ConfigError(f"{path}: platform: a MagMan system config; a DEPMan or AcouMan scenario needs one "
+                          "whose platform is !DepMan or !AcouMan (systems/depman.yaml, systems/acouman.yaml)")
+    return typed_config.load_typed(ForceSetSystemConfig, raw, path, ConfigError, source=sources)
+
+
 # system configs that were variants of another, by file name: the one they were folded into
 FOLDED_SYSTEMS = {"simulation_replan.yaml": "simulation.yaml", "realistic_replan.yaml": "realistic.yaml"}
 
@@ -343,6 +454,9 @@ def load_system_config(path: str) -> SystemConfig:
     files: list = []
     raw = typed_config.read_with_bases(path, ConfigError, sources=files, keep_null=typed_config.nulls_kept(SystemConfig))
     sources = typed_config.FieldSources(path, files)  # an error names the file of the chain that holds the field
+    if is_force_set_config(raw):
+        raise ConfigError(f"{path}: platform: !{raw['platform'].tag} is planned and simulated with its own "
+                          "scenarios (scenarios/depman_*.yaml, acouman_*.yaml); this command runs MagMan")
     check_removed_fields(raw, typed_config.failer(ConfigError, path, sources))
     try:
         return typed_config.load_typed(SystemConfig, {} if raw is None else raw, path, ConfigError, source=sources)

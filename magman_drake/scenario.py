@@ -154,8 +154,8 @@ class PlanConfig:
 class Scenario:
     """A validated task.
 
-    ``platform_overrides``: the PlatformParams fields the file sets (name -> value), applied to
-    a system config's platform by :meth:`platform_params` (MagMan).  ``platform_variant``: the
+    ``platform_overrides``: the platform fields the file sets (name -> value), applied to a
+    system config's platform (MagMan: by :meth:`platform_params`).  ``platform_variant``: the
     parameters of another platform the file names (``platform: !DepMan {...}``, ``!AcouMan``),
     complete with their defaults; None for MagMan.  ``duration``: simulated seconds for
     ``magman sim`` (None: the command's default).  ``extra``: the command sections asked for
@@ -448,7 +448,7 @@ def parse_scenario(raw: Any, path: str = "<scenario>", extra_keys: set[str] = fr
     except DisturbanceError as e:
         raise ScenarioError(str(e)) from None
     magman = isinstance(spec.platform, PlatformParams)
-    given = (raw.get("platform") or {}) if magman else {}
+    given = raw.get("platform") or {}
     return Scenario(name=spec.name if spec.name is not None else Path(path).stem, path=path,
                     description=spec.description, balls=spec.balls,
                     obstacles=[o.circle if o.circle is not None else o.rectangle for o in spec.obstacles],
