@@ -123,3 +123,58 @@ def left_plate(t, p, platform) -> list[dict]:
         n = int(np.argmax(off[:, k]))
         out.append({"ball": int(k), "time_s": float(t[n]), "position_m": [float(v) for v in p[n, k]]})
     return sorted(out, key=lambda e: e["time_s"])
+
+
+def force_set_tracking_metrics(log: dict, trajectory, platform, obstacles=()) -> dict:
+    """Tracking metrics of a run on a platform planned in its force set (DEPMan, AcouMan) from its
+    log (force_set_loop.run_force_set_loop), SI units, through the platform's interface:
+
+    rms_error_m, max_error_m: |r - r*| over every sample and object (true positions);
+    final_error_m: largest distance of an object from its planned final position at the end;
+    min_separation_m, min_clearance_m: as :func:`tracking_metrics` (the platform's object radius);
+    collision: two objects touching (centres closer than 2 r) or one touching an obstacle;
+    below_separation: two objects closer than the platform's min_separation_m (AcouMan: their
+        pressure points could come closer than 35 mm);
+    left_workspace: the objects whose centre left the workspace (as :func:`left_plate`);
+    allocation_time_median_s, allocation_time_p95_s: the allocator's wall time per tick;
+    allocation_failures: ticks whose inputs missed the requested force (the allocator's tolerance);
+    force_error_rel_max: the largest |F_true - F_requested| / max_lateral_force_n over the ticks
+    the allocator reached (the model at the estimate against the truth).
+    """
+    dyn = platform.dynamics
+    t = np.asarray(log["t"])
+    p = dyn.positions(np.asarray(log["x"]))
+    pr = dyn.positions(np.asarray(log["x_ref"]))
+    err = np.linalg.norm(p - pr, axis=-1)
+    goal = trajectory.positions()[-1]
+    rb = platform.object_radius_m
+    clearance = float("inf")
+    for obs in obstacles:
+        clearance = min(clearance, float(np.min(obs.distance(p))) - rb)
+    sep = _pairwise_min(p)
+    lo, hi = platform.workspace_min, platform.workspace_max
+    off = np.any((p < lo) | (p > hi), axis=-1)
+    left = [{"object": int(k), "time_s": float(t[int(np.argmax(off[:, k]))]),
+             "position_m": [float(v) for v in p[int(np.argmax(off[:, k])), k]]}
+            for k in np.flatnonzero(off.any(axis=0))]
+    ts = np.asarray(log.get("allocation_time_s", np.zeros(0)), dtype=float)[1:]
+    ok = np.asarray(log.get("allocation_success", np.ones(len(t), bool)), dtype=bool)
+    fd, f = np.asarray(log["forces_desired"]), np.asarray(log["forces"])
+    # the force asked for at t_k acts over [t_k, t_k+1] and is logged as acting at t_k+1
+    gap = np.linalg.norm(f[1:] - fd[:-1], axis=-1).max(axis=1) / platform.max_lateral_force_n if len(t) > 1 else np.zeros(0)
+    reached = ok[1:] if ok.shape[0] == len(t) else np.ones(max(len(t) - 1, 0), bool)
+    return {
+        "rms_error_m": float(np.sqrt(np.mean(err ** 2))),
+        "max_error_m": float(np.max(err)),
+        "final_error_m": float(np.max(np.linalg.norm(p[-1] - goal, axis=-1))),
+        "min_separation_m": sep,
+        "min_clearance_m": clearance,
+        "collision": bool(sep < 2 * rb or clearance < 0),
+        "below_separation": bool(sep < platform.min_separation_m - 1e-12),
+        "left_workspace": left,
+        "allocation_time_median_s": float(np.median(ts)) if ts.size else float("nan"),
+        "allocation_time_p95_s": float(np.percentile(ts, 95)) if ts.size else float("nan"),
+        "allocation_failures": int(np.sum(~reached)),
+        "force_error_rel_max": float(np.max(gap[reached])) if np.any(reached) else float("nan"),
+        "platform": platform.name,
+    }

@@ -7,6 +7,7 @@ import os
 
 import numpy as np  # noqa: E402
 
+from magman_drake.cli import force_set
 from magman_drake.cli.common import EXIT_LEFT_PLATE, UserError, say
 from magman_drake.cli.outputs import contact_lines, cover, finish_outputs, meshcat_for, write_log
 from magman_drake.cli.planning_process import plan_scenario
@@ -21,6 +22,11 @@ def _load(scenario_path: str, system_path: str):
     system_path = resolve_system_path(system_path)
     config = load_system_config(system_path)  # the system config first: its errors before any work
     scenario = load_scenario(scenario_path)
+    if scenario.platform_variant is not None:
+        from magman_drake.model.platform_variants import platform_name
+
+        raise UserError(f"{scenario.path}: platform: {platform_name(scenario.platform_variant)} is planned and "
+                        "simulated (`magman plan`, `magman sim`); hardware, live and xylophone runs are MagMan's")
     check_scenario_period(scenario, config.control_period_s, system_path)
     try:
         platform = scenario_platform(config, scenario.platform_overrides)
@@ -142,6 +148,9 @@ def cmd_sim(args) -> int:
     from magman_drake.diagram import assemble_closed_loop, run_closed_loop
     from magman_drake.station import make_station
 
+    other = force_set.force_set_scenario(args.scenario)
+    if other is not None:
+        return force_set.cmd_sim(args, other)
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     if config.kind != "simulation":
         raise UserError(f"{system_path}: kind is {config.kind!r}; use `magman run` for hardware and emulated systems")
@@ -295,6 +304,9 @@ def _live_end(args, end, report: dict) -> int:
 
 
 def cmd_plan(args) -> int:
+    other = force_set.force_set_scenario(args.scenario)
+    if other is not None:
+        return force_set.cmd_plan(args, other)
     scenario, config, system_path, platform = _load(args.scenario, args.system)
     result = plan_scenario(scenario, platform, config.control_period_s)
     result.trajectory.save(args.out)

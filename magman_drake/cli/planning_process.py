@@ -41,6 +41,16 @@ def plan_scenario(scenario, platform, period_s, interruptible: bool = True):
     return result
 
 
+def run_planning(work, interruptible: bool = True):
+    """``work()`` with the planner's progress on stderr, in a forked planning process when it can
+    be (so that Ctrl+C stops it at once, PlanningInterrupted), else here."""
+    def with_progress():
+        with _planning_progress():
+            return work()
+
+    return _in_planning_process(with_progress) if interruptible and _can_fork() else with_progress()
+
+
 class _StderrLines(logging.Handler):
     """Each record as one line on the current sys.stderr, like say."""
 
