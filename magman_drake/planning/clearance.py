@@ -4,7 +4,8 @@ With r = ball radius and r_eps = safety margin a joint configuration of M balls 
 
 * every ball centre is within the plate bounds,
 * every centre is at least circle radius + r + r_eps from every circle's centre,
-* every pair of centres is at least 2 r + r_eps apart.
+* every pair of centres is at least 2 r + r_eps apart (or, where the platform says how far
+  apart its objects must stay, ``separation_m`` + r_eps: AcouMan's pressure points).
 
 Between two joint configurations every ball moves on a straight line with a common parameter,
 so all distances along a motion are minimised in closed form.  Constraints are met to within
@@ -36,7 +37,8 @@ class Clearance:
 
     centers (C, 2) [m], radii (C,) [m] of the obstacle circles; ball_radius
     and safety_margin [m]; plate_min, plate_max (2,) [m]; labels names the
-    circles in messages (default ``circle k``).
+    circles in messages (default ``circle k``); separation_m [m] the centre distance two
+    balls need before the safety margin (None: 2 ball_radius, touching).
     """
 
     centers: np.ndarray
@@ -47,6 +49,7 @@ class Clearance:
     plate_max: np.ndarray
     labels: list[str] = field(default_factory=list)
     tol: float = 1e-9
+    separation_m: float | None = None
 
     def __post_init__(self):
         self.centers = np.asarray(self.centers, dtype=float).reshape(-1, 2)
@@ -57,7 +60,8 @@ class Clearance:
             self.labels = [f"circle {k}" for k in range(len(self.radii))]
         # required centre distances, minus the tolerance, squared
         self.obstacle_required = self.radii + self.ball_radius + self.safety_margin  # (C,)
-        self.pair_required = 2.0 * self.ball_radius + self.safety_margin
+        touching = 2.0 * self.ball_radius if self.separation_m is None else float(self.separation_m)
+        self.pair_required = touching + self.safety_margin
         self._obs_req2 = np.maximum(self.obstacle_required - self.tol, 0.0) ** 2
         self._pair_req2 = max(self.pair_required - self.tol, 0.0) ** 2
         self._lo = self.plate_min - self.tol
@@ -219,9 +223,11 @@ class Clearance:
             for b in range(a + 1, m):
                 dist = float(np.linalg.norm(q[a] - q[b]))
                 if dist < self.pair_required - self.tol:
+                    need = (f"2 x ball radius {1e3 * self.ball_radius:.1f}" if self.separation_m is None
+                            else f"separation {1e3 * self.separation_m:.1f}")
                     return (f"{what} positions of balls {a} and {b} are {1e3 * dist:.1f} mm apart, need >= "
-                            f"{1e3 * self.pair_required:.1f} mm (2 x ball radius {1e3 * self.ball_radius:.1f}"
-                            f" + safety margin {1e3 * self.safety_margin:.1f} mm)")
+                            f"{1e3 * self.pair_required:.1f} mm ({need} + safety margin "
+                            f"{1e3 * self.safety_margin:.1f} mm)")
         return None
 
 

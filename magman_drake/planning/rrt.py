@@ -245,10 +245,8 @@ def _ompl_solve(clearance: Clearance, starts, goals, seed, iterations, time_limi
     return exact, reshape(raw), reshape(simplified), done, num_vertices, elapsed, time_limited
 
 
-def _checked_task(platform, circles, starts, goals, safety_margin, iterations, time_limit_s, ball_radius,
-                  circle_labels, planner):
-    """(starts (M, 2), goals (M, 2), Clearance) after checking the arguments and that the
-    starts and goals satisfy the constraints (RrtError naming the ball and constraint)."""
+def _checked_args(starts, goals, safety_margin, iterations, time_limit_s, planner):
+    """(starts (M, 2), goals (M, 2)) after checking the arguments (RrtError)."""
     starts = np.atleast_2d(np.asarray(starts, dtype=float))
     goals = np.atleast_2d(np.asarray(goals, dtype=float))
     if starts.ndim != 2 or starts.shape[1] != 2 or goals.shape != starts.shape:
@@ -261,12 +259,15 @@ def _checked_task(platform, circles, starts, goals, safety_margin, iterations, t
         raise RrtError(f"RRT* iterations must be an integer >= 1, got {iterations!r}")
     if not (time_limit_s > 0):
         raise RrtError(f"RRT* time limit must be > 0 s, got {time_limit_s!r}")
-    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
+    return starts, goals
+
+
+def _check_ends(clearance: Clearance, starts, goals) -> None:
+    """RrtError naming the ball and constraint if a start or goal violates the constraints."""
     for what, q in (("start", starts), ("goal", goals)):
         msg = clearance.describe_violation(q, what)
         if msg is not None:
             raise RrtError(msg)
-    return starts, goals, clearance
 
 
 def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: int = 0,
@@ -304,9 +305,30 @@ def rrt_star_path(platform, circles, starts, goals, safety_margin: float, seed: 
         RrtError: a start or goal violates a constraint (message names the
             ball and the constraint), or no exact solution was found in the iterations.
     """
-    starts, goals, clearance = _checked_task(platform, circles, starts, goals, safety_margin, iterations,
-                                             time_limit_s, ball_radius, circle_labels, planner)
+    starts, goals = _checked_args(starts, goals, safety_margin, iterations, time_limit_s, planner)
+    clearance = make_clearance(platform, circles, safety_margin, ball_radius, circle_labels)
+    _check_ends(clearance, starts, goals)
+    return _search(clearance, starts, goals, seed, iterations, time_limit_s, try_straight, simplify, range_m,
+                   planner)
 
+
+def rrt_star_search(clearance: Clearance, starts, goals, seed: int = 0, iterations: int = DEFAULT_ITERATIONS, *,
+                    time_limit_s: float = DEFAULT_TIME_LIMIT_S, try_straight: bool = True, simplify: bool = True,
+                    range_m: float | None = None, planner: str = "rrtstar") -> RrtResult:
+    """:func:`rrt_star_path` in the workspace and keep-out constraints of ``clearance`` (a
+    :class:`~magman_drake.planning.clearance.Clearance`: any rectangle, circles, object radius and
+    separation), for platforms other than MagMan's plate; the same search, seeding and
+    reproducibility.  starts, goals: (M, 2) [m].  Raises RrtError as :func:`rrt_star_path`."""
+    starts, goals = _checked_args(starts, goals, clearance.safety_margin, iterations, time_limit_s, planner)
+    _check_ends(clearance, starts, goals)
+    return _search(clearance, starts, goals, seed, iterations, time_limit_s, try_straight, simplify, range_m,
+                   planner)
+
+
+def _search(clearance, starts, goals, seed, iterations, time_limit_s, try_straight, simplify, range_m,
+            planner) -> RrtResult:
+    """The search of :func:`rrt_star_path` on checked arguments."""
+    safety_margin = clearance.safety_margin
     t0 = time.perf_counter()
     if try_straight and clearance.motion_ok(starts, goals):
         path = _dedupe(np.stack([starts, goals]))
