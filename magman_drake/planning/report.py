@@ -217,6 +217,11 @@ class PlanningTimeLimit(PlanningError):
     did is returned instead, its report saying ``time_limit_reached``)."""
 
 
+class ForceSetInfeasible(PlanningError):
+    """A force-set platform's task (DEPMan, AcouMan) that its force disc cannot do in the horizon:
+    ``str()`` says the force an object needs against the disc's [N]."""
+
+
 def fail(message: str, report: PlanReport, time_limit: bool = False) -> NoReturn:
     """Raise PlanningError(message) (PlanningTimeLimit if ``time_limit``) with the report so far
     (``success`` False, ``error``)."""
