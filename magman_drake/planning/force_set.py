@@ -64,7 +64,7 @@ from magman_drake.planning.force_set_verify import verify_force_set_plan
 from magman_drake.planning.input_allocation import allocate_rollout
 from magman_drake.planning.nlp import StopReason
 from magman_drake.planning.report import ForceSetInfeasible, PlanningError, PlanningTimeLimit
-from magman_drake.trajectory import Trajectory, jsonable
+from magman_drake.trajectory import Trajectory, jsonable, knot_count
 
 __all__ = ["ForceSetTask", "ForceSetTaskError", "ForceSetSolution", "solve_force_set", "plan_force_set",
            "required_force", "keepout_violation", "planning_allowance_m"]
@@ -148,7 +148,7 @@ def required_force(dynamics, distance_m: float, speed_along_mps: float, horizon_
     line in ``horizon_s`` with forces held for ``step_s`` (the ZOH knots), from the speed
     ``speed_along_mps`` along it (second order) to rest: the linear programme
     min t s.t. the 1-D dynamics, |F_n| <= t.  First order: exactly distance / (gain T)."""
-    n = max(int(round(horizon_s / step_s)), 1)
+    n = max(round(horizon_s / step_s), 1)
     if dynamics.order == 1:
         return distance_m / (dynamics.gain * n * step_s)
     Ad, Bd = dynamics.discrete(step_s)
@@ -190,6 +190,11 @@ def _check_force_disc(task: ForceSetTask) -> None:
         have = _polygon_support(e, fmax)
         if need > have * (1.0 + 1e-9):
             hint = _horizon_hint(task, dist, float(v0 @ e), have)
+            if not math.isfinite(need):
+                raise ForceSetInfeasible(
+                    f"{p.name}: object {k} cannot come to rest at its goal in {task.num_knots - 1} held "
+                    f"step(s) of {task.step_s:g} s whatever the force; {hint}",
+                    {"success": False, "object": k})
             raise ForceSetInfeasible(
                 f"{p.name}: object {k} must move {length_text(p, dist)} in {task.horizon_s:g} s: that needs at "
                 f"least {force_text(need)} along its start-goal line, but the force disc gives at most "
@@ -203,7 +208,7 @@ def _horizon_hint(task: ForceSetTask, dist: float, v_along: float, have: float) 
     dyn, period = task.dynamics, task.platform.control_period_s
 
     def need(T):
-        n = int(math.ceil(T / period - 1e-9))
+        n = knot_count(T, period) - 1
         return required_force(dyn, dist, v_along, T, T / n)
 
     lo, hi = task.horizon_s, task.horizon_s
@@ -420,8 +425,10 @@ class _Qp:
             ang = 0.7 + 1.3 * np.arange(P)
             fb = np.broadcast_to(np.stack([np.cos(ang), np.sin(ang)], -1), d[:-1].shape)
             _, e = _closest(d[:-1], d[1:], fb)                      # (N-1, P, 2)
-            rows, cols, vals, lb = [], [], [], []
             seg = np.arange(N - 1)
+            rows, cols, vals = [], [], []
+            lower = np.empty(2 * (N - 1) * P)
+            sep_model = np.zeros((N - 1, P))
             for end in (0, 1):
                 n = seg + end
                 base = (2 * seg + end)[:, None] * P + np.arange(P)[None, :]   # (N-1, P) row index
@@ -432,16 +439,12 @@ class _Qp:
                 rows.append(base.ravel())
                 cols.append(self.iS.ravel())
                 vals.append(np.ones(base.size))
-                lb.append((base.ravel(), np.repeat(self.sep_req[n], P)))
-                gap = self.sep_req[n][:, None] - np.einsum("npa,npa->np", e, d[n])
-                model_end = np.maximum(gap, 0.0)
-                self._sep_model = model_end if end == 0 else np.maximum(self._sep_model, model_end)
-            model += float(self._sep_model.sum())
+                lower[base.ravel()] = np.repeat(self.sep_req[n], P)
+                gap = np.maximum(self.sep_req[n][:, None] - np.einsum("npa,npa->np", e, d[n]), 0.0)
+                sep_model = np.maximum(sep_model, gap)
+            model += float(sep_model.sum())
             A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(2 * (N - 1) * P, self.nz))
-            lower = np.empty(2 * (N - 1) * P)
-            for idx, v in lb:
-                lower[idx] = v
+                              shape=(lower.size, self.nz))
             self.sep.evaluator().UpdateCoefficients(A, lower, np.full(lower.size, np.inf))
         if C:
             d = R[:, :, None, :] - self.cc[None, None]              # (N, M, C, 2)
@@ -450,6 +453,7 @@ class _Qp:
             seg = np.arange(N - 1)
             rows, cols, vals = [], [], []
             lower = np.empty(2 * (N - 1) * M * C)
+            clr_model = np.zeros((N - 1, M, C))
             for end in (0, 1):
                 n = seg + end
                 base = ((2 * seg + end)[:, None, None] * M + np.arange(M)[None, :, None]) * C \
@@ -462,10 +466,9 @@ class _Qp:
                 cols.append(self.iT.ravel())
                 vals.append(np.ones(base.size))
                 lower[base.ravel()] = (self.clr_req[n][:, None, :] + np.einsum("nmca,ca->nmc", e, self.cc)).ravel()
-                gap = self.clr_req[n][:, None, :] - np.einsum("nmca,nmca->nmc", e, d[n])
-                model_end = np.maximum(gap, 0.0)
-                self._clr_model = model_end if end == 0 else np.maximum(self._clr_model, model_end)
-            model += float(self._clr_model.sum())
+                gap = np.maximum(self.clr_req[n][:, None, :] - np.einsum("nmca,nmca->nmc", e, d[n]), 0.0)
+                clr_model = np.maximum(clr_model, gap)
+            model += float(clr_model.sum())
             A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                               shape=(lower.size, self.nz))
             self.clr.evaluator().UpdateCoefficients(A, lower, np.full(lower.size, np.inf))
@@ -643,7 +646,7 @@ def plan_force_set(task: ForceSetTask, progress=None) -> Trajectory:
         "iterations": sol.iterations, "stop": sol.stop.value, "status": sol.status, "init": task.init,
         "initial_path": sol.init, "horizon_s": task.horizon_s, "knots": task.num_knots, "period_s": task.step_s,
         "safety_margin_m": task.safety_margin_m, "required_separation_m": task.separation_m,
-        "required_clearance_m": task.clearance_m, "num_circles": int(len(task.circles)),
+        "required_clearance_m": task.clearance_m, "num_circles": len(task.circles),
         "max_lateral_force_n": float(p.max_lateral_force_n), "planning_allowance_m": sol.allowance_m,
         "scp_wall_time_s": sol.wall_time_s, "allocation": roll.summary(),
         "max_allocation_relative_error": roll.max_relative_error,

@@ -110,10 +110,10 @@ class ForceSetTask:
                                     f"(sum |u|^2 [N^2]; the current and time costs need MagMan's coils)")
         if self.init not in INITS:
             raise ForceSetTaskError("init", f"unknown initial guess {self.init!r}: one of {', '.join(INITS)}")
-        for name in ("seed", "rrt_iterations"):
+        for name, least in (("seed", 0), ("rrt_iterations", 1)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "rrt_iterations" else 0):
-                raise ForceSetTaskError(name, f"expected an integer >= {1 if name == 'rrt_iterations' else 0}, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+                raise ForceSetTaskError(name, f"expected an integer >= {least}, got {v!r}")
         for name in ("horizon_s", "time_limit_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v) \

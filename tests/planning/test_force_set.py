@@ -190,3 +190,31 @@ def test_the_task_refuses_what_it_cannot_plan(dep, acou):
     with pytest.raises(ForceSetTaskError, match=r"x_start: objects 0 and 1 are 40 mm apart, need >= 48 mm"):
         ForceSetTask.from_positions(acou, [[0.015, 0.03], [0.055, 0.03]], [[0.015, 0.03], [0.055, 0.03]], 2.0,
                                     safety_margin_m=2e-3)
+
+
+def test_the_check_finds_what_is_wrong_with_a_plan(acou):
+    task = ForceSetTask.from_positions(acou, [[0.015, 0.03]], [[0.055, 0.03]], 5.0, safety_margin_m=2e-3,
+                                       init="straight")
+    traj = plan_force_set(task)
+    good = verify_force_set_plan(task, traj)
+    assert good.ok and good.failure is None
+    assert good.dynamics_residual_m < 1e-12 and good.force_model_relative_error < 1e-9
+    assert good.final_position_error_m[0] < 1e-5 and good.goal_tolerance_m == pytest.approx(0.8e-3)
+
+    def tampered(**change):
+        kw = {k: getattr(traj, k) for k in ("t", "x", "u", "inputs", "actuators", "input_detail")}
+        kw.update(change)
+        return verify_force_set_plan(task, Trajectory(**kw))
+
+    u = traj.u.copy()
+    u[100] *= 1.01          # 1 % more force than the stored phases give: the model check and the dynamics fail
+    bad = tampered(u=u)
+    assert not bad.ok and bad.force_model_relative_error == pytest.approx(0.01, rel=1e-3)
+    assert "off its dynamics" in bad.failure
+    x = traj.x.copy()
+    x[-1, 0, 0] += 1e-3     # the last knot 1 mm beyond the goal: the dynamics and the goal fail
+    bad = tampered(x=x)
+    assert not bad.ok and bad.final_position_error_m[0] == pytest.approx(1e-3, rel=1e-2)
+    x = traj.x.copy() + np.array([0.0, 0.0, -0.0251, 0.0])   # every knot 25.1 mm down: off the workspace
+    bad = tampered(x=x)
+    assert not bad.ok and bad.min_workspace_margin_m == pytest.approx(0.03 - 0.0251 - 0.01, abs=1e-6)
