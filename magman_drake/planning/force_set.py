@@ -568,7 +568,7 @@ def solve_force_set(task: ForceSetTask, progress=None, deadline_s: float | None 
                     f"bring the objects to their goals in {task.horizon_s:g} s inside the workspace (the QP is "
                     f"{qstatus}); lengthen the horizon", {"success": False, "error": qstatus})
             delta *= SHRINK
-            history.append({"iteration": it, "accepted": False, "qp": qstatus, "trust": delta * L})
+            history.append({"iteration": it, "accepted": False, "qp": qstatus, "trust_m": delta * L})
             if delta < MIN_TRUST_FRACTION * qp.extent:
                 stop, status = StopReason.INFEASIBLE, f"QP {qstatus} and the trust region collapsed"
                 break
@@ -582,7 +582,7 @@ def solve_force_set(task: ForceSetTask, progress=None, deadline_s: float | None 
             predicted = (Jb + mu * model_b) - (J + mu * slack)
             if actual < ACCEPT_RATIO * predicted - 1e-12 * max(1.0, abs(Jb)):
                 delta = min(delta, step) * SHRINK
-                history.append({"iteration": it, "accepted": False, "trust": delta * L,
+                history.append({"iteration": it, "accepted": False, "trust_m": delta * L,
                                 "actual": actual, "predicted": predicted})
                 say(f"  {name} SCP it {it}: step rejected (actual {actual:.3g}, predicted {predicted:.3g}), "
                     f"trust {length_text(task.platform, delta * L)}")
@@ -608,6 +608,8 @@ def solve_force_set(task: ForceSetTask, progress=None, deadline_s: float | None 
             stop, status = StopReason.CONVERGED, (f"keep-out constraints hold and the cost decreased by "
                                                   f"{max(J_prev - J, 0.0) / max(J, 1e-300):.1e} relative")
             break
+    if stop is StopReason.INFEASIBLE and Ub is not None and Vb <= FEASIBILITY_TOL:
+        stop, status = StopReason.CONVERGED, f"{status} at a feasible plan: no step decreases the cost further"
     if Ub is None or Vb > FEASIBILITY_TOL:
         where = "" if Ub is None else f": keep-out violation {length_text(task.platform, Vb * L)} left"
         msg = (f"{name}: the SCP found no plan that keeps the objects apart and clear of the circles "
@@ -659,5 +661,10 @@ def plan_force_set(task: ForceSetTask, progress=None) -> Trajectory:
     traj.report = jsonable(report)
     if not check.ok:
         report["error"] = f"{p.name}: the plan fails its check: {check.failure}"
+        if roll.failures:
+            report["error"] += (f"; the allocation missed its tolerance at {roll.failures} of {roll.u.shape[0]} knots "
+                                f"(worst relative error {roll.max_relative_error:.2g}): objects close together may "
+                                f"need forces the actuators cannot give them independently, a larger safety margin "
+                                f"keeps them apart")
         raise PlanningError(report["error"], jsonable(report))
     return traj
