@@ -639,6 +639,12 @@ def plan_force_set(task: ForceSetTask, progress=None) -> Trajectory:
     p = task.platform
     sol = solve_force_set(task, progress)
     roll = allocate_rollout(p, task.x_start, sol.u, task.step_s, seed=task.seed)
+    line = (f"  {p.name} allocation: {roll.u.shape[0]} knots in {roll.wall_time_s:.2f} s (at most "
+            f"{roll.max_knot_time_s * 1e3:.1f} ms a knot, period {p.control_period_s * 1e3:g} ms), worst relative "
+            f"error {roll.max_relative_error:.2g}, {roll.failures} missed")
+    log.info(line)
+    if progress is not None:
+        progress(line)
     traj = Trajectory(t=sol.t, x=roll.x, u=roll.u, inputs=roll.inputs, actuators=p.actuator_positions,
                       input_detail=roll.detail)
     check = verify_force_set_plan(task, traj)
