@@ -7,7 +7,8 @@ import pytest
 
 from magman_drake.planning.geometry import obstacle_circles
 from magman_drake.model.platform import Platform
-from magman_drake.planning.rrt import RrtError, make_clearance, rrt_star_path, seed_from_path
+from magman_drake.planning.clearance import Clearance
+from magman_drake.planning.rrt import RrtError, make_clearance, rrt_star_path, rrt_star_search, seed_from_path
 from magman_drake.scenario import Circle, Rectangle
 
 MARGIN = 0.005
@@ -239,3 +240,19 @@ def test_flat_checks_agree_with_the_array_checks_and_dense_sampling(platform, th
             assert clearance.points_ok(qa[None] + s * (qb - qa)[None])
         outcomes.add(flat)
     assert outcomes == {True, False}
+
+
+def test_search_in_any_rectangle_keeps_a_platform_separation():
+    # AcouMan-like: 50 mm workspace, 4 mm balls whose centres must stay 46 mm (+ 2 mm) apart
+    c = Clearance(np.zeros((0, 2)), np.zeros(0), 0.004, 0.002, np.array([0.01, 0.01]), np.array([0.06, 0.06]),
+                  separation_m=0.046)
+    assert c.pair_required == pytest.approx(0.048)
+    with pytest.raises(RrtError, match=r"40\.0 mm apart, need >= 48\.0 mm \(separation 46\.0 \+ safety margin 2\.0"):
+        rrt_star_search(c, [[0.015, 0.03], [0.055, 0.03]], [[0.015, 0.02], [0.055, 0.04]])
+    starts, goals = np.array([[0.012, 0.012], [0.058, 0.058]]), np.array([[0.012, 0.058], [0.058, 0.012]])
+    res = rrt_star_search(c, starts, goals, seed=2, iterations=3000)
+    assert not res.straight                      # straight, they would pass 0 mm apart
+    d = np.linspace(0, 1, 400)[:, None, None]
+    pts = np.concatenate([res.path[k] + d * (res.path[k + 1] - res.path[k]) for k in range(len(res.path) - 1)])
+    assert np.linalg.norm(pts[:, 0] - pts[:, 1], axis=-1).min() >= 0.048 - 1e-9
+    assert np.all(pts >= 0.01 - 1e-12) and np.all(pts <= 0.06 + 1e-12)
