@@ -300,6 +300,7 @@ register(DepManParams, {
     "control_period_s": _interval(1e-3, 1.0, "seconds"),
     "max_lateral_force_n": _interval(0.0, 1e-6, "newtons", open_lo=True),
     "particle_radius_m": _interval(0.0, 1e-3, "metres", open_lo=True),
+    "min_separation_m": _interval(0.0, 1e-2, "metres"),
 }, _variant_cross)
 register(AcouManParams, {
     "transducer_rows": _interval(3, 64, "transducers per column (3 leave a workspace 1 pitch inside)"),

@@ -26,6 +26,9 @@ from magman_drake.model.platform import Platform
 from magman_drake.npz_input import NpzError, read_npz
 
 STATE_WIDTHS = (4, 2)  # [x, xd, y, yd] per ball, or [x, y] where the dynamics are first order
+# scalars of the platform a plan file may carry (name -> what it is), Trajectory.constants
+PLATFORM_CONSTANT_KEYS = {"height_m": "DEPMan's particle height above the electrodes [m]",
+                          "amplitude_v": "DEPMan's electrode amplitude [V]"}
 # input_detail arrays a plan file may carry (name -> what it is)
 INPUT_DETAIL_KEYS = {"pressure_points": "(N-1, M, 3) pressure points [x m, y m, P Pa] (AcouMan)"}
 
@@ -42,6 +45,7 @@ class Trajectory:
     inputs: np.ndarray | None = None
     actuators: np.ndarray | None = None
     input_detail: dict = field(default_factory=dict)
+    constants: dict = field(default_factory=dict)  # PLATFORM_CONSTANT_KEYS -> float
 
     def __post_init__(self):
         self.t = np.asarray(self.t, dtype=float)
@@ -120,6 +124,10 @@ class Trajectory:
             if k in arrays or k == "report":
                 raise ValueError(f"input_detail {k!r} would overwrite the plan file's {k!r}")
             arrays[k] = a
+        for k, c in self.constants.items():
+            if k not in PLATFORM_CONSTANT_KEYS:
+                raise ValueError(f"constant {k!r} is not one of {', '.join(PLATFORM_CONSTANT_KEYS)}")
+            arrays[k] = np.array(float(c))
         arrays["report"] = np.array(json.dumps(jsonable(self.report)))
         from magman_drake.atomic import save_npz
 
@@ -186,6 +194,12 @@ class Trajectory:
                         raise NpzError(f"{path}: {k}: expected {what}, got shape {d.shape}")
                     detail[k] = d
             kw["input_detail"] = detail
+            constants = {}
+            for k, what in PLATFORM_CONSTANT_KEYS.items():
+                if k in data:
+                    c = npz_input.array(data, k, path, what, ndim=0)
+                    constants[k] = float(c)
+            kw["constants"] = constants
         report = {}
         if "report" in data:
             try:

@@ -71,7 +71,7 @@ def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
     """The verified plan of ``scenario`` (Trajectory with its inputs and report); PlanningError
     (one line) when the planner or the independent check refuses it."""
     from magman_drake.planning.force_set import plan_force_set
-    from magman_drake.planning.force_set_task import ForceSetTaskError
+    from magman_drake.planning.force_set_task import ForceSetTaskError, length_text
     from magman_drake.planning.force_set_verify import verify_force_set_plan
     from magman_drake.planning.report import PlanningError
 
@@ -94,11 +94,14 @@ def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
     traj, check = run_planning(work, interruptible)
     rep = traj.report
     if not check.ok:
-        raise PlanningError(f"{scenario.path}: the plan failed its independent check: {check.first_failure}", rep)
-    traj.report["check"] = check.as_dict()
+        raise PlanningError(f"{scenario.path}: the plan failed its independent check: {check.failure}", rep)
+    traj.report["check"] = check.to_dict()
     say(f"planned: T = {traj.duration:.3f} s, {rep.get('iterations')} iterations, "
-        f"{rep.get('wall_time_s', float('nan')):.2f} s, cost {rep.get('cost', float('nan')):.6g} N^2; "
-        f"the independent check passed ({check.summary()})")
+        f"{rep.get('total_wall_time_s', float('nan')):.2f} s, cost {rep.get('cost', float('nan')):.6g} N^2")
+    say(f"  independent check passed: dynamics residual {check.dynamics_residual_m:.2g} m, forces within "
+        f"{check.force_model_relative_error:.2g} (relative) of the model's force of the stored inputs, final "
+        f"error {length_text(platform, max(check.final_position_error_m))} (tolerance "
+        f"{length_text(platform, check.goal_tolerance_m)})")
     return traj
 
 

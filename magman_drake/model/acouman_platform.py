@@ -102,6 +102,10 @@ class AcouManPlatform:
     def make_allocator(self, num_objects: int, seed: int = 0) -> AcouManAllocator:
         return AcouManAllocator(self.array, num_objects, seed=seed)
 
+    def plan_constants(self) -> dict:
+        """None: the pressure points (input_detail) and the phases say it all."""
+        return {}
+
     def input_force(self, r, inputs, detail=None) -> np.ndarray:
         """(M, 2) [N]: model A's push of the pressure points ``detail['pressure_points']`` (M, 2)
         [m] at the amplitudes the phases ``inputs`` (64,) [rad] make there, on balls at ``r``."""

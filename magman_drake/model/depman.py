@@ -48,8 +48,12 @@ class DepManParams:
     # levitation, in 12 directions at 15 positions over [0.2, 1.3] mm on the default array
     # (model/dep_allocation.reachable_lateral_force), rounded down
     max_lateral_force_n: float = 0.9e-9
-    # inferred from k_DEP with eps_m = 80 (platforms.md 2.1): for drawing and separation only
+    # inferred from k_DEP with eps_m = 80 (platforms.md 2.1): for drawing and contact only
     particle_radius_m: float = 25e-6
+    # the centre distance particles keep in a plan: closer than ~200 um two particles share the
+    # electrodes under them and the allocator misses the disc's 0.9 nN on each (2 particles,
+    # random directions at 0.8 nN: 1-7 of 8 reached at 60-150 um, 8 of 8 at 200-400 um)
+    min_separation_m: float = 200e-6
 
 
 class DepMan:

@@ -72,7 +72,8 @@ class DepManPlatform:
 
     @property
     def min_separation_m(self) -> float:
-        return 2.0 * self.object_radius_m
+        """[m]: DepManParams.min_separation_m (at least two radii): where the force disc holds."""
+        return max(float(self.params.min_separation_m), 2.0 * self.object_radius_m)
 
     @property
     def max_lateral_force_n(self) -> float:
@@ -96,6 +97,10 @@ class DepManPlatform:
 
     def make_allocator(self, num_objects: int, seed: int = 0) -> DepManAllocator:
         return DepManAllocator(self.model, seed=seed)
+
+    def plan_constants(self) -> dict:
+        """The particles' height [m] and the electrodes' amplitude [V]: what the phases' force depends on."""
+        return {"height_m": float(self.params.height_m), "amplitude_v": float(self.params.amplitude_v)}
 
     def input_force(self, r, inputs, detail=None) -> np.ndarray:
         """(M, 2) [N]: the lateral DEP force of the phases ``inputs`` (K,) [rad] at ``r`` (M, 2)."""

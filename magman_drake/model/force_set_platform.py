@@ -181,6 +181,10 @@ class ForceSetPlatform(Protocol):
 
     def make_allocator(self, num_objects: int, seed: int = 0) -> InputAllocator: ...
 
+    def plan_constants(self) -> dict:
+        """The platform's scalars a plan file stores beside its inputs (trajectory.PLATFORM_CONSTANT_KEYS;
+        DEPMan: ``height_m``, ``amplitude_v``), without which its inputs do not say what they give."""
+
     def input_force(self, r: np.ndarray, inputs: np.ndarray, detail: dict | None = None) -> np.ndarray:
         """(M, 2) [N]: the force the stored ``inputs`` (K,) (and ``detail``, one knot's) give
         objects at ``r`` (M, 2): the model's recomputation a plan's forces are checked against."""

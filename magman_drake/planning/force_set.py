@@ -646,7 +646,7 @@ def plan_force_set(task: ForceSetTask, progress=None) -> Trajectory:
     if progress is not None:
         progress(line)
     traj = Trajectory(t=sol.t, x=roll.x, u=roll.u, inputs=roll.inputs, actuators=p.actuator_positions,
-                      input_detail=roll.detail)
+                      input_detail=roll.detail, constants=p.plan_constants())
     check = verify_force_set_plan(task, traj)
     report = {
         "kind": "force_set", "platform": p.name, "objects": task.num_objects, "cost_kind": task.cost,
