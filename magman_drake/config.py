@@ -126,7 +126,7 @@ class ReplanConfig:
     held_error_m: how far off its plan [m] a ball slower than ``held_speed_mps`` is taken as held.
     held_retry_s: a ball taken as held is planned to its goal again this long [s] after.
     pushed_alone: of several balls, one that left its plan is replanned alone, the others
-        keeping theirs (:mod:`~magman_drake.planning.replan_subset`; every ball is replanned
+        keeping theirs (:mod:`~magman_drake.planning.replan.subset`; every ball is replanned
         when that fails); false: every ball, always (slower, the others' plans reconsidered).
     time_limit_s: a replan still planning this long [s, wall clock] after its planning
         started is stopped and fails ("failed: replan.time_limit_s ..."): the loop keeps the active

@@ -212,7 +212,7 @@ def test_a_moved_goal_gets_the_time_to_go_there():
     """A goal moved 88 mm from a ball at rest on its old goal: the replan's horizon is what the
     coils need for that move (replan.braking_horizon to the new goal at rest), not what is left of
     the old plan (none) or min_horizon_s (0.6 s; an 88 mm move in it timed out in the planner)."""
-    from magman_drake.planning.replan import HORIZON_FACTOR, braking_force
+    from magman_drake.planning.replan.braking import HORIZON_FACTOR, braking_force
 
     balls = [Ball(start=np.array([0.025, 0.0875]), goal=np.array([0.1125, 0.0875]))]
     desk, _, _, active, platform = _setup(balls)

@@ -1,25 +1,17 @@
 """Replanning in the closed loop recovers a held ball (nominal and realistic plant) and a
 pushed one (nominal and realistic plant: the pair the push sends towards each other
-brakes at once, then is planned from rest); replans from a start inside the
-safety margin are verified against the margin they were planned with; the warm start
-from the rest of the plan needs fewer SCP iterations than a cold start."""
+brakes at once, then is planned from rest); `magman run` replans as `magman live` does.
+(The replanning package's parts are tested beside it, in tests/planning/replan/.)"""
 
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from magman_drake.cli import main
-from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
-from magman_drake.planning import planner
-from magman_drake.planning.replan import (MARGIN_SLACK_M, WARM_SETTLE_S, Replanner, ReplanInfeasible, braking_plan,
-                                          plan_and_verify, replan_margin, replan_scenario, warm_start)
-from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
 
-PERIOD = 0.01
 HOLD = "scenarios/hold_crossing.yaml"
 
 
@@ -81,134 +73,6 @@ def test_on_the_realistic_plant_the_disturbed_balls_recover_with_replanning_only
     with_replan = disturbed_run(scenario, "realistic.yaml", seed, replan=True)
     assert not with_replan["collision"] and with_replan["min_separation_m"] >= min_separation_m
     assert with_replan["final_error_m"] < 0.002
-
-
-def test_a_pair_the_plan_would_drive_together_brakes_at_once_the_others_keep_their_plan():
-    scen = load_scenario(PUSH)
-    platform = Platform(scen.platform_params())
-    first = planner.plan(scen, platform, period_s=PERIOD).trajectory
-    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
-    rp.close()
-    t = 0.53
-
-    def brake(states):
-        return braking_plan(scen, platform, t, t + 0.1, states, first, rp.tracker_gain, PERIOD, rp._brake_n)
-
-    state = first.reference_at(t)[0].copy()
-    assert brake(state) is None                                  # on its plan: nothing to brake
-    pushed = state.copy()
-    pushed[1, 0] -= 0.005                                        # ball 1 pushed back 5 mm ...
-    pushed[1, 1] = -0.15                                         # ... and moving back at 150 mm/s
-    interim = brake(pushed)
-    assert interim.report["braking"] == (0, 1) and interim.report["braking_since_s"] == t
-    for i in (0, 1):                                             # at rest where they are measured
-        np.testing.assert_allclose(interim.reference_at(0.8)[0][i], [pushed[i, 0], 0.0, pushed[i, 2], 0.0])
-        np.testing.assert_allclose(interim.reference_at(0.8)[1][i], 0.0)
-    np.testing.assert_allclose(interim.reference_at(0.8)[0][2], first.reference_at(0.8)[0][2])
-
-
-@pytest.fixture(scope="module")
-def three():
-    scen = load_scenario("scenarios/three_balls.yaml")
-    platform = Platform(scen.platform_params())
-    return scen, platform, planner.plan(scen, platform, period_s=PERIOD).trajectory
-
-
-def _pushed(first, t, dy):
-    """The plan's state at t with ball 1 moved dy [m] towards ball 0 (at the plan's velocity)."""
-    state = first.reference_at(t)[0].copy()
-    state[1, 2] -= dy
-    return state
-
-
-def test_a_start_inside_the_margin_is_planned_and_verified_with_the_margin_it_allows(three):
-    scen, platform, first = three
-    starts = _pushed(first, 0.6, 0.027)      # 23 mm between centres: 3 mm of the 5 mm margin left
-    gap = np.linalg.norm(starts[1, [0, 2]] - starts[0, [0, 2]]) - 2 * platform.ball_radius
-    margin = replan_margin(scen, platform, starts)
-    assert margin == pytest.approx(gap - MARGIN_SLACK_M)
-    assert margin < scen.plan.safety_margin
-    goals = np.array([b.goal for b in scen.balls])
-    sub = replan_scenario(scen, starts, goals, 0.9, margin)
-    with pytest.raises(planner.PlanningError, match="infeasible boundary states"):
-        planner.plan(replan_scenario(scen, starts, goals, 0.9), platform, period_s=PERIOD)
-    res = planner.plan(sub, platform, period_s=PERIOD)
-    check = verify_plan(sub, res, platform)
-    assert check["ok"], check["worst"]
-    assert check["continuous"]["min_separation_m"] >= 2 * platform.ball_radius + margin - 1e-6
-    # the same plan does not pass at the scenario's margin: the relaxation is real
-    assert not verify_plan(scen_with_start(scen, sub), res, platform)["ok"]
-    tr = plan_and_verify(sub, platform, PERIOD, 0.6)
-    assert tr.report["verified_safety_margin_m"] == pytest.approx(margin)
-
-
-def scen_with_start(scen, sub):
-    """``sub`` at the original scenario's safety margin."""
-    import dataclasses
-    return dataclasses.replace(sub, plan=dataclasses.replace(sub.plan, safety_margin=scen.plan.safety_margin))
-
-
-def test_balls_already_touching_fail_fast(three):
-    scen, platform, first = three
-    starts = _pushed(first, 0.6, 0.032)      # 18 mm between centres
-    with pytest.raises(ReplanInfeasible):
-        replan_margin(scen, platform, starts)
-    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
-    closing = _pushed(first, 0.6, 0.028)
-    closing[1, 3] -= 0.3                      # 22 mm apart and closing at 0.3 m/s: ~2 mm apart at 0.7 s
-    rec = rp.request(0.6, closing, first, "touching")
-    rp.close()
-    assert rec.outcome.startswith("failed: ") and rp.poll(0.7) is None
-
-
-def test_the_warm_start_is_verified_in_fewer_iterations_than_a_cold_start(three):
-    scen, platform, first = three
-    t, start_s = 0.5, 0.6
-    state = first.reference_at(t)[0].copy()
-    state[1, 2] -= 0.004                      # ball 1 pushed 4 mm towards ball 0 ...
-    state[1, 3] -= 0.03                       # ... at 30 mm/s
-    rp = Replanner(scen, platform, PERIOD, ReplanConfig(enabled=True))
-    rec = rp.request(t, state, first, "pushed")
-    rp.close()
-    assert rec.start_s == pytest.approx(start_s)
-    starts = state.copy()
-    starts[:, 0] += starts[:, 1] * 0.1
-    starts[:, 2] += starts[:, 3] * 0.1
-    sub = replan_scenario(scen, starts, np.array([b.goal for b in scen.balls]), rec.horizon_s,
-                          rec.safety_margin_m)
-    n = int(round(rec.horizon_s / PERIOD)) + 1
-    init = warm_start(first, start_s, starts, n, PERIOD, platform)
-    np.testing.assert_allclose(init.x[0], starts)
-    cold = planner.plan(sub, platform, period_s=PERIOD)
-    warm = planner.plan(sub, platform, period_s=PERIOD, initial=init)
-    for res in (cold, warm):
-        assert verify_plan(sub, res, platform)["ok"]
-        np.testing.assert_allclose(res.trajectory.x[0], starts, atol=1e-9)
-    assert warm.report.init == "initial trajectory"
-    assert warm.report.iterations < cold.report.iterations, (warm.report.iterations, cold.report.iterations)
-
-
-def test_the_exact_warm_start_follows_the_dynamics_and_ends_on_the_old_plan(three):
-    """The warm start's states follow from its forces exactly (as the old plan's do), start
-    at the measured states and end where the old plan ends, so that a large replan only
-    repairs the knots that miss a constraint."""
-    from magman_drake.planning.nlp import discrete_dynamics
-    scen, platform, first = three
-    start_s = 0.6
-    starts = first.reference_at(start_s)[0].copy()
-    starts[1, 2] -= 0.004
-    starts[1, 3] -= 0.03
-    n = int(round((first.duration - start_s + 0.3) / PERIOD)) + 1    # past the old plan's end
-    init = warm_start(first, start_s, starts, n, PERIOD, platform)
-    Ad, Bd = discrete_dynamics(platform, PERIOD)
-    old_defect = np.max(np.abs(first.x[1:] - (first.x[:-1] @ Ad.T + first.u @ Bd.T)))
-    defect = np.max(np.abs(init.x[1:] - (init.x[:-1] @ Ad.T + init.u @ Bd.T)))
-    assert old_defect < 1e-9 and defect < 1e-9
-    np.testing.assert_allclose(init.x[0], starts)
-    np.testing.assert_allclose(init.x[-1], first.x[-1], atol=1e-12)
-    assert init.report["repair"]
-    k = min(int(np.ceil(WARM_SETTLE_S / PERIOD)) + 2, n - 1)             # the offset is gone by then
-    np.testing.assert_allclose(init.x[k], first.reference_at(start_s + k * PERIOD)[0], atol=1e-9)
 
 
 def test_magman_run_replans_on_the_emulated_platform_as_live_does(tmp_path, capsys):

@@ -17,9 +17,9 @@ from pydrake.systems.primitives import ConstantVectorSource
 from magman_drake.control.replanning_source import ActivePlan, ReplanningTrajectorySource
 from magman_drake.config import PlatformParams, ReplanConfig
 from magman_drake.model.platform import Platform
-from magman_drake.planning.replan_start import closed_loop_start
-from magman_drake.planning.replan import (Replanner, predicted_start, shifted_min_separation,
-                                          tracking_error)
+from magman_drake.planning.replan import Replanner, closed_loop_start
+from magman_drake.planning.replan.monitor import shifted_min_separation, tracking_error
+from magman_drake.planning.replan.start import predicted_start
 from magman_drake.trajectory import Trajectory
 
 PERIOD = 0.01

@@ -2,17 +2,17 @@
 
 For each case the scenario is planned once; then at several times along that plan one
 ball is displaced (a push: 6 mm sideways, 40 mm/s) and the replanner plans from the
-pushed state to the goals (:func:`~magman_drake.planning.replan.plan_and_verify`: the
+pushed state to the goals (:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`: the
 planner, then the independent check).  The wall time of each request, from the trigger
 to the verified plan (for the warm ones the median of :data:`ROUNDS` plans of the same request),
 is reported as median and 95th percentile over the requests with the share of
 requests that gave a verified plan, and the median SCP iterations of the verified ones;
 each case twice, planned cold (the scenario's ``plan.init``) and warm-started from the
-rest of the plan (:func:`~magman_drake.planning.replan.warm_start`; for one ball solved on
+rest of the plan (:func:`~magman_drake.planning.replan.warm.warm_start`; for one ball solved on
 every third knot and refined exactly onto the control grid,
-:mod:`~magman_drake.planning.coarse_replan`); with several balls also warm with every ball
+:mod:`~magman_drake.planning.replan.coarse`); with several balls also warm with every ball
 replanned against the default, the pushed ball alone with the others keeping their plans
-(:mod:`~magman_drake.planning.replan_subset`), side by side.  Targets: 1 ball under 50 ms
+(:mod:`~magman_drake.planning.replan.subset`), side by side.  Targets: 1 ball under 50 ms
 and 8 balls under 500 ms at p95.
 
 Cases: ``simple`` (1 ball, no obstacle), ``four_balls_current`` (4 balls, current cost, a
@@ -72,7 +72,7 @@ def _requests(trajectory, n: int, rng):
 def case_rows(label: str, file: str, repeats: int, rounds: int = ROUNDS) -> list[dict]:
     """The rows of one case: cold and warm-started replans of the same requests, and with
     several balls the warm replans of every ball against those of the pushed ball alone (the
-    default, :mod:`~magman_drake.planning.replan_subset`; ``pushed_alone`` the share of
+    default, :mod:`~magman_drake.planning.replan.subset`; ``pushed_alone`` the share of
     requests that took that path); ``cost_p50`` the median cost of the verified plans.  Each
     warm request is planned ``rounds`` times (the same plan) and counts with its median time
     (``trigger_to_verified_p95_every_round``: the p95 over every round's time instead)."""

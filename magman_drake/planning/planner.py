@@ -159,7 +159,7 @@ def _fixed_horizon_seed(task: PlanTask, path, clearance, period_s: float, initia
     Returns (T [s], N, guess, from_coarse): from_coarse, whether the guess is a dynamically
     exact solution with activations that a large fine problem repairs window by window (a
     refined coarse solution, or a warm start whose report says ``repair: true``, the
-    replanner's exact one: :func:`~magman_drake.planning.replan_start.warm_start`)."""
+    replanner's exact one: :func:`~magman_drake.planning.replan.warm.warm_start`)."""
     if initial is not None:
         T, N, guess = task.initial_guess(initial, period_s)
         repair = isinstance(initial.report, dict) and bool(initial.report.get("repair"))
@@ -371,7 +371,7 @@ def plan(scenario: Scenario, platform: Platform | None = None, period_s: float =
             the fine solve's initial guess: no initial path and no coarse phase (None: the
             initial path of ``plan.init``).
         moving: ``moving(N, T)`` -> (N, C, 3) [m] keep-out circles moving with the N knots of a
-            fixed-horizon problem over T [s] (balls on plans of their own, :mod:`.replan_subset`).
+            fixed-horizon problem over T [s] (balls on plans of their own, :mod:`.replan.subset`).
     Returns: :class:`PlanResult`.
     Raises:
         PlanningError: infeasible boundary states, no RRT* path, or a solve that does not

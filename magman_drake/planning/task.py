@@ -7,7 +7,7 @@ the solver options and the deadline of ``plan.time_limit_s`` (:meth:`PlanTask.co
 makes every fixed-horizon problem of the plan (:meth:`PlanTask.problem`) and its result
 (:meth:`PlanTask.result`, a :class:`PlanResult`).  The planner
 (:func:`~magman_drake.planning.planner.plan`) and the coarse replan
-(:func:`~magman_drake.planning.coarse_replan.plan_coarse`) drive the same task through these
+(:func:`~magman_drake.planning.replan.coarse.plan_coarse`) drive the same task through these
 public steps.
 """
 

@@ -21,7 +21,7 @@ on the control grid (knots every ``period_s``) and the per-step knot allocations
 
 The result is a :class:`~magman_drake.planning.planner.PlanResult` like the planner's;
 its cost is at most somewhat above the fine grid's optimum (forces held ``factor`` times
-longer, and the coarse SCP stops earlier than a planner's: :data:`COARSE_SCP_OPTIONS`).  It is not a verified plan: :func:`~magman_drake.planning.replan.plan_and_verify`
+longer, and the coarse SCP stops earlier than a planner's: :data:`COARSE_SCP_OPTIONS`).  It is not a verified plan: :func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`
 checks it (:func:`~magman_drake.planning.verify.verify_plan`) exactly as any plan.
 """
 

@@ -22,11 +22,11 @@ for a new plan when
 
 When a replan is due and the active plan would take a pair inside the safety margin
 before the new plan could start (a ball pushed towards another), the pair brakes first
-and is planned from rest (:func:`~magman_drake.planning.replan_rest.braking_plan`).
+and is planned from rest (:func:`~magman_drake.planning.replan.braking.braking_plan`).
 
 The new plan starts ``lead_s`` after the request, at the state the balls will be in
 then (the tracker's law on the active plan rolled forward from the estimate with the
-coils' force limits: :func:`~magman_drake.planning.replan_start.closed_loop_start`), and
+coils' force limits: :func:`~magman_drake.planning.replan.start.closed_loop_start`), and
 ends at the goals; its horizon is what is left of
 the old plan, at least ``min_horizon_s`` and at least what the coils need to take out
 the deviation from the plan (:func:`braking_horizon`; for a ball let go after a hold:
@@ -62,28 +62,17 @@ import numpy as np
 
 from magman_drake.config import ReplanConfig, TrackerConfig
 from magman_drake.control.tracker import lqr_gain
-from magman_drake.model.obstacles import Circle
-from magman_drake.planning.coarse_replan import COARSE_KNOT_FACTOR, COARSE_MAX_BALLS
-from magman_drake.planning.replan_plan import plan_and_verify
-from magman_drake.planning.replan_rest import (  # noqa: F401
-    BRAKE_MAX_S,
-    BRAKED_SPEED_MPS,
-    braking_plan,
-    closing_balls,
-    held_at_rest,
-    start_margin,
-    with_held,
-    without_held,
-)
-from magman_drake.planning.replan_start import (  # noqa: F401
-    WARM_SETTLE_S,
-    closed_loop_start,
-    directed_force,
-    planned_start,
-    predicted_start,
-    warm_start,
-)
-from magman_drake.planning.replan_subset import SUBSET_MAX_BALLS, balls_off_plan
+from magman_drake.planning.replan.braking import (BRAKE_MAX_S, BRAKED_SPEED_MPS, braking_force, braking_horizon,
+                                                  braking_plan)
+from magman_drake.planning.replan.coarse import COARSE_KNOT_FACTOR, COARSE_MAX_BALLS
+from magman_drake.planning.replan.held import held_at_rest, with_held, without_held
+from magman_drake.planning.replan.margin import ReplanInfeasible, replan_margin
+from magman_drake.planning.replan.monitor import shifted_min_separation, tracking_error, unresponsive
+from magman_drake.planning.replan.scenario import replan_scenario
+from magman_drake.planning.replan.start import closed_loop_start
+from magman_drake.planning.replan.subset import SUBSET_MAX_BALLS, balls_off_plan
+from magman_drake.planning.replan.verified_plan import plan_and_verify
+from magman_drake.planning.replan.warm import warm_start
 from magman_drake.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -112,129 +101,7 @@ class _Pending:
     starts: np.ndarray | None = None  # the start states (M, 4) the plan was asked from
 
 
-def tracking_error(states: np.ndarray, trajectory: Trajectory, t: float) -> np.ndarray:
-    """Per-ball position error [m] (M,) of the estimate against the plan at time ``t``."""
-    ref = trajectory.reference_at(t)[0]
-    s = np.asarray(states, float).reshape(-1, 4)
-    return np.hypot(s[:, 0] - ref[:, 0], s[:, 2] - ref[:, 2])
-
-
-def unresponsive(states: np.ndarray, trajectory: Trajectory, t: float, error_m: float,
-                 speed_mps: float) -> list[int]:
-    """The balls (indices) that do not follow their plan at time ``t``: more than ``error_m``
-    [m] off it and measured slower than ``speed_mps`` [m/s] while the plan moves them at more
-    than twice that (a ball held, stuck or blocked); none when ``speed_mps`` is 0."""
-    if speed_mps <= 0:
-        return []
-    s = np.asarray(states, float).reshape(-1, 4)
-    ref = trajectory.reference_at(t)[0]
-    speed = np.hypot(s[:, 1], s[:, 3])
-    planned = np.hypot(ref[:, 1], ref[:, 3])
-    err = tracking_error(s, trajectory, t)
-    return [int(i) for i in np.flatnonzero((err > error_m) & (speed < speed_mps) & (planned > 2 * speed_mps))]
-
-
-def shifted_min_separation(states: np.ndarray, trajectory: Trajectory, t: float):
-    """Smallest centre distance [m] between two balls over the rest of the plan moved by each
-    ball's current error (the plan as it will be followed from where the balls are), and the
-    pair (i, j); (inf, None) for one ball."""
-    s = np.asarray(states, float).reshape(-1, 4)
-    m = s.shape[0]
-    if m < 2:
-        return math.inf, None
-    ref = trajectory.reference_at(t)[0]
-    offset = s[:, [0, 2]] - ref[:, [0, 2]]
-    n = trajectory.index_at(t)
-    rest = trajectory.x[n:, :, :][:, :, [0, 2]] + offset[None]  # (K, M, 2)
-    d = np.linalg.norm(rest[:, :, None, :] - rest[:, None, :, :], axis=-1)
-    iu = np.triu_indices(m, 1)
-    pair = d[:, iu[0], iu[1]].min(axis=0)
-    k = int(np.argmin(pair))
-    return float(pair[k]), (int(iu[0][k]), int(iu[1][k]))
-
-
-MARGIN_SLACK_M = 5e-4        # a replan's margin is this much below what its start allows [m]
-MIN_REPLAN_MARGIN_M = 0.0    # a start closer than this margin (balls touching) is not planned from [m]
-BRAKING_FORCE_SHARE = 1.0    # share of the typical coil force counted on for braking
-HORIZON_FACTOR = 1.2         # the braking horizon rule's factor over stop-and-go bang-bang times
-_HORIZON_MAX_S = 3.0         # the longest horizon the braking rule asks for [s]
-
-
-class ReplanInfeasible(ValueError):
-    """No replan can be asked for from this state (the reason is the message)."""
-
-
-def replan_margin(scenario, platform, starts: np.ndarray, force_n: float = math.inf) -> float:
-    """The safety margin [m] a replan from ``starts`` (M, 4) is planned and verified with
-    (held over the whole new plan): the scenario's, or, where the start (and the balls'
-    approach at the braking force ``force_n`` [N], :func:`start_margin`) is already inside
-    it, what the start allows less :data:`MARGIN_SLACK_M`, at least 0 (no contact).
-    Raises :class:`ReplanInfeasible` when the balls (or a ball and an obstacle) already
-    touch."""
-    touching = start_margin(scenario, platform, starts)
-    if touching - MARGIN_SLACK_M < MIN_REPLAN_MARGIN_M:
-        raise ReplanInfeasible(f"the start allows a margin of {touching * 1e3:.1f} mm only "
-                               f"(balls or obstacles touching): no replan from it")
-    allowed = start_margin(scenario, platform, starts, force_n) - MARGIN_SLACK_M
-    return max(MIN_REPLAN_MARGIN_M, min(float(scenario.plan.safety_margin), allowed))
-
-
-def braking_force(platform, v_max: float = 1.0, samples: int = 15) -> float:
-    """A force [N] the coils can give a ball in any direction over most of the coil grid: per
-    sampled point the smallest over 8 directions of the sum of each coil's positive
-    component times ``v_max``; the median over the points (the grid's edges pull
-    outwards weakly), times :data:`BRAKING_FORCE_SHARE`."""
-    lo, hi = platform.coil_positions.min(axis=0), platform.coil_positions.max(axis=0)
-    g = np.linspace(0.0, 1.0, samples)
-    pts = lo + (hi - lo) * np.array(np.meshgrid(g, g)).reshape(2, -1).T
-    G = platform.G(pts)  # (S, 2, K)
-    ang = np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
-    e = np.stack([np.cos(ang), np.sin(ang)], 1)  # (8, 2)
-    comp = np.einsum("da,sak->sdk", e, G)
-    per_point = np.clip(comp, 0.0, None).sum(axis=2).min(axis=1)
-    return BRAKING_FORCE_SHARE * v_max * float(np.median(per_point))
-
-
-def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: float) -> float:
-    """The time [s] the coils need to take out each ball's deviation from its plan: from
-    ``starts`` (M, 4) against the planned states ``planned`` (M, 4) at the same time, stop
-    the velocity error (m |dv| / F) and bang-bang back over the position error left after
-    stopping (2 sqrt(|dp| m / F)), with the force ``force_n`` [N], times
-    :data:`HORIZON_FACTOR`; the largest over the balls (at most 3 s)."""
-    err = np.asarray(starts, float).reshape(-1, 4) - np.asarray(planned, float).reshape(-1, 4)
-    m = platform.m_eff
-    dv = err[:, [1, 3]]
-    speed = np.linalg.norm(dv, axis=1)
-    left = err[:, [0, 2]] + dv * (m * speed / (2 * force_n))[:, None]
-    dist = np.linalg.norm(left, axis=1)
-    need = HORIZON_FACTOR * (m * speed / force_n + 2.0 * np.sqrt(dist * m / force_n))
-    return float(min(need.max(), _HORIZON_MAX_S))
-
-
 VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the estimate's velocity is a push [m/s]
-def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: float,
-                    margin_m: float | None = None, held=(), ball_radius_m: float = 0.0,
-                    time_limit_s: float | None = None):
-    """The scenario of a replan: the same task (obstacles, costs, solver) from the states
-    ``starts`` (M, 4) to the positions ``goals`` (M, 2) [m] at rest, over ``horizon_s`` [s],
-    with the safety margin ``margin_m`` [m] (None: the scenario's) and the planner's time
-    limit ``time_limit_s`` [s] (None: the scenario's ``plan.time_limit_s``; the shorter of
-    the two).  The balls ``held``
-    (indices) are left out of it and are obstacles instead: circles of radius
-    ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
-    :func:`with_held`)."""
-    balls = [dataclasses.replace(b, start=np.array([s[0], s[2]]), start_velocity=np.array([s[1], s[3]]),
-                                 goal=np.asarray(g, float), goal_velocity=np.zeros(2))
-             for i, (b, s, g) in enumerate(zip(scenario.balls, starts, goals)) if i not in held]
-    obstacles = list(scenario.obstacles) + [Circle(np.array([starts[i][0], starts[i][2]], float), ball_radius_m)
-                                            for i in sorted(held)]
-    init = "straight" if not obstacles and len(balls) == 1 else scenario.plan.init
-    margin = scenario.plan.safety_margin if margin_m is None else float(margin_m)
-    # the horizon is the replanner's choice (braking_horizon): plan.headroom does not stretch it
-    limit = scenario.plan.time_limit_s if time_limit_s is None else min(scenario.plan.time_limit_s, time_limit_s)
-    plan = dataclasses.replace(scenario.plan, horizon=float(horizon_s), init=init, safety_margin=margin,
-                               headroom=False, time_limit_s=float(limit))
-    return dataclasses.replace(scenario, balls=balls, obstacles=obstacles, plan=plan)
 
 
 class Replanner:
@@ -449,7 +316,7 @@ class Replanner:
 
     def _replanned(self, trajectory: Trajectory, start_s: float, starts: np.ndarray) -> tuple:
         """The balls a warm replan (to the old plan's goals) plans alone, the others keeping
-        their plans (:func:`~magman_drake.planning.replan_subset.balls_off_plan`, at most
+        their plans (:func:`~magman_drake.planning.replan.subset.balls_off_plan`, at most
         ``SUBSET_MAX_BALLS`` of several, none held); () for every ball."""
         M = len(self.goals)
         if not (self.subset and M > 1 and not self.held):

@@ -1,14 +1,14 @@
 """A replan of only the balls that left their plan; the others keep theirs.
 
 When one ball of several is pushed, the others are still on their plans.  Replanning every
-ball (:func:`~magman_drake.planning.replan.plan_and_verify`) costs seconds for eight balls;
+ball (:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`) costs seconds for eight balls;
 :func:`plan_subset` instead
 
 1. plans the balls ``replanned`` alone (for one ball on the coarse grid,
-   :func:`~magman_drake.planning.coarse_replan.plan_coarse`), warm-started from the rest of
+   :func:`~magman_drake.planning.replan.coarse.plan_coarse`), warm-started from the rest of
    the old plan moved to their starts, the other balls keep-out circles that move with the
    knots along the warm start's states for them (what they will do: the old plan, its small
-   start offset brought to zero exactly, :func:`~magman_drake.planning.replan.warm_start`);
+   start offset brought to zero exactly, :func:`~magman_drake.planning.replan.warm.warm_start`);
 2. joins the new trajectories with the kept ones and gives every knot the minimum-current
    activations that produce all the balls' forces together
    (:func:`~magman_drake.planning.knot_allocation.min_current_allocation` over the coils
@@ -27,7 +27,7 @@ ball (:func:`~magman_drake.planning.replan.plan_and_verify`) costs seconds for e
 
 The result is a plan of every ball like the planner's (a
 :class:`~magman_drake.planning.planner.PlanResult`); it is not verified here
-(:func:`~magman_drake.planning.replan.plan_and_verify` checks it against the whole task, in
+(:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify` checks it against the whole task, in
 continuous time, exactly as any plan, and plans every ball when this fails).  Its cost is not
 the whole task's optimum: the kept balls' plans are not reconsidered.
 """
@@ -41,12 +41,12 @@ import time
 import numpy as np
 
 from magman_drake.planning import geometry
-from magman_drake.planning.coarse_replan import plan_coarse
 from magman_drake.planning.knot_allocation import min_current_allocation
 from magman_drake.planning.nlp import DEFAULT_TOLERANCES, FORCE, Guess, NlpProblem, cost_si
 from magman_drake.planning.options import ScpOptions
 from magman_drake.planning.planner import KNOT_MARGIN_M, PlanningError, PlanningTimeLimit, plan
 from magman_drake.planning.polish import window_polish
+from magman_drake.planning.replan.coarse import plan_coarse
 from magman_drake.planning.scp import solve_scp
 from magman_drake.planning.task import COIL_MARGIN_M, PlanResult
 from magman_drake.trajectory import Trajectory, jsonable

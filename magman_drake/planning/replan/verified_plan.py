@@ -2,8 +2,8 @@
 verified plan.
 
 :func:`plan_and_verify` tries, from a warm start, the pushed ball alone
-(:mod:`~magman_drake.planning.replan_subset`), then (one ball) the coarse grid
-(:mod:`~magman_drake.planning.coarse_replan`), then the ordinary plan, each checked
+(:mod:`~magman_drake.planning.replan.subset`), then (one ball) the coarse grid
+(:mod:`~magman_drake.planning.replan.coarse`), then the ordinary plan, each checked
 independently (:func:`~magman_drake.planning.verify.verify_plan`) before it counts, all within the
 replan's ``plan.time_limit_s``.
 """
@@ -14,9 +14,9 @@ import dataclasses
 import logging
 import time
 
-from magman_drake.planning.coarse_replan import COARSE_KNOT_FACTOR, plan_coarse
 from magman_drake.planning.planner import PlanningError, PlanningTimeLimit, plan
-from magman_drake.planning.replan_subset import plan_subset
+from magman_drake.planning.replan.coarse import COARSE_KNOT_FACTOR, plan_coarse
+from magman_drake.planning.replan.subset import plan_subset
 from magman_drake.planning.verify import verify_plan
 from magman_drake.trajectory import Trajectory
 
@@ -27,11 +27,11 @@ def plan_and_verify(scenario, platform, period_s: float, start_s: float, initial
                     coarse_factor: int = COARSE_KNOT_FACTOR, replanned: tuple | None = None) -> Trajectory:
     """Plan ``scenario``, check it independently against the same (possibly relaxed) margin
     it was planned with, and shift its knot times to start at ``start_s`` [s]; ``initial``:
-    a warm start on the plan's knots (:func:`warm_start`; solved on every ``coarse_factor``-th
-    knot and refined, :func:`~magman_drake.planning.coarse_replan.plan_coarse`, falling back
+    a warm start on the plan's knots (:func:`~magman_drake.planning.replan.warm.warm_start`; solved on every ``coarse_factor``-th
+    knot and refined, :func:`~magman_drake.planning.replan.coarse.plan_coarse`, falling back
     to the ordinary plan if that fails to plan or to verify; 1: the ordinary plan) or None
     (the scenario's ``plan.init``).  ``replanned``: with ``initial``, plan only these balls
-    and keep the others' warm start (:func:`~magman_drake.planning.replan_subset.plan_subset`),
+    and keep the others' warm start (:func:`~magman_drake.planning.replan.subset.plan_subset`),
     every ball planned if that fails to plan or to verify.  ``plan.time_limit_s`` bounds the whole call (the
     fallback gets what the coarse attempt left).  Raises
     PlanningError (planning failed; at the time limit its message starts

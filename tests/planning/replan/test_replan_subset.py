@@ -2,14 +2,13 @@
 passes the independent check of the whole task."""
 
 import numpy as np
-import pytest
 
-from magman_drake.planning.report import PlanReport
 from magman_drake.config import ReplanConfig
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
 from magman_drake.planning.replan import Replanner, plan_and_verify, replan_scenario, warm_start
-from magman_drake.planning.replan_subset import SUBSET_ERROR_M, balls_off_plan, moving_circles
+from magman_drake.planning.report import PlanReport
+from magman_drake.planning.replan.subset import SUBSET_ERROR_M, balls_off_plan, moving_circles
 from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
 
@@ -34,13 +33,6 @@ def test_moving_circles_follow_the_kept_balls_on_any_knot_grid():
     np.testing.assert_allclose(c[:, 0, 0], np.linspace(0.0, 0.1, 5))
     np.testing.assert_allclose(c[:, 1, :2], np.tile([0.0, 0.05], (5, 1)))
     np.testing.assert_allclose(c[:, :, 2], 0.01)
-
-
-@pytest.fixture(scope="module")
-def three():
-    scen = load_scenario("scenarios/three_balls.yaml")
-    platform = Platform(scen.platform_params())
-    return scen, platform, planner.plan(scen, platform, period_s=PERIOD).trajectory
 
 
 def test_only_the_pushed_ball_is_replanned_and_the_joined_plan_verifies(three):
