@@ -71,13 +71,13 @@ def braking_plan(scenario, platform, t: float, start_s: float, states: np.ndarra
     """What the loop follows from ``t`` [s] instead of the active plan ``trajectory`` when
     that plan would take two balls inside the safety margin over the lead: the balls
     measured in ``states`` (M, 4) moved on to the start of a new plan, either by the
-    tracker on it (:func:`closed_loop_start`) or with their velocity error kept (the
-    tracker not counted on, :func:`planned_start`), leave a pair closer than the margin
+    tracker on it (:func:`~magman_drake.planning.replan.start.closed_loop_start`) or with their velocity error kept (the
+    tracker not counted on, :func:`~magman_drake.planning.replan.start.planned_start`), leave a pair closer than the margin
     less its braking distance (:func:`~magman_drake.planning.replan.margin.closing_balls`), as when a ball is pushed towards
     another and the plan keeps driving the other into it.  Then: the plan with the balls
-    of those pairs at rest where they are measured (:func:`held_at_rest`: the tracker
+    of those pairs at rest where they are measured (:func:`~magman_drake.planning.replan.held.held_at_rest`: the tracker
     brakes them at once with what the coils give), if that leaves them a larger margin
-    at the start (:func:`start_margin`); else None.  Its ``report["braking"]`` lists the
+    at the start (:func:`~magman_drake.planning.replan.margin.start_margin`); else None.  Its ``report["braking"]`` lists the
     balls, ``report["braking_since_s"]`` is ``t``; the plan to the goals is asked for
     once they are slower than :data:`BRAKED_SPEED_MPS` (or :data:`BRAKE_MAX_S` later),
     from where they are then (:meth:`~magman_drake.planning.replan.replanner.Replanner.consider`).

@@ -1,6 +1,6 @@
 """The scenario of one replan: the same task from the predicted start states to the goals.
 
-:func:`replan_scenario` is what the replanner's worker plans
+:func:`~magman_drake.planning.replan.scenario.replan_scenario` is what the replanner's worker plans
 (:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`): the scenario's
 obstacles, costs and solver, the balls from their start states at the new plan's start to
 their goals at rest over the replanner's horizon, at the margin the start allows
@@ -27,7 +27,7 @@ def replan_scenario(scenario, starts: np.ndarray, goals: np.ndarray, horizon_s: 
     the two).  The balls ``held``
     (indices) are left out of it and are obstacles instead: circles of radius
     ``ball_radius_m`` [m] at their start positions (their plan is to stay there,
-    :func:`with_held`)."""
+    :func:`~magman_drake.planning.replan.held.with_held`)."""
     balls = [dataclasses.replace(b, start=np.array([s[0], s[2]]), start_velocity=np.array([s[1], s[3]]),
                                  goal=np.asarray(g, float), goal_velocity=np.zeros(2))
              for i, (b, s, g) in enumerate(zip(scenario.balls, starts, goals)) if i not in held]
