@@ -180,7 +180,7 @@ def _plan_child(raw: dict, echo: bool, progress_path: str | None = None) -> dict
             wall = time.perf_counter() - t0
             tr = res.trajectory
             out = {"ok": True, "wall": wall, "report": tr.report, "t": tr.t, "x": tr.x, "u": tr.u, "v": tr.v,
-                   "coil_indices": res.report.coil_indices, "knot_coils": res.knot_coils}
+                   "coil_indices": res.report.trajectory.coil_indices, "knot_coils": res.knot_coils}
         except PlanningError as e:
             out = {"ok": False, "wall": time.perf_counter() - t0, "report": e.report, "error": str(e)}
     except Exception as e:  # noqa: BLE001 - the parent reports it as a failed row

@@ -33,6 +33,7 @@ import numpy as np
 
 from magman_drake.config import AllocatorConfig
 from magman_drake.planning.min_time import resample
+from magman_drake.planning.report import HeadroomReport
 from magman_drake.trajectory import Trajectory, knot_count
 
 log = logging.getLogger(__name__)
@@ -147,19 +148,21 @@ def stretched_guess(trajectory, horizon_s: float, period_s: float):
 
 
 def summary(mode: str, utilisation: np.ndarray | None = None, requested_s: float | None = None,
-            planned_s: float | None = None, limit: float | None = None, note: str | None = None) -> dict:
-    """The report's ``headroom`` entry: what was done and the figures it was decided on."""
-    out = {"mode": mode}
+            planned_s: float | None = None, limit: float | None = None, note: str | None = None) -> HeadroomReport:
+    """The report's ``headroom`` entry: what was done (``mode``) and the figures it was decided
+    on: the first plan's force ``utilisation`` (per ball and sample), the ``requested_s`` and
+    ``planned_s`` horizons [s], the activation ``limit`` of the headroom plan and a ``note``."""
+    out = HeadroomReport(mode=mode)
     finite = None if utilisation is None else np.asarray(utilisation, float)
     if finite is not None and np.isfinite(finite).any():
-        out["share_above_tight"] = share_above_tight(finite)
-        out["peak_utilisation"] = float(np.nanmax(finite))
+        out.share_above_tight = share_above_tight(finite)
+        out.peak_utilisation = float(np.nanmax(finite))
     if requested_s is not None:
-        out["requested_horizon_s"] = float(requested_s)
+        out.requested_horizon_s = float(requested_s)
     if planned_s is not None:
-        out["planned_horizon_s"] = float(planned_s)
+        out.planned_horizon_s = float(planned_s)
     if limit is not None:
-        out["activation_limit"] = float(limit)
+        out.activation_limit = float(limit)
     if note:
-        out["note"] = note
+        out.note = note
     return out

@@ -111,7 +111,7 @@ def _minimum_time_phase1(task: PlanTask, path, clearance, period_s: float):
         paths = detour_paths(task.starts4[:, [0, 2]], task.goals4[:, [0, 2]], path)
         log.info(f"  multi-start over {len(paths)} initial paths")
         s1, trials, rows, _ = min_time_multistart(p1, paths, task.starts4, task.goals4, scp_options, T_seed)
-        report.min_time_starts = rows
+        report.min_time.min_time_starts = rows
     else:
         s1, trials = minimum_time_scp(p1, g1, scp_options)
     task.phases.append({"phase": 1, **s1.report(), "knots": N1, "trials": trials})
@@ -127,7 +127,7 @@ def _minimum_time_phase1(task: PlanTask, path, clearance, period_s: float):
         fail(_failure_message(f"{task.name} (minimum time, phase 1)", s1), report)
     T = (knot_count(s1.T, period_s) - 1) * period_s
     N = knot_count(T, period_s)
-    report.phase1_horizon_s = s1.T
+    report.min_time.phase1_horizon_s = s1.T
     log.info(f"phase 1: T = {s1.T * 1e3:.1f} ms in {s1.wall_time_s:.2f} s; "
              f"phase 2 on {N} knots, T = {T * 1e3:.0f} ms")
     return T, N, s1
@@ -150,7 +150,7 @@ def _minimum_time_phase2(task: PlanTask, T: float, N: int, s1: NlpSolution, peri
             if k == len(PHASE2_STRETCHES) or isinstance(e, PlanningTimeLimit):
                 raise
             failure = str(e)
-            task.report.error = NOT_SET  # the failed attempt stays in report.phases
+            task.report.outcome.error = NOT_SET  # the failed attempt stays in report.phases
 
 
 def _fixed_horizon_seed(task: PlanTask, path, clearance, period_s: float, initial: Trajectory | None = None):
@@ -345,7 +345,7 @@ def solve_fixed_horizon(task: PlanTask, N: int, T: float, guess: Guess, from_coa
             return problem, sol, cont
         if rnd == MARGIN_ROUNDS:
             report.set_solution(sol)
-            report.continuous = cont
+            report.trajectory.continuous = cont
             what = "separation" if sep_def > clr_def else "clearance"
             fail(f"{task.name}: continuous-time {what} below the required value by "
                  f"{max(sep_def, clr_def) * 1e3:.3f} mm after {MARGIN_ROUNDS} margin rounds", report)
@@ -398,7 +398,7 @@ def _plan_fixed_with_headroom(scenario, platform, period_s, rrt_path_out, t_star
     pf = platform if platform is not None else Platform(scenario.platform_params())
     util = headroom.force_utilisation(pf, res.trajectory)
     T = float(res.trajectory.duration)
-    if res.report.time_limit_reached:
+    if res.report.outcome.time_limit_reached:
         res.report.headroom = headroom.summary("as asked (time limit reached)", util, T, T)
         return res
     if not headroom.is_tight(util):
@@ -447,7 +447,7 @@ def _plan_once(scenario: Scenario, platform: Platform | None, period_s: float, r
     path, clearance = (None, None) if initial is not None else _initial_path_step(task, rrt_path_out)
     task.configure(t_start)
     if initial is not None:
-        task.report.init = "initial trajectory"
+        task.report.task.init = "initial trajectory"
     if task.cfg.horizon is None and initial is None:
         T, N, s1 = _minimum_time_phase1(task, path, clearance, period_s)
         problem, sol, cont, T, N = _minimum_time_phase2(task, T, N, s1, period_s)
@@ -466,14 +466,14 @@ def _accept_at_limit(task: PlanTask, scenario: Scenario, res: PlanResult) -> Non
     independent check (:func:`~magman_drake.planning.verify.verify_plan`), said in one line with
     its cost and optimality measures; otherwise PlanningTimeLimit."""
     report = task.report
-    report.time_limit_reached = True
-    report.stop = StopReason.TIME_LIMIT.value
+    report.outcome.time_limit_reached = True
+    report.solve.stop = StopReason.TIME_LIMIT.value
     check = verify_plan(scenario, res, task.platform)
     if not check["ok"]:
         fail(f"{task.name}: plan.time_limit_s: the best plan at the time limit of {task.cfg.time_limit_s:g} s fails "
              f"the independent check ({check['worst']}); raise plan.time_limit_s", report, time_limit=True)
     log.warning("stopped at plan.time_limit_s = %g s: the best verified plan, cost %.6g%s", task.cfg.time_limit_s,
-                report.cost, optimality_text(report.optimality))
+                report.solve.cost, optimality_text(report.optimality))
 
 
 def optimality_text(info) -> str:

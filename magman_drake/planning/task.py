@@ -22,7 +22,8 @@ from magman_drake.model.platform import Platform
 from magman_drake.planning import geometry
 from magman_drake.planning.nlp import Guess, NlpProblem, NlpSolution, boundary_problems
 from magman_drake.planning.options import FineSolveError, PlanOptions
-from magman_drake.planning.report import CoilsPerKnot, PlanningError, PlanReport, fail
+from magman_drake.planning.report import (CoilsPerKnot, PlanningError, PlanReport, SolveReport, TaskReport,
+                                          TrajectoryReport, fail)
 from magman_drake.scenario import PlanConfig, Scenario
 from magman_drake.trajectory import Trajectory, jsonable, knot_count
 
@@ -50,7 +51,7 @@ class PlanResult:
     ``report.to_dict()``, JSON-able), report (:class:`~magman_drake.planning.report.PlanReport`),
     rrt_path (P, M, 2) [m] or None, circles (obstacle cover used by the NLP),
     knot_coils (N-1, K') bool: the coils that were variables at each knot (columns as
-    ``trajectory.coils``; ``report.coil_indices`` are their platform indices)."""
+    ``trajectory.coils``; ``report.trajectory.coil_indices`` are their platform indices)."""
 
     trajectory: Trajectory
     report: PlanReport
@@ -105,11 +106,12 @@ class PlanTask:
         circles = geometry.obstacle_circles(scenario.obstacles)
         rb, reps = platform.ball_radius, cfg.safety_margin
         sep_req, clr_req = 2 * rb + reps, rb + reps
-        report = PlanReport(scenario=name, balls=starts4.shape[0],
-                            cost_kind="time" if cfg.horizon is None else cfg.cost,
-                            eta=cfg.force_derivative_weight, safety_margin_m=reps, init=cfg.init,
-                            solver=cfg.solver, num_circles=len(circles),
-                            required_separation_m=sep_req, required_clearance_m=clr_req)
+        report = PlanReport(task=TaskReport(scenario=name, balls=starts4.shape[0],
+                                            cost_kind="time" if cfg.horizon is None else cfg.cost,
+                                            eta=cfg.force_derivative_weight, safety_margin_m=reps, init=cfg.init,
+                                            num_circles=len(circles), required_separation_m=sep_req,
+                                            required_clearance_m=clr_req),
+                            solve=SolveReport(solver=cfg.solver))
         base = NlpProblem(platform, starts4, goals4, 3, 1.0, cost=cfg.cost, circles=geometry.circle_array(circles),
                           separation_m=sep_req, clearance_m=clr_req)
         bad = boundary_problems(base)
@@ -136,9 +138,8 @@ class PlanTask:
                            coils=np.arange(self.platform.num_coils), v_max=cfg.activation_limit,
                            drag=cfg.model_drag_n_s_per_m, coil_radius_m=cfg.coil_radius_m,
                            coil_margin_m=COIL_MARGIN_M)
-        self.report.coil_radius_m = cfg.coil_radius_m
-        self.report.activation_limit = cfg.activation_limit
-        self.report.model_drag_n_s_per_m = cfg.model_drag_n_s_per_m
+        self.report.task.update({"coil_radius_m": cfg.coil_radius_m, "activation_limit": cfg.activation_limit,
+                                 "model_drag_n_s_per_m": cfg.model_drag_n_s_per_m})
         try:
             self.options = PlanOptions.parse(cfg.solver, cfg.solver_options, t_start + cfg.time_limit_s,
                                              cfg.force_derivative_weight)
@@ -222,21 +223,19 @@ class PlanTask:
         counts = knot_mask.sum(axis=1)
         v = sol.v[:, used]
         report.set_solution(sol)
-        report.continuous = cont
-        report.knots = N
-        report.period_s = T / (N - 1)
-        report.num_coils = int(used.size)
-        report.coil_indices = coils[used].tolist()
-        report.coils_per_knot = CoilsPerKnot(min=int(counts.min()), mean=float(counts.mean()), max=int(counts.max()))
-        report.num_variables = sol.num_variables
-        report.num_activation_variables = (sol.num_activation_variables if sol.num_activation_variables is not None
-                                           else int(knot_mask.sum()))
-        report.coil_set_rebuilds = sol.coil_set_rebuilds if sol.coil_set_rebuilds is not None else 0
-        report.max_activation = float(v.max()) if v.size else 0.0
-        report.total_wall_time_s = time.perf_counter() - t_start
-        report.wall_time_s = sum(p["wall_time_s"] for p in self.phases)
-        report.iterations = sum(p["iterations"] for p in self.phases)
-        report.success = True
+        report.solve.update({
+            "num_variables": sol.num_variables,
+            "num_activation_variables": (sol.num_activation_variables if sol.num_activation_variables is not None
+                                         else int(knot_mask.sum())),
+            "coil_set_rebuilds": sol.coil_set_rebuilds if sol.coil_set_rebuilds is not None else 0,
+            "wall_time_s": sum(p["wall_time_s"] for p in self.phases),
+            "iterations": sum(p["iterations"] for p in self.phases)})
+        report.trajectory = TrajectoryReport(
+            knots=N, period_s=T / (N - 1), continuous=cont, num_coils=int(used.size), coil_indices=coils[used].tolist(),
+            coils_per_knot=CoilsPerKnot(min=int(counts.min()), mean=float(counts.mean()), max=int(counts.max())),
+            max_activation=float(v.max()) if v.size else 0.0)
+        report.outcome.total_wall_time_s = time.perf_counter() - t_start
+        report.outcome.success = True
         traj = Trajectory(t=np.linspace(0.0, T, N), x=sol.x, u=sol.u, v=v,
                           currents=platform.activation_to_current(v),
                           coils=platform.coil_positions[coils[used]], report=jsonable(report.to_dict()))

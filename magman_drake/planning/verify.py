@@ -30,7 +30,7 @@ def verify_plan(scen, res, platform: Platform | None = None) -> dict:
     platform = platform if platform is not None else Platform(scen.platform_params())
     tr, cfg = res.trajectory, scen.plan
     rb = platform.ball_radius
-    coils = np.asarray(res.report.coil_indices, dtype=int)
+    coils = np.asarray(res.report.trajectory.coil_indices, dtype=int)
     circles = geometry.obstacle_circles(scen.obstacles)
     M = scen.num_balls
     N = tr.x.shape[0]

@@ -72,19 +72,19 @@ def deadline_after_first_feasible_fine_iterate(monkeypatch):
 def test_plan_stopped_by_the_time_limit_returns_its_best_verified_plan(deadline_after_first_feasible_fine_iterate,
                                                                         caplog):
     full = planner.plan(_scenario())
-    assert not full.report.time_limit_reached and full.report.stop == "converged"
+    assert not full.report.outcome.time_limit_reached and full.report.solve.stop == "converged"
     deadline_after_first_feasible_fine_iterate["armed"] = True
     scen = _scenario()
     with caplog.at_level(logging.WARNING, logger="magman_drake.planning"):
         res = planner.plan(scen)
     rep = res.report
-    assert rep.time_limit_reached is True and rep.stop == "time limit" and rep.success is True
+    assert rep.outcome.time_limit_reached is True and rep.solve.stop == "time limit" and rep.outcome.success is True
     assert verify_plan(scen, res)["ok"]
     # Not better than the converged plan (it is an earlier iterate of the same search), and
     # its optimality measures are reported in the one line.
-    assert rep.cost >= full.report.cost * (1 - 1e-9)
+    assert rep.solve.cost >= full.report.solve.cost * (1 - 1e-9)
     lines = [r.getMessage() for r in caplog.records if "plan.time_limit_s" in r.getMessage()]
-    assert len(lines) == 1 and f"cost {rep.cost:.6g}" in lines[0] and "per-knot minimum current" in lines[0]
+    assert len(lines) == 1 and f"cost {rep.solve.cost:.6g}" in lines[0] and "per-knot minimum current" in lines[0]
     assert res.trajectory.report["time_limit_reached"] is True
 
 

@@ -90,12 +90,12 @@ def tight():
 
 def test_a_tight_horizon_is_stretched_and_verified(tight):
     res = plan(tight, P, period_s=PERIOD)
-    rep = res.report.headroom
+    rep = res.report.headroom.to_dict()
     assert rep["mode"].startswith("stretched") and rep["share_above_tight"] > headroom.TIGHT_SHARE
     T = res.trajectory.duration
     assert T == pytest.approx(rep["planned_horizon_s"]) and T > 0.76 * 1.1
     assert res.trajectory.v.max() <= headroom.LIMIT + 1e-9
-    assert res.report.activation_limit == headroom.LIMIT
+    assert res.report.task.activation_limit == headroom.LIMIT
     check = verify_plan(tight, res, P)
     assert check["ok"], check["worst"]
     # the stretched plan itself has room: its forces use at most about LIMIT of the coils' force
@@ -106,14 +106,14 @@ def test_headroom_off_plans_the_horizon_as_written(tight):
     raw = dataclasses.replace(tight, plan=dataclasses.replace(tight.plan, headroom=False))
     res = plan(raw, P, period_s=PERIOD)
     assert res.trajectory.duration == pytest.approx(0.76)
-    assert res.report.headroom["mode"] == "off"
+    assert res.report.headroom.mode == "off"
     assert res.trajectory.v.max() > headroom.LIMIT  # what the stretch avoided
 
 
 def test_a_horizon_with_room_is_planned_as_asked():
     scen = _scenario(horizon=1.2)
     res = plan(scen, P, period_s=PERIOD)
-    assert res.report.headroom["mode"] == "as asked"
+    assert res.report.headroom.mode == "as asked"
     assert res.trajectory.duration == pytest.approx(1.2)
     same = plan(dataclasses.replace(scen, plan=dataclasses.replace(scen.plan, headroom=False)), P, period_s=PERIOD)
     np.testing.assert_array_equal(res.trajectory.u, same.trajectory.u)
@@ -123,7 +123,7 @@ def test_minimum_time_keeps_half_the_force_and_off_gives_the_raw_time():
     scen = _scenario(horizon="min", cost="current", phase1_knots=12)
     kept = plan(scen, P, period_s=PERIOD)
     raw = plan(dataclasses.replace(scen, plan=dataclasses.replace(scen.plan, headroom=False)), P, period_s=PERIOD)
-    assert kept.report.headroom == {"mode": "minimum time", "activation_limit": headroom.LIMIT}
+    assert kept.report.headroom.to_dict() == {"mode": "minimum time", "activation_limit": headroom.LIMIT}
     assert kept.trajectory.v.max() <= headroom.LIMIT + 1e-9
     assert raw.trajectory.v.max() > 0.9
     # half the force on the same path: at least sqrt(2) times longer, by the 1/T^2 scaling
@@ -154,7 +154,7 @@ def test_a_failed_stretched_plan_is_solved_again_from_the_first_plan_re_timed(ti
     monkeypatch.setattr(planner, "_plan_once", once)
     res = plan(tight, P, period_s=PERIOD)
     assert [c[1] for c in calls] == [False, False, True]
-    assert res.report.headroom["mode"] == "stretched, from the first plan re-timed"
+    assert res.report.headroom.mode == "stretched, from the first plan re-timed"
     assert res.trajectory.v.max() <= headroom.LIMIT + 1e-9
     assert verify_plan(tight, res, P)["ok"]
 
@@ -182,16 +182,16 @@ def test_minimum_time_phase_two_that_fails_is_tried_again_on_a_longer_horizon(mo
     def rounds(task, N, T, guess, from_coarse):
         horizons.append(T)
         if len(horizons) == 1:
-            task.report.error = "phase 2 (test)"
+            task.report.outcome.error = "phase 2 (test)"
             raise PlanningError("phase 2: no feasible trajectory (test)", {"success": False})
         return real(task, N, T, guess, from_coarse)
 
     monkeypatch.setattr(planner, "solve_fixed_horizon", rounds)
     scen = _scenario(horizon="min", cost="current", phase1_knots=12)
     res = plan(scen, P, period_s=PERIOD)
-    T1 = res.report.phase1_horizon_s
+    T1 = res.report.min_time.phase1_horizon_s
     assert len(horizons) == 2 and horizons[1] > horizons[0]
     assert horizons[1] == pytest.approx(max(horizons[0] + PERIOD, math.ceil(T1 * 1.02 / PERIOD - 1e-9) * PERIOD))
     assert res.trajectory.duration == pytest.approx(horizons[1])
-    assert "error" not in res.report.to_dict() and res.report.success
+    assert "error" not in res.report.to_dict() and res.report.outcome.success
     assert verify_plan(scen, res, P)["ok"]

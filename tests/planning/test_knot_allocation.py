@@ -103,7 +103,7 @@ def windowed_plan():
 def test_current_cost_plan_activations_are_the_per_knot_minimum(windowed_plan):
     res = windowed_plan
     tr = res.trajectory
-    coils = np.asarray(res.report.coil_indices)
+    coils = np.asarray(res.report.trajectory.coil_indices)
     sets = res.knot_coils
     opt = res.report.optimality
     assert opt.allocation_gap < 1e-3
@@ -114,15 +114,15 @@ def test_current_cost_plan_activations_are_the_per_knot_minimum(windowed_plan):
         ref = _slsqp_min_current(G, tr.u[n].ravel())
         total += ref @ ref
     assert float(np.sum(tr.v ** 2)) == pytest.approx(total, rel=2e-3)
-    assert res.report.cost == pytest.approx(float(np.sum(tr.v ** 2)), rel=1e-9)
+    assert res.report.solve.cost == pytest.approx(float(np.sum(tr.v ** 2)), rel=1e-9)
 
 
 def test_windowed_current_plan_is_refined_to_the_whole_grid_optimum(windowed_plan):
     """The windowed repair alone leaves the coarse grid's current cost; the refinement
     must bring it to the full fine solve's optimum (within 2 %)."""
     full = plan(parse_scenario(WINDOWED.replace("fine_solve: window", "fine_solve: full"), "full.yaml"))
-    assert windowed_plan.report.cost <= 1.02 * full.report.cost
-    assert "refined on the whole grid" in windowed_plan.report.status
+    assert windowed_plan.report.solve.cost <= 1.02 * full.report.solve.cost
+    assert "refined on the whole grid" in windowed_plan.report.solve.status
 
 
 def test_scp_started_from_a_perturbed_optimum_returns_to_it():

@@ -137,10 +137,10 @@ def test_ipopt_out_of_time_hands_back_the_scps_verified_plan():
     scp = plan(scen)
     scen.plan.solver = "ipopt"
     res = plan(scen)
-    assert res.report.time_limit_reached is True and res.report.stop == "time limit"
+    assert res.report.outcome.time_limit_reached is True and res.report.solve.stop == "time limit"
     assert verify_plan(scen, res)["ok"]
     ipopt_rows = [p for p in res.report.phases if p["solver"] == "ipopt"]
     assert ipopt_rows and ipopt_rows[-1]["stop"] == "time limit" and not ipopt_rows[-1]["success"]
     # the answer is the SCP's plan: the same trajectory as solver: scp gives
     np.testing.assert_allclose(res.trajectory.x, scp.trajectory.x, atol=1e-12)
-    assert res.report.cost == pytest.approx(scp.report.cost, rel=1e-9)
+    assert res.report.solve.cost == pytest.approx(scp.report.solve.cost, rel=1e-9)

@@ -26,8 +26,8 @@ def _check_trajectory(res, scen):
     tr = res.trajectory
     h = tr.t[1] - tr.t[0]
     Ad, Bd = P.discrete_double_integrator(h)
-    coils = np.array(res.report.coil_indices)
-    assert tr.coils.shape == (len(coils), 2) and res.report.num_coils == len(coils)
+    coils = np.array(res.report.trajectory.coil_indices)
+    assert tr.coils.shape == (len(coils), 2) and res.report.trajectory.num_coils == len(coils)
     for n in range(len(tr.t) - 1):
         for k in range(tr.num_balls):
             np.testing.assert_allclose(tr.x[n + 1, k], Ad @ tr.x[n, k] + Bd @ tr.u[n, k], atol=1e-10)
@@ -55,9 +55,11 @@ def test_simple_plan_holds_every_constraint():
     res = plan(scen, P, period_s=0.04)
     _check_trajectory(res, scen)
     rep = res.report
-    assert rep.success and rep.solver.startswith("scp")
+    assert rep.outcome.success and rep.solve.solver.startswith("scp")
+    # the plan file's report is the typed report's JSON form, and reads back into it
+    assert PlanReport.from_dict(res.trajectory.report).to_dict() == res.trajectory.report
     for fam in ("dynamics", "force_model", "v_bounds", "plate", "separation", "clearance", "boundary"):
-        assert fam in rep.violations
+        assert fam in rep.solve.violations
 
 
 def test_obstacle_and_separation_hold_in_continuous_time():
@@ -72,7 +74,7 @@ def test_obstacle_and_separation_hold_in_continuous_time():
     assert sep >= 2 * 0.01 + 0.01 - 1e-6
     circ = geometry.obstacle_circles(scen.obstacles)[0]
     assert circ.distance(pts).min() >= 0.01 + 0.01 - 1e-6
-    assert res.report.continuous["min_separation_m"] >= 0.03 - 1e-6
+    assert res.report.trajectory.continuous["min_separation_m"] >= 0.03 - 1e-6
 
 
 def test_goal_inside_an_obstacle_is_a_clear_error():
@@ -102,8 +104,8 @@ def test_minimum_time_is_shorter_and_phase_two_is_feasible():
     _check_trajectory(res, scen)
     T = res.trajectory.duration
     assert T < 1.0  # a 1 s horizon is feasible (test_simple_plan_holds_every_constraint)
-    assert res.report.phase1_horizon_s <= T + 1e-9
-    assert T - res.report.phase1_horizon_s < 0.02 + 1e-9
+    assert res.report.min_time.phase1_horizon_s <= T + 1e-9
+    assert T - res.report.min_time.phase1_horizon_s < 0.02 + 1e-9
 
 
 def test_activation_limit_holds_and_binds():
@@ -111,22 +113,22 @@ def test_activation_limit_holds_and_binds():
     assert free.trajectory.v.max() > 0.3  # the limit below is active
     res = plan(_scenario(cost="force", horizon=1.5, activation_limit=0.3), P, period_s=0.04)
     assert res.trajectory.v.max() <= 0.3 + 1e-9
-    assert res.report.activation_limit == 0.3
+    assert res.report.task.activation_limit == 0.3
     tr = res.trajectory
-    coils = np.array(res.report.coil_indices)
+    coils = np.array(res.report.trajectory.coil_indices)
     for n in range(len(tr.t) - 1):
         np.testing.assert_allclose(tr.u[n], P.G(tr.positions()[n], coils) @ tr.v[n], atol=1e-5)
-    assert res.report.cost >= free.report.cost - 1e-12  # a restriction cannot lower the cost
+    assert res.report.solve.cost >= free.report.solve.cost - 1e-12  # a restriction cannot lower the cost
 
 
 def test_per_knot_coil_sets_are_reported_over_the_union():
     res = plan(_scenario(coil_radius_m=0.04), P, period_s=0.04)
     tr = res.trajectory
-    K = len(res.report.coil_indices)
+    K = len(res.report.trajectory.coil_indices)
     assert tr.coils.shape == (K, 2) and tr.v.shape == (len(tr.t) - 1, K)
     assert res.knot_coils.shape == tr.v.shape
     assert np.all(tr.v[~res.knot_coils] == 0)
-    assert res.report.coils_per_knot.max < K  # sets differ between knots
+    assert res.report.trajectory.coils_per_knot.max < K  # sets differ between knots
 
 
 def test_model_drag_plan_is_exact_and_checked_conservatively():
@@ -148,7 +150,7 @@ def test_model_drag_plan_is_exact_and_checked_conservatively():
         np.testing.assert_allclose(sol.y[:, -1], tr.x[n + 1, 0], atol=1e-9)
         s = sol.sol(np.linspace(0, h, 30))
         dense_min = min(dense_min, float(np.min(np.hypot(s[0] - c[0], s[2] - c[1])) - 0.008))
-    cont = res.report.continuous
+    cont = res.report.trajectory.continuous
     assert cont["min_clearance_m"] <= dense_min + 1e-12  # conservative
     assert cont["min_clearance_m"] >= 0.015 - 1e-6       # and still feasible
     assert cont["max_knot_defect_m"] < 1e-9
@@ -166,7 +168,7 @@ def test_four_balls_swap_with_continuous_separation():
     for i in range(4):
         for j in range(i):
             assert np.linalg.norm(pts[:, i] - pts[:, j], axis=1).min() >= 0.03 - 1e-6
-    assert res.report.continuous["min_separation_m"] >= 0.03 - 1e-6
+    assert res.report.trajectory.continuous["min_separation_m"] >= 0.03 - 1e-6
 
 
 def test_coarse_to_fine_matches_direct_fine_solve():
@@ -179,7 +181,7 @@ def test_coarse_to_fine_matches_direct_fine_solve():
     direct = plan(scen_direct, P, period_s=0.02)
     assert all(p["phase"] != "coarse" for p in direct.report.phases)
     _check_trajectory(multi, scen)
-    assert multi.report.cost == pytest.approx(direct.report.cost, rel=0.01)
+    assert multi.report.solve.cost == pytest.approx(direct.report.solve.cost, rel=0.01)
 
 
 def test_refined_and_retimed_solutions_keep_exact_dynamics():
@@ -241,13 +243,13 @@ def test_multistart_minimum_time_phase_two_is_feasible():
     scen = _scenario(horizon="min", cost="current", phase1_knots=12)
     res = plan(scen, P, period_s=0.02)
     _check_trajectory(res, scen)
-    rows = res.report.min_time_starts
+    rows = res.report.min_time.min_time_starts
     assert rows[0]["path"] == "straight" and len(rows) > 1
     T1 = min(r["T_s"] for r in rows if r["T_s"] is not None)
-    assert res.report.phase1_horizon_s == pytest.approx(T1)
+    assert res.report.min_time.phase1_horizon_s == pytest.approx(T1)
     T = res.trajectory.duration
     assert T1 <= T + 1e-9 and T - T1 < 0.02 + 1e-9
-    assert res.report.violations["force_model"] <= 1e-5
+    assert res.report.solve.violations["force_model"] <= 1e-5
 
 
 def test_many_balls_among_obstacles_fall_back_to_the_straight_lines_when_rrt_finds_no_path(monkeypatch):

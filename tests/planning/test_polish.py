@@ -108,13 +108,13 @@ def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
     res = plan(scen, P, period_s=0.04)
     rep = res.report
     assert rep.rrt.planner == "detour"
-    assert rep.phases[0]["phase"] == "coarse" and rep.solver == "scp/windows"
+    assert rep.phases[0]["phase"] == "coarse" and rep.solve.solver == "scp/windows"
     assert rep.phases[1]["windows"] and all(0 <= a < b <= len(res.trajectory.t) - 1 for a, b in rep.phases[1]["windows"])
     tr = res.trajectory
-    coils = np.array(rep.coil_indices)
+    coils = np.array(rep.trajectory.coil_indices)
     for n in range(len(tr.t) - 1):
         np.testing.assert_allclose(tr.u[n], P.G(tr.positions()[n], coils) @ tr.v[n], atol=1e-5)
-    assert rep.continuous["min_separation_m"] >= 0.03 - 1e-6
+    assert rep.trajectory.continuous["min_separation_m"] >= 0.03 - 1e-6
     np.testing.assert_allclose(tr.x[-1], scen.goal_states(), atol=1e-12)
 
 

@@ -30,7 +30,7 @@ def test_balls_at_rest_get_the_rest_plan_without_an_iteration(cost):
     assert tr.x.shape == (101, 2, 4) and np.array_equal(tr.t, np.linspace(0.0, 1.0, 101))
     assert all(np.array_equal(tr.x[n], starts) for n in range(101))      # exactly the start states
     assert not np.any(tr.u) and not np.any(tr.v) and not np.any(tr.currents)   # zero force, zero input
-    assert rep.status == "at rest" and rep.iterations == 0 and rep.cost == 0.0 and rep.success
+    assert rep.solve.status == "at rest" and rep.solve.iterations == 0 and rep.solve.cost == 0.0 and rep.outcome.success
     assert rep.optimality.predicted_decrease == 0.0
     if cost == "current":
         assert rep.optimality.per_knot_min_cost == 0.0 and rep.optimality.allocation_gap == 0.0
@@ -48,7 +48,7 @@ def test_minimum_time_at_rest_is_the_shortest_horizon_a_file_may_ask_for():
     res = plan(_at_rest("force", "min"), period_s=PERIOD)
     T = MIN_KNOT_INTERVALS * PERIOD
     assert res.trajectory.x.shape[0] == MIN_KNOT_INTERVALS + 1 and res.trajectory.t[-1] == pytest.approx(T)
-    assert res.report.cost == pytest.approx(T) and res.report.status == "at rest"
+    assert res.report.solve.cost == pytest.approx(T) and res.report.solve.status == "at rest"
     assert not np.any(res.trajectory.u)
 
 

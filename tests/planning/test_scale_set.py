@@ -28,7 +28,7 @@ def test_quick_scale_set_plans_verified_and_converged(case):
     scen = parse_scenario(case.scenario_dict(), f"<{case.name}>")
     res = planner.plan(scen)
     assert verify_plan(scen, res)["ok"]
-    assert not res.report.time_limit_reached and res.report.stop == "converged"
+    assert not res.report.outcome.time_limit_reached and res.report.solve.stop == "converged"
     opt = res.report.optimality
     assert abs(opt.predicted_decrease) < 0.01
     if case.cost == "current":   # at its own trajectory's minimum-current allocation (within 1 %)

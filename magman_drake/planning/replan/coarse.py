@@ -125,7 +125,7 @@ def plan_coarse(scenario, platform, period_s: float, initial: Trajectory, factor
     t_start = time.perf_counter()
     task = PlanTask.from_scenario(scenario, platform, period_s, moving)
     task.configure(t_start)
-    task.report.init = f"initial trajectory, coarse x{factor}"
+    task.report.task.init = f"initial trajectory, coarse x{factor}"
     T, N, guess = task.initial_guess(initial, period_s)
     m = coarse_factor_for(N, factor, task.starts4.shape[0])
     if m is None:

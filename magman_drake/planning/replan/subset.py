@@ -154,12 +154,15 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
     mask = pb.knot_mask
     used = np.flatnonzero(mask.any(axis=0))
     v = v_all[:, used]
-    report = dataclasses.replace(sub_res.report, balls=scenario.num_balls, num_coils=int(used.size),
-                                 coil_indices=[int(c) for c in used], cost=float(cost_si(pb, x, u, v_all, T)),
-                                 init=f"balls {sub_idx} replanned, the others kept",
-                                 max_activation=float(v.max()) if v.size else 0.0,
-                                 total_wall_time_s=time.perf_counter() - t0,
-                                 phases=list(sub_res.report.phases or []) + [joined])
+    old = sub_res.report
+    report = dataclasses.replace(
+        old, task=dataclasses.replace(old.task, balls=scenario.num_balls,
+                                      init=f"balls {sub_idx} replanned, the others kept"),
+        solve=dataclasses.replace(old.solve, cost=float(cost_si(pb, x, u, v_all, T))),
+        trajectory=dataclasses.replace(old.trajectory, num_coils=int(used.size), coil_indices=[int(c) for c in used],
+                                       max_activation=float(v.max()) if v.size else 0.0),
+        outcome=dataclasses.replace(old.outcome, total_wall_time_s=time.perf_counter() - t0),
+        phases=list(old.phases or []) + [joined])
     traj = Trajectory(t=np.linspace(0.0, T, N), x=x, u=u, v=v, currents=platform.activation_to_current(v),
                       coils=platform.coil_positions[used], report=jsonable(report.to_dict()))
     return PlanResult(trajectory=traj, report=report, circles=sub_res.circles, knot_coils=mask[:, used])

@@ -58,8 +58,7 @@ def test_only_the_pushed_ball_is_replanned_and_the_joined_plan_verifies(three):
     sub = replan_scenario(scen, starts, goals, new.duration, rec.safety_margin_m)
     res = planner.PlanResult(trajectory=new.__class__(t=new.t - new.t[0], x=new.x, u=new.u, v=new.v,
                                                       currents=new.currents, coils=new.coils, report=new.report),
-                             report=PlanReport(coil_indices=new.report["coil_indices"],
-                                                       activation_limit=new.report["activation_limit"]))
+                             report=PlanReport.from_dict({k: new.report[k] for k in ("coil_indices", "activation_limit")}))
     assert verify_plan(sub, res, platform)["ok"]
     np.testing.assert_allclose(new.x[-1][:, [0, 2]], goals, atol=1e-6)
 

@@ -38,8 +38,9 @@ def test_the_warm_start_is_verified_in_fewer_iterations_than_a_cold_start(three)
     for res in (cold, warm):
         assert verify_plan(sub, res, platform)["ok"]
         np.testing.assert_allclose(res.trajectory.x[0], starts, atol=1e-9)
-    assert warm.report.init == "initial trajectory"
-    assert warm.report.iterations < cold.report.iterations, (warm.report.iterations, cold.report.iterations)
+    assert warm.report.task.init == "initial trajectory"
+    warm_it, cold_it = warm.report.solve.iterations, cold.report.solve.iterations
+    assert warm_it < cold_it, (warm_it, cold_it)
 
 
 def test_the_exact_warm_start_follows_the_dynamics_and_ends_on_the_old_plan(three):
