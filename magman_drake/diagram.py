@@ -24,6 +24,7 @@ from magman_drake.model.platform import Platform
 from magman_drake.model.plant import configure_simulator, physics_stepper
 from magman_drake.station import Station, make_station
 from magman_drake.trajectory import Trajectory
+from magman_drake.visualization import MeshcatPlatformVisualizer
 
 
 @dataclass
@@ -125,8 +126,6 @@ def assemble_closed_loop(config: SystemConfig, platform: Platform, trajectory: T
 
     visualizer = None
     if meshcat is not None:
-        from magman_drake.visualization import MeshcatPlatformVisualizer
-
         visualizer = builder.AddNamedSystem("meshcat_visualizer", MeshcatPlatformVisualizer(
             meshcat, platform, trajectory.num_balls, frames_per_second=config.visualization.frames_per_second))
         shown = plant.GetOutputPort("ball_states") if station.has_truth else ctrl.GetOutputPort("estimated_states")

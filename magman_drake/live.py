@@ -51,9 +51,13 @@ import time
 import numpy as np
 
 from magman_drake.config import ReplanConfig
+from magman_drake.diagram import build_closed_loop, collect_log
+from magman_drake.interrupts import SIGNALS, signals_blocked_for_children, spawn_without_main
 from magman_drake.live_requests import RequestDesk
 from magman_drake.model.obstacles import Circle
+from magman_drake.model.plant import configure_simulator, physics_stepper
 from magman_drake.planning.replan import Replanner
+from magman_drake.realtime import collect_before_opening, open_realtime_loop, run_realtime
 from magman_drake.visualization import (ROOT, draw_goals, draw_obstacles, draw_preview_goal, draw_preview_obstacle,
                                         draw_reference, draw_scene)
 
@@ -103,7 +107,6 @@ def _planning_child(conn) -> None:
     import pickle
     import signal
 
-    from magman_drake.interrupts import SIGNALS
 
     for sig in SIGNALS:  # the parent handles Ctrl+C and the like, and ends this process
         signal.signal(sig, signal.SIG_IGN)
@@ -147,7 +150,6 @@ class PlanningProcess:
     def __init__(self):
         import multiprocessing as mp
 
-        from magman_drake.interrupts import signals_blocked_for_children, spawn_without_main
 
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
@@ -349,8 +351,6 @@ class LiveSession:
     def _open_simulation(self, trajectory, realtime_rate: float) -> None:
         from pydrake.systems.analysis import Simulator
 
-        from magman_drake.diagram import build_closed_loop
-        from magman_drake.model.plant import configure_simulator, physics_stepper
 
         self.loop = build_closed_loop(self.config, self.platform, trajectory, meshcat=self.meshcat,
                                       disturbances=self.scenario.disturbances, replanner=self.desk)
@@ -362,8 +362,6 @@ class LiveSession:
         self._advance = physics_stepper(self.loop.systems, self.platform, self.config.plant)
 
     def _open_realtime(self, trajectory, config_path: str) -> None:
-        from magman_drake.realtime import collect_before_opening, open_realtime_loop
-
         collect_before_opening()
         try:
             self.loop = open_realtime_loop(self.config, self.platform, trajectory, meshcat=self.meshcat,
@@ -534,8 +532,6 @@ class LiveSession:
         ended = "the session has ended"
         try:
             if self.realtime:
-                from magman_drake.realtime import run_realtime
-
                 self.end = run_realtime(self.loop, duration_s, say=say, between_chunks=self._between_chunks,
                                         chunk_s=CHUNK_S)
                 log = self.end.log
@@ -559,8 +555,6 @@ class LiveSession:
         return log
 
     def _run_simulation(self, duration_s: float, say) -> dict:
-        from magman_drake.diagram import collect_log
-
         t_end = self.time_s + duration_s
         try:
             while self.time_s < t_end - 1e-9 and self.poll_page():

@@ -31,8 +31,12 @@ import time
 from dataclasses import dataclass, field
 
 from magman_drake.analysis.metrics import contact_summary
+from magman_drake.controller import make_controller
+from magman_drake.diagram import assemble_closed_loop, collect_log, loop_simulator, run_closed_loop
+from magman_drake.hardware.coil_protocol import HardwareError
 from magman_drake.hardware.scheduling import request_realtime_scheduling
 from magman_drake.interrupts import GUARD, Interrupted
+from magman_drake.station import make_station
 
 EXIT_FAULT = 3  # a real-time run ended by a hardware fault (coils off)
 EXIT_ERROR = 1  # an unexpected exception in the loop (a bug: traceback after the report)
@@ -62,8 +66,6 @@ class RealtimeEnd:
 
 
 def _fault_types():
-    from magman_drake.hardware.coil_protocol import HardwareError
-
     types = [HardwareError]
     try:
         from magman_drake.hardware.emulator import EmulatorProcessError
@@ -136,10 +138,6 @@ def open_realtime_loop(config, platform, trajectory, *, homing=None, meshcat=Non
     applied by the emulated platform (times from its first set packet; station.make_station).
     The session is closed if anything after its opening fails.
     """
-    from magman_drake.controller import make_controller
-    from magman_drake.diagram import assemble_closed_loop
-    from magman_drake.station import make_station
-
     controller = None if homing is not None else make_controller(config, platform, trajectory, replanner=replanner)
     station = make_station(config, platform, trajectory.x[0], contacts=contacts, config_path=config_path,
                            search_anywhere=homing is not None, disturbances=disturbances)
@@ -193,7 +191,6 @@ def run_in_chunks(loop, duration_s: float, between_chunks, chunk_s: float = 0.05
     ``between_chunks`` gave to end the run early ("" when it ran ``duration_s``)."""
     import numpy as np
 
-    from magman_drake.diagram import collect_log, loop_simulator
 
     simulator, advance = loop_simulator(loop, realtime_rate)
     t_start = time.perf_counter()
@@ -219,8 +216,6 @@ def run_realtime(loop, duration_s: float, say=_say, between_chunks=None, chunk_s
     """Run ``loop`` (a hardware or emulated ClosedLoop) for ``duration_s`` in real time (module docstring);
     ``between_chunks(root context) -> reason or None``, asked every ``chunk_s`` [s] of loop time, may
     end it early."""
-    from magman_drake.diagram import run_closed_loop
-
     session = loop.hardware_session
     end = RealtimeEnd()
     process = contextlib.ExitStack()  # closed (settings restored) once the coils are off

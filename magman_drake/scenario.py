@@ -47,6 +47,7 @@ from magman_drake.model.platform import Platform, PlatformParams
 from magman_drake.planning.geometry import obstacle_circles
 from magman_drake.planning.rrt import DEFAULT_ITERATIONS as DEFAULT_RRT_ITERATIONS
 from magman_drake.planning.rrt import DEFAULT_TIME_LIMIT_S as DEFAULT_RRT_TIME_LIMIT_S
+from magman_drake.planning.scp import DEFAULT_OPTIONS
 from magman_drake.typed_config import Check, UniqueKeyLoader, register  # noqa: F401 - UniqueKeyLoader re-exported
 
 
@@ -253,8 +254,6 @@ def _scalar_option(value, name: str, fail):
 
 def _scp_option(key: str, value, name: str, fail):
     """One ``solver_options`` entry of the scp solver, typed by ``scp.DEFAULT_OPTIONS``."""
-    from magman_drake.planning.scp import DEFAULT_OPTIONS
-
     default = DEFAULT_OPTIONS.get(key)
     choices = PLANNER_OPTIONS.get(key) or SCP_CHOICES.get(key)
     if choices and isinstance(value, bool) and "true" in choices:   # YAML's true / false for auto|true|false
@@ -285,8 +284,6 @@ def _plan_cross(plan: PlanConfig, where: str, fail, context: dict) -> None:
     name = f"{where}.solver_options"
     raw = plan.solver_options
     if plan.solver == "scp":
-        from magman_drake.planning.scp import DEFAULT_OPTIONS
-
         typed_config.mapping(raw, name, fail, (set(DEFAULT_OPTIONS) - SCP_INTERNAL) | set(PLANNER_OPTIONS))
         plan.solver_options = {k: _scp_option(k, v, f"{name}.{k}", fail) for k, v in raw.items()}
     else:

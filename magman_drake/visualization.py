@@ -25,6 +25,7 @@ publishes the recording and can save a self-contained HTML file.
 
 from __future__ import annotations
 
+from magman_drake.atomic import write_text
 from magman_drake.errors import MagmanError
 import logging
 
@@ -433,8 +434,6 @@ class MeshcatPlatformVisualizer(LeafSystem):
 
 def write_html(meshcat: Meshcat, path: str) -> str:
     """The Meshcat scene as it stands (with any published recording) as one self-contained HTML file."""
-    from magman_drake.atomic import write_text
-
     return write_text(path, meshcat.StaticHtml())
 
 

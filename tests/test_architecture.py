@@ -123,9 +123,40 @@ def _private_names_taken(name: str, tree, modules) -> list[str]:
     return out
 
 
-# Units whose seams are held: no module takes another's private names, and no function hides an
-# import of the package's own modules (a cycle being dodged shows as a function-local import).
-SEAMED = {"planning", "model", "control"}   # also: no private names across any modules (below)
+# No module takes another's private names (any unit), and no function hides an import of the
+# package's own modules (a cycle being dodged shows as a function-local import), except in cli/
+# (its commands import their modules when they run: `magman --help` starts in 0.4 s) and the
+# lazy imports below, each of a heavy or optional dependency that its importer needs on one path only.
+LAZY_UNITS = {"cli"}
+LAZY_IMPORTS = {
+    # OpenCV's vision (~0.6 s) and the serial/camera hardware block (~0.6 s) for every simulation
+    # (station) and emulator start, though only hardware runs and calibration use them
+    ("station.py", "magman_drake.hardware.block"): "hardware systems only",
+    ("hardware/emulator_device.py", "magman_drake.hardware.vision"): "calibration only",
+    ("hardware/emulator_process.py", "magman_drake.hardware.vision"): "calibration only",
+    # optional parts probed with try/except ImportError
+    ("realtime.py", "magman_drake.hardware.emulator"): "probed",
+    ("realtime.py", "magman_drake.hardware.vision"): "probed",
+    ("bench/planner.py", "magman_drake.planning"): "CasADi (the bench extra) probed",
+    # imported for its side effect (matplotlib's Agg backend) before pyplot
+    ("demos/xylophone/plots.py", "magman_drake.analysis"): "Agg backend first",
+    # trajectory.py is being changed on other branches: its one (atomic, for save) moves there
+    ("trajectory.py", "magman_drake.atomic"): "to move with the trajectory changes",
+}
+
+
+def _function_local_imports() -> list[tuple[str, int, str]]:
+    """(path in the package, line, module) of every import of the package's own modules inside a function."""
+    local = []
+    for name, (p, tree) in _modules().items():
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for sub in ast.walk(node):
+                    if isinstance(sub, ast.ImportFrom) and (sub.level or (sub.module or "").startswith("magman_drake")):
+                        local.append((str(p.relative_to(PACKAGE)), sub.lineno, sub.module))
+                    elif isinstance(sub, ast.Import) and any(a.name.startswith("magman_drake") for a in sub.names):
+                        local.append((str(p.relative_to(PACKAGE)), sub.lineno, sub.names[0].name))
+    return sorted(set(local))
 
 
 def test_no_private_names_across_modules():
@@ -135,16 +166,12 @@ def test_no_private_names_across_modules():
 
 
 def test_no_function_local_imports_of_the_package():
-    local = []
-    for name, (p, tree) in _modules().items():
-        if _unit(name) not in SEAMED:
-            continue
-        for node in ast.walk(tree):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                for sub in ast.walk(node):
-                    if isinstance(sub, ast.ImportFrom) and (sub.level or (sub.module or "").startswith("magman_drake")):
-                        local.append(f"{p.relative_to(PACKAGE)}:{sub.lineno} {sub.module}")
-    assert local == []
+    local = [(path, line, module) for path, line, module in _function_local_imports()
+             if path.split("/")[0] not in LAZY_UNITS]
+    unlisted = [f"{path}:{line} {module}" for path, line, module in local if (path, module) not in LAZY_IMPORTS]
+    assert unlisted == []
+    # every listed one is still there (the list does not outlive the code)
+    assert {(path, module) for path, _, module in local} == set(LAZY_IMPORTS)
 
 
 # Errors that are the program's own business (a solver's internal failure or deadline, a garbled

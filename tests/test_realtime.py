@@ -70,7 +70,7 @@ def test_every_ending_reports_fault_and_confirmed_off(monkeypatch, no_rt, raised
             raise raised
         return loop.last_log
 
-    monkeypatch.setattr(D, "run_closed_loop", run)
+    monkeypatch.setattr(R, "run_closed_loop", run)
     end = R.run_realtime(_loop(session), 1.0, say=said.append)
     assert end.exit_status == status and end.fault == fault and end.report["fault"] == fault
     assert end.report["coils_off_confirmed"] is True and end.coils_off_confirmed is True
@@ -86,7 +86,7 @@ def test_off_packet_that_cannot_be_written_is_said_loudly(monkeypatch, no_rt):
     session = Session(unplug_at_close=True)
     session.driver.send(np.full(64, 0.1))
     said = []
-    monkeypatch.setattr(D, "run_closed_loop", lambda loop, d, realtime_rate=0.0: (_ for _ in ()).throw(Interrupted(15)))
+    monkeypatch.setattr(R, "run_closed_loop", lambda loop, d, realtime_rate=0.0: (_ for _ in ()).throw(Interrupted(15)))
     end = R.run_realtime(_loop(session), 1.0, say=said.append)
     assert end.coils_off_confirmed is False and end.report["coils_off_confirmed"] is False
     assert end.exit_status == 143
@@ -105,7 +105,7 @@ def test_realtime_scheduling_refused_is_said_once(monkeypatch):
     restore()
     session = Session()
     said = []
-    monkeypatch.setattr(D, "run_closed_loop", lambda loop, d, realtime_rate=0.0: {"t": np.zeros(2)})
+    monkeypatch.setattr(R, "run_closed_loop", lambda loop, d, realtime_rate=0.0: {"t": np.zeros(2)})
     end = R.run_realtime(_loop(session), 1.0, say=said.append)
     assert [s for s in said if "real-time scheduling" in s] == [f"real-time scheduling {desc}"]
     assert end.report["realtime_scheduling"] == desc
@@ -126,7 +126,7 @@ def test_realtime_scheduling_granted_is_restored(monkeypatch):
 
 
 def test_overruns_above_the_threshold_warn(monkeypatch, no_rt):
-    monkeypatch.setattr(D, "run_closed_loop", lambda loop, d, realtime_rate=0.0: {"t": np.zeros(2)})
+    monkeypatch.setattr(R, "run_closed_loop", lambda loop, d, realtime_rate=0.0: {"t": np.zeros(2)})
     said = []
     end = R.run_realtime(_loop(Session(ticks=101, overruns=5)), 1.0, say=said.append)
     assert "overrun_warning" not in end.report and end.report["overrun_fraction"] == pytest.approx(0.05)

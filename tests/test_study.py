@@ -86,7 +86,7 @@ def test_cache_returns_identical_plan(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("planner called although the plan is cached")
 
-    monkeypatch.setattr("magman_drake.planning.planner.plan", boom)
+    monkeypatch.setattr("magman_drake.study.plan_cache.plan", boom)
     t2, info2 = study.cached_plan(scen, {}, params, 0.01, tmp_path)
     assert info2["cached"] and info2["key"] == info1["key"]
     for k in ("t", "x", "u", "v"):
@@ -120,7 +120,7 @@ def test_failed_plan_is_a_row(tmp_path, monkeypatch):
     def fail(*a, **k):
         raise PlanningError("thesis_simple_force: no feasible trajectory (test)")
 
-    monkeypatch.setattr("magman_drake.planning.planner.plan", fail)
+    monkeypatch.setattr("magman_drake.study.plan_cache.plan", fail)
     res = study.run_study(["thesis_simple_force"], ["baseline"], 1, tmp_path, plants=("realistic",))
     (row,) = res.summary
     assert row["plan_error"].endswith("(test)") and row["runs"] == 0 and row["success_rate"] == 0.0

@@ -644,7 +644,6 @@ def test_realtime_run_closes_the_session_on_every_path(monkeypatch):
     import gc
     import sys
 
-    import magman_drake.diagram as D
     from magman_drake.realtime import realtime_process, run_realtime
 
     class Session:
@@ -661,11 +660,11 @@ def test_realtime_run_closes_the_session_on_every_path(monkeypatch):
         assert realtime_rate == 1.0 and sys.getswitchinterval() == pytest.approx(5e-4) and gc.get_freeze_count() > 0
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(D, "run_closed_loop", fail)
+    monkeypatch.setattr("magman_drake.realtime.run_closed_loop", fail)
     end = run_realtime(loop, 1.0, say=lambda s: None)
     assert isinstance(end.error, KeyboardInterrupt) and end.exit_status == 130
     assert Session.closed == 1 and sys.getswitchinterval() == switch and gc.get_freeze_count() == 0
-    monkeypatch.setattr(D, "run_closed_loop", lambda loop, duration, realtime_rate=0.0: {"t": np.zeros(1)})
+    monkeypatch.setattr("magman_drake.realtime.run_closed_loop", lambda loop, duration, realtime_rate=0.0: {"t": np.zeros(1)})
     end = run_realtime(loop, 1.0, say=lambda s: None)
     assert "t" in end.log and end.error is None and Session.closed == 2
     with pytest.raises(RuntimeError):  # the context manager alone restores on an exception too

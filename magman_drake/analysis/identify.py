@@ -23,6 +23,7 @@ import numpy as np
 from scipy.linalg import lstsq
 
 from magman_drake import npz_input, typed_config
+from magman_drake.atomic import write_text
 from magman_drake.config import PLATFORM_CHECKS
 from magman_drake.errors import MagmanError
 from magman_drake.model.effects import PlantEffectsConfig
@@ -193,6 +194,5 @@ def write_identified(result: Identified, platform: Platform, path: str, source: 
               + "".join(f"# {name}: the free fit gave {v:.4g}, outside the range the config accepts; fitted "
                         "within it (not identifiable from this log).\n" for name, v in result.outside_range.items())
               + "# Merge these sections into a systems/*.yaml to simulate the identified platform.\n")
-    from magman_drake.atomic import write_text
 
     write_text(path, header + yaml.safe_dump(doc, sort_keys=False))

@@ -20,6 +20,7 @@ derivatives in N/m, positions in m.
 
 from __future__ import annotations
 
+from magman_drake.atomic import save_figure
 from magman_drake.errors import MagmanError
 import os
 from collections.abc import Mapping
@@ -507,7 +508,6 @@ def plot_force_maps(platform: Platform, out_dir: str, resolution_m: float = 0.00
 def save_plot(fig, path: str) -> str:
     """Lay out ``fig``, write it to ``path`` (PNG at 110 dpi, atomically) and close it."""
     import matplotlib.pyplot as plt
-    from magman_drake.atomic import save_figure
 
     fig.tight_layout()
     try:

@@ -30,8 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
+from magman_drake.model.platform import Platform
+from magman_drake.planning import geometry
+from magman_drake.planning.casadi_reference import solve_casadi
+from magman_drake.planning.initial_path import initial_path, seed_states
+from magman_drake.planning.path_time_bound import plan_path_bound
 from magman_drake.planning.planner import PlanningError, plan
+from magman_drake.planning.report import PlanReport
+from magman_drake.planning.verify import verify_plan
 from magman_drake.scenario import load_scenario
+from magman_drake.trajectory import knot_count
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
@@ -68,8 +76,6 @@ def load_as_written(name: str):
 
 def verify(scen, res) -> dict:
     """The independent check of a plan (:func:`~magman_drake.planning.verify.verify_plan`)."""
-    from magman_drake.planning.verify import verify_plan
-
     return verify_plan(scen, res)
 
 
@@ -105,9 +111,6 @@ def path_bound_rows(case: str, name: str, res) -> list[dict]:
     below 1: the plan holds each force over a 10 ms step and meets the force model at the
     knots only, while the bound asks for it everywhere in continuous time; and above by up to
     10 ms / T, the plan's horizon being a whole number of control periods."""
-    from magman_drake.model.platform import Platform
-    from magman_drake.planning.path_time_bound import plan_path_bound
-
     platform = Platform(load_as_written(name).platform_params())
     sets, every = plan_path_bound(platform, res), plan_path_bound(platform, res, all_coils=True)
     if not sets.success:
@@ -120,14 +123,10 @@ def path_bound_rows(case: str, name: str, res) -> list[dict]:
 
 def initial_guess(scen, platform, period_s: float = 0.01):
     """The planner's initial guess: (x (N, M, 4), N, T); T None for minimum time (N = N')."""
-    from magman_drake.planning import geometry
-    from magman_drake.planning.initial_path import initial_path, seed_states
-    from magman_drake.trajectory import knot_count
     cfg = scen.plan
     starts4, goals4 = scen.start_states(), scen.goal_states()
     path, clearance = None, None
     if cfg.init == "rrt_star":
-        from magman_drake.planning.report import PlanReport
         res, _ = initial_path(scen.name, platform, geometry.obstacle_circles(scen.obstacles),
                               starts4[:, [0, 2]], goals4[:, [0, 2]], cfg, PlanReport())
         path, clearance = res.path, res.clearance
@@ -143,8 +142,6 @@ def run_casadi(name: str, coil_indices, knot_coils=None):
     """CasADi reference on the planner's guess: dict (wall_time_s includes building).
     ``knot_coils``: the planner's per-knot coil sets, so that both solve the same NLP.
     Minimum time: phase 1 from the planner's initial path (:func:`initial_guess`)."""
-    from magman_drake.planning.casadi_reference import solve_casadi
-    from magman_drake.model.platform import Platform
     scen = load_as_written(name)
     platform = Platform(scen.platform_params())
     x, N, T = initial_guess(scen, platform)

@@ -35,11 +35,15 @@ from pathlib import Path
 
 import numpy as np
 
-from magman_drake.config import ReplanConfig
+from magman_drake.analysis.metrics import tracking_metrics
+from magman_drake.config import ReplanConfig, load_system_config, without_replanning
+from magman_drake.controller import make_controller
+from magman_drake.diagram import assemble_closed_loop, run_closed_loop, scenario_platform
 from magman_drake.model.platform import Platform
 from magman_drake.planning import planner
 from magman_drake.planning.replan import Replanner
 from magman_drake.scenario import load_scenario
+from magman_drake.station import make_station
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "scenarios"
@@ -127,11 +131,6 @@ def disturbed_run(scenario_file: str, system_file: str, seed: int, replan: bool 
     takes the file as it is."""
     import dataclasses
 
-    from magman_drake.analysis.metrics import tracking_metrics
-    from magman_drake.config import load_system_config, without_replanning
-    from magman_drake.controller import make_controller
-    from magman_drake.diagram import assemble_closed_loop, run_closed_loop, scenario_platform
-    from magman_drake.station import make_station
 
     path = str(ROOT / "systems" / system_file)
     config = load_system_config(path)

@@ -53,7 +53,14 @@ from pathlib import Path
 
 import numpy as np
 
+from magman_drake.bench.planner import initial_guess
+from magman_drake.model.platform import Platform
+from magman_drake.planning import geometry
+from magman_drake.planning.casadi_reference import solve_casadi
+from magman_drake.planning.nlp import DEFAULT_TOLERANCES, NlpProblem, cost_si, evaluate
+from magman_drake.planning.planner import PlanningError, plan
 from magman_drake.planning.scenario_family import QUICK_SCALE_SET, SCALE_SET, ScaleCase
+from magman_drake.scenario import parse_scenario
 
 CASE_TIMEOUT_EXTRA_S = 60.0  # a plan's child is killed this long after its plan.time_limit_s
 CASADI_TIMEOUT_S = 600.0     # one CasADi reference solve
@@ -83,9 +90,6 @@ def verify(scenario, t, x, u, v, coil_indices, platform=None) -> dict:
         (value is a violation: >= 0 when violated, negative slack otherwise), ``cost``
         (SI, recomputed).
     """
-    from magman_drake.planning import geometry
-    from magman_drake.planning.nlp import DEFAULT_TOLERANCES, NlpProblem, cost_si, evaluate
-    from magman_drake.model.platform import Platform
     platform = platform or Platform(scenario.platform_params())
     cfg = scenario.plan
     t, x, u, v = (np.asarray(a, dtype=float) for a in (t, x, u, v))
@@ -171,8 +175,6 @@ def _plan_child(raw: dict, echo: bool, progress_path: str | None = None) -> dict
     planning_log.addHandler(handler)
     planning_log.setLevel(logging.INFO)
     try:
-        from magman_drake.planning.planner import PlanningError, plan
-        from magman_drake.scenario import parse_scenario
         scen = parse_scenario(raw, path=f"<{raw['name']}>")
         t0 = time.perf_counter()
         try:
@@ -194,10 +196,6 @@ def _plan_child(raw: dict, echo: bool, progress_path: str | None = None) -> dict
 def _casadi_child(raw: dict, coil_indices, knot_coils) -> dict:
     """The CasADi reference on the planner's initial guess and coil sets (runs in the child)."""
     try:
-        from magman_drake.bench.planner import initial_guess
-        from magman_drake.planning.casadi_reference import solve_casadi
-        from magman_drake.model.platform import Platform
-        from magman_drake.scenario import parse_scenario
         scen = parse_scenario(raw, path=f"<{raw['name']}>")
         platform = Platform(scen.platform_params())
         x, N, T = initial_guess(scen, platform)
@@ -295,7 +293,6 @@ def run_case(case: ScaleCase, *, echo: bool = False) -> dict:
     """Generate, plan (child process, killed CASE_TIMEOUT_EXTRA_S after the case's time limit)
     and verify one case: a result dict (see :func:`case_rows`)."""
     import tempfile
-    from magman_drake.scenario import parse_scenario
     raw = case.scenario_dict()
     raw.setdefault("plan", {})["headroom"] = False  # the task as generated, the same NLP as CasADi's
     timeout_s = case.time_limit_s + CASE_TIMEOUT_EXTRA_S

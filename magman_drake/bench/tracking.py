@@ -39,6 +39,10 @@ import tempfile
 from pathlib import Path
 
 from magman_drake import study
+from magman_drake.config import load_system_config, without_replanning
+from magman_drake.control.tracker import MpcProblem
+from magman_drake.model.platform import Platform
+from magman_drake.study.fixes import SYSTEMS_DIR
 
 # the first row: these runs measure the thesis's open loop
 OPEN_LOOP_ROW = {"case": "tracking (all cases)", "metric": "replanning", "value": "off",
@@ -95,7 +99,6 @@ def mpc_replay_side_by_side(traj, log, platform, config, passes: int = 1,
 
     import numpy as np
 
-    from magman_drake.control.tracker import MpcProblem
 
     ts, H = config.control_period_s, config.tracker.mpc_horizon_steps
     probs = {}
@@ -127,9 +130,6 @@ def mpc_period_rows(passes: int) -> list[dict]:
     """Per-period MPC solve times for the eight balls of thesis_eight_balls (see the module doc)."""
     import dataclasses
 
-    from magman_drake.config import load_system_config, without_replanning
-    from magman_drake.model.platform import Platform
-    from magman_drake.study.fixes import SYSTEMS_DIR
 
     scen = study.scenario_named("thesis_eight_balls")
     cfg = without_replanning(load_system_config(str(SYSTEMS_DIR / "realistic.yaml")))

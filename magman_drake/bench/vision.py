@@ -22,8 +22,12 @@ import time
 import cv2
 import numpy as np
 
+from magman_drake.config import load_system_config
 from magman_drake.hardware.camera import COLORS, SyntheticCamera
+from magman_drake.hardware.emulator_physics import EmulatorPhysics
 from magman_drake.hardware.vision import BallDetector, BallTracker, calibrate
+from magman_drake.model.contacts import Contacts
+from magman_drake.model.platform import Platform
 
 
 def _sequence(rng, m, n_frames, fps=100.0, speed=0.2):
@@ -103,11 +107,6 @@ def rows(quick: bool = True) -> list:
 
 def emulator_rows(quick: bool = True) -> list:
     """The emulator's rendering and physics cost per camera frame (module docstring)."""
-    from magman_drake.config import load_system_config
-    from magman_drake.hardware.emulator_physics import EmulatorPhysics
-    from magman_drake.model.contacts import Contacts
-    from magman_drake.model.platform import Platform
-
     cam = SyntheticCamera(seed=11)
     n = 20 if quick else 100
     render = []

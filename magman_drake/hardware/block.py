@@ -42,6 +42,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from magman_drake.hardware.coil_protocol import HardwareError, open_coil_driver
+from magman_drake.hardware.emulator import EmulatorProcessError, start_emulator
 from magman_drake.hardware.frames import (FrameSource, OpenCVSource, PylonSource, QueueSource,  # noqa: F401
                                           open_frame_source)
 from magman_drake.hardware.scheduling import CAMERA_PRIORITY, request_realtime_scheduling
@@ -472,8 +473,6 @@ def _open_platform(config, platform, r0, config_path: str, contacts, disturbance
     hardware config points at its pty."""
     hw = config.hardware
     if config.kind == "emulated":
-        from magman_drake.hardware.emulator import EmulatorProcessError, start_emulator
-
         offset = np.asarray(hw.emulator.initial_offset_m, dtype=float)
         try:  # a child process (hardware.emulator.separate_process) or threads here
             emulator = start_emulator(config, platform, r0 + offset[None, :], contacts=contacts,

@@ -40,6 +40,7 @@ import tty
 
 import numpy as np
 
+from magman_drake.atomic import write_json
 from magman_drake.hardware.camera import SyntheticCamera
 from magman_drake.hardware.coil_protocol import BROADCAST_ADDRESS, CMD_OFF, CMD_SET, make_codec
 from magman_drake.hardware.emulator_physics import EmulatorPhysics
@@ -308,8 +309,6 @@ class Emulator:
             }
 
     def _write_record(self):
-        from magman_drake.atomic import write_json
-
         try:
             write_json(self.record_file, self.record())
         except OSError as e:

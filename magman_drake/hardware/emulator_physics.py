@@ -24,6 +24,7 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from magman_drake.model.bars import XylophoneBars
 from magman_drake.model.contacts import Contacts
 from magman_drake.model.plant import configure_simulator, make_physics, physics_stepper
 
@@ -64,7 +65,6 @@ class EmulatorPhysics:
         if self.contacts.bars:
             from types import SimpleNamespace
 
-            from magman_drake.model.bars import XylophoneBars
 
             rects = [SimpleNamespace(min=np.array(lo), max=np.array(hi)) for lo, hi in self.contacts.bars]
             self._monitor = builder.AddSystem(XylophoneBars(

@@ -45,7 +45,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from magman_drake.hardware.camera import ARUCO_DICT, COLORS, DEFAULT_MARKERS, HUES, apply_homography, undistort_points
+from magman_drake.atomic import write_text
+from magman_drake.hardware.camera import (ARUCO_DICT, COLORS, DEFAULT_MARKERS, HUES, apply_homography, distort_points,
+                                          undistort_points)
 from magman_drake.hardware.coil_protocol import HardwareError
 
 
@@ -453,8 +455,6 @@ class Calibration:
 
     def plate_to_pixel(self, r) -> np.ndarray:
         """(N, 2) plate positions [m] -> (N, 2) pixels (undistorted model plus distortion)."""
-        from magman_drake.hardware.camera import distort_points
-
         px = apply_homography(np.linalg.inv(self.H_px_to_m), r)
         if self.k1 != 0.0:
             px = distort_points(px, self.k1, np.asarray(self.dist_center), self.dist_f)
@@ -474,7 +474,6 @@ class Calibration:
         data = {k: getattr(self, k) for k in self.__dataclass_fields__}
         data["H"] = [float(v) for v in np.asarray(self.H, dtype=float).ravel()]
         data["dist_center"] = [float(v) for v in self.dist_center]
-        from magman_drake.atomic import write_text
 
         if str(path).endswith(".json"):
             write_text(path, json.dumps(data, indent=2))

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from magman_drake.errors import MagmanError
+from magman_drake.model.plant import GRAVITY_MPS2, ROLLING_SMOOTHING_MPS
+from magman_drake.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -161,9 +163,6 @@ def drag_honoured(traj, m_eff: float, drag: float) -> bool:
 def with_feedforward(traj, mass_kg: float, drag: float, rolling: float):
     """A copy of ``traj`` whose u* also overcomes drag b xd* and rolling resistance mu_r m g xd*/|xd*|
     (smoothed as in plant.resistive_forces) at the knot velocity."""
-    from magman_drake.model.plant import GRAVITY_MPS2, ROLLING_SMOOTHING_MPS
-    from magman_drake.trajectory import Trajectory
-
     if drag == 0 and rolling == 0:
         return traj
     vel = 0.5 * (traj.x[:-1] + traj.x[1:])[:, :, [1, 3]]

@@ -11,6 +11,9 @@ import time
 from pathlib import Path
 
 from magman_drake.atomic import write_text
+from magman_drake.model.platform import Platform
+from magman_drake.planning.planner import PlanningError, plan
+from magman_drake.trajectory import Trajectory
 
 PLANNER_SOURCES = ("planning", "model/platform.py", "trajectory.py")  # relative to the package
 
@@ -47,10 +50,6 @@ def cached_plan(scenario, settings: dict, base_params, period_s: float, cache_di
     Returns (Trajectory or None, info dict); info has ``error`` (one line) when planning failed
     (failures are cached too), ``plan_wall_time_s``, ``cached`` and ``key``.
     """
-    from magman_drake.model.platform import Platform
-    from magman_drake.planning.planner import PlanningError, plan
-    from magman_drake.trajectory import Trajectory
-
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     params = dataclasses.replace(base_params, force_c=base_params.force_c * settings.get("force_scale", 1.0)

@@ -11,6 +11,7 @@ import numpy as np
 
 from magman_drake.atomic import save_figure, write_text
 from magman_drake.study.fixes import TARGET_RMS_M
+from magman_drake.trajectory import jsonable
 
 OPEN_LOOP_NOTE = ("Replanning off (the thesis's open loop: every run tracks its one plan, whatever the "
                   "system files' replan: section says).")
@@ -236,8 +237,6 @@ def write_plots(result: StudyResult, out_dir) -> list[str]:
 def write_outputs(result: StudyResult, out_dir, json_path=None, plots: bool = True) -> str:
     """study.md, study.json (runs without solve-time lists, summary, plans, identification), plots.
     Returns the markdown text."""
-    from magman_drake.trajectory import jsonable
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     md = ["# Tracking study", "",

@@ -10,6 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
+from magman_drake.analysis.identify import identify
+from magman_drake.analysis.metrics import tracking_metrics
+from magman_drake.config import load_system_config, without_replanning
+from magman_drake.control.tracker import MpcProblem
+from magman_drake.diagram import build_closed_loop, run_closed_loop
+from magman_drake.model.platform import Platform
+from magman_drake.scenario import load_scenario
+from magman_drake.study import parallel
 from magman_drake.study.fixes import (
     FIXES,
     FIXES_BY_SCENARIO,
@@ -29,8 +37,6 @@ from magman_drake.study.report import StudyResult, format_row, summarise
 
 
 def scenario_named(name_or_path):
-    from magman_drake.scenario import load_scenario
-
     p = Path(name_or_path)
     if not p.suffix:
         p = SCENARIOS_DIR / f"{name_or_path}.yaml"
@@ -42,8 +48,6 @@ def scenario_named(name_or_path):
 def _load_configs(nominal, realistic):
     """The nominal and realistic system configs with replanning off: the study measures the
     thesis's open loop (one plan, tracked whatever happens), whatever the files' ``replan:`` says."""
-    from magman_drake.config import load_system_config, without_replanning
-
     return (without_replanning(load_system_config(str(nominal or SYSTEMS_DIR / "simulation.yaml"))),
             without_replanning(load_system_config(str(realistic or SYSTEMS_DIR / "realistic.yaml"))))
 
@@ -60,9 +64,6 @@ def _run_config(base, fix: Fix, seed: int, force_gain: float):
 
 def simulate(traj, config, platform, scenario):
     """One closed-loop run; returns (metrics dict, log, MPC solve times [s] or [])."""
-    from magman_drake.analysis.metrics import tracking_metrics
-    from magman_drake.diagram import build_closed_loop, run_closed_loop
-
     duration = max(scenario.duration or 0.0, traj.duration + 0.5)
     loop = build_closed_loop(config, platform, traj)
     log = run_closed_loop(loop, duration)
@@ -81,8 +82,6 @@ def mpc_replay_times(traj, log, platform, config) -> dict:
     machine includes waiting for a core; this replay also measures process CPU
     time per period (all balls).  Returns {"wall_s": [...], "cpu_s": [...]}.
     """
-    from magman_drake.control.tracker import MpcProblem
-
     ts = config.control_period_s
     prob = MpcProblem(platform, ts, config.tracker, config.tracker.mpc_horizon_steps,
                       neighbourhood_radius_m=config.allocator.neighbourhood_radius_m,
@@ -102,9 +101,6 @@ def mpc_replay_times(traj, log, platform, config) -> dict:
 
 def identify_platform(scenario, nominal_params, realistic_cfg, period_s, cache_dir, progress=None) -> dict:
     """Identify (kappa, b, mu_r) from the baseline plan of ``scenario`` on the realistic plant, seed 0."""
-    from magman_drake.analysis.identify import identify
-    from magman_drake.model.platform import Platform
-
     traj, info = cached_plan(scenario, {}, nominal_params, period_s, cache_dir, progress)
     if traj is None:
         raise StudyError(f"identification run: {info['error']}")
@@ -121,8 +117,6 @@ def identify_platform(scenario, nominal_params, realistic_cfg, period_s, cache_d
 
 def _plan_for_fix(scenario, fix: Fix, nominal_params, period_s, cache_dir, ident, progress):
     """(trajectory to track or None, controller force gain, plan info)."""
-    from magman_drake.model.platform import Platform
-
     settings = {}
     gain = 1.0
     drag = rolling = 0.0
@@ -201,9 +195,6 @@ def _plan_task(scen_path, fix_name, params, period_s, cache_dir, ident, progress
 def _ident_task(scen_path, params, config_paths, traj):
     """Worker task: identify (kappa, b, mu_r) from the realistic run, seed 0, of ``traj`` (see
     :func:`identify_platform`)."""
-    from magman_drake.analysis.identify import identify
-    from magman_drake.model.platform import Platform
-
     scen = _scenario_for_task(scen_path)
     _, realistic_cfg = _configs_for_task(*config_paths)
     platform = Platform(params)
@@ -217,8 +208,6 @@ def _sim_task(scen_path, config_paths, plant, fix_name, seed, gain, params, traj
     """Worker task: one closed-loop run; {"rec": metrics record, "log": first-seed log or None} or
     {"crashed": {seed, error}}.  Everything Drake is built here from the scenario path, the config
     paths, the platform parameters and the plan arrays."""
-    from magman_drake.model.platform import Platform
-
     scen = _scenario_for_task(scen_path)
     nominal_cfg, realistic_cfg = _configs_for_task(*config_paths)
     base = nominal_cfg if plant == "nominal" else realistic_cfg
@@ -266,8 +255,6 @@ def run_study(scenarios, fixes, seeds: int, out_dir, *, plants=("nominal", "real
     own seed.  Results are collected by key and assembled in the serial order, so the tables do
     not depend on the engine or on the order in which the runs finish.
     """
-    from magman_drake.study import parallel
-
     if seeds < 1:
         raise StudyError(f"--seeds must be >= 1, got {seeds}")
     unknown = [f for f in fixes if f not in FIXES]

@@ -5,6 +5,7 @@ import wave
 
 import numpy as np
 
+from magman_drake.atomic import atomic_path
 from magman_drake.model.bars import Strike
 
 SAMPLE_RATE_HZ = 44100
@@ -37,8 +38,6 @@ def synthesize(strikes, duration_s: float, sample_rate: int = SAMPLE_RATE_HZ, sp
 
 def write_wav(path: str, signal: np.ndarray, sample_rate: int = SAMPLE_RATE_HZ) -> str:
     """16-bit mono PCM WAV of ``signal`` in [-1, 1] at ``sample_rate`` [Hz] (written atomically)."""
-    from magman_drake.atomic import atomic_path
-
     pcm = np.clip(np.round(np.asarray(signal) * 32767.0), -32768, 32767).astype("<i2")
     with atomic_path(path) as tmp:
         with wave.open(tmp, "wb") as w:

@@ -7,6 +7,7 @@ import numpy as np
 
 from magman_drake.demos.xylophone.errors import XylophoneError
 from magman_drake.model.bars import bar_gaps
+from magman_drake.planning.geometry import continuous_min_distances
 from magman_drake.trajectory import Trajectory
 
 VIA_TOLERANCE = 1e-5  # largest miss of a planned strike state [m, m/s]
@@ -27,8 +28,6 @@ def check_plan(plan, inst, platform) -> dict:
     """Verify a SongPlan.  Returns the measured margins (also ``plan.report["checks"]``): largest via
     point error, smallest ball separation [m], bar gap [m] outside the strikes and plate margin [m].
     Raises XylophoneError."""
-    from magman_drake.planning.geometry import continuous_min_distances
-
     traj = plan.trajectory
     m_eff = platform.m_eff
     worst_via = _worst_via_error(plan, m_eff)

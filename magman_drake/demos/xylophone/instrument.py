@@ -19,6 +19,7 @@ from magman_drake.demos.xylophone.song import Song, parse_pitch, parse_song, pit
     pitch_name
 from magman_drake.model.bars import DEFAULT_STIFFNESS_N_PER_M, SIDES, Bar, side_of
 from magman_drake.model.platform import Platform
+from magman_drake.scenario import ScenarioError, load_scenario
 from magman_drake.typed_config import Check, register
 
 SECTIONS = {"xylophone", "song"}
@@ -317,8 +318,6 @@ register(XylophoneSection, {
 def load_song_scenario(path: str, platform: Platform | None = None):
     """Read a xylophone scenario: (Scenario, Instrument, Song), every note on a bar (:func:`note_bars`).
     Raises ScenarioError / XylophoneError."""
-    from magman_drake.scenario import ScenarioError, load_scenario
-
     scenario = load_scenario(path, extra_keys=SECTIONS)
     for key in SECTIONS:
         if key not in scenario.extra:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import mido
 
+from magman_drake.atomic import write_bytes
 from magman_drake.demos.xylophone.errors import MidiError
 
 DEFAULT_TEMPO_US = 500000  # microseconds per quarter note before the first tempo event (120 bpm)
@@ -148,6 +149,5 @@ def write_midi(path: str, notes, tempo_bpm: float = 120.0, ticks_per_beat: int =
     messages.append(mido.MetaMessage("end_of_track", time=0))
     buf = io.BytesIO()
     mido.MidiFile(type=0, ticks_per_beat=ticks_per_beat, tracks=[messages]).save(file=buf)
-    from magman_drake.atomic import write_bytes
 
     write_bytes(path, buf.getvalue())

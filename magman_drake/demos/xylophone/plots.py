@@ -2,6 +2,7 @@
 
 import os
 
+from magman_drake.atomic import save_figure
 from magman_drake.demos.xylophone.report import ONSET_TOLERANCE_S
 
 
@@ -10,8 +11,6 @@ def plot_timing(report: dict, out_dir: str) -> str:
     ``out_dir/xylophone_timing.png`` and returns its path."""
     from magman_drake.analysis import plots  # noqa: F401  (sets the Agg backend)
     import matplotlib.pyplot as plt
-
-    from magman_drake.atomic import save_figure
 
     rows = [r for r in report["notes"] if r["played"]]
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)

@@ -16,6 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from magman_drake.analysis import plots
+from magman_drake.atomic import write_text
+from magman_drake.config import apply_platform_overrides, load_system_config, resolve_system_path
+from magman_drake.controller import make_controller
 from magman_drake.demos.xylophone.audio import render_strikes_wav
 from magman_drake.demos.xylophone.detection import (DETECT_FIT_SAMPLES, DETECT_TOLERANCE_M, detect_strikes,
                                                    strikes_from_log)
@@ -24,8 +28,16 @@ from magman_drake.demos.xylophone.instrument import SECTIONS, load_song_scenario
 from magman_drake.demos.xylophone.plots import plot_timing
 from magman_drake.demos.xylophone.report import add_truth, format_table, song_report
 from magman_drake.demos.xylophone.strikes import plan_song
-from magman_drake.model.bars import Strike
+from magman_drake.diagram import assemble_closed_loop, run_closed_loop
+from magman_drake.interrupts import GUARD
+from magman_drake.model.bars import Strike, XylophoneBars, draw_bars, light_strikes
+from magman_drake.model.contacts import Contacts
+from magman_drake.model.platform import Platform
+from magman_drake.realtime import collect_before_opening, open_realtime_loop, run_realtime
+from magman_drake.scenario import load_scenario
+from magman_drake.station import make_station
 from magman_drake.trajectory import jsonable
+from magman_drake.visualization import draw_scene, make_meshcat
 
 REALTIME_KINDS = ("emulated", "hardware")
 DEFAULT_SYSTEM = "systems/simulation.yaml"
@@ -58,14 +70,6 @@ def run_loop(config, system_path: str, platform, plan, inst, num_balls: int, dur
     simulated with the bars' contact forces, or in real time (the emulated balls bounce off the bars).
     Signals are deferred on ``after_run`` as soon as a real-time run has ended (its report must be
     written).  Every call of the xylophone into diagram and realtime is here."""
-    from magman_drake.controller import make_controller
-    from magman_drake.diagram import assemble_closed_loop, run_closed_loop
-    from magman_drake.interrupts import GUARD
-    from magman_drake.model.bars import XylophoneBars
-    from magman_drake.model.contacts import Contacts
-    from magman_drake.realtime import collect_before_opening, open_realtime_loop, run_realtime
-    from magman_drake.station import make_station
-
     if config.kind == "simulation":
         bars = XylophoneBars(platform, inst.bars, num_balls, inst.restitution,
                              stiffness_n_per_m=inst.stiffness_n_per_m, meshcat=meshcat)
@@ -169,10 +173,6 @@ def play(scenario_path: str, system_path: str = DEFAULT_SYSTEM, *, html: str | N
 def _plan(scenario_path: str, system_path: str, say, use_planner: bool):
     """Load the scenario and the system config, plan the song: (scenario, config, system path,
     platform, instrument, SongPlan)."""
-    from magman_drake.config import apply_platform_overrides, load_system_config, resolve_system_path
-    from magman_drake.model.platform import Platform
-    from magman_drake.scenario import load_scenario
-
     scenario = load_scenario(scenario_path, extra_keys=SECTIONS)
     system_path = resolve_system_path(system_path)
     config = load_system_config(system_path)
@@ -208,15 +208,9 @@ def located(message: str, scenario, song) -> str:
 
 def _draw(meshcat, html, platform, inst, plan):
     """The plate, the plan and the bars in Meshcat (one is made for ``html``); returns the Meshcat or None."""
-    from magman_drake.model.bars import draw_bars
-
     if html and meshcat is None:
-        from magman_drake.visualization import make_meshcat
-
         meshcat = make_meshcat()
     if meshcat is not None:
-        from magman_drake.visualization import draw_scene
-
         draw_scene(meshcat, platform, [], plan.trajectory)
         draw_bars(meshcat, inst.bars)
     return meshcat
@@ -267,8 +261,6 @@ def _realtime_report(run: LoopRun, config, platform, plan, inst, meshcat):
     if config.kind == "emulated":
         add_truth(report, plan, bars.truth)
     if meshcat is not None:
-        from magman_drake.model.bars import light_strikes
-
         light_strikes(meshcat, bars.strikes)
     return bars, report
 
@@ -282,7 +274,6 @@ def play_command(args) -> int:
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
-    from magman_drake.interrupts import GUARD
 
     system = getattr(args, "system", None) or DEFAULT_SYSTEM
     report, plan, bars, log, loop = play(args.scenario, system, html=getattr(args, "html", None), progress=say)
@@ -312,13 +303,9 @@ def _play_outputs(args, report, bars, log, loop, say) -> int:
     if getattr(args, "html", None):
         say(f"wrote HTML replay {args.html}")
     if getattr(args, "report", None):
-        from magman_drake.atomic import write_text
-
         write_text(args.report, json.dumps(jsonable(report), indent=2))
         say(f"wrote {args.report}")
     if getattr(args, "plots", None) and log is not None and len(log.get("t", ())) > 1:
-        from magman_drake.analysis import plots
-
         os.makedirs(args.plots, exist_ok=True)
         files = plots.plot_tracking(log, args.plots) + [plot_timing(report, args.plots)]
         say(f"wrote {len(files)} plots to {args.plots}/")

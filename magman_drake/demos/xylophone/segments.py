@@ -9,6 +9,8 @@ import numpy as np
 from magman_drake.demos.xylophone.braking import brake_segment
 from magman_drake.demos.xylophone.errors import XylophoneError
 from magman_drake.model.platform import Platform
+from magman_drake.planning import headroom, planner
+from magman_drake.scenario import parse_scenario
 from magman_drake.trajectory import Trajectory, minimum_jerk
 
 RETRY_STEP_S = 0.05  # horizons tried from the shortest up in steps of this [s]
@@ -32,9 +34,6 @@ def plan_segment(lane_p: Platform, x0, x1, horizon: float, period: float, name: 
     Returns (x (N, 4), u (N-1, 2) [N], method).  Raises ValueError (PlanningError is one) if there is
     no such segment.
     """
-    from magman_drake.planning import planner
-    from magman_drake.scenario import parse_scenario
-
     raw = {"name": name,
            "platform": {**overrides, "plate_min_m": lane_p.plate_min.tolist(),
                         "plate_max_m": lane_p.plate_max.tolist()},
@@ -76,7 +75,6 @@ def _tight(platform: Platform, x, u, period: float) -> bool:
     """Whether the segment (x (N, 4), u (N-1, 2)) asks for more than :data:`SATURATED_UTILISATION`
     of the force the coils give in its direction (:func:`~magman_drake.planning.headroom.force_utilisation`)
     on more than :data:`SATURATED_SHARE` of its knots."""
-    from magman_drake.planning import headroom
     traj = Trajectory(t=np.arange(x.shape[0]) * period, x=x[:, None], u=u[:, None])
     ut = np.nan_to_num(headroom.force_utilisation(platform, traj)[:, 0], nan=0.0)
     return bool(np.mean(ut > SATURATED_UTILISATION) > SATURATED_SHARE)
