@@ -69,18 +69,18 @@ def braking_horizon(platform, starts: np.ndarray, planned: np.ndarray, force_n: 
 def braking_plan(scenario, platform, t: float, start_s: float, states: np.ndarray, trajectory: Trajectory,
                  gain: np.ndarray, period_s: float, force_n: float, held=()) -> Trajectory | None:
     """What the loop follows from ``t`` [s] instead of the active plan ``trajectory`` when
-    that plan would take two balls inside the safety margin over the lead: the balls
-    measured in ``states`` (M, 4) moved on to the start of a new plan, either by the
-    tracker on it (:func:`~magman_drake.planning.replan.start.closed_loop_start`) or with their velocity error kept (the
-    tracker not counted on, :func:`~magman_drake.planning.replan.start.planned_start`), leave a pair closer than the margin
-    less its braking distance (:func:`~magman_drake.planning.replan.margin.closing_balls`), as when a ball is pushed towards
-    another and the plan keeps driving the other into it.  Then: the plan with the balls
-    of those pairs at rest where they are measured (:func:`~magman_drake.planning.replan.held.held_at_rest`: the tracker
-    brakes them at once with what the coils give), if that leaves them a larger margin
-    at the start (:func:`~magman_drake.planning.replan.margin.start_margin`); else None.  Its ``report["braking"]`` lists the
-    balls, ``report["braking_since_s"]`` is ``t``; the plan to the goals is asked for
-    once they are slower than :data:`BRAKED_SPEED_MPS` (or :data:`BRAKE_MAX_S` later),
-    from where they are then (:meth:`~magman_drake.planning.replan.replanner.Replanner.consider`).
+    that plan would take two balls inside the safety margin over the lead: the balls measured in ``states`` (M,
+    4) moved on to the start of a new plan, either by the tracker on it
+    (:func:`~magman_drake.planning.replan.start.closed_loop_start`) or with their velocity error kept (the
+    tracker not counted on, :func:`~magman_drake.planning.replan.start.planned_start`), leave a pair closer than
+    the margin less its braking distance (:func:`~magman_drake.planning.replan.margin.closing_balls`), as when a
+    ball is pushed towards another and the plan keeps driving the other into it.  Then: the plan with the balls
+    of those pairs at rest where they are measured (:func:`~magman_drake.planning.replan.held.held_at_rest`: the
+    tracker brakes them at once with what the coils give), if that leaves them a larger margin at the start
+    (:func:`~magman_drake.planning.replan.margin.start_margin`); else None.  Its ``report["braking"]`` lists the
+    balls, ``report["braking_since_s"]`` is ``t``; the plan to the goals is asked for once they are slower than
+    :data:`BRAKED_SPEED_MPS` (or :data:`BRAKE_MAX_S` later), from where they are then
+    (:meth:`~magman_drake.planning.replan.replanner.Replanner.consider`).
 
     ``start_s``: the new plan's start [s]; ``gain``: the tracker's LQR gain (2, 4) [N/m,
     N s/m] on the control period ``period_s`` [s]; ``force_n``: the braking force [N] the

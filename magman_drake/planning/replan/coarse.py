@@ -19,10 +19,11 @@ on the control grid (knots every ``period_s``) and the per-step knot allocations
 4. if that leaves a constraint family above tolerance (a force the coils cannot give at
    a fine knot's position), the ordinary fine-grid SCP repairs it from there.
 
-The result is a :class:`~magman_drake.planning.planner.PlanResult` like the planner's;
-its cost is at most somewhat above the fine grid's optimum (forces held ``factor`` times
-longer, and the coarse SCP stops earlier than a planner's: :data:`COARSE_SCP_OPTIONS`).  It is not a verified plan: :func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`
-checks it (:func:`~magman_drake.planning.verify.verify_plan`) exactly as any plan.
+The result is a :class:`~magman_drake.planning.planner.PlanResult` like the planner's; its cost is at most
+somewhat above the fine grid's optimum (forces held ``factor`` times longer, and the coarse SCP stops earlier
+than a planner's: :data:`COARSE_SCP_OPTIONS`).  It is not a verified plan:
+:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify` checks it
+(:func:`~magman_drake.planning.verify.verify_plan`) exactly as any plan.
 """
 
 from __future__ import annotations

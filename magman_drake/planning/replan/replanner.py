@@ -10,37 +10,35 @@ for a new plan when
   (:meth:`Replanner.set_obstacles`; warm-started from the old plan like any replan, also when
   it crosses a new obstacle: one ball around a 10 mm circle put on its path 0.43 / 0.74 s,
   from the scenario's ``plan.init`` 0.61 / 2.1 s), or
-* a ball does not follow its plan (:func:`~magman_drake.planning.replan.monitor.unresponsive`: off it and nearly at rest while
-  the plan moves it, as when a finger holds it): it is taken as held, at once (no
-  ``min_interval_s``; a plan being made is dropped).  From this tick the loop follows
-  the active plan with it at rest where it is (:func:`~magman_drake.planning.replan.held.held_at_rest`: the tracker stops
-  driving the coils against the hold, which pulled the balls nearby towards it) until the
-  plan around it starts.  Until ``held_retry_s`` later (or
-  until it is seen moving) every new plan keeps it at rest where it was measured, a
-  stationary obstacle for the others (:func:`~magman_drake.planning.replan.scenario.replan_scenario`, :func:`~magman_drake.planning.replan.held.with_held`); then
-  it is planned to its goal again, and taken as held again if it still does not follow.
+* a ball does not follow its plan (:func:`~magman_drake.planning.replan.monitor.unresponsive`: off it and nearly
+  at rest while the plan moves it, as when a finger holds it): it is taken as held, at once (no
+  ``min_interval_s``; a plan being made is dropped).  From this tick the loop follows the active plan with it at
+  rest where it is (:func:`~magman_drake.planning.replan.held.held_at_rest`: the tracker stops driving the coils
+  against the hold, which pulled the balls nearby towards it) until the plan around it starts.  Until
+  ``held_retry_s`` later (or until it is seen moving) every new plan keeps it at rest where it was measured, a
+  stationary obstacle for the others (:func:`~magman_drake.planning.replan.scenario.replan_scenario`,
+  :func:`~magman_drake.planning.replan.held.with_held`); then it is planned to its goal again, and taken as held
+  again if it still does not follow.
 
 When a replan is due and the active plan would take a pair inside the safety margin
 before the new plan could start (a ball pushed towards another), the pair brakes first
 and is planned from rest (:func:`~magman_drake.planning.replan.braking.braking_plan`).
 
-The new plan starts ``lead_s`` after the request, at the state the balls will be in
-then (the tracker's law on the active plan rolled forward from the estimate with the
-coils' force limits: :func:`~magman_drake.planning.replan.start.closed_loop_start`), and
-ends at the goals; its horizon is what is left of
-the old plan, at least ``min_horizon_s`` and at least what the coils need to take out
-the deviation from the plan (:func:`~magman_drake.planning.replan.braking.braking_horizon`; for a ball let go after a hold:
-to take it from where it is to its goal).  A start
-already inside the scenario's safety margin (a ball pushed towards another) is planned
-with the margin the start allows (:func:`~magman_drake.planning.replan.margin.replan_margin`, held over the whole new plan);
-balls that already touch are not planned from (the request fails at once).  The plan is
-warm-started from the rest of the old plan moved to the start (:func:`~magman_drake.planning.replan.warm.warm_start`),
-planned by the same planner as any plan, in a worker, and used only after the same
-independent check as any plan (:func:`magman_drake.planning.verify.verify_plan`:
-dynamics, force model, bounds, separation and clearance in continuous time) at the
-margin it was planned with (``ReplanRecord.safety_margin_m``, the plan's
-``report["verified_safety_margin_m"]``).  A plan that fails to plan or to verify is
-dropped and the old one kept.
+The new plan starts ``lead_s`` after the request, at the state the balls will be in then (the tracker's law on
+the active plan rolled forward from the estimate with the coils' force limits:
+:func:`~magman_drake.planning.replan.start.closed_loop_start`), and ends at the goals; its horizon is what is
+left of the old plan, at least ``min_horizon_s`` and at least what the coils need to take out the deviation from
+the plan (:func:`~magman_drake.planning.replan.braking.braking_horizon`; for a ball let go after a hold: to take
+it from where it is to its goal).  A start already inside the scenario's safety margin (a ball pushed towards
+another) is planned with the margin the start allows
+(:func:`~magman_drake.planning.replan.margin.replan_margin`, held over the whole new plan); balls that already
+touch are not planned from (the request fails at once).  The plan is warm-started from the rest of the old plan
+moved to the start (:func:`~magman_drake.planning.replan.warm.warm_start`), planned by the same planner as any
+plan, in a worker, and used only after the same independent check as any plan
+(:func:`magman_drake.planning.verify.verify_plan`: dynamics, force model, bounds, separation and clearance in
+continuous time) at the margin it was planned with (``ReplanRecord.safety_margin_m``, the plan's
+``report["verified_safety_margin_m"]``).  A plan that fails to plan or to verify is dropped and the old one
+kept.
 
 ``blocking=True`` (simulation): the worker's plan is awaited at its start time, so a
 simulation is deterministic and the replanning latency is the modelled ``lead_s``.
@@ -107,13 +105,12 @@ VELOCITY_STEP_MPS = 0.05     # a displacement over one tick this far off the est
 class Replanner:
     """Decides when to replan, runs the planner in a worker, hands verified plans over.
 
-    A ball that does not follow its plan (:func:`~magman_drake.planning.replan.monitor.unresponsive`: far off it and nearly at rest
-    while the plan moves it, as when it is held) is taken as held: at once (no
-    ``min_interval_s``; a plan being made for the old picture is dropped) a plan is asked
-    for with it at rest where it is measured, the others planned around it; every later
-    plan keeps it there until ``held_retry_s`` after it was taken as held (or it is seen
-    moving), when it is planned to its goal again; if it still does not follow, it is taken
-    as held again.
+    A ball that does not follow its plan (:func:`~magman_drake.planning.replan.monitor.unresponsive`: far off it
+    and nearly at rest while the plan moves it, as when it is held) is taken as held: at once (no
+    ``min_interval_s``; a plan being made for the old picture is dropped) a plan is asked for with it at rest
+    where it is measured, the others planned around it; every later plan keeps it there until ``held_retry_s``
+    after it was taken as held (or it is seen moving), when it is planned to its goal again; if it still does
+    not follow, it is taken as held again.
 
     Args:
         scenario: the task being run (its goals, obstacles and plan settings).
@@ -124,13 +121,14 @@ class Replanner:
         executor: a ``concurrent.futures`` executor for the planning (default: one thread).
         plan_fn: ``plan_fn(scenario, platform, period_s, start_s[, initial]) -> Trajectory``
             (default :func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`).
-        warm: warm-start each replan from the rest of the active plan (:func:`~magman_drake.planning.replan.warm.warm_start`,
-            passed to ``plan_fn`` as ``initial=`` if it takes that argument); False: plan from
-            ``plan.init``.
+        warm: warm-start each replan from the rest of the active plan
+            (:func:`~magman_drake.planning.replan.warm.warm_start`, passed to ``plan_fn`` as ``initial=`` if it
+            takes that argument); False: plan from ``plan.init``.
         tracker_gain: the loop's LQR gain (2, 4) [N/m, N s/m] the start prediction runs
             (default: :func:`~magman_drake.control.tracker.lqr_gain` of the default tracker).
-        knot_multiple: a warm-started replan of at most ``COARSE_MAX_BALLS`` balls has a horizon
-            of a multiple of this many periods (the coarse grid of :func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`).
+        knot_multiple: a warm-started replan of at most ``COARSE_MAX_BALLS`` balls has a horizon of a multiple
+            of this many periods (the coarse grid of
+            :func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`).
     """
 
     def __init__(self, scenario, platform, period_s: float, settings: ReplanConfig | None = None,
@@ -236,10 +234,11 @@ class Replanner:
 
     def consider(self, t: float, states: np.ndarray, active) -> None:
         """Called every tick: start a replan if one is due (a ball taken as held or let go:
-        at once, dropping a plan being made) and none is running; where the active plan would
-        take a pair inside the margin before it could start, brake the pair first
-        (:func:`~magman_drake.planning.replan.braking.braking_plan`, followed from this tick) and ask for the plan once they are
-        slower than :data:`~magman_drake.planning.replan.braking.BRAKED_SPEED_MPS` or :data:`~magman_drake.planning.replan.braking.BRAKE_MAX_S` later."""
+        at once, dropping a plan being made) and none is running; where the active plan would take a pair inside
+        the margin before it could start, brake the pair first
+        (:func:`~magman_drake.planning.replan.braking.braking_plan`, followed from this tick) and ask for the
+        plan once they are slower than :data:`~magman_drake.planning.replan.braking.BRAKED_SPEED_MPS` or
+        :data:`~magman_drake.planning.replan.braking.BRAKE_MAX_S` later."""
         prev, self._prev = self._prev, (t, np.array(states, float).reshape(-1, 4))
         states = self._start_estimate(prev, t, self._prev[1])
         event = self.held_event(t, self._prev[1], active.trajectory)
@@ -305,7 +304,8 @@ class Replanner:
     def _starts_and_goals(self, t: float, start_s: float, states: np.ndarray, trajectory: Trajectory):
         """The new plan's start states (M, 4) and goals (M, 2): the estimate moved on to
         ``start_s`` by the tracker on ``trajectory`` (the plan the loop follows until then,
-        :func:`~magman_drake.planning.replan.start.closed_loop_start`), and the held balls at rest where they are, their goals there."""
+        :func:`~magman_drake.planning.replan.start.closed_loop_start`), and the held balls at rest where they
+        are, their goals there."""
         starts = closed_loop_start(states, trajectory, t, start_s, self.platform, self.tracker_gain, self.period_s)
         goals = self.goals.copy()
         s = np.asarray(states, float).reshape(-1, 4)
@@ -327,10 +327,10 @@ class Replanner:
     def _horizon(self, trajectory: Trajectory, start_s: float, starts: np.ndarray, goals: np.ndarray,
                  resumed=(), planned_balls: int | None = None) -> float:
         """What is left of the old plan, at least ``min_horizon_s``, what the coils need to take
-        out each ball's deviation from the old plan (a held ball: none) and to take each ball
-        let go again, braked to rest or given a new goal (``resumed``; its old plan does not end at
-        its goal) to its goal
-        (:func:`~magman_drake.planning.replan.braking.braking_horizon`), on the period grid [s] (on ``knot_multiple`` periods when coarse)."""
+        out each ball's deviation from the old plan (a held ball: none) and to take each ball let go again,
+        braked to rest or given a new goal (``resumed``; its old plan does not end at its goal) to its goal
+        (:func:`~magman_drake.planning.replan.braking.braking_horizon`), on the period grid [s] (on
+        ``knot_multiple`` periods when coarse)."""
         planned = np.array(trajectory.reference_at(start_s)[0], float)
         for i in self.held:
             planned[i] = starts[i]

@@ -26,16 +26,15 @@ log = logging.getLogger(__name__)
 def plan_and_verify(scenario, platform, period_s: float, start_s: float, initial: Trajectory | None = None,
                     coarse_factor: int = COARSE_KNOT_FACTOR, replanned: tuple | None = None) -> Trajectory:
     """Plan ``scenario``, check it independently against the same (possibly relaxed) margin
-    it was planned with, and shift its knot times to start at ``start_s`` [s]; ``initial``:
-    a warm start on the plan's knots (:func:`~magman_drake.planning.replan.warm.warm_start`; solved on every ``coarse_factor``-th
-    knot and refined, :func:`~magman_drake.planning.replan.coarse.plan_coarse`, falling back
-    to the ordinary plan if that fails to plan or to verify; 1: the ordinary plan) or None
-    (the scenario's ``plan.init``).  ``replanned``: with ``initial``, plan only these balls
-    and keep the others' warm start (:func:`~magman_drake.planning.replan.subset.plan_subset`),
-    every ball planned if that fails to plan or to verify.  ``plan.time_limit_s`` bounds the whole call (the
-    fallback gets what the coarse attempt left).  Raises
-    PlanningError (planning failed; at the time limit its message starts
-    "replan.time_limit_s") or ValueError (not verified).  Module-level, so that a
+    it was planned with, and shift its knot times to start at ``start_s`` [s]; ``initial``: a warm start on the
+    plan's knots (:func:`~magman_drake.planning.replan.warm.warm_start`; solved on every ``coarse_factor``-th
+    knot and refined, :func:`~magman_drake.planning.replan.coarse.plan_coarse`, falling back to the ordinary
+    plan if that fails to plan or to verify; 1: the ordinary plan) or None (the scenario's ``plan.init``).
+    ``replanned``: with ``initial``, plan only these balls and keep the others' warm start
+    (:func:`~magman_drake.planning.replan.subset.plan_subset`), every ball planned if that fails to plan or to
+    verify.  ``plan.time_limit_s`` bounds the whole call (the fallback gets what the coarse attempt left).
+    Raises PlanningError (planning failed; at the time limit its message starts "replan.time_limit_s") or
+    ValueError (not verified).  Module-level, so that a
     process pool can run it."""
     t0 = time.perf_counter()
     limit_s = float(scenario.plan.time_limit_s)
