@@ -1,14 +1,14 @@
 """A replan of only the balls that left their plan; the others keep theirs.
 
 When one ball of several is pushed, the others are still on their plans.  Replanning every
-ball (:func:`~magman_drake.planning.replan.plan_and_verify`) costs seconds for eight balls;
+ball (:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify`) costs seconds for eight balls;
 :func:`plan_subset` instead
 
 1. plans the balls ``replanned`` alone (for one ball on the coarse grid,
-   :func:`~magman_drake.planning.coarse_replan.plan_coarse`), warm-started from the rest of
+   :func:`~magman_drake.planning.replan.coarse.plan_coarse`), warm-started from the rest of
    the old plan moved to their starts, the other balls keep-out circles that move with the
    knots along the warm start's states for them (what they will do: the old plan, its small
-   start offset brought to zero exactly, :func:`~magman_drake.planning.replan.warm_start`);
+   start offset brought to zero exactly, :func:`~magman_drake.planning.replan.warm.warm_start`);
 2. joins the new trajectories with the kept ones and gives every knot the minimum-current
    activations that produce all the balls' forces together
    (:func:`~magman_drake.planning.knot_allocation.min_current_allocation` over the coils
@@ -27,7 +27,7 @@ ball (:func:`~magman_drake.planning.replan.plan_and_verify`) costs seconds for e
 
 The result is a plan of every ball like the planner's (a
 :class:`~magman_drake.planning.planner.PlanResult`); it is not verified here
-(:func:`~magman_drake.planning.replan.plan_and_verify` checks it against the whole task, in
+(:func:`~magman_drake.planning.replan.verified_plan.plan_and_verify` checks it against the whole task, in
 continuous time, exactly as any plan, and plans every ball when this fails).  Its cost is not
 the whole task's optimum: the kept balls' plans are not reconsidered.
 """
@@ -41,12 +41,12 @@ import time
 import numpy as np
 
 from magman_drake.planning import geometry
-from magman_drake.planning.coarse_replan import plan_coarse
 from magman_drake.planning.knot_allocation import min_current_allocation
 from magman_drake.planning.nlp import DEFAULT_TOLERANCES, FORCE, Guess, NlpProblem, cost_si
 from magman_drake.planning.options import ScpOptions
 from magman_drake.planning.planner import KNOT_MARGIN_M, PlanningError, PlanningTimeLimit, plan
 from magman_drake.planning.polish import window_polish
+from magman_drake.planning.replan.coarse import plan_coarse
 from magman_drake.planning.scp import solve_scp
 from magman_drake.planning.task import COIL_MARGIN_M, PlanResult
 from magman_drake.trajectory import Trajectory, jsonable
@@ -154,12 +154,15 @@ def _joined(scenario, platform, sub_res, x, u, sub_idx, t0: float):
     mask = pb.knot_mask
     used = np.flatnonzero(mask.any(axis=0))
     v = v_all[:, used]
-    report = dataclasses.replace(sub_res.report, balls=scenario.num_balls, num_coils=int(used.size),
-                                 coil_indices=[int(c) for c in used], cost=float(cost_si(pb, x, u, v_all, T)),
-                                 init=f"balls {sub_idx} replanned, the others kept",
-                                 max_activation=float(v.max()) if v.size else 0.0,
-                                 total_wall_time_s=time.perf_counter() - t0,
-                                 phases=list(sub_res.report.phases or []) + [joined])
+    old = sub_res.report
+    report = dataclasses.replace(
+        old, task=dataclasses.replace(old.task, balls=scenario.num_balls,
+                                      init=f"balls {sub_idx} replanned, the others kept"),
+        solve=dataclasses.replace(old.solve, cost=float(cost_si(pb, x, u, v_all, T))),
+        trajectory=dataclasses.replace(old.trajectory, num_coils=int(used.size), coil_indices=[int(c) for c in used],
+                                       max_activation=float(v.max()) if v.size else 0.0),
+        outcome=dataclasses.replace(old.outcome, total_wall_time_s=time.perf_counter() - t0),
+        phases=list(old.phases or []) + [joined])
     traj = Trajectory(t=np.linspace(0.0, T, N), x=x, u=u, v=v, currents=platform.activation_to_current(v),
                       coils=platform.coil_positions[used], report=jsonable(report.to_dict()))
     return PlanResult(trajectory=traj, report=report, circles=sub_res.circles, knot_coils=mask[:, used])
