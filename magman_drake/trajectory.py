@@ -22,6 +22,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from magman_drake import npz_input
+from magman_drake.model.force_set_platform import ObjectDynamics
 from magman_drake.model.platform import Platform
 from magman_drake.npz_input import NpzError, read_npz
 
@@ -323,6 +324,41 @@ def minimum_jerk(platform: Platform, starts, goals, horizon: float, period: floa
     h = np.diff(t)[:, None, None]
     u = platform.m_eff * (x[1:, :, [1, 3]] - x[:-1, :, [1, 3]]) / h
     return Trajectory(t=t, x=x, u=u, report={"kind": "minimum_jerk", "horizon_s": horizon})
+
+
+def minimum_jerk_rollout(dynamics: ObjectDynamics, starts_m, goals_m, horizon: float, period: float) -> Trajectory:
+    """A straight-line reference of objects with linear ``dynamics`` (a force-set platform's), at rest
+    at both ends, that is an exact trajectory of the model sampled every knot.
+
+    The minimum-jerk (quintic) profile from ``starts_m`` to ``goals_m`` (M, 2) [m] over ``horizon``
+    [s] gives the targets; each knot's held force u*[n] [N] makes the highest derivative the state
+    holds (the position for first order, the velocity for second) reach the profile's at the next
+    knot from the state the forces before it reached, and x*[n+1] = Ad x*[n] + Bd u*[n]
+    (ObjectDynamics.discrete over the knot spacing; N = ceil(T / period) + 1).  First order: the
+    positions are the profile's exactly; second order: the velocities are, and the positions drift
+    from the profile by the held force's difference from the profile's (the last knot's are the
+    goal to that drift).
+    """
+    starts = np.atleast_2d(np.asarray(starts_m, dtype=float))
+    goals = np.atleast_2d(np.asarray(goals_m, dtype=float))
+    n = knot_count(horizon, period)
+    t = np.linspace(0.0, horizon, n)
+    h = float(t[1] - t[0])
+    m, w = starts.shape[0], dynamics.state_width
+    pos, vel = _quintic(starts.ravel(), np.zeros(2 * m), goals.ravel(), np.zeros(2 * m), horizon, t / horizon)
+    profile = np.stack([dynamics.state(p, v) for p, v in zip(pos.reshape(-1, 2), vel.reshape(-1, 2))])
+    profile = profile.reshape(n, m, w)
+    Ad, Bd = dynamics.discrete(h)
+    rows = np.asarray(dynamics.position_index) + (dynamics.order - 1)  # position (order 1) or velocity rows
+    Binv = np.linalg.inv(Bd[rows])
+    x = np.zeros((n, m, w))
+    u = np.zeros((n - 1, m, 2))
+    x[0] = profile[0]
+    for k in range(n - 1):
+        free = x[k] @ Ad.T
+        u[k] = (profile[k + 1][:, rows] - free[:, rows]) @ Binv.T
+        x[k + 1] = free + u[k] @ Bd.T
+    return Trajectory(t=t, x=x, u=u, report={"kind": "minimum_jerk_rollout", "horizon_s": horizon})
 
 
 class TrajectorySource(LeafSystem):

@@ -103,7 +103,7 @@ def draw_reference(meshcat: Meshcat, trajectory) -> None:
     colour (replacing the last)."""
     pos = trajectory.positions()  # (N, M, 2)
     for k in range(pos.shape[1]):
-        _set_ribbons(meshcat, f"{ROOT}/reference/{k}", [pos[:, k]], PATH_WIDTH_M, 0.0005, ball_rgba(k))
+        set_ribbons(meshcat, f"{ROOT}/reference/{k}", [pos[:, k]], PATH_WIDTH_M, 0.0005, ball_rgba(k))
 
 
 # A stroke font: each character as polylines in a cell 0.6 wide and 1 high (baseline y = 0).
@@ -122,6 +122,8 @@ STROKES = {
     "x": [[(0, 0), (0.6, 0.65)], [(0, 0.65), (0.6, 0)]],
     "y": [[(0, 0.65), (0.3, 0.15)], [(0.6, 0.65), (0.12, -0.35)]],
     "m": [[(0, 0), (0, 0.65), (0.6, 0.65), (0.6, 0)], [(0.3, 0.65), (0.3, 0)]],
+    "u": [[(0, 0.65), (0, 0), (0.6, 0), (0.6, 0.65)]],
+    "=": [[(0.05, 0.33), (0.55, 0.33)], [(0.05, 0.67), (0.55, 0.67)]],
     "[": [[(0.45, 1.1), (0.15, 1.1), (0.15, -0.2), (0.45, -0.2)]],
     "]": [[(0.15, 1.1), (0.45, 1.1), (0.45, -0.2), (0.15, -0.2)]],
     " ": [],
@@ -169,7 +171,9 @@ def ribbon_mesh(polylines, width_m: float, z_m: float):
     return V, F
 
 
-def _set_ribbons(meshcat: Meshcat, path: str, polylines, width_m: float, z_m: float, rgba: Rgba) -> None:
+def set_ribbons(meshcat: Meshcat, path: str, polylines, width_m: float, z_m: float, rgba: Rgba) -> None:
+    """``polylines`` (each (P, 2) [m]) as one flat ribbon mesh ``width_m`` wide at height ``z_m`` at
+    ``path`` (deleted when there is nothing to draw)."""
     V, F = ribbon_mesh(polylines, width_m, z_m)
     if F.shape[1]:
         meshcat.SetTriangleMesh(path, V, F, rgba)
@@ -207,14 +211,14 @@ def draw_axes(meshcat: Meshcat, platform: Platform) -> None:
                     lines += text_strokes(label, h, (lo[0] - 0.007, v - 0.5 * h), "right")
     lines += text_strokes("x [mm]", h, (hi[0] + 0.004, lo[1] - 0.5 * h))
     lines += text_strokes("y [mm]", h, (lo[0], hi[1] + 0.006 + 0.6 * h))
-    _set_ribbons(meshcat, f"{ROOT}/axes", lines, 0.0008, 0.0002, Rgba(0.1, 0.1, 0.12, 1.0))
+    set_ribbons(meshcat, f"{ROOT}/axes", lines, 0.0008, 0.0002, Rgba(0.1, 0.1, 0.12, 1.0))
 
 
 def draw_ball_labels(meshcat: Meshcat, platform: Platform, num_balls: int) -> None:
     """Each ball's number drawn in white on its top (a child of the ball: it moves with it)."""
     rb = platform.ball_radius
     for k in range(num_balls):
-        _set_ribbons(meshcat, f"{ball_path(k)}/label", text_strokes(str(k), 1.1 * rb, (0.0, 0.0), "centre"),
+        set_ribbons(meshcat, f"{ball_path(k)}/label", text_strokes(str(k), 1.1 * rb, (0.0, 0.0), "centre"),
                      0.16 * rb, rb + 0.0005, Rgba(1.0, 1.0, 1.0, 1.0))
 
 
@@ -222,7 +226,7 @@ def draw_goals(meshcat: Meshcat, platform: Platform, goals_m) -> None:
     """Each ball's goal ``goals_m`` (M, 2) [m] as a ring of the ball's size in its colour."""
     meshcat.Delete(f"{ROOT}/goals")
     for k, g in enumerate(np.asarray(goals_m, float).reshape(-1, 2)):
-        _set_ribbons(meshcat, f"{ROOT}/goals/{k}", [ring_polyline(g, platform.ball_radius)], 0.0012, 0.0004,
+        set_ribbons(meshcat, f"{ROOT}/goals/{k}", [ring_polyline(g, platform.ball_radius)], 0.0012, 0.0004,
                      ball_rgba(k))
 
 
@@ -236,7 +240,7 @@ def draw_preview_goal(meshcat: Meshcat, platform: Platform, ball: int, goal_m, r
     rb, g = platform.ball_radius, np.asarray(goal_m, float)
     colour = PREVIEW_REFUSED if refused else ball_rgba(ball, 0.8)
     lines = [ring_polyline(g, rb), np.array([g - [rb, 0], g + [rb, 0]]), np.array([g - [0, rb], g + [0, rb]])]
-    _set_ribbons(meshcat, f"{ROOT}/preview/goal", lines, 0.0008, 0.0006, colour)
+    set_ribbons(meshcat, f"{ROOT}/preview/goal", lines, 0.0008, 0.0006, colour)
     pin = f"{ROOT}/preview/goal_pin"
     meshcat.SetObject(pin, Cylinder(0.0008, PIN_HEIGHT_M), colour)
     meshcat.SetTransform(pin, RigidTransform([g[0], g[1], 0.5 * PIN_HEIGHT_M]))
@@ -438,6 +442,6 @@ def write_html(meshcat: Meshcat, path: str) -> str:
     return write_text(path, meshcat.StaticHtml())
 
 
-__all__ = ["make_meshcat", "draw_scene", "srgb_to_linear", "draw_axes", "draw_goals", "draw_preview_goal", "draw_preview_obstacle",
+__all__ = ["make_meshcat", "draw_scene", "srgb_to_linear", "set_ribbons", "ring_polyline", "draw_axes", "draw_goals", "draw_preview_goal", "draw_preview_obstacle",
            "text_strokes", "ribbon_mesh", "MeshcatPlatformVisualizer", "coil_rgb", "ball_path", "coil_path",
            "VisualizationError", "write_html"]

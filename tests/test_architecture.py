@@ -19,8 +19,8 @@ LAYERS = [
     {"model"},
     {"config", "hardware_config", "trajectory"},
     {"scenario", "control", "planning"},
-    {"hardware", "station", "controller", "visualization"},
-    {"diagram"},
+    {"hardware", "station", "controller", "visualization", "force_set_visualization"},
+    {"diagram", "force_set_loop"},
     {"realtime", "live", "live_requests", "live_page", "analysis", "study", "demos", "bench", "cli", "(package)"},
 ]
 RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}

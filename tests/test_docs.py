@@ -101,7 +101,7 @@ def test_the_ports_read_from_the_source_are_drakes():
     got = infos["LqrTracker"].ports  # declared in a helper the constructor calls
     assert [p.name for p in got if p.direction == "input"] == drake_inputs
     assert [p.name for p in got if p.direction == "output"] == drake_outputs
-    assert {p.size for p in got if p.name == "reference_states"} == {"4 * num_balls"}
+    assert {p.size for p in got if p.name == "reference_states"} == {"state_width * num_balls"}
 
 
 def test_thesis_citations_name_the_modules():

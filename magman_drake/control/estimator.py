@@ -1,7 +1,12 @@
-"""State estimation from measured positions (thesis 5.2): the filtered derivative of eq. 5.7-5.8."""
+"""State estimation from measured positions (thesis 5.2): the filtered derivative of eq. 5.7-5.8,
+MagMan's Kalman filter, and the delay-compensating Kalman filter of any object dynamics
+(:class:`DelayedKalmanEstimator`, the force-set platforms')."""
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
+from scipy.linalg import solve_discrete_are
+
+from magman_drake.model.force_set_platform import ObjectDynamics
 
 
 def filtered_derivative_step(y, y_prev, v_prev, time_constant_s: float, period_s: float):
@@ -185,3 +190,120 @@ class KalmanEstimator(LeafSystem):
         _, forces = self._split(context)
         forces = np.vstack([forces[1:], self._u.Eval(context)[None, :]])
         discrete_state.get_mutable_vector(self._state).SetFromVector(np.concatenate([z.ravel(), forces.ravel()]))
+
+
+def disturbed_model(dynamics: ObjectDynamics, period_s: float):
+    """One object's model sampled every ``period_s`` [s] with a force disturbance d (2,) [N] held
+    as a state: z = [state (w), d (2)], z+ = A z + B F, y = C z (the position): (A, B, C)."""
+    Ad, Bd = dynamics.discrete(period_s)
+    w = Ad.shape[0]
+    A = np.eye(w + 2)
+    A[:w, :w], A[:w, w:] = Ad, Bd
+    B = np.vstack([Bd, np.zeros((2, 2))])
+    C = np.zeros((2, w + 2))
+    C[[0, 1], dynamics.position_index] = 1.0
+    return A, B, C
+
+
+def steady_state_filter_gain(A, C, W, V, scale) -> np.ndarray:
+    """The steady-state Kalman filter (current-estimate) gain L = P C' (C P C' + V)^-1 of
+    z+ = A z + w, y = C z + v (cov W, V), with P the prior covariance of the filtering DARE,
+    solved on z scaled by 1/``scale`` (per state entry, SI) and y by 1/``scale`` of the first
+    position entry (the SI numbers of a micrometre platform are too small for the solver)."""
+    T = np.diag(1.0 / np.asarray(scale, dtype=float))
+    Ti = np.linalg.inv(T)
+    py = float(scale[int(np.flatnonzero(C[0])[0])])
+    As, Cs = T @ A @ Ti, C @ Ti / py
+    Ws, Vs = T @ W @ T.T, V / py ** 2
+    P = solve_discrete_are(As.T, Cs.T, Ws, Vs)
+    Ls = P @ Cs.T @ np.linalg.inv(Cs @ P @ Cs.T + Vs)
+    return Ti @ Ls / py
+
+
+class DelayedKalmanEstimator(LeafSystem):
+    """Steady-state Kalman filter of M objects with linear ``dynamics`` (ObjectDynamics: first or
+    second order), run on a measurement ``delay_steps`` D periods late and carried forward to now.
+
+    Per object the model is :func:`disturbed_model`: its state and a force disturbance d [N]
+    (an unknown force the allocation or the model leaves, as a random walk), driven by the
+    forces applied.  Every period the filter predicts from the last measurement's time over one
+    period with the force applied then and corrects with the measurement y_k (the position at
+    t_(k-D)); the estimate it outputs is that corrected one carried over the D periods since
+    with the forces applied in them (a Smith predictor: exact for the model when the delay is D
+    periods, and with D = 0 the filter of the present measurement).
+
+    Process noise: a force of std ``force_std_n`` [N] held over each period, plus a random walk
+    of d of std ``disturbance_std_n`` [N] per period; measurement noise ``measurement_std_m`` [m].
+
+    Discrete state: z (M, w + 2) at the last measurement's time, then the forces (2M each) of the
+    D periods after it, oldest first.
+
+    Ports:
+        input ``ball_positions`` (2M) [m] (the delayed measurement);
+        input ``applied_forces`` (2M) [N]: the force applied over the period that ends now (the
+        allocator's output, held since the last tick; no direct feedthrough from it to anything
+        that feeds it, so there is no algebraic loop);
+        output ``estimated_states`` (w M); output ``estimated_disturbances`` (2M) [N].
+    """
+
+    def __init__(self, dynamics: ObjectDynamics, num_objects: int, period_s: float, measurement_std_m: float,
+                 force_std_n: float, disturbance_std_n: float = 0.0, delay_steps: int = 0, initial_states=None):
+        super().__init__()
+        if int(delay_steps) != delay_steps or delay_steps < 0:
+            raise ValueError(f"delay_steps must be an integer >= 0, got {delay_steps!r}")
+        if not (measurement_std_m > 0 and force_std_n > 0 and disturbance_std_n >= 0):
+            raise ValueError("measurement_std_m and force_std_n must be > 0, disturbance_std_n >= 0")
+        self._dyn = dynamics
+        self._m = int(num_objects)
+        self._w = w = dynamics.state_width
+        self._d = int(delay_steps)
+        self._A, self._B, self._C = disturbed_model(dynamics, period_s)
+        W = force_std_n ** 2 * (self._B @ self._B.T)
+        W[w:, w:] += np.eye(2) * max(disturbance_std_n, 1e-9 * force_std_n) ** 2
+        vel = measurement_std_m / period_s
+        scale = ([measurement_std_m] * 2 if w == 2 else [measurement_std_m, vel] * 2) + [force_std_n] * 2
+        self.gain = steady_state_filter_gain(self._A, self._C, W, np.eye(2) * measurement_std_m ** 2, scale)
+        z0 = np.zeros((self._m, w + 2))
+        if initial_states is not None:
+            z0[:, :w] = np.asarray(initial_states, dtype=float).reshape(self._m, w)
+        self._state = self.DeclareDiscreteState(np.concatenate([z0.ravel(), np.zeros(2 * self._m * self._d)]))
+        self._y = self.DeclareVectorInputPort("ball_positions", 2 * self._m)
+        self._u = self.DeclareVectorInputPort("applied_forces", 2 * self._m)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
+        self.DeclareForcedDiscreteUpdateEvent(self._update)
+        prereq = {self._y.ticket(), self._u.ticket(), self.discrete_state_ticket(self._state)}
+        self.DeclareVectorOutputPort("estimated_states", w * self._m,
+                                     lambda c, o: o.SetFromVector(self._now(c)[:, :w].ravel()), prerequisites_of_calc=prereq)
+        self.DeclareVectorOutputPort("estimated_disturbances", 2 * self._m,
+                                     lambda c, o: o.SetFromVector(self._now(c)[:, w:].ravel()), prerequisites_of_calc=prereq)
+
+    @property
+    def delay_steps(self) -> int:
+        return self._d
+
+    def _split(self, context):
+        s = context.get_discrete_state(self._state).get_value()
+        n = self._m * (self._w + 2)
+        return s[:n].reshape(self._m, self._w + 2), s[n:].reshape(self._d, self._m, 2)
+
+    def _step(self, z, force):
+        return z @ self._A.T + force @ self._B.T
+
+    def _corrected(self, context):
+        """(z (M, w + 2) corrected at the present measurement's time, the forces (D, M, 2) after it)."""
+        z, ring = self._split(context)
+        now = self._u.Eval(context).reshape(self._m, 2)
+        forces = np.concatenate([ring, now[None]])  # D + 1 periods from the last measurement's time
+        pred = self._step(z, forces[0])
+        innov = self._y.Eval(context).reshape(self._m, 2) - pred @ self._C.T
+        return pred + innov @ self.gain.T, forces[1:]
+
+    def _now(self, context):
+        z, after = self._corrected(context)
+        for f in after:
+            z = self._step(z, f)
+        return z
+
+    def _update(self, context, discrete_state):
+        z, after = self._corrected(context)
+        discrete_state.get_mutable_vector(self._state).SetFromVector(np.concatenate([z.ravel(), after.ravel()]))

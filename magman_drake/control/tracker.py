@@ -7,6 +7,7 @@ from pydrake.systems.framework import LeafSystem
 from magman_drake.config import TrackerConfig
 from magman_drake.control.allocator import initial_partition, solve_box_lsq_batch, solve_bvls
 from magman_drake.control.mpc_qp import solve_racing
+from magman_drake.model.force_set_platform import ObjectDynamics
 from magman_drake.model.platform import Platform
 
 
@@ -18,18 +19,48 @@ def lqr_gain(platform: Platform, period_s: float, cfg: TrackerConfig) -> np.ndar
     cfg.force_unit_n.  The returned K acts on SI deviations: du = -K dx.
     """
     Ad, Bd = platform.discrete_double_integrator(period_s)
-    sx = np.diag(1.0 / np.array([cfg.position_unit_m, cfg.velocity_unit_mps] * 2))
-    su = np.diag(1.0 / np.array([cfg.force_unit_n] * 2))
+    return scaled_lqr_gain(Ad, Bd, [cfg.position_unit_m, cfg.velocity_unit_mps] * 2, cfg.force_unit_n, cfg.q, cfg.r)
+
+
+def scaled_lqr_gain(Ad: np.ndarray, Bd: np.ndarray, state_units, force_unit_n: float, q, r) -> np.ndarray:
+    """The SI gain K (2, w) of the discrete LQR on x+ = Ad x + Bd u (one object, w states, a force
+    (2,) [N]) whose weights ``q`` (w,) and ``r`` (2,) are on scaled variables: state entry i in
+    units of ``state_units[i]`` (SI), the force in units of ``force_unit_n``.  du = -K dx."""
+    sx = np.diag(1.0 / np.asarray(state_units, dtype=float))
+    su = np.diag(np.full(Bd.shape[1], 1.0 / force_unit_n))
     As = sx @ Ad @ np.linalg.inv(sx)
     Bs = sx @ Bd @ np.linalg.inv(su)
-    Ks, _ = DiscreteTimeLinearQuadraticRegulator(As, Bs, np.diag(cfg.q), np.diag(cfg.r))
+    Ks, _ = DiscreteTimeLinearQuadraticRegulator(As, Bs, np.diag(np.asarray(q, float)), np.diag(np.asarray(r, float)))
     return np.linalg.inv(su) @ Ks @ sx
 
 
-def _declare_tracker_ports(system: LeafSystem, num_balls: int, calc):
-    """The ports every tracker shares: estimate and reference in, desired forces out."""
-    system._xhat = system.DeclareVectorInputPort("estimated_states", 4 * num_balls)
-    system._xref = system.DeclareVectorInputPort("reference_states", 4 * num_balls)
+def dynamics_lqr_gain(dynamics: ObjectDynamics, period_s: float, position_unit_m: float, force_unit_n: float,
+                      q_position: float, q_velocity: float, r_force: float) -> np.ndarray:
+    """The SI gain K (2, w) of the discrete LQR on one object's ``dynamics`` sampled every
+    ``period_s`` [s] (exact zero-order hold, ObjectDynamics.discrete), with per-axis weights
+    ``q_position`` on the position in units of ``position_unit_m``, ``q_velocity`` on the
+    velocity in units of ``position_unit_m`` per second (second order only) and ``r_force`` on
+    the force in units of ``force_unit_n``."""
+    Ad, Bd = dynamics.discrete(period_s)
+    if dynamics.order == 1:
+        units, q = [position_unit_m] * 2, [q_position] * 2
+    else:
+        units, q = [position_unit_m, position_unit_m] * 2, [q_position, q_velocity] * 2
+    return scaled_lqr_gain(Ad, Bd, units, force_unit_n, q, [r_force] * 2)
+
+
+def clip_to_disc(forces: np.ndarray, radius_n: float) -> np.ndarray:
+    """Forces (M, 2) [N] scaled radially into |F| <= ``radius_n`` (those inside unchanged)."""
+    f = np.asarray(forces, dtype=float)
+    norm = np.linalg.norm(f, axis=-1, keepdims=True)
+    return f * np.minimum(1.0, radius_n / np.maximum(norm, 1e-300))
+
+
+def _declare_tracker_ports(system: LeafSystem, num_balls: int, calc, state_width: int = 4):
+    """The ports every tracker shares: estimate and reference in (``state_width`` per ball),
+    desired forces out."""
+    system._xhat = system.DeclareVectorInputPort("estimated_states", state_width * num_balls)
+    system._xref = system.DeclareVectorInputPort("reference_states", state_width * num_balls)
     system._uref = system.DeclareVectorInputPort("reference_forces", 2 * num_balls)
     system._out = system.DeclareVectorOutputPort(
         "desired_forces", 2 * num_balls, calc,
@@ -42,25 +73,36 @@ class LqrTracker(LeafSystem):
     After the trajectory ends the source holds the final state with zero
     feedforward (eq. 5.3), so this regulates the balls at their goals.
 
+    The gain is (2, 4) on [x, xd, y, yd] (MagMan, AcouMan) or (2, 2) on [x, y] (first-order
+    dynamics, DEPMan); w below is its width.  With ``max_force_n`` every ball's force is
+    clipped radially into the disc |u| <= ``max_force_n`` (the force set of a
+    ForceSetPlatform); None: not clipped (MagMan's allocator saturates instead).
+
     Ports:
-        input ``estimated_states`` (4M), ``reference_states`` (4M), ``reference_forces`` (2M) [N];
+        input ``estimated_states`` (w M), ``reference_states`` (w M), ``reference_forces`` (2M) [N];
         output ``desired_forces`` (2M) [N].
     """
 
-    def __init__(self, gain: np.ndarray, num_balls: int):
+    def __init__(self, gain: np.ndarray, num_balls: int, max_force_n: float | None = None):
         super().__init__()
         self._K = np.asarray(gain, dtype=float)
-        if self._K.shape != (2, 4):
-            raise ValueError(f"gain must be 2 x 4, got {self._K.shape}")
-        _declare_tracker_ports(self, num_balls, self._calc)
+        if self._K.ndim != 2 or self._K.shape[0] != 2 or self._K.shape[1] not in (2, 4):
+            raise ValueError(f"gain must be 2 x 4 or 2 x 2, got {self._K.shape}")
+        if max_force_n is not None and not max_force_n > 0:
+            raise ValueError(f"max_force_n must be > 0 or None, got {max_force_n!r}")
+        self._w = self._K.shape[1]
+        self._max = max_force_n
+        _declare_tracker_ports(self, num_balls, self._calc, self._w)
 
     @property
     def gain(self) -> np.ndarray:
         return self._K.copy()
 
     def _calc(self, context, output):
-        dx = (self._xhat.Eval(context) - self._xref.Eval(context)).reshape(-1, 4)
+        dx = (self._xhat.Eval(context) - self._xref.Eval(context)).reshape(-1, self._w)
         u = self._uref.Eval(context).reshape(-1, 2) - dx @ self._K.T
+        if self._max is not None:
+            u = clip_to_disc(u, self._max)
         output.SetFromVector(u.ravel())
 
 

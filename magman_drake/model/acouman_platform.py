@@ -38,6 +38,7 @@ class AcouManPlatform:
     name = "AcouMan"
     input_label = "transducer phase [rad]"
     display_unit = (1e-3, "mm")
+    actuator_shape = "disc"
 
     def __init__(self, params: AcouManParams | None = None):
         self.params = p = params if params is not None else AcouManParams()

@@ -37,6 +37,7 @@ class DepManPlatform:
     name = "DEPMan"
     input_label = "electrode phase [rad]"
     display_unit = (1e-6, "um")
+    actuator_shape = "square"
 
     def __init__(self, params: DepManParams | None = None):
         self.params = p = params if params is not None else DepManParams()

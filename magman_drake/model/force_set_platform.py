@@ -141,6 +141,9 @@ class ForceSetPlatform(Protocol):
     input_label: str
     #: the unit positions are shown in: (metres per unit, its name), e.g. (1e-6, "um")
     display_unit: tuple[float, str]
+    #: how one actuator is drawn: "square" (an electrode, side ``actuator_size_m``) or "disc"
+    #: (a transducer, diameter ``actuator_size_m``)
+    actuator_shape: str
 
     @property
     def dynamics(self) -> ObjectDynamics: ...
@@ -192,3 +195,39 @@ def disc_polygon(radius: float, sides: int = 16) -> tuple[np.ndarray, np.ndarray
     a = 2.0 * np.pi * (np.arange(sides) + 0.5) / sides
     A = np.column_stack([np.cos(a), np.sin(a)])
     return A, np.full(sides, radius * np.cos(np.pi / sides))
+
+
+@dataclass(frozen=True)
+class DetailLayout:
+    """How one tick's ``InputAllocation.detail`` travels as a flat vector between Drake systems
+    (the allocator's ``input_detail`` output, the plant's input): the arrays named in ``fields``
+    as (name, shape), concatenated in that order.  DEPMan's force needs no detail (size 0);
+    AcouMan's needs ``pressure_points`` (M, 3) [m, m, Pa] (size 3 M)."""
+
+    fields: tuple = ()
+
+    @classmethod
+    def of(cls, detail: dict, keys) -> "DetailLayout":
+        """The layout of the arrays of ``detail`` whose names are in ``keys`` (in ``keys``' order)."""
+        return cls(tuple((k, tuple(np.shape(detail[k]))) for k in keys if k in detail))
+
+    @property
+    def size(self) -> int:
+        return int(sum(int(np.prod(shape)) for _, shape in self.fields))
+
+    def flatten(self, detail: dict) -> np.ndarray:
+        """(size,): the layout's arrays of ``detail``, raveled and concatenated."""
+        parts = [np.asarray(detail[k], dtype=float).reshape(shape).ravel() for k, shape in self.fields]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def unflatten(self, vector) -> dict:
+        """The detail dict of a flat ``vector`` (size,)."""
+        v = np.asarray(vector, dtype=float)
+        if v.shape != (self.size,):
+            raise ValueError(f"a detail vector of this layout has {self.size} entries, got {v.shape}")
+        out, i = {}, 0
+        for k, shape in self.fields:
+            n = int(np.prod(shape))
+            out[k] = v[i:i + n].reshape(shape).copy()
+            i += n
+        return out
