@@ -155,6 +155,11 @@ class ForceSetLoop:
     def period_s(self) -> float:
         return self.config.period_s(self.platform)
 
+    def ball_contacts(self):
+        """None: the objects' physics has no contact model (metrics.contact_summary's "unknown";
+        a collision is then judged from the logged centres alone)."""
+        return None
+
 
 def force_set_gain(platform, config: ForceSetLoopConfig) -> np.ndarray:
     """The LQR gain (2, w) [SI] of one of ``platform``'s objects with ``config``'s weights."""

@@ -124,9 +124,9 @@ def draw_force_set_scene(meshcat: Meshcat, platform, trajectory=None, obstacles=
         pos = trajectory.positions()
         starts = pos[0]
         for k in range(pos.shape[1]):
-            set_ribbons(meshcat, f"{ROOT}/reference/{k}", [pos[:, k]], 0.15 * R, 2 * z_line, ball_rgba(k))
-            set_ribbons(meshcat, f"{ROOT}/reference/{k}/goal", [ring_polyline(pos[-1, k], R)], 0.1 * R, 2 * z_line,
-                        ball_rgba(k))
+            set_ribbons(meshcat, f"{ROOT}/reference/{k}", [pos[:, k]], 0.3 * R, 2 * z_line, ball_rgba(k))
+            set_ribbons(meshcat, f"{ROOT}/reference/{k}/goal", [ring_polyline(pos[-1, k], 1.3 * R)], 0.2 * R,
+                        2 * z_line, ball_rgba(k))
     m = starts.shape[0] if starts is not None else int(num_objects or 0)
     for k in range(m):
         p = starts[k] if starts is not None else 0.5 * (lo + hi)
@@ -137,8 +137,8 @@ def draw_force_set_scene(meshcat: Meshcat, platform, trajectory=None, obstacles=
         centre = s * 0.5 * (act.min(axis=0) + act.max(axis=0))
         meshcat.SetProperty("/Grid", "visible", False)
         meshcat.SetProperty("/Axes", "visible", False)
-        meshcat.SetCameraPose(np.array([centre[0], centre[1] - 0.75 * s * span, 1.05 * s * span]),
-                              np.array([centre[0], centre[1], 0.0]))
+        meshcat.SetCameraPose(np.array([centre[0], centre[1] - 0.6 * s * span, 0.85 * s * span]),
+                              np.array([centre[0], centre[1] - 0.03 * s * span, 0.0]))
 
 
 def _draw_axes(meshcat: Meshcat, act: np.ndarray, unit: float, name: str, R: float) -> None:
@@ -146,9 +146,10 @@ def _draw_axes(meshcat: Meshcat, act: np.ndarray, unit: float, name: str, R: flo
     names, and the scale caption above the array."""
     lo, hi = act.min(axis=0), act.max(axis=0)
     span = float(max(hi - lo))
-    h = 0.035 * span  # text height [m]
-    pad = 0.06 * span
     step = nice_step(span / unit) * unit
+    digits = max(len(f"{v / unit:.0f}") for v in (lo.min(), hi.max()))
+    h = min(0.035 * span, 0.7 * step / (0.9 * digits))  # text height [m]: the labels do not touch
+    pad = 0.06 * span
     y0, x0 = lo[1] - pad, lo[0] - pad
     lines = [np.array([[lo[0], y0], [hi[0], y0]]), np.array([[x0, lo[1]], [x0, hi[1]]])]
     for axis in (0, 1):
@@ -162,7 +163,7 @@ def _draw_axes(meshcat: Meshcat, act: np.ndarray, unit: float, name: str, R: flo
                 lines.append(np.array([[x0, v], [x0 - 0.3 * h, v]]))
                 lines += text_strokes(label, h, (x0 - 0.6 * h, v - 0.5 * h), "right")
     lines += text_strokes(f"x [{name}]", h, (hi[0] + 0.5 * pad, y0 - 0.5 * h))
-    lines += text_strokes(f"y [{name}]", h, (x0, hi[1] + 0.5 * pad))
+    lines += text_strokes(f"y [{name}]", h, (x0 - 0.6 * h, hi[1] + 0.9 * pad), "right")
     set_ribbons(meshcat, f"{ROOT}/axes", lines, 0.12 * h, 0.02 * R, Rgba(0.1, 0.1, 0.12, 1.0))
     caption = text_strokes(f"1 {name} = 1 mm", 1.3 * h, (0.5 * (lo[0] + hi[0]), hi[1] + 2.2 * pad), "centre")
     set_ribbons(meshcat, f"{ROOT}/label", caption, 0.15 * h, 0.02 * R, Rgba(0.6, 0.1, 0.1, 1.0))

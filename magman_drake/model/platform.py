@@ -101,6 +101,22 @@ class Platform:
     def num_coils(self) -> int:
         return self.coil_positions.shape[0]
 
+    # ---- what every platform has (the force-set ones' names, model/force_set_platform.py) ----
+    @property
+    def object_radius_m(self) -> float:
+        """[m]: the ball's radius."""
+        return self.ball_radius
+
+    @property
+    def workspace_min(self) -> np.ndarray:
+        """(2,) [m]: the plate's lower corner."""
+        return self.plate_min.copy()
+
+    @property
+    def workspace_max(self) -> np.ndarray:
+        """(2,) [m]: the plate's upper corner."""
+        return self.plate_max.copy()
+
     # ---- the force-model interface (model/force_model.py) -----------------
     @property
     def num_inputs(self) -> int:
