@@ -281,9 +281,13 @@ def build_force_set_loop(platform, trajectory: Trajectory, config: ForceSetLoopC
                         systems={**station_systems, **ctrl_systems}, loggers=loggers, gain=gain, visualizer=visualizer)
 
 
-def run_force_set_loop(loop: ForceSetLoop, duration_s: float, progress=None, progress_every_s: float = 0.5) -> dict:
-    """Simulate ``loop`` for ``duration_s`` [s] and return its log (also in ``loop.last_log``;
-    an interrupted run stores its partial log there with ``interrupted`` True and re-raises).
+def run_force_set_loop(loop: ForceSetLoop, duration_s: float, *, realtime_rate: float = 0.0, progress=None,
+                       progress_every_s: float = 0.5) -> dict:
+    """Simulate ``loop`` for ``duration_s`` [s] at ``realtime_rate`` (0: as fast as it goes) and
+    return its log (also in ``loop.last_log``; an interrupted run stores its partial log there
+    with ``interrupted`` True and re-raises).  ``progress`` (a callable taking one line) is told
+    every ``progress_every_s`` simulated seconds.  The replay, if any, is finished by the caller
+    (``loop.visualizer.finish(html_path)``), as after diagram.run_closed_loop.
 
     The log samples every control period (SI units; w = the state width, 2 or 4):
     ``t`` (S,); ``x`` (S, M, w) the true states, ``x_ref``, ``x_hat`` (S, M, w); ``measured``
@@ -298,7 +302,7 @@ def run_force_set_loop(loop: ForceSetLoop, duration_s: float, progress=None, pro
     ``wall_time_s``; ``interrupted``.
     """
     simulator = Simulator(loop.diagram)
-    simulator.set_target_realtime_rate(0.0)
+    simulator.set_target_realtime_rate(realtime_rate)
     simulator.Initialize()
     t_start = time.perf_counter()
     interrupted = None
@@ -314,8 +318,6 @@ def run_force_set_loop(loop: ForceSetLoop, duration_s: float, progress=None, pro
     log = collect_force_set_log(loop, simulator.get_context())
     log["wall_time_s"] = np.array(time.perf_counter() - t_start)
     log["interrupted"] = np.array(interrupted is not None)
-    if loop.visualizer is not None:
-        loop.visualizer.finish()
     loop.last_log = log
     if interrupted is not None:
         raise interrupted

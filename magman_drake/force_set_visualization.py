@@ -186,7 +186,7 @@ class ForceSetVisualizer(LeafSystem):
     track of each actuator, stepped).  Call :meth:`finish` at the end.
     """
 
-    def __init__(self, meshcat: Meshcat, platform, trajectory, detail_layout: DetailLayout = DetailLayout(),
+    def __init__(self, meshcat: Meshcat, platform, trajectory, detail_layout: DetailLayout | None = None,
                  frames_per_second: float = 25.0, record: bool = True, obstacles=()):
         super().__init__()
         if not (isinstance(frames_per_second, (int, float)) and np.isfinite(frames_per_second)
@@ -199,7 +199,7 @@ class ForceSetVisualizer(LeafSystem):
         self._k = np.asarray(platform.actuator_positions).shape[0]
         self._fps = float(frames_per_second)
         self._record = bool(record)
-        self._layout = detail_layout
+        self._layout = detail_layout = detail_layout if detail_layout is not None else DetailLayout()
         self._points = [k for k, shape in detail_layout.fields if len(shape) == 2 and shape[0] == self._m
                         and shape[1] >= 2]
         self._R = float(platform.object_radius_m)

@@ -47,7 +47,8 @@ def test_replay_holds_the_platform(tmp_path, meshcat, make, start, goal, n_actua
     loop = build_force_set_loop(p, traj, ForceSetLoopConfig(substeps=1), meshcat=meshcat)
     log = run_force_set_loop(loop, 0.4)
     html_path = loop.visualizer.finish(str(tmp_path / "replay.html"))
-    html = open(html_path).read()
+    with open(html_path) as f:
+        html = f.read()
     assert f"<title>{p.name} replay (1 {p.display_unit[1]} = 1 mm)</title>" in html
     assert all(meshcat.HasPath(fsv.actuator_path(n)) for n in range(n_actuators))
     assert not meshcat.HasPath(fsv.actuator_path(n_actuators))
@@ -74,3 +75,23 @@ def test_replay_holds_the_platform(tmp_path, meshcat, make, start, goal, n_actua
     if "pressure_points" in log:
         pts = tracks[fsv.point_path(0)][".position"]
         assert np.allclose(pts[-1][1][:2], log["pressure_points"][-1, 0, :2], atol=1e-9)
+
+
+def test_scene_draws_obstacles_and_refuses_what_it_cannot_draw(meshcat):
+    from magman_drake.scenario import Circle, Rectangle
+
+    p = DepManPlatform()
+    obstacles = [Circle(np.array([0.7e-3, 0.7e-3]), 60e-6), Rectangle(np.array([0.3e-3, 0.3e-3]), np.array([0.4e-3, 0.5e-3]))]
+    fsv.draw_force_set_scene(meshcat, p, None, obstacles, num_objects=2)
+    for path in (f"{fsv.ROOT}/obstacles/0", f"{fsv.ROOT}/obstacles/1", fsv.object_path(1), f"{fsv.ROOT}/axes",
+                 f"{fsv.ROOT}/label", f"{fsv.ROOT}/workspace"):
+        assert meshcat.HasPath(path), path
+    assert not meshcat.HasPath(fsv.object_path(2))
+    with pytest.raises(vis.VisualizationError, match=r"^obstacles\[0\]"):
+        fsv.draw_force_set_scene(meshcat, p, None, ["not an obstacle"])
+
+    class Hexagons(DepManPlatform):
+        actuator_shape = "hexagon"
+
+    with pytest.raises(vis.VisualizationError, match="^actuator_shape: 'hexagon'"):
+        fsv.draw_force_set_scene(meshcat, Hexagons())

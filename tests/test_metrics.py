@@ -63,3 +63,37 @@ def test_saturated_fraction_counts_unachieved_forces():
     fd = np.array([[achieved], [achieved * 2.0], [achieved]])  # sample 1 asks for twice what it got
     log = {"forces_desired": fd, "currents": cur, "measured": pos}
     assert saturated_fraction(log, pf) == pytest.approx(0.5)
+
+
+def test_first_order_log_on_a_force_set_platform():
+    """DEPMan's states are [x, y]: positions read as they are, the final speed from the last two
+    samples, the settling band a tenth of the particle's radius (2.5 um), the workspace its own."""
+    from magman_drake.model.depman_platform import DepManPlatform
+
+    p = DepManPlatform()
+    t = np.arange(0.0, 2.001, 0.04)
+    x = np.zeros((len(t), 1, 2))
+    x[:, 0, 0] = 0.7e-3 + 4e-6 * np.exp(-(t - 1.0).clip(0) / 0.1)  # 4 um off, decaying after t = 1
+    x[:, 0, 1] = 0.6e-3
+    goal = np.array([[[0.7e-3, 0.6e-3]]])
+    traj = Trajectory(t=[0.0, 1.0], x=np.concatenate([goal, goal]), u=np.zeros((1, 1, 2)))
+    m = tracking_metrics({"t": t, "x": x, "x_ref": np.broadcast_to(goal, x.shape)}, traj, p)
+    assert m["final_error_m"] == pytest.approx(4e-6 * np.exp(-1.0 / 0.1))
+    assert m["max_error_m"] == pytest.approx(4e-6)
+    # 4 um exp(-s / 0.1 s) = 2.5 um  ->  s = 0.1 ln 1.6, on the 40 ms grid
+    assert m["settling_time_s"] == pytest.approx(0.1 * np.log(1.6), abs=0.041)
+    assert m["final_speed_mps"] == pytest.approx((x[-2, 0, 0] - x[-1, 0, 0]) / 0.04)
+    assert m["left_plate"] == []
+    x[10:, 0, 1] = 0.1e-3  # below the workspace (0.2 mm inside the outer electrodes)
+    out = tracking_metrics({"t": t, "x": x, "x_ref": x}, traj, p)["left_plate"]
+    assert out == [{"ball": 0, "time_s": pytest.approx(0.4), "position_m": [pytest.approx(x[10, 0, 0]), 0.1e-3]}]
+
+
+def test_saturated_fraction_of_a_force_set_log():
+    from magman_drake.model.acouman_platform import AcouManPlatform
+
+    p = AcouManPlatform()
+    fd = np.array([[[5e-6, 0.0]], [[5e-6, 0.0]], [[0.0, 0.0]]])
+    fa = np.array([[[0.0, 0.0]], [[5e-6, 0.0]], [[4.0e-6, 0.0]]])  # logged one sample after the request
+    # sample 0 reached exactly; sample 1 got 4 uN of 5 (short by 1 uN > 5 % of 5 + 1 % of 13.7 uN)
+    assert saturated_fraction({"forces_desired": fd, "forces_allocated": fa}, p) == pytest.approx(0.5)

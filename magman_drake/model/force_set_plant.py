@@ -41,11 +41,12 @@ class ForceSetPlant(LeafSystem):
         initial_states: (M, w) or w M states at t = 0.
         period_s: the control period [s] (the inputs change at its multiples).
         substeps: force evaluations per period (>= 1).
-        detail_layout: how ``input_detail`` unflattens into the detail ``input_force`` takes.
+        detail_layout: how ``input_detail`` unflattens into the detail ``input_force`` takes
+            (None: no detail, D = 0).
     """
 
     def __init__(self, platform, num_objects: int, initial_states, period_s: float, substeps: int = 1,
-                 detail_layout: DetailLayout = DetailLayout()):
+                 detail_layout: DetailLayout | None = None):
         super().__init__()
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
@@ -59,7 +60,7 @@ class ForceSetPlant(LeafSystem):
         self._sub = int(substeps)
         self._dt = self._h / self._sub
         self._Ad, self._Bd = self._dyn.discrete(self._dt)
-        self._layout = detail_layout
+        self._layout = detail_layout = detail_layout if detail_layout is not None else DetailLayout()
         x0 = np.asarray(initial_states, dtype=float).ravel()
         if x0.shape != (self._w * self._m,):
             raise ValueError(f"initial_states must have w M = {self._w * self._m} entries, got {x0.shape}")
