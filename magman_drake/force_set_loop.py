@@ -286,8 +286,9 @@ def run_force_set_loop(loop: ForceSetLoop, duration_s: float, *, realtime_rate: 
     """Simulate ``loop`` for ``duration_s`` [s] at ``realtime_rate`` (0: as fast as it goes) and
     return its log (also in ``loop.last_log``; an interrupted run stores its partial log there
     with ``interrupted`` True and re-raises).  ``progress`` (a callable taking one line) is told
-    every ``progress_every_s`` simulated seconds.  The replay, if any, is finished by the caller
-    (``loop.visualizer.finish(html_path)``), as after diagram.run_closed_loop.
+    every ``progress_every_s`` simulated seconds.  With a replay, its recording is published to
+    the Meshcat at the end (also of an interrupted run); write the page with
+    ``loop.visualizer.finish(html_path)`` or force_set_visualization.write_replay_html.
 
     The log samples every control period (SI units; w = the state width, 2 or 4):
     ``t`` (S,); ``x`` (S, M, w) the true states, ``x_ref``, ``x_hat`` (S, M, w); ``measured``
@@ -318,6 +319,8 @@ def run_force_set_loop(loop: ForceSetLoop, duration_s: float, *, realtime_rate: 
     log = collect_force_set_log(loop, simulator.get_context())
     log["wall_time_s"] = np.array(time.perf_counter() - t_start)
     log["interrupted"] = np.array(interrupted is not None)
+    if loop.visualizer is not None:
+        loop.visualizer.finish()  # publishes the recording (once)
     loop.last_log = log
     if interrupted is not None:
         raise interrupted

@@ -95,3 +95,16 @@ def test_scene_draws_obstacles_and_refuses_what_it_cannot_draw(meshcat):
 
     with pytest.raises(vis.VisualizationError, match="^actuator_shape: 'hexagon'"):
         fsv.draw_force_set_scene(meshcat, Hexagons())
+
+
+def test_the_run_publishes_the_recording_for_write_replay_html(tmp_path, meshcat):
+    """The command writes the page with write_replay_html after the run, without finish()."""
+    p = AcouManPlatform()
+    traj = minimum_jerk_rollout(p.dynamics, [[0.02, 0.03]], [[0.025, 0.03]], 1.0, p.control_period_s)
+    meshcat.DeleteRecording()
+    loop = build_force_set_loop(p, traj, ForceSetLoopConfig(substeps=1), meshcat=meshcat)
+    log = run_force_set_loop(loop, 0.2)
+    path = fsv.write_replay_html(meshcat, str(tmp_path / "r.html"), p)
+    with open(path) as f:
+        pos = animation_tracks(f.read())[fsv.object_path(0)][".position"]
+    assert pos[-1][0] == 5 and np.allclose(pos[-1][1][:2], p.dynamics.positions(log["x"][-1, 0]), atol=1e-9)
