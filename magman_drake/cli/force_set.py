@@ -168,7 +168,7 @@ def _reference(args, scenario, platform, period_s):
 
 
 def cmd_sim(args, scenario) -> int:
-    from magman_drake.analysis.metrics import force_set_tracking_metrics
+    from magman_drake.analysis.metrics import allocation_timing, tracking_metrics
     from magman_drake.force_set_loop import build_force_set_loop, run_force_set_loop
 
     config, system_path, platform = load_force_set(args, scenario)
@@ -194,14 +194,20 @@ def cmd_sim(args, scenario) -> int:
     say(f"simulated {duration:.2f} s in {float(log['wall_time_s']):.2f} s wall")
     if args.log:
         write_log(args.log, log)
-    metrics = force_set_tracking_metrics(log, traj, platform, scenario.obstacles)
+    metrics = {**tracking_metrics(log, traj, platform, scenario.obstacles),
+               **allocation_timing(log, loop.period_s), "platform": platform.name}
     scale, unit = platform.display_unit
     say(f"tracking: RMS error {metrics['rms_error_m'] / scale:.3g} {unit}, max {metrics['max_error_m'] / scale:.3g} "
         f"{unit}, final error {metrics['final_error_m'] / scale:.3g} {unit}; allocation "
         f"{1e3 * metrics['allocation_time_median_s']:.1f} ms median, {1e3 * metrics['allocation_time_p95_s']:.1f} ms "
         f"p95 per {1e3 * loop.period_s:.0f} ms period, {metrics['allocation_failures']} tick(s) short of the force")
     if np.isfinite(metrics["min_separation_m"]):
-        say(f"          min separation {metrics['min_separation_m'] / scale:.4g} {unit}")
+        say(f"          min separation {metrics['min_separation_m'] / scale:.4g} {unit} (the plan keeps "
+            f"{platform.min_separation_m / scale:.4g} {unit} + margin)")
+    for e in metrics["left_plate"]:
+        say(f"          LEFT THE WORKSPACE: object {e['ball']} at {e['time_s']:.2f} s")
+    if metrics["collision"]:
+        say("          FAULT: objects touched each other or an obstacle")
     if np.isfinite(metrics["min_clearance_m"]):
         say(f"          min obstacle clearance {metrics['min_clearance_m'] / scale:.4g} {unit}")
     if meshcat is not None:
