@@ -24,6 +24,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
+from magman_drake.config import ForceSetSystemConfig
 from magman_drake.control.estimator import DelayedKalmanEstimator
 from magman_drake.control.force_set_allocator import ForceSetAllocator
 from magman_drake.control.tracker import LqrTracker, dynamics_lqr_gain
@@ -79,6 +80,17 @@ class ForceSetLoopConfig:
     substeps: int = 4
     allocator_seed: int = 0
     frames_per_second: float = 25.0
+
+    @classmethod
+    def from_system(cls, config: ForceSetSystemConfig) -> "ForceSetLoopConfig":
+        """The loop a system config (systems/depman.yaml, acouman.yaml) describes."""
+        return cls(control_period_s=config.control_period_s, measurement_delay_s=config.sensor.measurement_delay_s,
+                   noise_std_m=config.sensor.noise_std_m, seed=config.sensor.seed,
+                   q_position=config.tracker.q_position, q_velocity=config.tracker.q_velocity,
+                   r_force=config.tracker.r_force, kalman_measurement_std_m=config.estimator.measurement_std_m,
+                   kalman_force_std=config.estimator.force_std, kalman_disturbance_std=config.estimator.disturbance_std,
+                   substeps=config.substeps, allocator_seed=config.sensor.seed,
+                   frames_per_second=config.visualization.frames_per_second)
 
     def period_s(self, platform) -> float:
         return float(self.control_period_s if self.control_period_s is not None else platform.control_period_s)

@@ -17,13 +17,27 @@ is the share of calls whose every object got its force (DEP) or pressure (ACU) w
 allocator's tolerance, "max rel. error" the worst relative force / pressure error of a call.
 Two balls near the array's edges asking for 0.7 of the disc each (1963 Pa at both points) are
 at the edge of what the 64 transducers can do together: some ticks miss by up to 0.4 %.
+
+Scenario rows (:func:`scenario_rows`, the bundled ``scenarios/depman_*.yaml`` and
+``acouman_*.yaml`` with their platform's system config, as ``magman sim`` runs them): the plan's
+wall time and knots, the closed loop's allocation time per tick (median, p95, as % of the period,
+ticks that missed the force) and its tracking error (RMS, final) in the platform's display unit.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
+
+from magman_drake.analysis.metrics import allocation_timing, tracking_metrics
+from magman_drake.config import load_force_set_system_config
+from magman_drake.force_set_loop import ForceSetLoopConfig, build_force_set_loop, run_force_set_loop
+from magman_drake.model.platform_variants import default_system, force_set_platform
+from magman_drake.planning.force_set import plan_force_set
+from magman_drake.planning.force_set_task import ForceSetTask
+from magman_drake.scenario import load_scenario
 
 from magman_drake.model.acou_allocation import PressureAllocator, PushAllocator
 from magman_drake.model.acouman import AcouMan, AcouPush
@@ -115,6 +129,46 @@ def acou_path(array, M, n, seed=3):
     return ts[1:], ok[1:], err[1:]
 
 
+ROOT = Path(__file__).resolve().parents[2]
+PLATFORM_SCENARIOS = ("depman_one_particle", "depman_three_particles", "acouman_one_ball", "acouman_two_balls")
+QUICK_PLATFORM_SCENARIOS = ("depman_one_particle", "acouman_one_ball")
+
+
+def scenario_run(name: str) -> dict:
+    """Plan and track the bundled scenario ``name`` on its platform's bundled system config:
+    {plan_s, knots, metrics (tracking_metrics + allocation_timing), period_s, platform}."""
+    scenario = load_scenario(ROOT / "scenarios" / f"{name}.yaml")
+    config = load_force_set_system_config(ROOT / "systems" / default_system(scenario.platform_variant))
+    platform = force_set_platform(scenario.platform_variant)
+    t0 = time.perf_counter()
+    traj = plan_force_set(ForceSetTask.from_scenario(scenario, platform))
+    plan_s = time.perf_counter() - t0
+    loop = build_force_set_loop(platform, traj, ForceSetLoopConfig.from_system(config), obstacles=scenario.obstacles)
+    log = run_force_set_loop(loop, max(scenario.duration or 0.0, traj.duration + 0.5))
+    metrics = {**tracking_metrics(log, traj, platform, scenario.obstacles), **allocation_timing(log, loop.period_s)}
+    return {"plan_s": plan_s, "knots": len(traj.t), "metrics": metrics, "period_s": loop.period_s, "platform": platform}
+
+
+def scenario_rows(quick: bool = False) -> list[dict]:
+    out = []
+    for name in QUICK_PLATFORM_SCENARIOS if quick else PLATFORM_SCENARIOS:
+        r = scenario_run(name)
+        m, scale, unit = r["metrics"], *r["platform"].display_unit
+        case = f"{name} (plan + sim)"
+        out += [
+            {"case": case, "metric": "plan wall time", "value": r["plan_s"], "unit": "s"},
+            {"case": case, "metric": "knots", "value": r["knots"], "unit": ""},
+            {"case": case, "metric": "allocation median", "value": 1e3 * m["allocation_time_median_s"], "unit": "ms"},
+            {"case": case, "metric": "allocation p95", "value": 1e3 * m["allocation_time_p95_s"], "unit": "ms"},
+            {"case": case, "metric": "allocation median / period",
+             "value": 100.0 * m["allocation_time_median_s"] / r["period_s"], "unit": "%"},
+            {"case": case, "metric": "ticks short of the force", "value": m["allocation_failures"], "unit": ""},
+            {"case": case, "metric": "RMS tracking error", "value": m["rms_error_m"] / scale, "unit": unit},
+            {"case": case, "metric": "final error", "value": m["final_error_m"] / scale, "unit": unit},
+        ]
+    return out
+
+
 def rows(quick: bool = False) -> list[dict]:
     n = 15 if quick else 100
     dep = DepMan()
@@ -127,4 +181,4 @@ def rows(quick: bool = False) -> list[dict]:
     out += _rows("DEPMan, force_jacobians per knot", period, dep_knot(dep, max(5, n // 5)), [True], [0.0])[:3]
     out += _rows("AcouMan, 1 ball, path, warm", aperiod, *acou_path(acou, 1, n + 1))
     out += _rows("AcouMan, 2 balls, path, warm", aperiod, *acou_path(acou, 2, n + 1))
-    return out
+    return out + scenario_rows(quick)

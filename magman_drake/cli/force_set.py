@@ -53,25 +53,11 @@ def load_force_set(args, scenario):
     return config, system_path, platform
 
 
-def force_set_task(scenario, platform):
-    """The planner's ForceSetTask of ``scenario`` on ``platform``."""
-    from magman_drake.planning.force_set_task import ForceSetTask
-    from magman_drake.planning.geometry import circle_array, obstacle_circles
-
-    plan = scenario.plan
-    starts = np.array([b.start for b in scenario.balls])
-    goals = np.array([b.goal for b in scenario.balls])
-    return ForceSetTask.from_positions(
-        platform, starts, goals, plan.horizon, circles=circle_array(obstacle_circles(scenario.obstacles)),
-        safety_margin_m=plan.safety_margin, init=plan.init, seed=plan.seed, rrt_iterations=plan.rrt_iterations,
-        time_limit_s=plan.time_limit_s)
-
-
 def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
     """The verified plan of ``scenario`` (Trajectory with its inputs and report); PlanningError
     (one line) when the planner or the independent check refuses it."""
     from magman_drake.planning.force_set import plan_force_set
-    from magman_drake.planning.force_set_task import ForceSetTaskError, length_text
+    from magman_drake.planning.force_set_task import ForceSetTask, ForceSetTaskError, length_text
     from magman_drake.planning.force_set_verify import verify_force_set_plan
     from magman_drake.planning.report import PlanningError
 
@@ -80,7 +66,7 @@ def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
         raise UserError(f"{scenario.file_of('plan.horizon')}: plan.horizon: min: minimum time is MagMan's "
                         f"(thesis Algorithm 2); {platform.name} plans a fixed horizon")
     try:
-        task = force_set_task(scenario, platform)
+        task = ForceSetTask.from_scenario(scenario, platform)
     except ForceSetTaskError as e:
         raise UserError(f"{scenario.path}: {e}") from None
     say(f"planning {scenario.name} on {platform.name}: {scenario.num_balls} object(s), horizon {plan.horizon:g} s, "
@@ -103,19 +89,6 @@ def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
         f"error {length_text(platform, max(check.final_position_error_m))} (tolerance "
         f"{length_text(platform, check.goal_tolerance_m)})")
     return traj
-
-
-def loop_config(config, platform):
-    """The ForceSetLoopConfig of a ForceSetSystemConfig."""
-    from magman_drake.force_set_loop import ForceSetLoopConfig
-
-    return ForceSetLoopConfig(
-        control_period_s=config.control_period_s, measurement_delay_s=config.sensor.measurement_delay_s,
-        noise_std_m=config.sensor.noise_std_m, seed=config.sensor.seed, q_position=config.tracker.q_position,
-        q_velocity=config.tracker.q_velocity, r_force=config.tracker.r_force,
-        kalman_measurement_std_m=config.estimator.measurement_std_m, kalman_force_std=config.estimator.force_std,
-        kalman_disturbance_std=config.estimator.disturbance_std, substeps=config.substeps,
-        allocator_seed=config.sensor.seed, frames_per_second=config.visualization.frames_per_second)
 
 
 def _replay(meshcat, platform, scenario, traj, path):
@@ -169,7 +142,7 @@ def _reference(args, scenario, platform, period_s):
 
 def cmd_sim(args, scenario) -> int:
     from magman_drake.analysis.metrics import allocation_timing, tracking_metrics
-    from magman_drake.force_set_loop import build_force_set_loop, run_force_set_loop
+    from magman_drake.force_set_loop import ForceSetLoopConfig, build_force_set_loop, run_force_set_loop
 
     config, system_path, platform = load_force_set(args, scenario)
     if scenario.disturbances:
@@ -182,7 +155,7 @@ def cmd_sim(args, scenario) -> int:
         from magman_drake.visualization import make_meshcat
 
         meshcat = make_meshcat()
-    loop = build_force_set_loop(platform, traj, loop_config(config, platform), meshcat=meshcat,
+    loop = build_force_set_loop(platform, traj, ForceSetLoopConfig.from_system(config), meshcat=meshcat,
                                 obstacles=scenario.obstacles)
     say(f"simulating {duration:.2f} s of {scenario.name} on {platform.name} with {system_path}")
     try:

@@ -20,6 +20,7 @@ from magman_drake.errors import MagmanError
 from magman_drake.model.force_set_platform import ForceSetPlatform, ObjectDynamics
 from magman_drake.model.obstacles import Circle
 from magman_drake.planning.clearance import Clearance
+from magman_drake.planning.geometry import circle_array, obstacle_circles
 from magman_drake.planning.rrt import DEFAULT_ITERATIONS
 from magman_drake.trajectory import knot_count
 
@@ -88,6 +89,17 @@ class ForceSetTask:
     rrt_iterations: int = DEFAULT_ITERATIONS
     time_limit_s: float = DEFAULT_TIME_LIMIT_S
     cost: str = "force"
+
+    @classmethod
+    def from_scenario(cls, scenario, platform: ForceSetPlatform) -> "ForceSetTask":
+        """The task of a scenario (scenario.Scenario) on ``platform``: its balls' starts and goals,
+        its obstacles (rectangles covered by circles, as for MagMan) and its ``plan:`` settings."""
+        plan = scenario.plan
+        return cls.from_positions(
+            platform, np.array([b.start for b in scenario.balls]), np.array([b.goal for b in scenario.balls]),
+            plan.horizon, circles=circle_array(obstacle_circles(scenario.obstacles)),
+            safety_margin_m=plan.safety_margin, init=plan.init, seed=plan.seed, rrt_iterations=plan.rrt_iterations,
+            time_limit_s=plan.time_limit_s)
 
     @classmethod
     def from_positions(cls, platform: ForceSetPlatform, starts, goals, horizon_s: float, **kwargs) -> "ForceSetTask":
