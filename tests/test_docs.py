@@ -30,7 +30,10 @@ def _keys(cls, prefix=""):
         hint = f.type
         args = [a for a in getattr(hint, "__args__", ()) if a is not type(None)]
         inner = args[0] if len(args) == 1 and getattr(hint, "__origin__", None) is not list else hint
-        if dataclasses.is_dataclass(inner):
+        if len(args) > 1 and all(dataclasses.is_dataclass(a) for a in args):  # a typed variant
+            for a in args:
+                out += _keys(a, f"{key} (!{getattr(a, 'yaml_tag', a.__name__)})")
+        elif dataclasses.is_dataclass(inner):
             out += _keys(inner, key)
         elif getattr(hint, "__origin__", None) is list and dataclasses.is_dataclass(hint.__args__[0]):
             out += _keys(hint.__args__[0], f"{key}[]")

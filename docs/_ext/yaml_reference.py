@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from magman_drake import typed_config
-from magman_drake.config import SystemConfig
+from magman_drake.config import ForceSetSystemConfig, SystemConfig
 from magman_drake.demos.xylophone.instrument import XylophoneSection
 from magman_drake.demos.xylophone.song import SongSection
 from magman_drake.scenario import ScenarioFile
@@ -324,7 +324,12 @@ def system_page() -> str:
              ":class:`magman_drake.config.SystemConfig` and the ranges registered for its fields. "
              "A key left out keeps its default; ``base: other.yaml`` reads another config first. "
              "A scenario's ``platform:`` section takes the same keys as ``platform:`` here.")
-    return render(SystemConfig, "System configs", intro)
+    page = render(SystemConfig, "System configs", intro)
+    page += "\n" + render(ForceSetSystemConfig, "DEPMan and AcouMan system configs", (
+        "``systems/depman.yaml`` and ``systems/acouman.yaml`` (a config whose ``platform:`` is "
+        "``!DepMan`` or ``!AcouMan``): generated from "
+        ":class:`magman_drake.config.ForceSetSystemConfig`."), underlines="-~")
+    return page
 
 
 PAGES = {"scenario": scenario_page, "system": system_page}

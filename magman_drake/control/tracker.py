@@ -75,7 +75,7 @@ class LqrTracker(LeafSystem):
 
     The gain is (2, 4) on [x, xd, y, yd] (MagMan, AcouMan) or (2, 2) on [x, y] (first-order
     dynamics, DEPMan); w below is its width.  With ``max_force_n`` every ball's force is
-    clipped radially into the disc |u| <= ``max_force_n`` (the force set of a
+    clipped radially into the disc ``|u| <= max_force_n`` (the force set of a
     ForceSetPlatform); None: not clipped (MagMan's allocator saturates instead).
 
     Ports:
