@@ -445,6 +445,14 @@ def load_force_set_system_config(path: str) -> ForceSetSystemConfig:
     return typed_config.load_typed(ForceSetSystemConfig, raw, path, ConfigError, source=sources)
 
 
+def load_any_system_config(path: str):
+    """A system config of any platform: ForceSetSystemConfig where its platform is !DepMan or
+    !AcouMan, else MagMan's SystemConfig.  ConfigError (one line)."""
+    if is_force_set_config(typed_config.read_with_bases(str(path), ConfigError)):
+        return load_force_set_system_config(path)
+    return load_system_config(path)
+
+
 # system configs that were variants of another, by file name: the one they were folded into
 FOLDED_SYSTEMS = {"simulation_replan.yaml": "simulation.yaml", "realistic_replan.yaml": "realistic.yaml"}
 

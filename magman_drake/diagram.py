@@ -178,6 +178,25 @@ def loop_simulator(loop: ClosedLoop, realtime_rate: float = 0.0):
     return simulator, physics_stepper(loop.systems, loop.platform, loop.config.plant)
 
 
+def advance_with_progress(simulator, advance, duration_s: float, progress=None, every_s: float = 0.5):
+    """Advance ``simulator`` to ``duration_s`` [s] in steps of ``every_s`` simulated seconds with
+    ``advance(simulator, t)``, telling ``progress`` (a callable taking one line) after each step.
+    Returns (wall time [s], the exception that stopped it, or None): the caller keeps what was
+    recorded in either case and re-raises."""
+    t_start = time.perf_counter()
+    try:
+        t = 0.0
+        while t < duration_s - 1e-12:
+            t = min(duration_s, t + every_s)
+            advance(simulator, t)
+            if progress is not None:
+                progress(f"t = {t:5.2f} / {duration_s:.2f} s simulated, "
+                         f"{time.perf_counter() - t_start:6.2f} s wall")
+    except BaseException as e:  # keep what was recorded, then re-raise
+        return time.perf_counter() - t_start, e
+    return time.perf_counter() - t_start, None
+
+
 def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float = 0.0,
                     progress=None, progress_every_s: float = 0.5) -> dict:
     """Simulate (or run on hardware) for ``duration_s`` and return the log.
@@ -192,19 +211,7 @@ def run_closed_loop(loop: ClosedLoop, duration_s: float, *, realtime_rate: float
     exception is re-raised.
     """
     simulator, advance = loop_simulator(loop, realtime_rate)
-    t_start = time.perf_counter()
-    interrupted = None
-    try:
-        t = 0.0
-        while t < duration_s - 1e-12:
-            t = min(duration_s, t + progress_every_s)
-            advance(simulator, t)
-            if progress is not None:
-                progress(f"t = {t:5.2f} / {duration_s:.2f} s simulated, "
-                         f"{time.perf_counter() - t_start:6.2f} s wall")
-    except BaseException as e:  # keep what was recorded, then re-raise
-        interrupted = e
-    wall = time.perf_counter() - t_start
+    wall, interrupted = advance_with_progress(simulator, advance, duration_s, progress, progress_every_s)
     log = collect_log(loop, simulator.get_context())
     log["wall_time_s"] = np.array(wall)
     log["interrupted"] = np.array(interrupted is not None)

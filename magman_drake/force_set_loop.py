@@ -16,7 +16,6 @@ units (:class:`ForceSetLoopConfig`).
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +27,7 @@ from magman_drake.config import ForceSetSystemConfig
 from magman_drake.control.estimator import DelayedKalmanEstimator
 from magman_drake.control.force_set_allocator import ForceSetAllocator
 from magman_drake.control.tracker import LqrTracker, dynamics_lqr_gain
+from magman_drake.diagram import advance_with_progress
 from magman_drake.errors import MagmanError
 from magman_drake.force_set_visualization import ForceSetVisualizer
 from magman_drake.model.force_set_plant import ForceSetPlant
@@ -317,19 +317,10 @@ def run_force_set_loop(loop: ForceSetLoop, duration_s: float, *, realtime_rate: 
     simulator = Simulator(loop.diagram)
     simulator.set_target_realtime_rate(realtime_rate)
     simulator.Initialize()
-    t_start = time.perf_counter()
-    interrupted = None
-    try:
-        t = 0.0
-        while t < duration_s - 1e-12:
-            t = min(duration_s, t + progress_every_s)
-            simulator.AdvanceTo(t)
-            if progress is not None:
-                progress(f"t = {t:5.2f} / {duration_s:.2f} s simulated, {time.perf_counter() - t_start:6.2f} s wall")
-    except BaseException as e:  # keep what was recorded, then re-raise
-        interrupted = e
+    wall, interrupted = advance_with_progress(simulator, lambda sim, t: sim.AdvanceTo(t), duration_s, progress,
+                                              progress_every_s)
     log = collect_force_set_log(loop, simulator.get_context())
-    log["wall_time_s"] = np.array(time.perf_counter() - t_start)
+    log["wall_time_s"] = np.array(wall)
     log["interrupted"] = np.array(interrupted is not None)
     if loop.visualizer is not None:
         loop.visualizer.finish()  # publishes the recording (once)

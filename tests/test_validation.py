@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fuzz_inputs import (GOOD_SCENARIO, bad_configs, bad_scenarios, run_command,  # noqa: E402
                          verdict)
 
-from magman_drake.config import ConfigError, load_system_config  # noqa: E402
+from magman_drake.config import ConfigError, load_any_system_config, load_system_config  # noqa: E402
 from magman_drake.scenario import ScenarioError, load_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -106,8 +106,11 @@ def test_edges_that_are_accepted(tmp_path):
 def test_bundled_files_pass():
     for f in sorted((ROOT / "scenarios").glob("*.yaml")):
         load_scenario(f, extra_keys={"xylophone", "song"})
+    kinds = {}
     for f in sorted((ROOT / "systems").glob("*.yaml")):
-        load_system_config(str(f))
+        kinds[f.name] = type(load_any_system_config(str(f))).__name__
+    assert kinds["depman.yaml"] == kinds["acouman.yaml"] == "ForceSetSystemConfig"
+    assert kinds["simulation.yaml"] == kinds["hardware.yaml"] == "SystemConfig"
 
 
 def test_bundled_xylophone_scenarios_load_their_sections():
