@@ -125,3 +125,18 @@ def test_platform_mismatches_are_one_line(capsys, args, expect):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert expect in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("scenario, expect", [
+    ("scenarios/simple.yaml", "x: [x, y] per object (a first-order plan, DEPMan's); MagMan's states are [x, xd, y, yd]"),
+    ("scenarios/acouman_one_ball.yaml", "x: 2 entries per object; AcouMan's states are [x, xd, y, yd]"),
+])
+def test_a_first_order_plan_is_refused_where_the_states_are_second_order(tmp_path, capsys, scenario, expect):
+    t = np.linspace(0.0, 1.0, 26)
+    x = np.zeros((26, 1, 2))
+    x[:, 0] = np.linspace([4e-4, 4e-4], [6e-4, 4e-4], 26)
+    plan = tmp_path / "first_order.npz"
+    Trajectory(t=t, x=x, u=np.zeros((25, 1, 2))).save(str(plan))
+    assert main(["sim", scenario, "--trajectory", str(plan)]) == 2
+    err = capsys.readouterr().err
+    assert expect in err and "Traceback" not in err

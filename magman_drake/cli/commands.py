@@ -77,6 +77,9 @@ def _reference(args, scenario, platform, period_s):
 
     if getattr(args, "trajectory", None):
         traj = Trajectory.load(args.trajectory)  # NpzError: one line naming the file and the array
+        if traj.state_width != 4:
+            raise UserError(f"{args.trajectory}: x: [x, y] per object (a first-order plan, DEPMan's); MagMan's "
+                            "states are [x, xd, y, yd]")
         if traj.num_balls != scenario.num_balls:
             raise UserError(f"{args.trajectory}: x: has {traj.num_balls} balls, "
                             f"{scenario.path} has {scenario.num_balls}")
