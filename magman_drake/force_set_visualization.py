@@ -79,8 +79,9 @@ def nice_step(span: float, ticks: int = 6) -> float:
 
 
 def draw_force_set_scene(meshcat: Meshcat, platform, trajectory=None, obstacles=(), num_objects: int | None = None,
-                         set_camera: bool = True) -> None:
-    """Draw the static scene (module docstring) of ``platform``: actuators at phase 0, the workspace,
+                         set_camera: bool = True, inputs=None) -> None:
+    """Draw the static scene (module docstring) of ``platform``: actuators coloured by the phases
+    ``inputs`` (K,) [rad] (None: phase 0; a plan's first knot, for a plan's page), the workspace,
     the axes in display units, the scale caption, the obstacles, the planned paths of
     ``trajectory`` and the objects at its first knot (or ``num_objects`` at the workspace's centre)."""
     s = scene_scale(platform)
@@ -98,10 +99,12 @@ def draw_force_set_scene(meshcat: Meshcat, platform, trajectory=None, obstacles=
         shape = Cylinder(0.5 * a, thick)
     else:
         raise VisualizationError(f"actuator_shape: {platform.actuator_shape!r} is not 'square' or 'disc'")
-    c0 = phase_rgb([0.0])[0]
+    colours = phase_rgb(np.zeros(len(act)) if inputs is None else np.asarray(inputs, float))
+    if colours.shape[0] != len(act):
+        raise VisualizationError(f"inputs: {colours.shape[0]} phases for {len(act)} actuators")
     for n, (x, y) in enumerate(act):
-        meshcat.SetObject(actuator_path(n), shape, Rgba(*c0, 1.0))
-        meshcat.SetProperty(actuator_path(n), "color", srgb_to_linear(c0).tolist() + [1.0])
+        meshcat.SetObject(actuator_path(n), shape, Rgba(*colours[n], 1.0))
+        meshcat.SetProperty(actuator_path(n), "color", srgb_to_linear(colours[n]).tolist() + [1.0])
         meshcat.SetTransform(actuator_path(n), RigidTransform([x, y, -0.5 * thick]))
     z_line = 0.02 * R
     corners = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]], lo])

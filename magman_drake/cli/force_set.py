@@ -114,7 +114,8 @@ def cmd_plan(args, scenario) -> int:
         from magman_drake.visualization import make_meshcat
 
         meshcat = make_meshcat()
-        draw_force_set_scene(meshcat, platform, traj, scenario.obstacles)
+        draw_force_set_scene(meshcat, platform, traj, scenario.obstacles,
+                             inputs=None if traj.inputs is None else traj.inputs[0])
         _replay(meshcat, platform, scenario, traj, args.html)
     return 0
 
