@@ -37,8 +37,8 @@ from magman_drake.planning.geometry import CONTINUOUS_TOL_M
 from magman_drake.planning.initial_path import DetourPath, detour_paths, initial_path, seed_states
 from magman_drake.planning.min_time import min_time_multistart, resample
 from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, StopReason, cost_si,
-                                       discrete_dynamics, worst_family)
-from magman_drake.planning.polish import window_polish
+                                       discrete_dynamics, evaluate, worst_family)
+from magman_drake.planning.polish import WINDOW_MAX_KNOTS, window_polish
 from magman_drake.planning.refine import (coarse_factor, continuation_solve, on_solution_sets, optimality,
                                           refine_fine, refine_solution, with_min_current)
 from magman_drake.planning.report import NOT_SET, PlanningError, PlanningTimeLimit, fail
@@ -60,6 +60,10 @@ WINDOW_MIN_ACTIVATIONS = 6000   # fine problems with more activation variables a
                                 # window by window from the refined coarse solution (polish.py)
 WINDOW_WARM_TRUST_MM = 3.0      # their SCP's initial trust radius [mm] (a whole-problem warm start: 1 mm)
 KNOT_MARGIN_M = 1e-4       # added to the knot constraints [m]: the arcs between knots bulge ~h^2 a / 8
+# ... and to the separation of a coarse grid whose refinement is repaired window by window [m]: two
+# balls passing at speed v cut the chord between coarse knots h apart by ~(v h)^2 / (8 d) (16 balls
+# on 8 x 8: 0.52 mm at 270 mm/s, 40 ms), which a window cannot repair next to its fixed end states.
+COARSE_WINDOW_SEPARATION_M = 1e-3
 MARGIN_GROWTH = 1.5        # a margin round adds this multiple of the shortfall ...
 MARGIN_STEP_M = 1e-4       # ... plus this [m] to the knot margin
 PHASE2_STRETCHES = (1.02, 1.05)  # minimum time: phase 2 tried again on phase 1's T times these
@@ -172,7 +176,8 @@ def _fixed_horizon_seed(task: PlanTask, path, clearance, period_s: float, initia
     m = coarse_factor(N) if task.options.multires else None
     if m is None:
         return T, N, guess, False
-    refined, from_coarse = _coarse_phase(task, path, clearance, T, N, m)
+    windowed = _repairs_by_windows(task, task.problem(N, T, guess.x, KNOT_MARGIN_M, KNOT_MARGIN_M))
+    refined, from_coarse = _coarse_phase(task, path, clearance, T, N, m, windowed)
     return T, N, (guess if refined is None else refined), from_coarse
 
 
@@ -185,16 +190,18 @@ def _dynamically_exact(task: PlanTask, guess: Guess) -> bool:
     return bool(np.max(np.abs(step), initial=0.0) < 1e-9)
 
 
-def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int):
+def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int, windowed: bool = False):
     """The coarse grid (every m-th knot, horizon continuation if needed) refined exactly
-    onto the fine grid.  Returns (guess or None, solved): the refined coarse solution at T
+    onto the fine grid (``windowed``: to be repaired window by window; its separation margin
+    is then COARSE_WINDOW_SEPARATION_M).  Returns (guess or None, solved): the refined coarse solution at T
     (solved True), or the refined re-timed one at the shortest horizon the continuation
     reached (False), or None."""
     cfg = task.cfg
     Nc = (N - 1) // m + 1
+    sep_margin = COARSE_WINDOW_SEPARATION_M if windowed else KNOT_MARGIN_M
 
     def make_coarse(Nk, Tk, x):
-        return task.problem(Nk, Tk, x, KNOT_MARGIN_M, KNOT_MARGIN_M)
+        return task.problem(Nk, Tk, x, sep_margin, KNOT_MARGIN_M)
 
     def seed_coarse(Tk):
         return seed_states(path, task.starts4, task.goals4, task.platform, Nc, Tk, clearance)
@@ -209,7 +216,7 @@ def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int):
         task.phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
     task.check_deadline("coarse phase")
     if sc.success:
-        return refine_solution(task.platform, sc, m, cfg.model_drag_n_s_per_m), True
+        return _clear_between_coarse_knots(task, sc, m, N, T, copts, sep_margin), True
     if closest is None:
         return None, False
     # The coarse grid (forces held 3-6x longer) is more restrictive than the fine
@@ -219,6 +226,48 @@ def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int):
                           success=False, iterations=0, wall_time_s=0.0, cost=0.0, violations={})
     log.info(f"coarse phase reached {trials[-1]['horizon_s'] * 1e3:.0f} ms; fine solve from it")
     return refine_solution(task.platform, closest, m, cfg.model_drag_n_s_per_m), False
+
+
+def _clear_between_coarse_knots(task: PlanTask, sc: NlpSolution, m: int, N: int, T: float, copts,
+                                sep_margin: float = KNOT_MARGIN_M) -> Guess:
+    """The coarse solution ``sc`` (its separation margin ``sep_margin`` [m]) refined onto the N
+    fine knots; where the fine problem is repaired window by window and the refined knots between
+    the coarse ones still miss the fine problem's separation or clearance (balls passing each other
+    fast cut the chord between coarse knots: COARSE_WINDOW_SEPARATION_M), the coarse problem once
+    more from ``sc`` with its margins raised by MARGIN_GROWTH x the shortfall + MARGIN_STEP_M,
+    refined (kept if it converges; on 16 balls on 8 x 8, 19-35 iterations, 43-72 s, against 14
+    for the first solve with the larger margin).  A window cannot repair such a pass next to its
+    fixed end states (there, with the 0.1 mm margin: 12 windows of <= 24 intervals, 3 failed,
+    488 s; with 1 mm all 11 converged, 17 s)."""
+    drag = task.cfg.model_drag_n_s_per_m
+    refined = refine_solution(task.platform, sc, m, drag)
+    fine = task.problem(N, T, refined.x, KNOT_MARGIN_M, KNOT_MARGIN_M)
+    if not _repairs_by_windows(task, fine):
+        return refined
+    viol = evaluate(fine, refined.x, refined.u, refined.v, T)
+    sep, clr = viol["separation"], viol["clearance"]
+    if max(sep, clr) <= DEFAULT_TOLERANCES["separation"]:
+        return refined
+    task.check_deadline("coarse phase")
+    extra_sep = sep_margin + (MARGIN_GROWTH * sep + MARGIN_STEP_M if sep > DEFAULT_TOLERANCES["separation"] else 0.0)
+    extra_clr = KNOT_MARGIN_M + (MARGIN_GROWTH * clr + MARGIN_STEP_M if clr > DEFAULT_TOLERANCES["clearance"] else 0.0)
+    Nc = sc.x.shape[0]
+    problem = task.problem(Nc, T, sc.x, extra_sep, extra_clr)
+    s2 = solve_scp(problem, Guess(x=sc.x, u=sc.u, v=sc.v, T=T), copts, verbose=False)
+    task.phases.append({"phase": "coarse (keep-out margin)", **s2.report(), "knots": Nc,
+                        "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr})
+    log.info(f"  the refined coarse knots miss separation by {sep * 1e3:.3f} mm, clearance by {clr * 1e3:.3f} mm: "
+             f"coarse again with margins {extra_sep * 1e3:.2f} / {extra_clr * 1e3:.2f} mm: {s2.status}, "
+             f"{s2.iterations} it, {s2.wall_time_s:.2f} s, cost {sc.cost:.6g} -> {s2.cost:.6g}")
+    task.check_deadline("coarse phase")
+    return refine_solution(task.platform, s2, m, drag) if s2.success else refined
+
+
+def _repairs_by_windows(task: PlanTask, problem: NlpProblem) -> bool:
+    """Whether a refined coarse solution of ``problem`` is repaired window by window
+    (``fine_solve: window``, or ``auto`` and more than WINDOW_MIN_ACTIVATIONS activation variables)."""
+    mode = task.options.fine_solve
+    return mode == "window" or (mode != "full" and int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS)
 
 
 def _coarse_force_first(task: PlanTask, make_coarse, Nc: int, T: float, seed_coarse, copts):
@@ -248,28 +297,29 @@ def _coarse_force_first(task: PlanTask, make_coarse, Nc: int, T: float, seed_coa
 
 
 def window_repair(task: PlanTask, problem: NlpProblem, guess: Guess, allocated: bool = False,
-                  feasible_only: bool = False) -> NlpSolution:
+                  feasible_only: bool = False, max_knots: int | None = None) -> NlpSolution:
     """The knots of ``guess`` that miss a constraint family of ``problem`` repaired window by
-    window (polish.window_polish, its ``allocated``, with the SCP from WINDOW_WARM_TRUST_MM);
+    window (polish.window_polish, its ``allocated`` and ``max_knots``, with the SCP from
+    WINDOW_WARM_TRUST_MM);
     ``feasible_only``: each window's SCP stops at its first feasible iterate (the whole grid is
     refined afterwards)."""
     wopts = task.options.scp.with_defaults(warm_trust_radius_mm=WINDOW_WARM_TRUST_MM)
     if feasible_only:
         wopts = wopts.override(stop_when_feasible=True)
-    return window_polish(problem, guess, lambda sub, g: solve_scp(sub, g, wopts, verbose=False), allocated=allocated)
+    return window_polish(problem, guess, lambda sub, g: solve_scp(sub, g, wopts, verbose=False), allocated=allocated,
+                         max_knots=max_knots)
 
 
 def _fine_solve(task: PlanTask, problem: NlpProblem, guess: Guess, from_coarse: bool, rnd: int):
     """One fixed-horizon solve of margin round ``rnd``: window repair (and whole-grid
     refinement for the current cost) of a refined coarse solution, or the SCP on the whole
     grid; then IPOPT/SNOPT from it if configured.  Returns (solution, windowed)."""
-    cfg, options, fine_mode = task.cfg, task.options.scp, task.options.fine_solve
-    windowed = (from_coarse and fine_mode != "full" and guess.u is not None
-                and (fine_mode == "window" or int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS))
+    cfg, options = task.cfg, task.options.scp
+    windowed = from_coarse and guess.u is not None and _repairs_by_windows(task, problem)
     if windowed:
         # With the current cost the whole grid is refined after the repair: the windows need
         # only be feasible (optimising them first cost 71 iterations, 94 s, on eight balls).
-        sol = window_repair(task, problem, guess, feasible_only=problem.cost == "current")
+        sol = window_repair(task, problem, guess, feasible_only=problem.cost == "current", max_knots=WINDOW_MAX_KNOTS)
         if not sol.success:
             log.info(f"  {sol.status}: the whole grid from the same guess instead")
             task.check_deadline("window repair")

@@ -15,7 +15,10 @@ balls (about 32k variables).  The defects are local, so instead:
    least squares where that fails) where the repeated coarse activations do not give the
    held force (skipped when they already are that allocation);
 2. the knots that still violate a constraint family are grouped into windows
-   (``pad`` knots either side, overlapping windows merged);
+   (``pad`` knots either side, overlapping windows merged); a merged window longer than
+   ``max_knots`` intervals is cut into chunks solved one after the other, each cut at the
+   knot whose neighbourhood violates least (its state is kept: the end of one chunk and the
+   start of the next);
 3. each window is a fixed-horizon NLP of its own, every ball a variable, the
    states at the window's ends fixed to the current trajectory, solved by the
    SCP from the current trajectory; its solution is spliced in.  A window that
@@ -44,6 +47,10 @@ log = logging.getLogger(__name__)
 WINDOW_PAD_KNOTS = 12      # knots either side of a violating knot
 WINDOW_MAX_WIDENINGS = 4
 FORCE_TOL_FRACTION = 0.1   # re-allocate/repair where the defect exceeds this share of the tolerance
+# The planner's windows longer than this many knot intervals are cut into chunks (window_polish's
+# max_knots): on 16 balls permuted on 8 x 8 the merged window of knots 15-200 took 78 s for 5 SCP
+# iterations; cut into 11 chunks of 6-23 intervals each converged in 0.1-3 s (17 s in all).
+WINDOW_MAX_KNOTS = 24
 
 
 def knot_violations(problem: NlpProblem, x, u, v) -> np.ndarray:
@@ -107,8 +114,28 @@ def _windows(bad: np.ndarray, pad: int, N: int) -> list[tuple[int, int]]:
     return out
 
 
+def _chunks(windows: list[tuple[int, int]], ratio: np.ndarray, max_knots: int | None) -> list[tuple[int, int]]:
+    """``windows`` with each one longer than ``max_knots`` intervals cut into consecutive chunks
+    [a, c], [c, ...]: each cut c is, among the knots a + max_knots // 2 .. a + max_knots, the one
+    whose worst violation ratio over c-1..c+1 is least (the latest of equals); None: no cuts."""
+    if max_knots is None:
+        return list(windows)
+    if max_knots < 2:
+        raise ValueError(f"max_knots must be at least 2, got {max_knots}")
+    out = []
+    for a, b in windows:
+        while b - a > max_knots:
+            cands = np.arange(a + max_knots // 2, a + max_knots + 1)
+            score = np.array([ratio[c - 1:c + 2].max() for c in cands])
+            c = int(cands[np.flatnonzero(score == score.min())[-1]])
+            out.append((a, c))
+            a = c
+        out.append((a, b))
+    return out
+
+
 def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WINDOW_PAD_KNOTS,
-                  allocated: bool = False) -> NlpSolution:
+                  allocated: bool = False, max_knots: int | None = None) -> NlpSolution:
     """Repair ``guess`` (dynamically exact on the problem's grid, e.g. a refined coarse
     solution) window by window (module docstring).
 
@@ -120,6 +147,8 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
         allocated: ``guess.v`` is already every knot's minimum-current allocation
             (:func:`~magman_drake.planning.knot_allocation.min_current_allocation` of
             ``guess``'s states and forces): step 1 would compute the same again and is skipped.
+        max_knots: merged windows longer than this many knot intervals are cut into chunks
+            (:func:`_chunks`; None: never).
     Returns:
         NlpSolution on the whole grid; ``success`` only if every family holds on every
         knot; ``status`` says how many windows were solved and, on failure, which did not;
@@ -134,9 +163,11 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
     v = np.array(v, float) if allocated else reallocate(problem, x, u, v)
     iterations, solved, failed = 0, [], []
     ratio = knot_violations(problem, x, u, v)
-    windows = _windows(ratio > 1.0, pad, N)
+    merged = _windows(ratio > 1.0, pad, N)
+    windows = _chunks(merged, ratio, max_knots)
     log.info(f"  window repair: {int(np.sum(ratio > 1.0))} knot(s) violate a constraint, "
-             f"{len(windows)} window(s) of +-{pad} knots")
+             f"{len(merged)} window(s) of +-{pad} knots"
+             + (f", cut into {len(windows)} of at most {max_knots} intervals" if len(windows) > len(merged) else ""))
     for a, b in windows:
         lo, hi, width = a, b, pad
         for attempt in range(WINDOW_MAX_WIDENINGS + 1):
