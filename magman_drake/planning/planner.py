@@ -51,7 +51,8 @@ from magman_drake.trajectory import Trajectory, knot_count, minimum_jerk
 
 __all__ = ["PlanResult", "PlanTask", "PlanningError", "PlanningTimeLimit", "plan", "solve_fixed_horizon",
            "window_repair", "coarse_factor", "continuation_solve", "detour_paths", "min_time_multistart",
-           "refine_solution", "DetourPath", "CONTINUOUS_TOL_M", "COIL_MARGIN_M", "KNOT_MARGIN_M"]
+           "refine_solution", "DetourPath", "CONTINUOUS_TOL_M", "COIL_MARGIN_M", "KNOT_MARGIN_M",
+           "COARSE_WINDOW_SEPARATION_M"]
 
 log = logging.getLogger(__name__)
 
@@ -210,10 +211,11 @@ def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int, win
     scp = task.options.scp
     copts = scp.override(max_iterations=min(int(scp.max_iterations if "max_iterations" in scp.explicit else 60), 60))
     if task.options.force_first(cfg.cost, task.starts4.shape[0]):
-        sc, trials, closest = _coarse_force_first(task, make_coarse, Nc, T, seed_coarse, copts)
+        sc, trials, closest = _coarse_force_first(task, make_coarse, Nc, T, seed_coarse, copts, sep_margin)
     else:
         sc, trials, closest = continuation_solve(make_coarse, Nc, T, seed_coarse, copts, "coarse ")
-        task.phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials})
+        task.phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "trials": trials,
+                            "extra_separation_m": sep_margin})
     task.check_deadline("coarse phase")
     if sc.success:
         return _clear_between_coarse_knots(task, sc, m, N, T, copts, sep_margin), True
@@ -270,25 +272,29 @@ def _repairs_by_windows(task: PlanTask, problem: NlpProblem) -> bool:
     return mode == "window" or (mode != "full" and int(problem.knot_mask.sum()) > WINDOW_MIN_ACTIVATIONS)
 
 
-def _coarse_force_first(task: PlanTask, make_coarse, Nc: int, T: float, seed_coarse, copts):
+def _coarse_force_first(task: PlanTask, make_coarse, Nc: int, T: float, seed_coarse, copts,
+                        sep_margin: float = KNOT_MARGIN_M):
     """The coarse phase of a current-cost plan through the force cost: the force-cost problem
     (the same constraints; its cost convex in the forces alone, which the SCP solves in a few
     iterations where the current cost's coupling of trajectory and activations stalls it), then
     the current cost from that optimum with its activations at the per-knot minimum current.
     The force-cost solution is feasible for the current-cost problem, so it is the answer if
-    the second solve fails.  Returns (solution, trials, closest) as continuation_solve."""
+    the second solve fails (``sep_margin`` [m]: make_coarse's separation margin, for the report).
+    Returns (solution, trials, closest) as continuation_solve."""
     def make_force(Nk, Tk, x):
         return dataclasses.replace(make_coarse(Nk, Tk, x), cost="force")
 
     sf, trials, closest = continuation_solve(make_force, Nc, T, seed_coarse, copts, "coarse, force cost: ")
-    task.phases.append({"phase": "coarse (force cost)", **sf.report(), "knots": Nc, "trials": trials})
+    task.phases.append({"phase": "coarse (force cost)", **sf.report(), "knots": Nc, "trials": trials,
+                        "extra_separation_m": sep_margin})
     if not sf.success:
         return sf, trials, closest
     task.check_deadline("coarse phase")
     problem = on_solution_sets(make_coarse(Nc, T, sf.x), sf)
     start, _ = with_min_current(problem, dataclasses.replace(sf, cost=cost_si(problem, sf.x, sf.u, sf.v, T)))
     sc = solve_scp(problem, Guess(x=start.x, u=start.u, v=start.v, T=T), copts, verbose=False)
-    task.phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "started_from": "force cost"})
+    task.phases.append({"phase": "coarse", **sc.report(), "knots": Nc, "started_from": "force cost",
+                        "extra_separation_m": sep_margin})
     log.info(f"  coarse, current cost from the force-cost optimum: {sc.status}, {sc.iterations} it, "
              f"cost {start.cost:.6g} -> {sc.cost:.6g}")
     if sc.success and sc.cost <= start.cost:

@@ -39,8 +39,8 @@ import time
 import numpy as np
 
 from magman_drake.planning.knot_allocation import min_current_allocation
-from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, cost_si, evaluate, feasible,
-                                       initial_activations)
+from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, StopReason, cost_si, evaluate,
+                                       feasible, initial_activations)
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
     x, u = np.array(guess.x, float), np.array(guess.u, float)
     v = guess.v if guess.v is not None else np.zeros((N - 1, problem.K))
     v = np.array(v, float) if allocated else reallocate(problem, x, u, v)
-    iterations, solved, failed = 0, [], []
+    iterations, solved, failed, stops = 0, [], [], []
     ratio = knot_violations(problem, x, u, v)
     merged = _windows(ratio > 1.0, pad, N)
     windows = _chunks(merged, ratio, max_knots)
@@ -180,6 +180,7 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
             sol = solve_window(sub, Guess(x=x[lo:hi + 1].copy(), u=u[lo:hi].copy(), v=v[lo:hi].copy(),
                                           T=(hi - lo) * h))
             iterations += sol.iterations
+            stops.append(StopReason(sol.stop))
             log.info(f"  window knots {lo}-{hi}: {sol.status}, {sol.iterations} it, {sol.wall_time_s:.2f} s")
             if sol.success:
                 x[lo:hi + 1], u[lo:hi], v[lo:hi] = sol.x, sol.u, sol.v
@@ -196,7 +197,10 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
     ok = feasible(viol) and not failed
     status = (f"converged (window repair: {len(solved)} window(s))" if ok else
               f"window repair failed at knots {', '.join(f'{a}-{b}' for a, b in failed) or 'after splicing'}")
-    out = NlpSolution(x=x, u=u, v=v, T=T, solver="scp/windows", status=status, success=ok,
+    # why it stopped: as its windows did (converged only if every window solved converged)
+    stop = (StopReason.TIME_LIMIT if StopReason.TIME_LIMIT in stops else StopReason.INFEASIBLE if not ok
+            else StopReason.CONVERGED if all(st == StopReason.CONVERGED for st in stops) else StopReason.FEASIBLE)
+    out = NlpSolution(x=x, u=u, v=v, T=T, solver="scp/windows", status=status, success=ok, stop=stop,
                       iterations=iterations, wall_time_s=time.perf_counter() - t0,
                       cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils,
                       windows=solved)

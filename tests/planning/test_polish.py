@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from magman_drake.planning.nlp import Guess, NlpProblem, evaluate, feasible
-from magman_drake.planning.planner import plan, refine_solution
+from magman_drake.planning.planner import COARSE_WINDOW_SEPARATION_M, KNOT_MARGIN_M, plan, refine_solution
 from magman_drake.model.platform import Platform
-from magman_drake.planning.polish import _windows, knot_violations, reallocate, window_polish
+from magman_drake.planning.polish import _chunks, _windows, knot_violations, reallocate, window_polish
 from magman_drake.scenario import parse_scenario
 from magman_drake.planning.scp import solve_scp
 from magman_drake.trajectory import minimum_jerk
@@ -25,6 +25,25 @@ def test_windows_cover_each_bad_knot_and_merge_overlaps():
     bad[[3, 5, 20, 39]] = True
     assert _windows(bad, 2, 40) == [(1, 8), (18, 23), (37, 39)]
     assert _windows(np.zeros(5, bool), 2, 5) == []
+
+
+def test_a_long_window_is_cut_into_chunks_at_its_least_violating_knots():
+    ratio = np.full(61, 50.0)
+    ratio[[14, 15, 16]] = 0.0            # knot 15 and its neighbours clean
+    ratio[[31, 33]] = 0.0                # knot 32: neighbours clean, itself violating
+    ratio[[42, 43, 44]] = 0.5            # knot 43: all three below 1
+    chunks = _chunks([(2, 60)], ratio, 20)
+    # cuts among a + 10 .. a + 20: 15 (clean), then among 25..35: 32 is not clean (50),
+    # every candidate scores 50: the latest, 35; then among 45..55 from 35? no: 35 + 10 = 45
+    assert chunks == [(2, 15), (15, 35), (35, 55), (55, 60)]
+    assert all(b - a <= 20 for a, b in chunks)
+    assert _chunks([(2, 60)], ratio, None) == [(2, 60)]
+    assert _chunks([(0, 10), (20, 25)], ratio, 20) == [(0, 10), (20, 25)]
+    ratio2 = np.full(61, 50.0)
+    ratio2[[41, 42, 43]] = 0.5
+    assert _chunks([(30, 60)], ratio2, 20) == [(30, 42), (42, 60)]   # the least-violating, not the latest
+    with pytest.raises(ValueError):
+        _chunks([(0, 10)], ratio, 1)
 
 
 def test_knot_violations_are_the_hand_computed_ratios():
@@ -77,6 +96,34 @@ def test_window_repair_of_a_refined_coarse_solution_is_feasible_and_near_the_fin
     assert full.cost * (1 - 1e-6) <= sol.cost <= full.cost * 1.05
 
 
+def test_chunked_window_repair_keeps_the_states_at_its_cuts_and_is_feasible():
+    coarse_pb = _problem(11).with_coil_sets(minimum_jerk(P, START, GOAL, 1.0, 0.1).x)
+    coarse = solve_scp(coarse_pb, Guess(x=minimum_jerk(P, START, GOAL, 1.0, 0.1).x, T=1.0))
+    guess = refine_solution(P, coarse, 5)                       # 51 knots
+    fine_pb = _problem(51).with_coil_sets(guess.x)
+    seen = []
+
+    def solve(sub, g):
+        seen.append((sub.x_start.copy(), sub.x_goal.copy(), sub.num_knots))
+        return solve_scp(sub, g)
+    whole = window_polish(fine_pb, guess, lambda sub, g: solve_scp(sub, g))
+    sol = window_polish(fine_pb, guess, solve, max_knots=8)
+    assert max(b - a for a, b in whole.windows) > 8                # the uncut repair has a longer window
+    assert sol.success and feasible(evaluate(fine_pb, sol.x, sol.u, sol.v))   # independent recomputation
+    assert sol.windows and all(b - a <= 8 for a, b in sol.windows)
+    inside = np.zeros(51, bool)
+    for (a, b), (xs, xg, n) in zip(sol.windows, seen):
+        assert n == b - a + 1
+        # each chunk from the state at its cut to the state at the next, kept (to the SCP's
+        # rounding of its fixed end states, 1e-17 m): the guess's
+        for got, want in ((sol.x[a], xs), (sol.x[b], xg), (xs, guess.x[a]), (xg, guess.x[b])):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        inside[a + 1:b] = True
+    np.testing.assert_allclose(sol.x[~inside], guess.x[~inside], rtol=0, atol=1e-12)   # a clean chunk: skipped
+    assert sol.stop.value in ("converged", "feasible") and whole.stop.value == "converged"
+    assert sol.cost == pytest.approx(whole.cost, rel=0.05)
+
+
 def test_a_guess_already_allocated_skips_the_reallocation_and_gets_the_same_repair():
     from magman_drake.planning.knot_allocation import min_current_allocation
     coarse_pb = _problem(11).with_coil_sets(minimum_jerk(P, START, GOAL, 1.0, 0.1).x)
@@ -95,6 +142,11 @@ def test_a_guess_already_allocated_skips_the_reallocation_and_gets_the_same_repa
     assert skip.cost == pytest.approx(full.cost, rel=1e-6)
 
 
+def scen_dict(balls, fine_solve):
+    return {"balls": balls, "plan": {"horizon": 1.6, "cost": "force", "init": "rrt_star", "safety_margin": 0.01,
+                                     "rrt_iterations": 1, "solver_options": {"fine_solve": fine_solve}}}
+
+
 def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
     # Four balls swap head-on in pairs; RRT* is given 1 iteration so it finds nothing at
     # the full margin, and the planner falls back to the sideways-detour seed.
@@ -102,9 +154,7 @@ def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
              {"start": [0.15, 0.0875], "goal": [0.025, 0.0875]},
              {"start": [0.0875, 0.025], "goal": [0.0875, 0.15]},
              {"start": [0.0875, 0.15], "goal": [0.0875, 0.025]}]
-    scen = parse_scenario({"balls": balls, "plan": {"horizon": 1.6, "cost": "force", "init": "rrt_star",
-                                                    "safety_margin": 0.01, "rrt_iterations": 1,
-                                                    "solver_options": {"fine_solve": "window"}}}, "t.yaml")
+    scen = parse_scenario(scen_dict(balls, "window"), "t.yaml")
     res = plan(scen, P, period_s=0.04)
     rep = res.report
     assert rep.rrt.planner == "detour"
@@ -116,6 +166,12 @@ def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
         np.testing.assert_allclose(tr.u[n], P.G(tr.positions()[n], coils) @ tr.v[n], atol=1e-5)
     assert rep.trajectory.continuous["min_separation_m"] >= 0.03 - 1e-6
     np.testing.assert_allclose(tr.x[-1], scen.goal_states(), atol=1e-12)
+    # the coarse grid of a windowed repair keeps the larger separation margin (passes cut the
+    # chord between its knots); re-solved whole, the knot margin
+    assert rep.phases[0]["extra_separation_m"] == COARSE_WINDOW_SEPARATION_M == 1e-3
+    raw = scen_dict(balls, "full")
+    full = plan(parse_scenario(raw, "t.yaml"), P, period_s=0.04)
+    assert full.report.phases[0]["phase"] == "coarse" and full.report.phases[0]["extra_separation_m"] == KNOT_MARGIN_M
 
 
 def test_unknown_fine_solve_mode_is_a_clear_error():
