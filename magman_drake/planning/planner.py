@@ -65,6 +65,8 @@ KNOT_MARGIN_M = 1e-4       # added to the knot constraints [m]: the arcs between
 # balls passing at speed v cut the chord between coarse knots h apart by ~(v h)^2 / (8 d) (16 balls
 # on 8 x 8: 0.52 mm at 270 mm/s, 40 ms), which a window cannot repair next to its fixed end states.
 COARSE_WINDOW_SEPARATION_M = 1e-3
+COARSE_MARGIN_TRUST_MM = 10.0   # initial trust radius [mm] of its re-solve from the coarse solution (16 balls on 8 x 8,
+                                # margin +0.87 mm: 35 iterations from 1 mm, 54 from 3 mm, 19 from 10 mm)
 MARGIN_GROWTH = 1.5        # a margin round adds this multiple of the shortfall ...
 MARGIN_STEP_M = 1e-4       # ... plus this [m] to the knot margin
 PHASE2_STRETCHES = (1.02, 1.05)  # minimum time: phase 2 tried again on phase 1's T times these
@@ -237,8 +239,8 @@ def _clear_between_coarse_knots(task: PlanTask, sc: NlpSolution, m: int, N: int,
     the coarse ones still miss the fine problem's separation or clearance (balls passing each other
     fast cut the chord between coarse knots: COARSE_WINDOW_SEPARATION_M), the coarse problem once
     more from ``sc`` with its margins raised by MARGIN_GROWTH x the shortfall + MARGIN_STEP_M,
-    refined (kept if it converges; on 16 balls on 8 x 8, 19-35 iterations, 43-72 s, against 14
-    for the first solve with the larger margin).  A window cannot repair such a pass next to its
+    refined (kept if it converges; on 16 balls on 8 x 8 from a 0.1 mm margin, 19 iterations, 43 s,
+    against 14 for the first solve with the larger margin).  A window cannot repair such a pass next to its
     fixed end states (there, with the 0.1 mm margin: 12 windows of <= 24 intervals, 3 failed,
     488 s; with 1 mm all 11 converged, 17 s)."""
     drag = task.cfg.model_drag_n_s_per_m
@@ -255,7 +257,8 @@ def _clear_between_coarse_knots(task: PlanTask, sc: NlpSolution, m: int, N: int,
     extra_clr = KNOT_MARGIN_M + (MARGIN_GROWTH * clr + MARGIN_STEP_M if clr > DEFAULT_TOLERANCES["clearance"] else 0.0)
     Nc = sc.x.shape[0]
     problem = task.problem(Nc, T, sc.x, extra_sep, extra_clr)
-    s2 = solve_scp(problem, Guess(x=sc.x, u=sc.u, v=sc.v, T=T), copts, verbose=False)
+    s2 = solve_scp(problem, Guess(x=sc.x, u=sc.u, v=sc.v, T=T),
+                   copts.with_defaults(warm_trust_radius_mm=COARSE_MARGIN_TRUST_MM), verbose=False)
     task.phases.append({"phase": "coarse (keep-out margin)", **s2.report(), "knots": Nc,
                         "extra_separation_m": extra_sep, "extra_clearance_m": extra_clr})
     log.info(f"  the refined coarse knots miss separation by {sep * 1e3:.3f} mm, clearance by {clr * 1e3:.3f} mm: "
