@@ -180,8 +180,8 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
             sol = solve_window(sub, Guess(x=x[lo:hi + 1].copy(), u=u[lo:hi].copy(), v=v[lo:hi].copy(),
                                           T=(hi - lo) * h))
             iterations += sol.iterations
-            stops.append(StopReason(sol.stop))
             log.info(f"  window knots {lo}-{hi}: {sol.status}, {sol.iterations} it, {sol.wall_time_s:.2f} s")
+            stops.append((StopReason(sol.stop), bool(sol.success)))
             if sol.success:
                 x[lo:hi + 1], u[lo:hi], v[lo:hi] = sol.x, sol.u, sol.v
                 solved.append((lo, hi))
@@ -197,9 +197,11 @@ def window_polish(problem: NlpProblem, guess: Guess, solve_window, pad: int = WI
     ok = feasible(viol) and not failed
     status = (f"converged (window repair: {len(solved)} window(s))" if ok else
               f"window repair failed at knots {', '.join(f'{a}-{b}' for a, b in failed) or 'after splicing'}")
-    # why it stopped: as its windows did (converged only if every window solved converged)
-    stop = (StopReason.TIME_LIMIT if StopReason.TIME_LIMIT in stops else StopReason.INFEASIBLE if not ok
-            else StopReason.CONVERGED if all(st == StopReason.CONVERGED for st in stops) else StopReason.FEASIBLE)
+    # why it stopped, as its windows did: converged only if every window spliced in converged
+    spliced = [st for st, good in stops if good]
+    stop = (StopReason.TIME_LIMIT if any(st == StopReason.TIME_LIMIT for st, _ in stops)
+            else StopReason.INFEASIBLE if not ok
+            else StopReason.CONVERGED if all(st == StopReason.CONVERGED for st in spliced) else StopReason.FEASIBLE)
     out = NlpSolution(x=x, u=u, v=v, T=T, solver="scp/windows", status=status, success=ok, stop=stop,
                       iterations=iterations, wall_time_s=time.perf_counter() - t0,
                       cost=cost_si(problem, x, u, v, T), violations=viol, ball_coils=problem.ball_coils,
