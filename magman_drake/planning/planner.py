@@ -245,6 +245,10 @@ def _clear_between_coarse_knots(task: PlanTask, sc: NlpSolution, m: int, N: int,
     488 s; with 1 mm all 11 converged, 17 s)."""
     drag = task.cfg.model_drag_n_s_per_m
     refined = refine_solution(task.platform, sc, m, drag)
+    if task.cfg.cost == "current":
+        # its windows need only be feasible before the whole grid is refined (12 balls on 12 x 12:
+        # the re-solve left the refinement too little of the 150 s, cost 103.8 -> 138.7)
+        return refined
     fine = task.problem(N, T, refined.x, KNOT_MARGIN_M, KNOT_MARGIN_M)
     if not _repairs_by_windows(task, fine):
         return refined
