@@ -195,13 +195,18 @@ def _dynamically_exact(task: PlanTask, guess: Guess) -> bool:
 
 def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int, windowed: bool = False):
     """The coarse grid (every m-th knot, horizon continuation if needed) refined exactly
-    onto the fine grid (``windowed``: to be repaired window by window; its separation margin
-    is then COARSE_WINDOW_SEPARATION_M).  Returns (guess or None, solved): the refined coarse solution at T
-    (solved True), or the refined re-timed one at the shortest horizon the continuation
-    reached (False), or None."""
+    onto the fine grid (``windowed``: to be repaired window by window; with the force cost its
+    separation margin is then COARSE_WINDOW_SEPARATION_M and its refinement is checked between
+    the coarse knots, :func:`_clear_between_coarse_knots`).  Returns (guess or None, solved):
+    the refined coarse solution at T (solved True), or the refined re-timed one at the shortest
+    horizon the continuation reached (False), or None."""
     cfg = task.cfg
     Nc = (N - 1) // m + 1
-    sep_margin = COARSE_WINDOW_SEPARATION_M if windowed else KNOT_MARGIN_M
+    # Not for the current cost: its windows need only be feasible before the whole grid is refined,
+    # and on 12 balls on 12 x 12 its coarse solve with the larger margin left the refinement too little
+    # of the 150 s (the plan at the limit: 138.7 against 103.8).
+    wide = windowed and cfg.cost == "force"
+    sep_margin = COARSE_WINDOW_SEPARATION_M if wide else KNOT_MARGIN_M
 
     def make_coarse(Nk, Tk, x):
         return task.problem(Nk, Tk, x, sep_margin, KNOT_MARGIN_M)
@@ -220,6 +225,8 @@ def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int, win
                             "extra_separation_m": sep_margin})
     task.check_deadline("coarse phase")
     if sc.success:
+        if not wide:
+            return refine_solution(task.platform, sc, m, cfg.model_drag_n_s_per_m), True
         return _clear_between_coarse_knots(task, sc, m, N, T, copts, sep_margin), True
     if closest is None:
         return None, False
@@ -240,15 +247,11 @@ def _clear_between_coarse_knots(task: PlanTask, sc: NlpSolution, m: int, N: int,
     fast cut the chord between coarse knots: COARSE_WINDOW_SEPARATION_M), the coarse problem once
     more from ``sc`` with its margins raised by MARGIN_GROWTH x the shortfall + MARGIN_STEP_M,
     refined (kept if it converges; on 16 balls on 8 x 8 from a 0.1 mm margin, 19 iterations, 43 s,
-    against 14 for the first solve with the larger margin).  A window cannot repair such a pass next to its
-    fixed end states (there, with the 0.1 mm margin: 12 windows of <= 24 intervals, 3 failed,
-    488 s; with 1 mm all 11 converged, 17 s)."""
+    against 14 for the first solve with the larger margin).  A window cannot repair such a pass
+    next to its fixed end states (there, with the 0.1 mm margin: 12 windows of <= 24 intervals,
+    3 failed, 488 s; with 1 mm all 11 converged, 17 s)."""
     drag = task.cfg.model_drag_n_s_per_m
     refined = refine_solution(task.platform, sc, m, drag)
-    if task.cfg.cost == "current":
-        # its windows need only be feasible before the whole grid is refined (12 balls on 12 x 12:
-        # the re-solve left the refinement too little of the 150 s, cost 103.8 -> 138.7)
-        return refined
     fine = task.problem(N, T, refined.x, KNOT_MARGIN_M, KNOT_MARGIN_M)
     if not _repairs_by_windows(task, fine):
         return refined

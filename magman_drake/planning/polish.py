@@ -39,8 +39,8 @@ import time
 import numpy as np
 
 from magman_drake.planning.knot_allocation import min_current_allocation
-from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, StopReason, cost_si, evaluate,
-                                       feasible, initial_activations)
+from magman_drake.planning.nlp import (DEFAULT_TOLERANCES, Guess, NlpProblem, NlpSolution, StopReason, cost_si,
+                                       evaluate, feasible, initial_activations)
 
 log = logging.getLogger(__name__)
 
