@@ -339,7 +339,8 @@ def _fine_solve(task: PlanTask, problem: NlpProblem, guess: Guess, from_coarse: 
         # windows take 1-3 iterations whole, and cut (6-11 chunks) the plan that the 150 s limit
         # found on 12 balls on 12 x 12 cost 116.4 against 103.8, on 6 balls 100.9 s against 71.7 s.
         current = problem.cost == "current"
-        sol = window_repair(task, problem, guess, feasible_only=current, max_knots=None if current else WINDOW_MAX_KNOTS)
+        sol = window_repair(task, problem, guess, feasible_only=current,
+                            max_knots=None if current else WINDOW_MAX_KNOTS)
         if not sol.success:
             log.info(f"  {sol.status}: the whole grid from the same guess instead")
             task.check_deadline("window repair")
