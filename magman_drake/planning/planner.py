@@ -203,8 +203,8 @@ def _coarse_phase(task: PlanTask, path, clearance, T: float, N: int, m: int, win
     cfg = task.cfg
     Nc = (N - 1) // m + 1
     # Not for the current cost: its windows need only be feasible before the whole grid is refined,
-    # and on 12 balls on 12 x 12 its coarse solve with the larger margin left the refinement too little
-    # of the 150 s (the plan at the limit: 138.7 against 103.8).
+    # and on 12 balls on 12 x 12 the plan at the 150 s limit cost 138.7 with the larger margin (and
+    # chunks), 116.4 with chunks alone, 103.8 with neither.
     wide = windowed and cfg.cost == "force"
     sep_margin = COARSE_WINDOW_SEPARATION_M if wide else KNOT_MARGIN_M
 
