@@ -63,8 +63,12 @@ WINDOW_WARM_TRUST_MM = 3.0      # their SCP's initial trust radius [mm] (a whole
 KNOT_MARGIN_M = 1e-4       # added to the knot constraints [m]: the arcs between knots bulge ~h^2 a / 8
 # ... and to the separation of a coarse grid whose refinement is repaired window by window [m]: two
 # balls passing at speed v cut the chord between coarse knots h apart by ~(v h)^2 / (8 d) (16 balls
-# on 8 x 8: 0.52 mm at 270 mm/s, 40 ms), which a window cannot repair next to its fixed end states.
-COARSE_WINDOW_SEPARATION_M = 1e-3
+# on 8 x 8: 0.52 mm at 270 mm/s, 40 ms), which a window cannot repair next to its fixed end states;
+# a refinement that still misses it re-solves the coarse grid once with a larger margin.  Measured
+# (cost against 0.1 mm): 0.5 mm: eight balls +1.8 %, 10 balls +2.3 %, 14 dense +2.9 %, 16 dense
+# verified in 105 s; 1 mm: +4.2 %, +5.9 %, +7.4 %, 73 s; 0.1 mm with the re-solve: +0.8 %, +1.9 %,
+# +3.7 %, 117 s (too near the 120 s default limit).
+COARSE_WINDOW_SEPARATION_M = 5e-4
 COARSE_MARGIN_TRUST_MM = 10.0   # initial trust radius [mm] of its re-solve from the coarse solution (16 balls on 8 x 8,
                                 # margin +0.87 mm: 35 iterations from 1 mm, 54 from 3 mm, 19 from 10 mm)
 MARGIN_GROWTH = 1.5        # a margin round adds this multiple of the shortfall ...

@@ -168,7 +168,7 @@ def test_many_balls_without_an_rrt_path_get_the_detour_seed_and_a_valid_plan():
     np.testing.assert_allclose(tr.x[-1], scen.goal_states(), atol=1e-12)
     # the coarse grid of a windowed repair keeps the larger separation margin (passes cut the
     # chord between its knots); re-solved whole, the knot margin
-    assert rep.phases[0]["extra_separation_m"] == COARSE_WINDOW_SEPARATION_M == 1e-3
+    assert rep.phases[0]["extra_separation_m"] == COARSE_WINDOW_SEPARATION_M == 5e-4
     raw = scen_dict(balls, "full")
     full = plan(parse_scenario(raw, "t.yaml"), P, period_s=0.04)
     assert full.report.phases[0]["phase"] == "coarse" and full.report.phases[0]["extra_separation_m"] == KNOT_MARGIN_M
