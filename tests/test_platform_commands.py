@@ -127,6 +127,17 @@ def test_platform_mismatches_are_one_line(capsys, args, expect):
     assert expect in err and "Traceback" not in err
 
 
+def test_a_task_too_fast_for_the_force_disc_names_the_horizon(tmp_path, capsys):
+    task = tmp_path / "fast.yaml"
+    task.write_text("platform: !DepMan {}\nballs:\n  - start: [0.0004, 0.0004]\n    goal: [0.0012, 0.0012]\n"
+                    "plan: {horizon: 1.0, cost: force, init: straight}\n")
+    assert main(["plan", str(task), "--out", str(tmp_path / "p.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    # 1131 um in 1 s needs 1131e-6 / (mu T) = 2.08 nN on a straight line at constant speed (> 0.9 nN)
+    assert err.startswith(f"magman: error: {task}: plan.horizon: DEPMan: object 0 must move 1131 um in 1 s")
+    assert "2.079 nN" in err and not (tmp_path / "p.npz").exists()
+
+
 @pytest.mark.parametrize("scenario, expect", [
     ("scenarios/simple.yaml", "x: [x, y] per object (a first-order plan, DEPMan's); MagMan's states are [x, xd, y, yd]"),
     ("scenarios/acouman_one_ball.yaml", "x: 2 entries per object; AcouMan's states are [x, xd, y, yd]"),

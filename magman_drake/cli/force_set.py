@@ -58,8 +58,7 @@ def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
     (one line) when the planner or the independent check refuses it."""
     from magman_drake.planning.force_set import plan_force_set
     from magman_drake.planning.force_set_task import ForceSetTask, ForceSetTaskError, length_text
-    from magman_drake.planning.force_set_verify import verify_force_set_plan
-    from magman_drake.planning.report import PlanningError
+    from magman_drake.planning.report import ForceSetInfeasible, PlanningError
 
     plan = scenario.plan
     if plan.horizon is None:
@@ -72,26 +71,23 @@ def plan_force_set_scenario(scenario, platform, interruptible: bool = True):
     say(f"planning {scenario.name} on {platform.name}: {scenario.num_balls} object(s), horizon {plan.horizon:g} s, "
         f"cost force, init {plan.init}")
 
-    def work():
-        traj = plan_force_set(task)
-        check = verify_force_set_plan(task, traj)
-        return traj, check
-
-    traj, check = run_planning(work, interruptible)
-    rep = traj.report
-    if not check.ok:
-        raise PlanningError(f"{scenario.path}: the plan failed its independent check: {check.failure}", rep)
-    traj.report["check"] = check.to_dict()
+    try:
+        traj = run_planning(lambda: plan_force_set(task), interruptible)
+    except ForceSetInfeasible as e:  # too fast for the force disc: the horizon is the field to change
+        raise ForceSetInfeasible(f"{scenario.file_of('plan.horizon')}: plan.horizon: {e}", e.report) from None
+    except PlanningError as e:  # the planner names the platform; the user needs the file
+        raise type(e)(f"{scenario.path}: {e}", getattr(e, "report", None)) from None
+    rep, check = traj.report, traj.report["check"]   # plan_force_set refuses a plan that fails its check
     say(f"planned: T = {traj.duration:.3f} s, {rep.get('iterations')} iterations, "
         f"{rep.get('total_wall_time_s', float('nan')):.2f} s, cost {rep.get('cost', float('nan')):.6g} N^2")
-    say(f"  independent check passed: dynamics residual {check.dynamics_residual_m:.2g} m, forces within "
-        f"{check.force_model_relative_error:.2g} (relative) of the model's force of the stored inputs, final "
-        f"error {length_text(platform, max(check.final_position_error_m))} (tolerance "
-        f"{length_text(platform, check.goal_tolerance_m)})")
+    say(f"  independent check passed: dynamics residual {check['dynamics_residual_m']:.2g} m, forces within "
+        f"{check['force_model_relative_error']:.2g} (relative) of the model's force of the stored inputs, final "
+        f"error {length_text(platform, max(check['final_position_error_m']))} (tolerance "
+        f"{length_text(platform, check['goal_tolerance_m'])})")
     return traj
 
 
-def _replay(meshcat, platform, scenario, traj, path):
+def _replay(meshcat, platform, path):
     from magman_drake.force_set_visualization import write_replay_html
 
     write_replay_html(meshcat, path, platform)
@@ -116,7 +112,7 @@ def cmd_plan(args, scenario) -> int:
         meshcat = make_meshcat()
         draw_force_set_scene(meshcat, platform, traj, scenario.obstacles,
                              inputs=None if traj.inputs is None else traj.inputs[0])
-        _replay(meshcat, platform, scenario, traj, args.html)
+        _replay(meshcat, platform, args.html)
     return 0
 
 
@@ -185,7 +181,7 @@ def cmd_sim(args, scenario) -> int:
     if np.isfinite(metrics["min_clearance_m"]):
         say(f"          min obstacle clearance {metrics['min_clearance_m'] / scale:.4g} {unit}")
     if meshcat is not None:
-        _replay(meshcat, platform, scenario, traj, args.html)
+        _replay(meshcat, platform, args.html)
     if args.plots:
         from magman_drake.analysis.force_set_plots import plot_force_set_plan, plot_force_set_tracking
 
