@@ -147,7 +147,7 @@ def test_delayed_kalman_estimator_compensates_the_delay():
     h, delay, noise = 0.02, 4, 2e-4
     x0 = np.array([0.03, 0.0, 0.03, 0.0])
     builder = DiagramBuilder()
-    sine = builder.AddSystem(Sine(np.full(2, 1e-5), np.array([2.0, 3.0]), np.array([0.0, 1.0]), 2))
+    sine = builder.AddSystem(Sine(np.full(2, 1e-5), np.array([2.0, 3.0]), np.array([0.0, 1.0])))
     hold = builder.AddSystem(ZeroOrderHold(h, 2))
     plant = builder.AddSystem(ForceSetPlant(ForcePlatform(dyn, 1), 1, x0, h, substeps=2))
     sensor = builder.AddSystem(PositionSensor(1, period_s=h, noise_std_m=noise, delay_steps=delay, seed=3,
