@@ -4,6 +4,8 @@ brakes at once, then is planned from rest); `magman run` replans as `magman live
 (The replanning package's parts are tested beside it, in tests/planning/replan/.)"""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -80,9 +82,13 @@ def test_magman_run_replans_on_the_emulated_platform_as_live_does(tmp_path, caps
     child process) and the held ball is planned around; the report counts the replans and the
     emulator's record of ball-ball contacts (none)."""
     report = tmp_path / "run.json"
-    assert main(["run", HOLD, "--system", "systems/emulated.yaml", "--duration", "5",
-                 "--report", str(report)]) == 0
-    out = capsys.readouterr().out + capsys.readouterr().err
+    # in its own process, as a user runs it (inside the test process, grown by the suite before it,
+    # the real-time run failed in 2 of 3 full-suite runs, its replan unused or late, and passed alone
+    # every time)
+    done = subprocess.run([sys.executable, "-m", "magman_drake.cli", "run", HOLD, "--system", "systems/emulated.yaml",
+                           "--duration", "5", "--report", str(report)], capture_output=True, text=True, timeout=300)
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out
     r = json.loads(report.read_text())
     assert r["replans"] >= 1 and r["replans_used"] >= 1, out
     assert r["ball_contacts"] == 0 and r["ball_contact_list"] == []
